@@ -1,0 +1,25 @@
+# Both targets set themselves up from nothing: a Python 3.12 venv in .venv and an
+# editable install of the package, redone whenever pyproject.toml changes.
+PYTHON ?= $(shell command -v python3.12 || command -v python3)
+VENV := .venv
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test bench clean
+
+$(STAMP): pyproject.toml
+	@test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(VENV)/bin/python -m pip install --quiet -e '.[test]'
+	@touch $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/lerobot-gaussianwam-demo --output_dir=outputs/demo
+
+test: $(STAMP)
+	$(VENV)/bin/python -m pytest tests
+
+bench: $(STAMP)
+	$(VENV)/bin/python bench/teacher_throughput.py
+
+clean:
+	rm -rf $(VENV) outputs .pytest_cache

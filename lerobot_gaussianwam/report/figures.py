@@ -1,0 +1,83 @@
+"""Pictures of what the teacher produced, one row per view."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+
+def pca_colors(
+    features: Tensor,  # [..., C]
+    valid: Tensor,  # [...] bool
+) -> np.ndarray:  # [..., 3] in [0, 1]; invalid cells mid-grey
+    """Project features on their first three principal components (fitted on the
+    valid cells of everything passed in, so colours are comparable across views)."""
+    flat, mask = features.reshape(-1, features.shape[-1]).float(), valid.reshape(-1)
+    colors = torch.full((flat.shape[0], 3), 0.5)
+    if mask.sum() >= 3:
+        chosen = flat[mask]
+        centred = chosen - chosen.mean(0)
+        _, _, vh = torch.linalg.svd(centred, full_matrices=False)
+        components = centred @ vh[:3].T
+        if components.shape[1] < 3:
+            components = torch.nn.functional.pad(components, (0, 3 - components.shape[1]))
+        low, high = components.min(0).values, components.max(0).values
+        colors[mask] = (components - low) / (high - low).clamp(min=1e-8)
+    return colors.reshape(*features.shape[:-1], 3).numpy()
+
+
+def save_teacher_figure(
+    path: str | Path,
+    images: np.ndarray,  # [V, H, W, 3] uint8
+    teacher_depth: Tensor,  # [V, G, G]
+    rendered_depth: Tensor,  # [V, G, G]
+    coverage: Tensor,  # [V, G, G]
+    valid: Tensor,  # [V, G, G] bool, T_valid
+    features: Tensor,  # [V, G, G, C] rendered features
+    view_names: list[str] | tuple[str, ...] | None = None,
+    title: str | None = None,
+) -> Path:
+    """image | teacher depth | rendered depth | coverage | valid mask | features (PCA), per view."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    views = images.shape[0]
+    names = list(view_names) if view_names is not None else [f"view {v}" for v in range(views)]
+    geo = torch.isfinite(teacher_depth)
+    both = torch.cat([teacher_depth[geo], rendered_depth[valid]])
+    vmin, vmax = (both.min().item(), both.max().item()) if both.numel() else (0.0, 1.0)
+    colors = pca_colors(features, valid)
+    columns = ["image", "teacher depth", "rendered depth", "coverage", "valid mask", "features (PCA)"]
+    fig, axes = plt.subplots(views, len(columns), figsize=(2.3 * len(columns), 2.4 * views), squeeze=False)
+    for v in range(views):
+        panels = [
+            (images[v], {}),
+            (np.ma.masked_invalid(teacher_depth[v].numpy()), {"cmap": "viridis", "vmin": vmin, "vmax": vmax}),
+            (np.ma.masked_where(~valid[v].numpy(), rendered_depth[v].numpy()), {"cmap": "viridis", "vmin": vmin, "vmax": vmax}),
+            (coverage[v].numpy(), {"cmap": "magma", "vmin": 0, "vmax": 1}),
+            (valid[v].numpy(), {"cmap": "gray", "vmin": 0, "vmax": 1}),
+            (colors[v], {}),
+        ]
+        for c, (picture, style) in enumerate(panels):
+            ax = axes[v, c]
+            ax.imshow(picture, interpolation="nearest", **style)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if v == 0:
+                ax.set_title(columns[c], fontsize=9)
+        axes[v, 0].set_ylabel(names[v], fontsize=9)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+    return path

@@ -1,0 +1,106 @@
+"""Hyper-parameters of the per-sample Gaussian teacher.
+
+Values marked "paper" come from the GaussianWAM paper; every other default is
+this project's choice (the paper gives none) and is marked as such.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+
+@dataclass
+class GeometryMaskConfig:
+    """How the geometry-valid mask M_geo is formed on the teacher grid.
+
+    A cell is valid when its depth is finite and strictly positive and its
+    confidence passes the threshold. With ``mode="absolute"`` the threshold is
+    ``threshold`` itself; with ``mode="quantile"`` it is the ``quantile`` of the
+    view's finite confidences (so that e.g. the 20% least confident cells of
+    every view are dropped, whatever the teacher's confidence scale).
+    """
+
+    mode: Literal["absolute", "quantile"] = "absolute"
+    # Project's choice: the simulator teacher gives confidence 1 on geometry and
+    # 0 on background, so any positive threshold below 1 keeps exactly the geometry.
+    threshold: float = 0.5
+    quantile: float = 0.2
+    min_depth: float = 1e-3
+
+
+@dataclass
+class RenderConfig:
+    """Settings of the differentiable splatting renderer."""
+
+    # Project's choice, following gsplat: a low-pass filter added to every 2D
+    # covariance (pixel^2), so that Gaussians smaller than a cell still cover it.
+    eps2d: float = 0.3
+    near_plane: float = 0.01
+    # Footprints are o * alpha_max * exp(-maha / 2) <= alpha_max < 1, which keeps
+    # every 1 - alpha invertible; 0.999 is gsplat's cap (gsplat clamps, this scales).
+    alpha_max: float = 0.999
+
+
+@dataclass
+class FitLossConfig:
+    """Weights of L_fit = lambda_s L_sem + lambda_d L_depth + lambda_c L_cov + L_reg.
+
+    The paper gives the form of the objective but not the weights: all of
+    these are the project's choice.
+    """
+
+    lambda_sem: float = 1.0
+    # L_depth is the L1 on depth divided by the sample's mean valid depth, so the
+    # weight is independent of the scene's metric scale (VGGT depth is up to scale).
+    lambda_depth: float = 1.0
+    lambda_cov: float = 0.5
+    # L_reg terms: squared log-scale change, squared centre drift in units of the
+    # initial footprint, squared feature change (only when features are optimised).
+    weight_scale: float = 0.01
+    weight_drift: float = 0.01
+    weight_feature: float = 0.1
+
+
+@dataclass
+class FitOptimConfig:
+    """Adam settings of the per-sample fit (project's choice, except steps)."""
+
+    steps: int = 50  # N_fit (paper)
+    lr_center: float = 0.05  # in units of the Gaussian's initial footprint
+    lr_rotation: float = 0.02
+    lr_scale: float = 0.03  # on log-scales
+    lr_opacity: float = 0.05  # on opacity logits
+    lr_feature: float = 0.01
+    optimize_features: bool = False  # paper: features "optionally refined"
+
+
+@dataclass
+class TeacherConfig:
+    """Everything the Gaussian teacher needs, with the paper's values as defaults."""
+
+    grid_size: int = 14  # teacher grid per view (paper)
+    feature_dim: int = 64  # projected semantic feature size (paper)
+    tau_alpha: float = 1e-4  # T_valid = M_geo and (T_alpha > tau_alpha) (paper)
+    # Initial Gaussians (project's choice): sigma = init_scale * cell footprint,
+    # flattened along the viewing ray by init_thickness (a disc facing its camera).
+    init_scale: float = 0.5
+    init_thickness: float = 0.5
+    init_opacity: float = 0.9
+    geometry: GeometryMaskConfig = field(default_factory=GeometryMaskConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    loss: FitLossConfig = field(default_factory=FitLossConfig)
+    optim: FitOptimConfig = field(default_factory=FitOptimConfig)
+
+    def __post_init__(self) -> None:
+        if self.grid_size < 1:
+            raise ValueError(f"grid_size must be >= 1, got {self.grid_size}")
+        if not 0.0 < self.init_opacity < 1.0:
+            raise ValueError(f"init_opacity must be in (0, 1), got {self.init_opacity}")
+        if not 0.0 <= self.tau_alpha < 1.0:
+            raise ValueError(f"tau_alpha must be in [0, 1), got {self.tau_alpha}")
+        if self.optim.steps < 0:
+            raise ValueError(f"optim.steps must be >= 0, got {self.optim.steps}")
+        if not math.isfinite(self.init_scale) or self.init_scale <= 0:
+            raise ValueError(f"init_scale must be positive, got {self.init_scale}")

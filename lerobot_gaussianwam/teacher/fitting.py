@@ -1,0 +1,171 @@
+"""Multi-view fitting of the Gaussian field (L_fit, N_fit Adam steps).
+
+Samples are independent problems: the loss is the sum of per-sample losses,
+each a mean over that sample's own cells, and Adam is elementwise, so a sample
+fits to the same result alone or inside any batch (up to float rounding, which
+batched matmuls do differently for different batch sizes). Nothing is random:
+the fit is a pure function of its inputs, bitwise repeatable.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .config import TeacherConfig
+from .gaussians import GaussianField
+from .renderer import RenderOutput, render_gaussians
+
+
+@dataclass
+class GridObservation:
+    """The teacher's inputs for a batch, on the G x G grid of every view."""
+
+    depth: Tensor  # [B, V, G, G] z-depth (invalid cells may hold anything)
+    geo_valid: Tensor  # [B, V, G, G] bool, M_geo
+    intrinsics: Tensor  # [B, V, 3, 3] of the grid
+    extrinsics: Tensor  # [B, V, 3, 4] camera-from-world
+    features: Tensor  # [B, V, G, G, C] semantic features F_sem
+
+    @property
+    def grid_size(self) -> int:
+        return self.depth.shape[-1]
+
+
+@dataclass
+class FitHistory:
+    loss: Tensor  # [steps + 1, B] L_fit per sample (the last entry: after the final step)
+    terms: dict[str, Tensor]  # name -> [steps + 1, B]
+
+
+def _masked_mean(values: Tensor, mask: Tensor) -> Tensor:  # [B, ...] -> [B]
+    mask = mask.to(values.dtype)
+    dims = tuple(range(1, values.ndim))
+    return (values * mask).sum(dims) / mask.sum(dims).clamp(min=1.0)
+
+
+def render_field(field: GaussianField, obs: GridObservation, config: TeacherConfig) -> RenderOutput:
+    g = obs.grid_size
+    return render_gaussians(
+        field.means, field.quats, field.scales, field.opacities, field.features,
+        obs.extrinsics, obs.intrinsics, g, g, mask=field.mask, config=config.render,
+    )
+
+
+def fit_losses(
+    rendered: RenderOutput,
+    obs: GridObservation,
+    depth_scale: Tensor,  # [B] mean valid depth of each sample
+) -> dict[str, Tensor]:  # each [B]
+    """The data terms of L_fit, one value per sample.
+
+    - sem: cosine distance between rendered and teacher features on M_geo cells;
+    - depth: L1 between rendered and teacher depth on M_geo cells, relative to
+      the sample's mean depth (scale-free, as VGGT depth is up to scale);
+    - cov: 1 - coverage on M_geo cells plus coverage elsewhere (each a mean).
+    """
+    valid = obs.geo_valid
+    cosine = F.cosine_similarity(rendered.features, obs.features, dim=-1, eps=1e-8)
+    safe_depth = torch.where(valid, obs.depth, torch.zeros_like(obs.depth))
+    depth_error = (rendered.depth - safe_depth).abs() / depth_scale[:, None, None, None]
+    return {
+        "sem": _masked_mean(1.0 - cosine, valid),
+        "depth": _masked_mean(depth_error, valid),
+        "cov": _masked_mean(1.0 - rendered.alpha, valid) + _masked_mean(rendered.alpha, ~valid),
+    }
+
+
+class _FieldParameters(torch.nn.Module):
+    """The optimised quantities, reparameterised so one learning rate suits every scene:
+    centre offsets in units of the initial footprint, log-scales, opacity logits."""
+
+    def __init__(self, field: GaussianField, footprint: Tensor, optimize_features: bool) -> None:
+        super().__init__()
+        self.initial = field.detach()
+        self.footprint = footprint.detach()[..., None]  # [B, N, 1]
+        self.center_offset = torch.nn.Parameter(torch.zeros_like(field.means))
+        self.quats = torch.nn.Parameter(field.quats.detach().clone())
+        self.log_scales = torch.nn.Parameter(field.scales.detach().log())
+        self.opacity_logits = torch.nn.Parameter(torch.logit(field.opacities.detach()))
+        self.feature_offset = torch.nn.Parameter(torch.zeros_like(field.features)) if optimize_features else None
+
+    def field(self) -> GaussianField:
+        features = self.initial.features
+        if self.feature_offset is not None:
+            features = features + self.feature_offset
+        return GaussianField(
+            means=self.initial.means + self.center_offset * self.footprint,
+            quats=self.quats,
+            scales=self.log_scales.exp(),
+            opacities=torch.sigmoid(self.opacity_logits),
+            features=features,
+            mask=self.initial.mask,
+        )
+
+    def regularisers(self) -> dict[str, Tensor]:  # each [B], means over each sample's real Gaussians
+        mask = self.initial.mask
+        terms = {
+            "scale": _masked_mean((self.log_scales - self.initial.scales.log()).square().mean(-1), mask),
+            "drift": _masked_mean(self.center_offset.square().sum(-1), mask),
+        }
+        if self.feature_offset is not None:
+            terms["feature"] = _masked_mean(self.feature_offset.square().mean(-1), mask)
+        return terms
+
+    def optimizer(self, config: TeacherConfig) -> torch.optim.Adam:
+        optim = config.optim
+        groups = [
+            {"params": [self.center_offset], "lr": optim.lr_center},
+            {"params": [self.quats], "lr": optim.lr_rotation},
+            {"params": [self.log_scales], "lr": optim.lr_scale},
+            {"params": [self.opacity_logits], "lr": optim.lr_opacity},
+        ]
+        if self.feature_offset is not None:
+            groups.append({"params": [self.feature_offset], "lr": optim.lr_feature})
+        # foreach=False: the per-tensor loop is deterministic and as fast at this size.
+        return torch.optim.Adam(groups, foreach=False)
+
+
+def _total(terms: dict[str, Tensor], config: TeacherConfig) -> Tensor:  # [B]
+    w = config.loss
+    total = w.lambda_sem * terms["sem"] + w.lambda_depth * terms["depth"] + w.lambda_cov * terms["cov"]
+    total = total + w.weight_scale * terms["scale"] + w.weight_drift * terms["drift"]
+    if "feature" in terms:
+        total = total + w.weight_feature * terms["feature"]
+    return total
+
+
+def fit_gaussian_field(
+    field: GaussianField,
+    footprint: Tensor,  # [B, N] world size of each Gaussian's initial cell
+    obs: GridObservation,
+    config: TeacherConfig,
+) -> tuple[GaussianField, FitHistory]:
+    """Optimise centres, rotations, scales and opacities (and features when
+    ``config.optim.optimize_features``) of every sample's field for
+    ``config.optim.steps`` Adam steps on L_fit over all views jointly."""
+    depth_scale = _masked_mean(torch.where(obs.geo_valid, obs.depth, 0.0), obs.geo_valid).clamp(min=1e-6)
+    params = _FieldParameters(field, footprint, config.optim.optimize_features)
+    optimizer = params.optimizer(config)
+    history: dict[str, list[Tensor]] = {}
+
+    def evaluate() -> Tensor:
+        rendered = render_field(params.field(), obs, config)
+        terms = {**fit_losses(rendered, obs, depth_scale), **params.regularisers()}
+        total = _total(terms, config)
+        for name, value in {"total": total, **terms}.items():
+            history.setdefault(name, []).append(value.detach())
+        return total
+
+    with torch.enable_grad():
+        for _ in range(config.optim.steps):
+            optimizer.zero_grad(set_to_none=True)
+            evaluate().sum().backward()
+            optimizer.step()
+        with torch.no_grad():
+            evaluate()
+    stacked = {name: torch.stack(values) for name, values in history.items()}
+    return params.field().detach(), FitHistory(loss=stacked.pop("total"), terms=stacked)

@@ -1,0 +1,192 @@
+"""Differentiable depth-aware soft splatting of 3D Gaussians, pure PyTorch.
+
+Written by hand because no library renders Gaussians on the CPU (gsplat's
+rasterizer is CUDA-only). The conventions follow gsplat's ``rasterization``:
+(w, x, y, z) quaternions, camera-from-world view matrices, pixel centres at
+``+0.5``, an EWA 2D covariance with a ``eps2d`` low-pass, front-to-back alpha
+compositing with per-view depth sorting, opacity-weighted footprints kept
+below ``alpha_max``.
+
+Compositing is front-to-back alpha blending rather than a soft z-buffer: it
+occludes exactly (a surface hides what is behind it instead of blending with
+it at a temperature), its accumulated weight is the usual coverage
+``1 - prod(1 - alpha)``, and it is what gsplat computes, so a CUDA backend can
+be swapped in and compared.
+
+Every Gaussian-pixel pair is evaluated (the teacher grid is tiny: 196 pixels
+a view), which lets the whole renderer be four dense tensor ops: the
+Mahalanobis form of all pairs is one matmul against a quadratic pixel basis,
+and the composited maps are one matmul of the blend weights with the features.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .cameras import pixel_centers
+from .config import RenderConfig
+from .compositing import composite
+from .gaussians import quat_to_rotmat
+
+# log(alpha) of Gaussians that must not render: exp() of it is exactly 0 in float32.
+_INVISIBLE_LOG_ALPHA = -1e4
+
+
+@dataclass
+class RenderOutput:
+    features: Tensor  # [B, V, H, W, C] alpha-normalised features
+    depth: Tensor  # [B, V, H, W] expected z-depth (alpha-normalised)
+    alpha: Tensor  # [B, V, H, W] coverage, 1 - prod(1 - alpha_i)
+
+
+def _check_inputs(means, quats, scales, opacities, features, viewmats, intrinsics, mask) -> None:
+    batch, num = means.shape[:2]
+    expected = {
+        "means": (means, (batch, num, 3)),
+        "quats": (quats, (batch, num, 4)),
+        "scales": (scales, (batch, num, 3)),
+        "opacities": (opacities, (batch, num)),
+    }
+    if means.ndim != 3 or means.shape[-1] != 3:
+        raise ValueError(f"means must be [B, N, 3], got {tuple(means.shape)}")
+    for name, (tensor, shape) in expected.items():
+        if tuple(tensor.shape) != shape:
+            raise ValueError(f"{name} must be {list(shape)}, got {list(tensor.shape)}")
+    if features.ndim != 3 or features.shape[:2] != (batch, num):
+        raise ValueError(f"features must be [{batch}, {num}, C], got {list(features.shape)}")
+    if viewmats.ndim != 4 or viewmats.shape[0] != batch or viewmats.shape[-2:] not in ((3, 4), (4, 4)):
+        raise ValueError(f"viewmats must be [{batch}, V, 3, 4] or [{batch}, V, 4, 4], got {list(viewmats.shape)}")
+    if intrinsics.shape != (*viewmats.shape[:2], 3, 3):
+        raise ValueError(f"Ks must be [{batch}, {viewmats.shape[1]}, 3, 3], got {list(intrinsics.shape)}")
+    if mask is not None and tuple(mask.shape) != (batch, num):
+        raise ValueError(f"mask must be [{batch}, {num}], got {list(mask.shape)}")
+
+
+def project_gaussians(
+    means: Tensor,  # [B, N, 3]
+    quats: Tensor,  # [B, N, 4] (w, x, y, z)
+    scales: Tensor,  # [B, N, 3]
+    viewmats: Tensor,  # [B, V, 3, 4]
+    intrinsics: Tensor,  # [B, V, 3, 3]
+    width: int,
+    height: int,
+    config: RenderConfig,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """EWA projection: means2d [B,V,N,2], conics [B,V,N,3] (a, b, c of the inverse
+    2D covariance), z-depths [B,V,N], and in-front mask [B,V,N].
+
+    The 2D covariance is (J R_view R_q S)(J R_view R_q S)^T + eps2d I, formed
+    row by row: the 3D covariance is never built.
+    """
+    rotation, translation = viewmats[..., :3, :3], viewmats[..., :3, 3]
+    means_cam = torch.einsum("bvij,bnj->bvni", rotation, means) + translation[:, :, None]  # [B, V, N, 3]
+    rotated_axes = torch.einsum("bvij,bnjk->bvnik", rotation, quat_to_rotmat(quats) * scales[..., None, :])
+    depth = means_cam[..., 2]
+    in_front = depth > config.near_plane
+    z = depth.clamp(min=config.near_plane)  # finite everywhere, so no NaN flows back
+    fx, fy = intrinsics[..., 0, 0, None], intrinsics[..., 1, 1, None]
+    cx, cy = intrinsics[..., 0, 2, None], intrinsics[..., 1, 2, None]
+    x_over_z, y_over_z = means_cam[..., 0] / z, means_cam[..., 1] / z
+    # As in gsplat, the Jacobian is evaluated with x/z, y/z clamped to the image
+    # plus a 30% margin, so Gaussians far outside the image keep a sane footprint.
+    margin_x, margin_y = 0.3 * width / fx, 0.3 * height / fy
+    tx = x_over_z.clamp(-cx / fx - margin_x, (width - cx) / fx + margin_x)
+    ty = y_over_z.clamp(-cy / fy - margin_y, (height - cy) / fy + margin_y)
+    # Rows of J @ rotated_axes with J = [[fx/z, 0, -fx tx/z], [0, fy/z, -fy ty/z]].
+    row_x = (fx / z)[..., None] * (rotated_axes[..., 0, :] - tx[..., None] * rotated_axes[..., 2, :])
+    row_y = (fy / z)[..., None] * (rotated_axes[..., 1, :] - ty[..., None] * rotated_axes[..., 2, :])
+    sxx = (row_x * row_x).sum(-1) + config.eps2d
+    syy = (row_y * row_y).sum(-1) + config.eps2d
+    sxy = (row_x * row_y).sum(-1)
+    inv_det = 1.0 / (sxx * syy - sxy * sxy)  # >= eps2d^2 > 0
+    conics = torch.stack([syy * inv_det, -sxy * inv_det, sxx * inv_det], dim=-1)
+    means2d = torch.stack([fx * x_over_z + cx, fy * y_over_z + cy], dim=-1)
+    return means2d, conics, depth, in_front
+
+
+def _quadratic_coefficients(
+    means2d: Tensor,  # [..., N, 2] relative to the image centre
+    conics: Tensor,  # [..., N, 3]
+    log_opacity: Tensor,  # [..., N]
+) -> Tensor:  # [..., 6, N]
+    """Coefficients c with log(alpha) = [u^2, uv, v^2, u, v, 1] . c for pixel (u, v).
+
+    log(alpha) = log(o) - 0.5 d^T Conic d with d = (u - mx, v - my), expanded.
+    """
+    a, b, c = conics.unbind(-1)
+    mx, my = means2d.unbind(-1)
+    coeffs = torch.stack(
+        [
+            -0.5 * a,
+            -b,
+            -0.5 * c,
+            a * mx + b * my,
+            b * mx + c * my,
+            log_opacity - 0.5 * (a * mx * mx + 2 * b * mx * my + c * my * my),
+        ],
+        dim=-2,
+    )
+    return coeffs
+
+
+def render_gaussians(
+    means: Tensor,  # [B, N, 3] world
+    quats: Tensor,  # [B, N, 4] (w, x, y, z)
+    scales: Tensor,  # [B, N, 3]
+    opacities: Tensor,  # [B, N]
+    features: Tensor,  # [B, N, C]
+    viewmats: Tensor,  # [B, V, 3, 4] or [B, V, 4, 4] camera-from-world (OpenCV)
+    Ks: Tensor,  # [B, V, 3, 3]
+    width: int,
+    height: int,
+    mask: Tensor | None = None,  # [B, N] bool; False entries are not rendered
+    config: RenderConfig | None = None,
+) -> RenderOutput:
+    """Render features, expected depth and coverage of every view of every sample.
+
+    Per pixel p and view, Gaussians sorted front to back by their centre's
+    z-depth contribute weights ``w_i = alpha_i(p) prod_{j<i} (1 - alpha_j(p))``
+    with ``alpha_i(p) = alpha_max o_i exp(-0.5 d^T Sigma2d^-1 d)``.
+    Coverage is ``A = sum_i w_i``; features and depth are ``sum_i w_i f_i / A``
+    (0 where nothing covers the pixel).
+    """
+    config = config or RenderConfig()
+    _check_inputs(means, quats, scales, opacities, features, viewmats, Ks, mask)
+    viewmats = viewmats[..., :3, :]
+    means2d, conics, depth, in_front = project_gaussians(means, quats, scales, viewmats, Ks, width, height, config)
+    visible = in_front if mask is None else in_front & mask[:, None]
+    # Per-view front-to-back order; invisible Gaussians go last and deposit nothing.
+    order = torch.where(visible, depth, torch.inf).argsort(dim=-1)  # [B, V, N]
+    means2d = means2d.gather(-2, order[..., None].expand_as(means2d))
+    conics = conics.gather(-2, order[..., None].expand_as(conics))
+    depth = depth.gather(-1, order)
+    visible = visible.gather(-1, order)
+    log_opacity = torch.log(opacities.clamp(min=1e-12) * config.alpha_max)
+    log_opacity = log_opacity[:, None].expand_as(depth).gather(-1, order)
+
+    # Invisible Gaussians also get a harmless footprint (~0 on every pixel), whatever
+    # their (possibly huge or inf) projected coordinates.
+    centre = means2d.new_tensor([0.5 * width, 0.5 * height])
+    means2d = torch.where(visible[..., None], means2d - centre, torch.zeros_like(means2d))
+    conics = torch.where(visible[..., None], conics, conics.new_tensor([1.0, 0.0, 1.0]))
+    log_opacity = torch.where(visible, log_opacity, torch.full_like(log_opacity, _INVISIBLE_LOG_ALPHA))
+
+    uv = pixel_centers(height, width, device=means.device, dtype=means.dtype).reshape(-1, 2) - centre
+    u, v = uv.unbind(-1)
+    basis = torch.stack([u * u, u * v, v * v, u, v, torch.ones_like(u)], dim=-1)  # [P, 6]
+    coeffs = _quadratic_coefficients(means2d, conics, log_opacity)  # [B, V, 6, N]
+    sorted_features = features[:, None].expand(-1, depth.shape[1], -1, -1)
+    sorted_features = sorted_features.gather(-2, order[..., None].expand(*order.shape, features.shape[-1]))
+    accumulated_features, accumulated_depth, coverage = composite(basis, coeffs, sorted_features, depth, visible)
+    normalised = torch.cat([accumulated_features, accumulated_depth[..., None]], dim=-1)
+    normalised = normalised / coverage.clamp(min=1e-12)[..., None]
+    batch, views = depth.shape[:2]
+    normalised = normalised.reshape(batch, views, height, width, -1)
+    return RenderOutput(
+        features=normalised[..., :-1],
+        depth=normalised[..., -1],
+        alpha=coverage.reshape(batch, views, height, width),
+    )

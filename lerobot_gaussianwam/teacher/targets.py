@@ -1,0 +1,55 @@
+"""The teacher's outputs: T_sem, T_depth, T_alpha and T_valid."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .renderer import RenderOutput
+
+
+@dataclass
+class TargetMaps:
+    """Distillation targets on a grid: one map per view (teacher grid) or per
+    token frame (after a layout has composed the views).
+
+    Outside ``valid`` the semantic and depth maps are 0; ``alpha`` keeps the
+    rendered coverage everywhere. Nothing is NaN.
+    """
+
+    semantic: Tensor  # [B, S, H, W, C]
+    depth: Tensor  # [B, S, H, W]
+    alpha: Tensor  # [B, S, H, W]
+    valid: Tensor  # [B, S, H, W] bool
+
+    def __post_init__(self) -> None:
+        lead = tuple(self.valid.shape)
+        if len(lead) != 4:
+            raise ValueError(f"valid must be [B, S, H, W], got {lead}")
+        for name in ("depth", "alpha"):
+            if tuple(getattr(self, name).shape) != lead:
+                raise ValueError(f"{name} must be {list(lead)}, got {list(getattr(self, name).shape)}")
+        if tuple(self.semantic.shape[:-1]) != lead:
+            raise ValueError(f"semantic must be {list(lead)} + [C], got {list(self.semantic.shape)}")
+
+    @property
+    def valid_fraction(self) -> Tensor:  # [B]
+        return self.valid.flatten(1).float().mean(-1)
+
+
+def targets_from_render(
+    rendered: RenderOutput,
+    geo_valid: Tensor,  # [B, V, G, G] bool, M_geo
+    tau_alpha: float,
+) -> TargetMaps:
+    """T_valid = M_geo and (T_alpha > tau_alpha); T_sem, T_depth zeroed outside it."""
+    valid = geo_valid & (rendered.alpha > tau_alpha)
+    valid &= torch.isfinite(rendered.depth) & torch.isfinite(rendered.features).all(-1)
+    return TargetMaps(
+        semantic=torch.where(valid[..., None], rendered.features, 0.0),
+        depth=torch.where(valid, rendered.depth, 0.0),
+        alpha=torch.nan_to_num(rendered.alpha, nan=0.0).clamp(0.0, 1.0),
+        valid=valid,
+    )

@@ -1,0 +1,58 @@
+import math
+
+import pytest
+import torch
+
+from lerobot_gaussianwam.teacher.config import TeacherConfig
+
+
+def look_at_extrinsics(position, target, up=(0.0, 0.0, 1.0)) -> torch.Tensor:  # [3, 4] OpenCV camera-from-world
+    position, target, up = (torch.tensor(x, dtype=torch.float64) for x in (position, target, up))
+    forward = torch.nn.functional.normalize(target - position, dim=0)
+    right = torch.nn.functional.normalize(torch.linalg.cross(forward, up), dim=0)
+    down = torch.linalg.cross(forward, right)
+    rotation = torch.stack([right, down, forward])  # rows: camera axes in world
+    return torch.cat([rotation, (-rotation @ position)[:, None]], dim=1).float()
+
+
+def pinhole(grid: int, fov_deg: float = 60.0) -> torch.Tensor:  # [3, 3]
+    focal = 0.5 * grid / math.tan(math.radians(fov_deg) / 2)
+    return torch.tensor([[focal, 0.0, grid / 2], [0.0, focal, grid / 2], [0.0, 0.0, 1.0]])
+
+
+def plane_depth(intrinsics, extrinsics, grid, plane_z=0.0):
+    """z-depth of the world plane z = plane_z seen by a camera, NaN where the ray misses it."""
+    uv = torch.stack(torch.meshgrid(torch.arange(grid) + 0.5, torch.arange(grid) + 0.5, indexing="xy"), -1)
+    rays_cam = torch.cat([(uv - intrinsics[:2, 2]) / intrinsics.diagonal()[:2], torch.ones(grid, grid, 1)], -1)
+    rotation, translation = extrinsics[:, :3], extrinsics[:, 3]
+    center = -rotation.T @ translation
+    rays_world = rays_cam @ rotation  # R^T d
+    t = (plane_z - center[2]) / rays_world[..., 2]  # along rays with unit camera z, t is the z-depth
+    return torch.where(t > 0, t, torch.nan)
+
+
+@pytest.fixture
+def plane_two_views():
+    """Two cameras above the plane z = 0, both looking at the origin: depth, K, E on a 14 grid."""
+    grid = 14
+    intrinsics = torch.stack([pinhole(grid), pinhole(grid)])
+    extrinsics = torch.stack(
+        [look_at_extrinsics((0.0, -0.3, 1.0), (0, 0, 0), up=(0, 1, 0)), look_at_extrinsics((0.4, 0.0, 1.0), (0, 0, 0), up=(0, 1, 0))]
+    )
+    depth = torch.stack([plane_depth(intrinsics[v], extrinsics[v], grid) for v in range(2)])
+    return depth[None], intrinsics[None], extrinsics[None]
+
+
+@pytest.fixture
+def config():
+    return TeacherConfig()
+
+
+@pytest.fixture(scope="session")
+def tabletop_views():
+    from lerobot_gaussianwam.sim.mujoco_cameras import CameraRenderer
+    from lerobot_gaussianwam.sim.tabletop import CAMERAS, make_tabletop
+
+    model, data = make_tabletop(seed=0)
+    with CameraRenderer(model, 112, 112) as renderer:
+        return renderer.render(data, CAMERAS)
