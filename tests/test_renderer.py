@@ -199,3 +199,18 @@ def test_renderer_checks_shapes():
     with pytest.raises(ValueError, match="Ks must be"):
         render_gaussians(torch.zeros(1, 5, 3), torch.zeros(1, 5, 4), torch.ones(1, 5, 3), torch.ones(1, 5), torch.zeros(1, 5, 2),
                          torch.zeros(1, 2, 3, 4), torch.zeros(1, 1, 3, 3), 4, 4)
+
+
+def test_culling_far_gaussians_matches_the_dense_renderer(tabletop_views):
+    from lerobot_gaussianwam.teachers.sim import sim_teacher_inputs
+    from lerobot_gaussianwam.teacher.pipeline import GaussianTeacher
+
+    config = TeacherConfig()
+    obs = GaussianTeacher(config).prepare(**sim_teacher_inputs(tabletop_views))
+    field, _ = init_gaussian_field(obs.depth, obs.geo_valid, obs.intrinsics, obs.extrinsics, obs.features, config)
+    # Move a third of the Gaussians far to the side, out of both views: culling must drop them.
+    field.means[:, ::3, 0] += 10.0
+    culled = render(field, obs.extrinsics, obs.intrinsics, config=RenderConfig(cull_sigma=5.0))
+    dense = render(field, obs.extrinsics, obs.intrinsics, config=RenderConfig(cull_sigma=0.0))
+    for name in ("features", "depth", "alpha"):
+        torch.testing.assert_close(getattr(culled, name), getattr(dense, name), atol=1e-5, rtol=0)

@@ -41,6 +41,10 @@ class RenderConfig:
     # Footprints are o * alpha_max * exp(-maha / 2) <= alpha_max < 1, which keeps
     # every 1 - alpha invertible; 0.999 is gsplat's cap (gsplat clamps, this scales).
     alpha_max: float = 0.999
+    # A Gaussian whose footprint, cut at this many standard deviations, misses a
+    # view entirely is left out of that view (it would add < 4e-6 to any pixel
+    # at 5 sigma). 0 renders every Gaussian everywhere.
+    cull_sigma: float = 5.0
 
 
 @dataclass

@@ -107,6 +107,22 @@ def project_gaussians(
     return means2d, conics, depth, in_front
 
 
+def _footprint_meets_image(
+    means2d: Tensor,  # [..., N, 2]
+    conics: Tensor,  # [..., N, 3]
+    width: int,
+    height: int,
+    num_sigma: float,
+) -> Tensor:  # [..., N] bool
+    """Whether the disc of radius num_sigma * (largest standard deviation) around
+    each projected centre overlaps the image."""
+    a, b, c = conics.detach().unbind(-1)
+    smallest_precision = 0.5 * (a + c) - torch.sqrt((0.5 * (a - c)) ** 2 + b * b)
+    radius = num_sigma * torch.rsqrt(smallest_precision.clamp(min=1e-12))
+    x, y = means2d.detach().unbind(-1)
+    return (x + radius > 0) & (x - radius < width) & (y + radius > 0) & (y - radius < height)
+
+
 def _quadratic_coefficients(
     means2d: Tensor,  # [..., N, 2] relative to the image centre
     conics: Tensor,  # [..., N, 3]
@@ -158,14 +174,18 @@ def render_gaussians(
     viewmats = viewmats[..., :3, :]
     means2d, conics, depth, in_front = project_gaussians(means, quats, scales, viewmats, Ks, width, height, config)
     visible = in_front if mask is None else in_front & mask[:, None]
-    # Per-view front-to-back order; invisible Gaussians go last and deposit nothing.
+    if config.cull_sigma > 0:
+        visible = visible & _footprint_meets_image(means2d, conics, width, height, config.cull_sigma)
+    # Per-view front-to-back order; invisible Gaussians go last and deposit nothing,
+    # so the tail where every view of every sample is invisible is cut off.
     order = torch.where(visible, depth, torch.inf).argsort(dim=-1)  # [B, V, N]
-    means2d = means2d.gather(-2, order[..., None].expand_as(means2d))
-    conics = conics.gather(-2, order[..., None].expand_as(conics))
+    order = order[..., : max(int(visible.sum(-1).max()), 1)]
+    means2d = means2d.gather(-2, order[..., None].expand(*order.shape, 2))
+    conics = conics.gather(-2, order[..., None].expand(*order.shape, 3))
     depth = depth.gather(-1, order)
     visible = visible.gather(-1, order)
     log_opacity = torch.log(opacities.clamp(min=1e-12) * config.alpha_max)
-    log_opacity = log_opacity[:, None].expand_as(depth).gather(-1, order)
+    log_opacity = log_opacity[:, None].expand(*visible.shape[:2], -1).gather(-1, order)
 
     # Invisible Gaussians also get a harmless footprint (~0 on every pixel), whatever
     # their (possibly huge or inf) projected coordinates.
