@@ -74,10 +74,10 @@ def test_fitting_is_deterministic_and_batch_independent(tabletop_inputs):
     # shapes), which Adam's normalised steps can grow on Gaussians whose gradient is ~0.
     alone, batched = first.targets, both.targets
     assert torch.equal(batched.valid[:1], alone.valid)
-    torch.testing.assert_close(batched.depth[:1], alone.depth, atol=5e-3, rtol=0)
-    torch.testing.assert_close(batched.alpha[:1], alone.alpha, atol=5e-3, rtol=0)
+    torch.testing.assert_close(batched.depth[:1], alone.depth, atol=1e-3, rtol=0)
+    torch.testing.assert_close(batched.alpha[:1], alone.alpha, atol=1e-3, rtol=0)
     cosine = torch.nn.functional.cosine_similarity(batched.semantic[:1], alone.semantic, dim=-1)[alone.valid]
-    assert cosine.min() > 0.999
+    assert cosine.min() > 0.9999
     torch.testing.assert_close(both.history.loss[:, :1], first.history.loss, atol=1e-4, rtol=1e-3)
     assert not torch.allclose(both.targets.depth[1:], first.targets.depth, atol=1e-2)
 

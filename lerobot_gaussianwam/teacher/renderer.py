@@ -177,8 +177,10 @@ def render_gaussians(
     if config.cull_sigma > 0:
         visible = visible & _footprint_meets_image(means2d, conics, width, height, config.cull_sigma)
     # Per-view front-to-back order; invisible Gaussians go last and deposit nothing,
-    # so the tail where every view of every sample is invisible is cut off.
-    order = torch.where(visible, depth, torch.inf).argsort(dim=-1)  # [B, V, N]
+    # so the tail where every view of every sample is invisible is cut off. The sort
+    # is stable: equal depths are common (quantised depth buffers, level cameras over
+    # a floor) and must composite in the same order whatever else is present.
+    order = torch.where(visible, depth, torch.inf).argsort(dim=-1, stable=True)  # [B, V, N]
     order = order[..., : max(int(visible.sum(-1).max()), 1)]
     means2d = means2d.gather(-2, order[..., None].expand(*order.shape, 2))
     conics = conics.gather(-2, order[..., None].expand(*order.shape, 3))
