@@ -36,18 +36,23 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=3, help="timed batches (after one warm-up batch)")
     parser.add_argument("--image_size", type=int, default=224)
     parser.add_argument("--steps", type=int, default=50)
+    parser.add_argument("--compile", action="store_true", help="torch.compile the projection and the fitting loss")
     args = parser.parse_args()
 
     config = TeacherConfig()
     config.optim.steps = args.steps
+    config.compile = args.compile
     teacher = GaussianTeacher(config)
     inputs = rendered_batch(args.batch_size, args.image_size)
     obs = teacher.prepare(**inputs)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     print(f"batch {args.batch_size} samples x {len(CAMERAS)} views, grid {config.grid_size}, "
           f"{config.feature_dim}-D features, {args.steps} steps, "
-          f"{obs.geo_valid.sum(dim=(1, 2, 3)).float().mean():.0f} Gaussians per sample on average")
-    teacher.fit(obs)  # warm-up
+          f"{obs.geo_valid.sum(dim=(1, 2, 3)).float().mean():.0f} Gaussians per sample on average, "
+          f"{'compiled' if args.compile else 'eager'}")
+    start = time.perf_counter()
+    teacher.fit(obs)  # warm-up (and compilation)
+    print(f"warm-up batch: {time.perf_counter() - start:.1f} s")
     times = []
     for _ in range(args.batches):
         start = time.perf_counter()

@@ -33,3 +33,11 @@ def test_demo_cli_flags_parse():
 
     config = draccus.parse(DemoConfig, args=["--seed=3", "--teacher.optim.steps=7", "--output_dir=/tmp/x"])
     assert config.seed == 3 and config.teacher.optim.steps == 7 and config.output_dir == Path("/tmp/x")
+
+
+def test_shipped_demo_config_is_the_defaults():
+    import draccus
+
+    root = Path(__file__).resolve().parents[1]
+    config = draccus.parse(DemoConfig, config_path=str(root / "configs" / "teacher_demo.yaml"), args=[])
+    assert config == DemoConfig()

@@ -108,3 +108,13 @@ def test_bad_inputs_are_refused_with_one_clear_error(tabletop_inputs):
         gt(**dict(tabletop_inputs, features=nan_features))
     with pytest.raises(ValueError, match="cameras .* do not match depth"):
         gt(**dict(tabletop_inputs, intrinsics=tabletop_inputs["intrinsics"][:, :1]))
+
+
+def test_compiled_teacher_gives_the_eager_results(tabletop_inputs):
+    eager = teacher(3)(**tabletop_inputs)
+    config = TeacherConfig(optim=FitOptimConfig(steps=3), compile=True)
+    compiled = GaussianTeacher(config)(**tabletop_inputs)
+    assert torch.equal(compiled.targets.valid, eager.targets.valid)
+    for name in ("semantic", "depth", "alpha"):
+        torch.testing.assert_close(getattr(compiled.targets, name), getattr(eager.targets, name), atol=1e-4, rtol=0)
+    torch.testing.assert_close(compiled.history.loss, eager.history.loss, atol=1e-5, rtol=1e-4)

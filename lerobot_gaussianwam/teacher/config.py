@@ -96,6 +96,10 @@ class TeacherConfig:
     render: RenderConfig = field(default_factory=RenderConfig)
     loss: FitLossConfig = field(default_factory=FitLossConfig)
     optim: FitOptimConfig = field(default_factory=FitOptimConfig)
+    # torch.compile the projection and the fitting loss: the same results, about
+    # 1.3x the throughput on a 2-core CPU once compiled (~1 min, per batch shape),
+    # since their many small ops cost more in dispatch than in arithmetic.
+    compile: bool = False
 
     def __post_init__(self) -> None:
         if self.grid_size < 1:

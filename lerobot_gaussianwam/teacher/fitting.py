@@ -9,6 +9,7 @@ the fit is a pure function of its inputs, bitwise repeatable.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -51,7 +52,7 @@ def render_field(field: GaussianField, obs: GridObservation, config: TeacherConf
     g = obs.grid_size
     return render_gaussians(
         field.means, field.quats, field.scales, field.opacities, field.features,
-        obs.extrinsics, obs.intrinsics, g, g, mask=field.mask, config=config.render,
+        obs.extrinsics, obs.intrinsics, g, g, mask=field.mask, config=config.render, compile=config.compile,
     )
 
 
@@ -76,6 +77,11 @@ def fit_losses(
         "depth": _masked_mean(depth_error, valid),
         "cov": _masked_mean(1.0 - rendered.alpha, valid) + _masked_mean(rendered.alpha, ~valid),
     }
+
+
+@functools.cache
+def _compiled_fit_losses():
+    return torch.compile(fit_losses, dynamic=False)
 
 
 class _FieldParameters(torch.nn.Module):
@@ -125,8 +131,8 @@ class _FieldParameters(torch.nn.Module):
         ]
         if self.feature_offset is not None:
             groups.append({"params": [self.feature_offset], "lr": optim.lr_feature})
-        # foreach=False: the per-tensor loop is deterministic and as fast at this size.
-        return torch.optim.Adam(groups, foreach=False)
+        # fused: one kernel per parameter tensor instead of a dozen small ops.
+        return torch.optim.Adam(groups, fused=True)
 
 
 def _total(terms: dict[str, Tensor], config: TeacherConfig) -> Tensor:  # [B]
@@ -151,10 +157,11 @@ def fit_gaussian_field(
     params = _FieldParameters(field, footprint, config.optim.optimize_features)
     optimizer = params.optimizer(config)
     history: dict[str, list[Tensor]] = {}
+    losses = _compiled_fit_losses() if config.compile else fit_losses
 
     def evaluate() -> Tensor:
         rendered = render_field(params.field(), obs, config)
-        terms = {**fit_losses(rendered, obs, depth_scale), **params.regularisers()}
+        terms = {**losses(rendered, obs, depth_scale), **params.regularisers()}
         total = _total(terms, config)
         for name, value in {"total": total, **terms}.items():
             history.setdefault(name, []).append(value.detach())

@@ -21,6 +21,7 @@ and the composited maps are one matmul of the blend weights with the features.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -148,6 +149,60 @@ def _quadratic_coefficients(
     return coeffs
 
 
+def _sorted_splats(
+    means: Tensor,  # [B, N, 3]
+    quats: Tensor,  # [B, N, 4]
+    scales: Tensor,  # [B, N, 3]
+    opacities: Tensor,  # [B, N]
+    features: Tensor,  # [B, N, C]
+    viewmats: Tensor,  # [B, V, 3, 4]
+    intrinsics: Tensor,  # [B, V, 3, 3]
+    mask: Tensor | None,  # [B, N]
+    width: int,
+    height: int,
+    config: RenderConfig,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Every Gaussian projected into every view and sorted front to back there:
+    quadratic coefficients [B, V, 6, N], features [B, V, N, C], depths [B, V, N]
+    and visibility [B, V, N], invisible Gaussians last."""
+    means2d, conics, depth, in_front = project_gaussians(means, quats, scales, viewmats, intrinsics, width, height, config)
+    visible = in_front if mask is None else in_front & mask[:, None]
+    if config.cull_sigma > 0:
+        visible = visible & _footprint_meets_image(means2d, conics, width, height, config.cull_sigma)
+    # The sort is stable: equal depths are common (quantised depth buffers, level
+    # cameras over a floor) and must composite in the same order whatever else is present.
+    order = torch.where(visible, depth, torch.inf).argsort(dim=-1, stable=True)  # [B, V, N]
+    means2d = means2d.gather(-2, order[..., None].expand(*order.shape, 2))
+    conics = conics.gather(-2, order[..., None].expand(*order.shape, 3))
+    depth = depth.gather(-1, order)
+    visible = visible.gather(-1, order)
+    log_opacity = torch.log(opacities.clamp(min=1e-12) * config.alpha_max)
+    log_opacity = log_opacity[:, None].expand_as(depth).gather(-1, order)
+    sorted_features = features[:, None].expand(-1, depth.shape[1], -1, -1)
+    sorted_features = sorted_features.gather(-2, order[..., None].expand(*order.shape, features.shape[-1]))
+
+    # Invisible Gaussians also get a harmless footprint (~0 on every pixel), whatever
+    # their (possibly huge or inf) projected coordinates.
+    centre = means2d.new_tensor([0.5 * width, 0.5 * height])
+    means2d = torch.where(visible[..., None], means2d - centre, torch.zeros_like(means2d))
+    conics = torch.where(visible[..., None], conics, conics.new_tensor([1.0, 0.0, 1.0]))
+    log_opacity = torch.where(visible, log_opacity, torch.full_like(log_opacity, _INVISIBLE_LOG_ALPHA))
+    return _quadratic_coefficients(means2d, conics, log_opacity), sorted_features, depth, visible
+
+
+@functools.cache
+def _compiled_sorted_splats():
+    return torch.compile(_sorted_splats, dynamic=False)
+
+
+@functools.cache
+def _pixel_basis(height: int, width: int, dtype: torch.dtype, device: torch.device) -> Tensor:  # [P, 6]
+    """(u^2, uv, v^2, u, v, 1) of every pixel centre, relative to the image centre."""
+    uv = pixel_centers(height, width, device=device, dtype=dtype).reshape(-1, 2)
+    u, v = (uv - uv.new_tensor([0.5 * width, 0.5 * height])).unbind(-1)
+    return torch.stack([u * u, u * v, v * v, u, v, torch.ones_like(u)], dim=-1)
+
+
 def render_gaussians(
     means: Tensor,  # [B, N, 3] world
     quats: Tensor,  # [B, N, 4] (w, x, y, z)
@@ -160,6 +215,7 @@ def render_gaussians(
     height: int,
     mask: Tensor | None = None,  # [B, N] bool; False entries are not rendered
     config: RenderConfig | None = None,
+    compile: bool = False,  # torch.compile the projection (same results)
 ) -> RenderOutput:
     """Render features, expected depth and coverage of every view of every sample.
 
@@ -171,37 +227,14 @@ def render_gaussians(
     """
     config = config or RenderConfig()
     _check_inputs(means, quats, scales, opacities, features, viewmats, Ks, mask)
-    viewmats = viewmats[..., :3, :]
-    means2d, conics, depth, in_front = project_gaussians(means, quats, scales, viewmats, Ks, width, height, config)
-    visible = in_front if mask is None else in_front & mask[:, None]
-    if config.cull_sigma > 0:
-        visible = visible & _footprint_meets_image(means2d, conics, width, height, config.cull_sigma)
-    # Per-view front-to-back order; invisible Gaussians go last and deposit nothing,
-    # so the tail where every view of every sample is invisible is cut off. The sort
-    # is stable: equal depths are common (quantised depth buffers, level cameras over
-    # a floor) and must composite in the same order whatever else is present.
-    order = torch.where(visible, depth, torch.inf).argsort(dim=-1, stable=True)  # [B, V, N]
-    order = order[..., : max(int(visible.sum(-1).max()), 1)]
-    means2d = means2d.gather(-2, order[..., None].expand(*order.shape, 2))
-    conics = conics.gather(-2, order[..., None].expand(*order.shape, 3))
-    depth = depth.gather(-1, order)
-    visible = visible.gather(-1, order)
-    log_opacity = torch.log(opacities.clamp(min=1e-12) * config.alpha_max)
-    log_opacity = log_opacity[:, None].expand(*visible.shape[:2], -1).gather(-1, order)
-
-    # Invisible Gaussians also get a harmless footprint (~0 on every pixel), whatever
-    # their (possibly huge or inf) projected coordinates.
-    centre = means2d.new_tensor([0.5 * width, 0.5 * height])
-    means2d = torch.where(visible[..., None], means2d - centre, torch.zeros_like(means2d))
-    conics = torch.where(visible[..., None], conics, conics.new_tensor([1.0, 0.0, 1.0]))
-    log_opacity = torch.where(visible, log_opacity, torch.full_like(log_opacity, _INVISIBLE_LOG_ALPHA))
-
-    uv = pixel_centers(height, width, device=means.device, dtype=means.dtype).reshape(-1, 2) - centre
-    u, v = uv.unbind(-1)
-    basis = torch.stack([u * u, u * v, v * v, u, v, torch.ones_like(u)], dim=-1)  # [P, 6]
-    coeffs = _quadratic_coefficients(means2d, conics, log_opacity)  # [B, V, 6, N]
-    sorted_features = features[:, None].expand(-1, depth.shape[1], -1, -1)
-    sorted_features = sorted_features.gather(-2, order[..., None].expand(*order.shape, features.shape[-1]))
+    splat = _compiled_sorted_splats() if compile else _sorted_splats
+    coeffs, sorted_features, depth, visible = splat(
+        means, quats, scales, opacities, features, viewmats[..., :3, :], Ks, mask, width, height, config
+    )
+    # Invisible Gaussians are last in every view: cut the tail no view of any sample needs.
+    keep = max(int(visible.sum(-1).max()), 1)
+    coeffs, sorted_features, depth, visible = coeffs[..., :keep], sorted_features[..., :keep, :], depth[..., :keep], visible[..., :keep]
+    basis = _pixel_basis(height, width, means.dtype, means.device)
     accumulated_features, accumulated_depth, coverage = composite(basis, coeffs, sorted_features, depth, visible)
     normalised = torch.cat([accumulated_features, accumulated_depth[..., None]], dim=-1)
     normalised = normalised / coverage.clamp(min=1e-12)[..., None]
