@@ -1,0 +1,118 @@
+"""Gaussian distillation: heads on a WAM's current-observation tokens and the masked losses.
+
+    T_sem_hat = phi_sem(H), T_depth_hat = phi_depth(H), T_alpha_hat = sigmoid(phi_alpha(H))
+    L_G = lambda_sem L_sem + lambda_depth L_depth + lambda_alpha L_alpha
+
+with L_sem the masked mean of 1 - cosine and L_depth, L_alpha masked mean L1,
+all over the valid cells of T_valid. Training-time only: nothing here runs at inference.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+# Batch keys of the targets on the policy's token grid [B, frames, h, w(, C)].
+# Under `observation.` so that LeRobot's preprocessor passes them to the policy.
+TARGET_KEYS = {
+    "semantic": "observation.gaussian.semantic",
+    "depth": "observation.gaussian.depth",
+    "alpha": "observation.gaussian.alpha",
+    "valid": "observation.gaussian.valid",
+}
+
+
+@dataclass
+class DistillationWeights:
+    lambda_sem: float = 0.01  # paper
+    lambda_depth: float = 0.01  # paper
+    lambda_alpha: float = 0.005  # paper
+    use_semantic: bool = True
+    use_depth: bool = True
+    use_alpha: bool = True
+
+    @property
+    def any_enabled(self) -> bool:
+        return self.use_semantic or self.use_depth or self.use_alpha
+
+
+def _head(in_dim: int, out_dim: int, hidden_dim: int) -> nn.Module:
+    if hidden_dim <= 0:
+        return nn.Linear(in_dim, out_dim)
+    return nn.Sequential(nn.Linear(in_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, out_dim))
+
+
+class GaussianDistillationHeads(nn.Module):
+    """phi_sem, phi_depth, phi_alpha: small MLPs (or linear maps) per token."""
+
+    def __init__(self, token_dim: int, feature_dim: int = 64, hidden_dim: int = 256) -> None:
+        super().__init__()
+        self.token_dim, self.feature_dim = token_dim, feature_dim
+        self.semantic = _head(token_dim, feature_dim, hidden_dim)
+        self.depth = _head(token_dim, 1, hidden_dim)
+        self.alpha = _head(token_dim, 1, hidden_dim)
+
+    def forward(self, tokens: Tensor) -> dict[str, Tensor]:  # [..., D] -> semantic [..., C], depth/alpha [...]
+        if tokens.shape[-1] != self.token_dim:
+            raise ValueError(f"tokens have {tokens.shape[-1]} channels, the heads expect {self.token_dim}")
+        tokens = tokens.float()
+        return {
+            "semantic": self.semantic(tokens),
+            "depth": self.depth(tokens)[..., 0],
+            "alpha": torch.sigmoid(self.alpha(tokens)[..., 0]),
+        }
+
+
+def check_targets(batch: dict, grid: tuple[int, int, int], feature_dim: int) -> dict[str, Tensor]:
+    """The four target tensors from a batch, with one clear error for a missing key
+    or a grid that does not match the policy's token grid (frames, h, w)."""
+    missing = [key for key in TARGET_KEYS.values() if key not in batch]
+    if missing:
+        raise KeyError(
+            f"the batch has no Gaussian targets {missing}: train on a dataset with a Gaussian cache "
+            "(lerobot-gaussianwam-precompute) or switch every distillation loss off"
+        )
+    targets = {name: batch[key] for name, key in TARGET_KEYS.items()}
+    valid = targets["valid"]
+    if tuple(valid.shape[1:]) != tuple(grid):
+        raise ValueError(
+            f"Gaussian targets are on a {list(valid.shape[1:])} grid, the policy's token grid is {list(grid)}"
+        )
+    if tuple(targets["semantic"].shape[1:]) != (*grid, feature_dim):
+        raise ValueError(
+            f"semantic targets have shape {list(targets['semantic'].shape[1:])}, expected {[*grid, feature_dim]}"
+        )
+    return targets
+
+
+def distillation_losses(
+    predictions: dict[str, Tensor],  # semantic [B, F, h, w, C], depth / alpha [B, F, h, w]
+    targets: dict[str, Tensor],  # the same, plus valid [B, F, h, w] bool
+    weights: DistillationWeights,
+) -> tuple[Tensor, dict[str, Tensor]]:  # L_G (scalar), and each term and the valid fraction
+    """Masked losses over the valid cells of the whole batch; exactly 0 (no NaN) when none is valid."""
+    valid = targets["valid"].to(torch.bool)
+    mask = valid.float()
+    count = mask.sum().clamp(min=1.0)
+    semantic_target = targets["semantic"].float()
+    cosine = nn.functional.cosine_similarity(predictions["semantic"], semantic_target, dim=-1, eps=1e-6)
+
+    def masked_mean(values: Tensor) -> Tensor:
+        return torch.where(valid, values, 0.0).sum() / count
+
+    terms = {
+        "loss_sem": masked_mean(1.0 - cosine),
+        "loss_depth": masked_mean((predictions["depth"] - targets["depth"].float()).abs()),
+        "loss_alpha": masked_mean((predictions["alpha"] - targets["alpha"].float()).abs()),
+    }
+    total = predictions["depth"].new_zeros(())
+    if weights.use_semantic:
+        total = total + weights.lambda_sem * terms["loss_sem"]
+    if weights.use_depth:
+        total = total + weights.lambda_depth * terms["loss_depth"]
+    if weights.use_alpha:
+        total = total + weights.lambda_alpha * terms["loss_alpha"]
+    terms["gaussian_valid_fraction"] = mask.mean()
+    return total, terms

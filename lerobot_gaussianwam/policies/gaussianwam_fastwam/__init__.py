@@ -1,0 +1,3 @@
+from .configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
+
+__all__ = ["GaussianWamFastWamConfig"]

@@ -1,0 +1,79 @@
+"""GaussianWAM on lerobot's FastWAM: distillation heads on the video expert's
+current-observation tokens during training, FastWAM's own path at inference."""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from lerobot.policies.fastwam.modeling_fastwam import FastWAMPolicy
+
+from ...distillation import GaussianDistillationHeads, check_targets, distillation_losses
+from ..tiny_wan import tiny_wan_components
+from .configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
+
+
+class GaussianWamFastWamPolicy(FastWAMPolicy):
+    """FastWAM plus lambda_g * L_G on the selected video-expert layer.
+
+    The heads live in ``self.distill_heads``, beside ``self.model``; the
+    exported inference checkpoint drops them. ``select_action`` and
+    ``predict_action_chunk`` are FastWAM's, untouched: no hook, no head runs.
+    """
+
+    config_class = GaussianWamFastWamConfig
+    name = "gaussianwam_fastwam"
+
+    def __init__(self, config: GaussianWamFastWamConfig, dataset_stats: dict[str, dict[str, Tensor]] | None = None, **kwargs: Any):
+        super().__init__(config, dataset_stats, **kwargs)
+        self.distill_heads = GaussianDistillationHeads(
+            token_dim=int(config.video_dit_config["hidden_dim"]),
+            feature_dim=config.target_feature_dim,
+            hidden_dim=config.head_hidden_dim,
+        )
+
+    def _build_core_model(self, config: GaussianWamFastWamConfig):
+        builder = tiny_wan_components() if config.preset == "tiny" else contextlib.nullcontext()
+        with builder:
+            return super()._build_core_model(config)
+
+    def get_optim_params(self) -> list[Tensor]:
+        return super().get_optim_params() + [p for p in self.distill_heads.parameters() if p.requires_grad]
+
+    def current_observation_tokens(self, video_tokens: Tensor) -> Tensor:
+        """Select_cur: the first latent frame's tokens [B, S, D] -> [B, 1, h, w, D] on the token grid."""
+        frames, height, width = self.config.token_layout.token_grid
+        per_frame = height * width
+        if video_tokens.shape[1] < per_frame:
+            raise ValueError(f"video expert gave {video_tokens.shape[1]} tokens, fewer than one frame ({per_frame})")
+        return video_tokens[:, :per_frame].reshape(video_tokens.shape[0], frames, height, width, -1)
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Any]]:
+        """FastWAM's training loss + lambda_g * L_G, with L_G's terms in the metrics."""
+        if not self.config.distillation_weights.any_enabled or self.config.lambda_g == 0:
+            return super().forward(batch)
+        wam_loss, gaussian_loss, metrics = self.losses(batch)
+        return wam_loss + self.config.lambda_g * gaussian_loss, metrics
+
+    def losses(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, dict[str, Any]]:
+        """FastWAM's loss and L_G (unweighted by lambda_g) of one training batch."""
+        targets = check_targets(batch, self.config.token_layout.token_grid, self.config.target_feature_dim)
+        captured: dict[str, Tensor] = {}
+
+        def keep_video_tokens(_module, _inputs, output):
+            captured["video"] = output["video"]
+
+        layer = self.model.mot.layers[self.config.distill_layer_index]
+        handle = layer.register_forward_hook(keep_video_tokens)
+        try:
+            wam_loss, metrics = super().forward(batch)
+        finally:
+            handle.remove()
+        predictions = self.distill_heads(self.current_observation_tokens(captured["video"]))
+        gaussian_loss, terms = distillation_losses(predictions, targets, self.config.distillation_weights)
+        metrics.update({name: float(value.detach()) for name, value in terms.items()})
+        metrics["loss_gaussian"] = float(gaussian_loss.detach()) * self.config.lambda_g
+        return wam_loss, gaussian_loss, metrics

@@ -1,0 +1,138 @@
+"""The frozen Wan components of a FastWAM at small size, built offline.
+
+lerobot's FastWAM always loads its Wan2.2 VAE, UMT5 text encoder and tokenizer
+from the Hub. The tiny preset swaps them, only while a policy is constructed,
+for real ``diffusers.AutoencoderKLWan`` / ``transformers.UMT5EncoderModel``
+instances at small size. They are frozen and not in ``model.safetensors``, so
+they are built from a fixed seed: every construction, in any process, gives
+the same weights, and a tiny checkpoint reloads to the same model.
+
+    with tiny_wan_components():
+        policy = FastWAMPolicy.from_pretrained(exported_tiny_checkpoint)
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator, Sequence
+
+import torch
+
+TINY_SEED = 0
+TINY_TEXT_DIM = 32
+TINY_VOCAB = 256
+TINY_TOKENIZER_LEN = 16
+
+# Small video and action experts: 2 layers, 2 heads of 16, hidden 32.
+TINY_VIDEO_DIT = {
+    "patch_size": [1, 2, 2],
+    "in_dim": 48,  # Wan2.2 VAE latent channels, fixed by FastWAM
+    "hidden_dim": 32,
+    "ffn_dim": 64,
+    "freq_dim": 32,
+    "text_dim": TINY_TEXT_DIM,
+    "out_dim": 48,
+    "num_heads": 2,
+    "attn_head_dim": 16,
+    "num_layers": 2,
+}
+TINY_ACTION_DIT = {
+    "hidden_dim": 32,
+    "ffn_dim": 64,
+    "num_heads": 2,
+    "attn_head_dim": 16,
+    "num_layers": 2,
+    "text_dim": TINY_TEXT_DIM,
+    "freq_dim": 32,
+}
+
+
+class ByteTokenizer:
+    """A tokenizer that needs no files: UTF-8 bytes, an end token, padding to a fixed length.
+    Called like FastWAM's UMT5 tokenizer wrapper: ``(ids, mask)`` with ``return_mask``."""
+
+    def __init__(self, seq_len: int = TINY_TOKENIZER_LEN, vocab_size: int = TINY_VOCAB) -> None:
+        self.seq_len, self.vocab_size = seq_len, vocab_size
+
+    def __call__(self, sequence: str | Sequence[str], return_mask: bool = False, add_special_tokens: bool = True, **_):
+        if isinstance(sequence, str):
+            sequence = [sequence]
+        ids = torch.zeros(len(sequence), self.seq_len, dtype=torch.long)
+        mask = torch.zeros_like(ids)
+        for row, text in enumerate(sequence):
+            tokens = [2 + b % (self.vocab_size - 2) for b in text.encode("utf-8")][: self.seq_len - 1]
+            if add_special_tokens:
+                tokens.append(1)  # end of sequence
+            ids[row, : len(tokens)] = torch.tensor(tokens, dtype=torch.long)
+            mask[row, : len(tokens)] = 1
+        return (ids, mask) if return_mask else ids
+
+
+@contextlib.contextmanager
+def _seeded(seed: int) -> Iterator[None]:
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        yield
+
+
+def tiny_wan_vae(*, torch_dtype: torch.dtype = torch.float32, device: str = "cpu", **_):
+    """A Wan2.2-style VAE (16x spatial, 4x temporal, 48 latent channels) with 8 base channels."""
+    from diffusers import AutoencoderKLWan
+    from lerobot.policies.fastwam.wan.adapters import WanVideoVAE38
+
+    with _seeded(TINY_SEED):
+        vae = AutoencoderKLWan(
+            base_dim=8,
+            z_dim=48,
+            dim_mult=[1, 1, 1, 1],
+            num_res_blocks=1,
+            temperal_downsample=[False, True, True],
+            is_residual=True,
+            in_channels=12,
+            out_channels=12,
+            patch_size=2,
+            scale_factor_spatial=16,
+            scale_factor_temporal=4,
+            latents_mean=[0.0] * 48,
+            latents_std=[1.0] * 48,
+        )
+    return WanVideoVAE38(dtype=torch_dtype, device=device, pretrained=vae)
+
+
+def tiny_wan_text_encoder(*, torch_dtype: torch.dtype = torch.float32, device: str = "cpu", **_):
+    """A one-layer UMT5 encoder with 32-D states."""
+    from lerobot.policies.fastwam.wan.components import WanTextEncoder
+    from transformers import UMT5Config, UMT5EncoderModel
+
+    config = UMT5Config(
+        vocab_size=TINY_VOCAB, d_model=TINY_TEXT_DIM, d_kv=8, d_ff=64, num_layers=1, num_heads=4,
+        relative_attention_num_buckets=8, dropout_rate=0.0,
+    )
+    with _seeded(TINY_SEED + 1):
+        encoder = UMT5EncoderModel(config)
+    return WanTextEncoder(dtype=torch_dtype, device=device, pretrained=encoder)
+
+
+def tiny_wan_tokenizer(*, tokenizer_max_len: int = TINY_TOKENIZER_LEN, **_) -> ByteTokenizer:
+    return ByteTokenizer(seq_len=int(tokenizer_max_len))
+
+
+@contextlib.contextmanager
+def tiny_wan_components() -> Iterator[None]:
+    """While active, FastWAM policies are built with the tiny Wan components
+    instead of downloading the Wan2.2 ones."""
+    from lerobot.policies.fastwam import modeling_fastwam
+
+    names = {
+        "load_pretrained_wan_vae": tiny_wan_vae,
+        "load_pretrained_wan_text_encoder": tiny_wan_text_encoder,
+        "build_wan_tokenizer": tiny_wan_tokenizer,
+    }
+    saved = {name: getattr(modeling_fastwam, name) for name in names}
+    try:
+        for name, replacement in names.items():
+            setattr(modeling_fastwam, name, replacement)
+        yield
+    finally:
+        for name, original in saved.items():
+            setattr(modeling_fastwam, name, original)

@@ -1,0 +1,182 @@
+import pytest
+import torch
+
+from lerobot.configs import PreTrainedConfig
+from lerobot.policies.factory import get_policy_class
+from lerobot.policies.fastwam.configuration_fastwam import FastWAMConfig
+from lerobot.policies.fastwam.modeling_fastwam import FastWAMPolicy
+
+from lerobot_gaussianwam.distillation import TARGET_KEYS
+from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
+from lerobot_gaussianwam.policies.gaussianwam_fastwam.modeling_gaussianwam_fastwam import GaussianWamFastWamPolicy
+from lerobot_gaussianwam.policies.tiny_wan import tiny_wan_components
+
+BATCH = 2
+
+
+def tiny_config(**kwargs) -> GaussianWamFastWamConfig:
+    return GaussianWamFastWamConfig(preset="tiny", device="cpu", **kwargs)
+
+
+def training_batch(valid_fraction: float = 0.7, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "observation.images.image": torch.rand(BATCH, 9, 3, 224, 448, generator=g),
+        "observation.state": torch.randn(BATCH, 8, generator=g),
+        "action": torch.randn(BATCH, 32, 7, generator=g),
+        "task": ["put the red cube in the bowl"] * BATCH,
+        TARGET_KEYS["semantic"]: torch.randn(BATCH, 1, 7, 14, 64, generator=g),
+        TARGET_KEYS["depth"]: torch.rand(BATCH, 1, 7, 14, generator=g) + 0.5,
+        TARGET_KEYS["alpha"]: torch.rand(BATCH, 1, 7, 14, generator=g),
+        TARGET_KEYS["valid"]: torch.rand(BATCH, 1, 7, 14, generator=g) < valid_fraction,
+    }
+
+
+def observation(seed: int = 1) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "observation.images.image": torch.rand(1, 3, 224, 448, generator=g),
+        "observation.state": torch.randn(1, 8, generator=g),
+        "task": ["put the red cube in the bowl"],
+    }
+
+
+@pytest.fixture(scope="module")
+def policy():
+    torch.manual_seed(0)
+    return GaussianWamFastWamPolicy(tiny_config())
+
+
+def test_defaults_are_the_papers_and_the_type_is_registered():
+    config = GaussianWamFastWamConfig(base_model_id=None)
+    assert (config.lambda_sem, config.lambda_depth, config.lambda_alpha, config.lambda_g) == (0.01, 0.01, 0.005, 1.0)
+    assert config.distill_layer is None and config.distill_layer_index == 29  # layer 30 of 30
+    assert config.distill_mode == "gaussian"
+    assert (config.use_semantic_loss, config.use_depth_loss, config.use_alpha_loss) == (True, True, True)
+    assert config.token_layout.token_grid == (1, 7, 14)
+    assert PreTrainedConfig.get_choice_class("gaussianwam_fastwam") is GaussianWamFastWamConfig
+    assert get_policy_class("gaussianwam_fastwam") is GaussianWamFastWamPolicy
+    # The default (paper-size) architecture is FastWAM's own.
+    assert config.video_dit_config == FastWAMConfig(base_model_id=None).video_dit_config
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"preset": "huge"}, "unknown preset 'huge'"),
+        ({"distill_mode": "clip"}, "unknown distill_mode 'clip'"),
+        ({"preset": "tiny", "distill_layer": 3}, r"distill_layer must be in 1..2"),
+    ],
+)
+def test_bad_config_values_are_refused(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        GaussianWamFastWamConfig(base_model_id=None, **kwargs)
+
+
+def test_training_forward_adds_and_logs_the_distillation_losses(policy):
+    torch.manual_seed(0)
+    loss, metrics = policy.forward(training_batch())
+    assert torch.isfinite(loss)
+    for name in ("loss_video", "loss_action", "loss_sem", "loss_depth", "loss_alpha", "gaussian_valid_fraction"):
+        assert name in metrics, name
+    assert 0.5 < metrics["gaussian_valid_fraction"] < 0.9
+    expected = 0.01 * metrics["loss_sem"] + 0.01 * metrics["loss_depth"] + 0.005 * metrics["loss_alpha"]
+    assert metrics["loss_gaussian"] == pytest.approx(expected, rel=1e-5)
+    torch.manual_seed(0)
+    wam_loss, _ = FastWAMPolicy.forward(policy, training_batch())
+    assert loss.item() == pytest.approx(wam_loss.item() + expected, rel=1e-5)
+    assert all(not layer._forward_hooks for layer in policy.model.mot.layers)
+
+
+def test_a_batch_without_valid_cells_adds_exactly_zero(policy):
+    torch.manual_seed(0)
+    wam_loss, gaussian_loss, metrics = policy.losses(training_batch(valid_fraction=0.0))
+    assert gaussian_loss.item() == 0.0 and metrics["gaussian_valid_fraction"] == 0.0
+    assert all(torch.isfinite(torch.tensor(v)) for v in metrics.values())
+    gaussian_loss.backward()
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in policy.distill_heads.parameters())
+    policy.zero_grad(set_to_none=True)
+
+
+def test_missing_or_misshapen_targets_are_refused(policy):
+    batch = training_batch()
+    del batch[TARGET_KEYS["depth"]]
+    with pytest.raises(KeyError, match="observation.gaussian.depth"):
+        policy.forward(batch)
+    batch = training_batch()
+    batch[TARGET_KEYS["valid"]] = batch[TARGET_KEYS["valid"]][..., :7]
+    with pytest.raises(ValueError, match=r"on a \[1, 7, 7\] grid, the policy's token grid is \[1, 7, 14\]"):
+        policy.forward(batch)
+
+
+def test_without_any_distillation_loss_the_targets_are_not_needed():
+    torch.manual_seed(0)
+    plain = GaussianWamFastWamPolicy(tiny_config(use_semantic_loss=False, use_depth_loss=False, use_alpha_loss=False))
+    batch = {k: v for k, v in training_batch().items() if not k.startswith("observation.gaussian")}
+    loss, metrics = plain.forward(batch)
+    assert torch.isfinite(loss) and "loss_sem" not in metrics
+
+
+def _distillation_gradients(config: GaussianWamFastWamConfig) -> dict[str, bool]:
+    torch.manual_seed(0)
+    policy = GaussianWamFastWamPolicy(config)
+    torch.manual_seed(1)
+    _, gaussian_loss, _ = policy.losses(training_batch())
+    gaussian_loss.backward()
+
+    def reached(module) -> bool:
+        return any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
+
+    layers = policy.model.mot.layers
+    return {
+        "layer1_video": reached(layers[0].blocks["video"]),
+        "layer2_video": reached(layers[1].blocks["video"]),
+        "action_expert": any(reached(layer.blocks["action"]) for layer in layers),
+        "head_sem": reached(policy.distill_heads.semantic),
+        "head_depth": reached(policy.distill_heads.depth),
+        "head_alpha": reached(policy.distill_heads.alpha),
+    }
+
+
+def test_distill_layer_and_switches_decide_what_the_distillation_trains():
+    last = _distillation_gradients(tiny_config())
+    assert last == {"layer1_video": True, "layer2_video": True, "action_expert": False,
+                    "head_sem": True, "head_depth": True, "head_alpha": True}
+    first = _distillation_gradients(tiny_config(distill_layer=1))
+    assert first["layer1_video"] and not first["layer2_video"]
+    no_depth = _distillation_gradients(tiny_config(use_depth_loss=False))
+    assert not no_depth["head_depth"] and no_depth["head_sem"] and no_depth["head_alpha"]
+    no_sem_alpha = _distillation_gradients(tiny_config(use_semantic_loss=False, use_alpha_loss=False))
+    assert (no_sem_alpha["head_sem"], no_sem_alpha["head_depth"], no_sem_alpha["head_alpha"]) == (False, True, False)
+
+
+def test_inference_is_plain_fastwam(policy):
+    """A plain FastWAM holding the same weights (without the heads) acts bitwise identically."""
+    fastwam_config = FastWAMConfig(
+        base_model_id=None, device="cpu", torch_dtype="float32",
+        video_dit_config=policy.config.video_dit_config, action_dit_config=policy.config.action_dit_config,
+        tokenizer_max_len=policy.config.tokenizer_max_len, context_len=policy.config.context_len,
+    )
+    with tiny_wan_components():
+        plain = FastWAMPolicy(fastwam_config)
+    state = {k: v for k, v in policy.state_dict().items() if not k.startswith("distill_heads.")}
+    plain.load_state_dict(state, strict=True)
+    ours = policy.predict_action_chunk(observation())
+    theirs = plain.predict_action_chunk(observation())
+    assert ours.shape == (1, 32, 7)
+    assert torch.equal(ours, theirs)
+    head_params = sum(p.numel() for p in policy.distill_heads.parameters())
+    assert sum(p.numel() for p in policy.parameters()) - head_params == sum(p.numel() for p in plain.parameters())
+
+
+def test_tiny_preset_is_deterministic_and_round_trips_through_save_and_load(policy, tmp_path):
+    torch.manual_seed(123)  # the frozen tiny components must not depend on the global seed
+    again = GaussianWamFastWamPolicy(tiny_config())
+    for mine, theirs in zip(policy.model.vae.parameters(), again.model.vae.parameters()):
+        assert torch.equal(mine, theirs)
+    for mine, theirs in zip(policy.model.text_encoder.parameters(), again.model.text_encoder.parameters()):
+        assert torch.equal(mine, theirs)
+    policy.save_pretrained(tmp_path)
+    loaded = GaussianWamFastWamPolicy.from_pretrained(tmp_path, strict=True)
+    assert isinstance(loaded.config, GaussianWamFastWamConfig) and loaded.config.preset == "tiny"
+    assert torch.equal(loaded.predict_action_chunk(observation()), policy.predict_action_chunk(observation()))
