@@ -75,6 +75,10 @@ def check_targets(batch: dict, grid: tuple[int, int, int], feature_dim: int) -> 
             "(lerobot-gaussianwam-precompute) or switch every distillation loss off"
         )
     targets = {name: batch[key] for name, key in TARGET_KEYS.items()}
+    if targets["valid"].ndim == len(grid) + 2:
+        # Stored as dataset columns, the targets are loaded at every observation
+        # step of the policy; the current observation is step 0.
+        targets = {name: value[:, 0] for name, value in targets.items()}
     valid = targets["valid"]
     if tuple(valid.shape[1:]) != tuple(grid):
         raise ValueError(

@@ -16,6 +16,41 @@ from ..tiny_wan import tiny_wan_components
 from .configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
 
 
+def gaussianwam_card_section(config: GaussianWamFastWamConfig) -> str:
+    c = config
+    layer = c.distill_layer or int(c.video_dit_config["num_layers"])
+    losses = [name for name, on in (("semantic", c.use_semantic_loss), ("depth", c.use_depth_loss), ("alpha", c.use_alpha_loss)) if on]
+    targets = (
+        "targets rendered from a per-frame 3D Gaussian field fitted to all cameras "
+        "(geometry: VGGT or the simulator; semantics: CLIP ViT-B/16 projected to 64-D, or simulator segmentation codes)"
+        if c.distill_mode == "gaussian"
+        else "the teachers' raw depth and semantic maps resized to the token grid (Direct CLIP + VGGT baseline)"
+    )
+    return f"""
+
+## GaussianWAM distillation
+
+This FastWAM (`{c.preset}` preset) was trained with GaussianWAM: small heads on the output of
+video-expert layer {layer} of {c.video_dit_config["num_layers"]} regress, on the current observation's
+{"x".join(map(str, c.token_layout.token_grid[1:]))} token grid, {targets}.
+
+| | |
+| --- | --- |
+| losses | {", ".join(losses) or "none"} (masked cosine for semantics, masked L1 for depth and coverage) |
+| weights | lambda_g={c.lambda_g}, lambda_sem={c.lambda_sem}, lambda_depth={c.lambda_depth}, lambda_alpha={c.lambda_alpha} |
+| mode | `{c.distill_mode}` |
+
+The heads are used in training only. The deployed policy is a plain FastWAM:
+
+```bash
+lerobot-gaussianwam-export --policy.path=<this checkpoint> --output_dir=fastwam_policy
+```
+
+then `FastWAMPolicy.from_pretrained("fastwam_policy")` (plain lerobot) or
+`lerobot-eval --policy.path=fastwam_policy ...`.
+"""
+
+
 class GaussianWamFastWamPolicy(FastWAMPolicy):
     """FastWAM plus lambda_g * L_G on the selected video-expert layer.
 
@@ -39,6 +74,13 @@ class GaussianWamFastWamPolicy(FastWAMPolicy):
         builder = tiny_wan_components() if config.preset == "tiny" else contextlib.nullcontext()
         with builder:
             return super()._build_core_model(config)
+
+    def generate_model_card(self, *args, **kwargs):
+        """LeRobot's card (used by ``--policy.push_to_hub``), plus how this policy was trained
+        and how to get its inference-only form."""
+        card = super().generate_model_card(*args, **kwargs)
+        card.text += gaussianwam_card_section(self.config)
+        return card
 
     def get_optim_params(self) -> list[Tensor]:
         return super().get_optim_params() + [p for p in self.distill_heads.parameters() if p.requires_grad]

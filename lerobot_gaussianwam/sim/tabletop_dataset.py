@@ -1,0 +1,113 @@
+"""A small LeRobotDataset recorded from the tabletop scene, with Gaussian targets.
+
+Each episode places the objects from its own seed and pushes the red box along
+a scripted straight line with a mocap target: ``action`` is the commanded
+displacement (xyz, three zero rotation channels, a zero gripper), and
+``observation.state`` is the box pose (position, axis-angle) and a zero
+gripper pair, like a LIBERO arm's 8-D state. Both cameras are stored as
+``observation.images.*``; the simulator teacher's targets, composed to
+FastWAM's token grid, are stored per frame as ``observation.gaussian.*``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..distillation import TARGET_KEYS
+from ..teacher.config import TeacherConfig
+from ..teacher.layout import TokenLayout, fastwam_layout
+from ..teacher.pipeline import GaussianTeacher
+from ..teachers.sim import sim_teacher_inputs
+from .mujoco_cameras import CameraRenderer, mujoco
+from .tabletop import CAMERAS, tabletop_xml
+
+FPS = 10
+
+
+def _mocap_scene(seed: int) -> tuple[mujoco.MjModel, mujoco.MjData]:
+    """The tabletop with the red box welded to a mocap body that the script moves."""
+    xml = tabletop_xml(seed).replace(
+        "<worldbody>", '<worldbody><body name="pusher" mocap="true" pos="0 0 1"/>', 1
+    ).replace("</worldbody>", "</worldbody><equality><weld body1=\"pusher\" body2=\"red_box\"/></equality>", 1)
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    box = model.body("red_box").id
+    mujoco.mj_forward(model, data)
+    data.mocap_pos[0] = data.xpos[box]
+    data.mocap_quat[0] = data.xquat[box]
+    mujoco.mj_forward(model, data)
+    return model, data
+
+
+def _box_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:  # [8]
+    box = model.body("red_box").id
+    axis_angle = np.zeros(3)
+    mujoco.mju_quat2Vel(axis_angle, data.xquat[box], 1.0)
+    return np.concatenate([data.xpos[box], axis_angle, np.zeros(2)]).astype(np.float32)
+
+
+def dataset_features(image_size: int, layout: TokenLayout, feature_dim: int) -> dict:
+    frames, height, width = layout.token_grid
+    grid = (frames, height, width)
+    features = {
+        f"observation.images.{name}": {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
+        for name in CAMERAS
+    }
+    features["observation.state"] = {"dtype": "float32", "shape": (8,), "names": None}
+    features["action"] = {"dtype": "float32", "shape": (7,), "names": None}
+    features[TARGET_KEYS["semantic"]] = {"dtype": "float32", "shape": (*grid, feature_dim), "names": None}
+    for name in ("depth", "alpha", "valid"):
+        features[TARGET_KEYS[name]] = {"dtype": "float32", "shape": grid, "names": None}
+    return features
+
+
+def record_tabletop_dataset(
+    root: str | Path,
+    repo_id: str = "local/tabletop",
+    num_episodes: int = 2,
+    episode_length: int = 12,
+    image_size: int = 224,
+    teacher_config: TeacherConfig | None = None,
+):
+    """Render, fit the teacher on every frame, and write the dataset at ``root``."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    teacher = GaussianTeacher(teacher_config or TeacherConfig())
+    layout = fastwam_layout(num_views=len(CAMERAS), image_size=(image_size, image_size * len(CAMERAS)))
+    dataset = LeRobotDataset.create(
+        repo_id=repo_id, fps=FPS, root=root, robot_type="tabletop_pusher", use_videos=False,
+        features=dataset_features(image_size, layout, teacher.config.feature_dim),
+    )
+    for episode in range(num_episodes):
+        model, data = _mocap_scene(seed=episode)
+        direction = np.random.default_rng(episode).normal(size=2)
+        step = np.append(0.012 * direction / np.linalg.norm(direction), 0.0)
+        frames, views = [], []
+        with CameraRenderer(model, image_size, image_size) as renderer:
+            for _ in range(episode_length):
+                views.append(renderer.render(data, CAMERAS))
+                state = _box_state(model, data)
+                data.mocap_pos[0] = data.mocap_pos[0] + step
+                for _ in range(10):
+                    mujoco.mj_step(model, data)
+                action = np.concatenate([step / 0.012, np.zeros(4)]).astype(np.float32)
+                frames.append((state, action))
+        inputs = [sim_teacher_inputs(v, teacher.config.feature_dim) for v in views]
+        batch = {key: torch.cat([i[key] for i in inputs]) for key in inputs[0]}
+        targets = layout.compose(teacher(**batch).targets)
+        for t, (view, (state, action)) in enumerate(zip(views, frames)):
+            frame = {f"observation.images.{name}": view.rgb[v] for v, name in enumerate(CAMERAS)}
+            frame["observation.state"] = state
+            frame["action"] = action
+            frame["task"] = "push the red box"
+            frame[TARGET_KEYS["semantic"]] = targets.semantic[t].numpy()
+            frame[TARGET_KEYS["depth"]] = targets.depth[t].numpy()
+            frame[TARGET_KEYS["alpha"]] = targets.alpha[t].numpy()
+            frame[TARGET_KEYS["valid"]] = targets.valid[t].float().numpy()
+            dataset.add_frame(frame)
+        dataset.save_episode()
+    dataset.finalize()
+    return dataset

@@ -1,0 +1,161 @@
+"""lerobot-train on a locally recorded tabletop dataset, resume, export, Hub upload content."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from lerobot_gaussianwam.distillation import TARGET_KEYS
+from lerobot_gaussianwam.export import export_fastwam
+from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
+from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
+
+BIN = Path(sys.executable).parent
+
+
+def run(command: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    result = subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result
+
+
+@pytest.fixture(scope="module")
+def dataset_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("data") / "tabletop"
+    record_tabletop_dataset(root, num_episodes=2, episode_length=6, teacher_config=TeacherConfig(optim=FitOptimConfig(steps=10)))
+    return root
+
+
+@pytest.fixture(scope="module")
+def trained(dataset_root, tmp_path_factory) -> tuple[Path, str]:
+    output = tmp_path_factory.mktemp("train") / "run"
+    result = run(
+        [str(BIN / "lerobot-train"), "--policy.type=gaussianwam_fastwam", "--policy.preset=tiny",
+         "--dataset.repo_id=local/tabletop", f"--dataset.root={dataset_root}", "--steps=4", "--batch_size=2",
+         "--policy.device=cpu", "--policy.push_to_hub=false", f"--output_dir={output}", "--log_freq=1",
+         "--save_freq=4", "--num_workers=0", "--wandb.enable=false"],
+        cwd=dataset_root.parent,
+    )
+    return output, result.stdout + result.stderr
+
+
+def test_recorded_dataset_has_cameras_state_actions_and_targets(dataset_root):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    dataset = LeRobotDataset("local/tabletop", root=dataset_root)
+    assert dataset.num_episodes == 2 and len(dataset) == 12
+    frame = dataset[3]
+    assert frame["observation.images.front"].shape == (3, 224, 224)
+    assert frame[TARGET_KEYS["semantic"]].shape == (1, 7, 14, 64)
+    assert 0.3 < frame[TARGET_KEYS["valid"]].mean() < 1.0
+    # The pushed box moves: the state changes along each episode.
+    assert not torch.allclose(dataset[0]["observation.state"], dataset[5]["observation.state"])
+
+
+def test_lerobot_train_logs_the_distillation_losses_and_saves_a_checkpoint(trained):
+    output, log = trained
+    for name in ("loss_sem:", "loss_depth:", "loss_alpha:", "gaussian_valid_fraction:", "step:4 "):
+        assert name in log, name
+    checkpoint = output / "checkpoints" / "last" / "pretrained_model"
+    assert json.loads((checkpoint / "config.json").read_text())["type"] == "gaussianwam_fastwam"
+    from safetensors import safe_open
+
+    with safe_open(checkpoint / "model.safetensors", "pt") as f:
+        keys = list(f.keys())
+    assert any(k.startswith("distill_heads.") for k in keys) and any(k.startswith("model.mot.") for k in keys)
+
+
+def test_resume_continues_from_the_checkpoint(trained, dataset_root):
+    output, _ = trained
+    config = output / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    result = run([str(BIN / "lerobot-train"), f"--config_path={config}", "--resume=true", "--steps=6"], cwd=dataset_root.parent)
+    log = result.stdout + result.stderr
+    assert "step:5 " in log and "step:6 " in log and "step:1 " not in log
+
+
+def test_export_gives_a_plain_fastwam_that_acts_identically(trained, tmp_path):
+    from lerobot.policies.fastwam.modeling_fastwam import FastWAMPolicy
+
+    from lerobot_gaussianwam.policies.gaussianwam_fastwam.modeling_gaussianwam_fastwam import GaussianWamFastWamPolicy
+    from lerobot_gaussianwam.policies.tiny_wan import tiny_wan_components
+
+    checkpoint = trained[0] / "checkpoints" / "last" / "pretrained_model"
+    exported = export_fastwam(checkpoint, tmp_path / "fastwam")
+    assert sorted(p.name for p in exported.iterdir()) == sorted(
+        ["README.md", "config.json", "model.safetensors"] + [p.name for p in checkpoint.glob("policy_*processor*")]
+    )
+    assert not list(tmp_path.glob(".fastwam*")), "no staging folder may be left behind"
+    trained_policy = GaussianWamFastWamPolicy.from_pretrained(checkpoint)
+    with tiny_wan_components():
+        plain = FastWAMPolicy.from_pretrained(exported, strict=True)
+    assert type(plain.config).__name__ == "FastWAMConfig"
+    g = torch.Generator().manual_seed(0)
+    obs = {
+        "observation.images.front": torch.rand(1, 3, 224, 224, generator=g),
+        "observation.images.side": torch.rand(1, 3, 224, 224, generator=g),
+        "observation.state": torch.randn(1, 8, generator=g),
+        "task": ["push the red box"],
+    }
+    assert torch.equal(plain.predict_action_chunk(obs), trained_policy.predict_action_chunk(obs))
+    heads = sum(p.numel() for p in trained_policy.distill_heads.parameters())
+    assert sum(p.numel() for p in plain.parameters()) == sum(p.numel() for p in trained_policy.parameters()) - heads
+
+
+def test_exported_config_decodes_without_the_plugin(trained, tmp_path):
+    exported = export_fastwam(trained[0] / "checkpoints" / "last" / "pretrained_model", tmp_path / "fastwam")
+    code = (
+        "import sys; import lerobot.policies; from lerobot.configs import PreTrainedConfig;"
+        f"c = PreTrainedConfig.from_pretrained({str(exported)!r});"
+        "assert type(c).__name__ == 'FastWAMConfig', type(c);"
+        "assert not any(m.startswith('lerobot_gaussianwam') for m in sys.modules), 'plugin imported'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=tmp_path)
+
+
+def test_export_refuses_a_checkpoint_that_is_not_gaussianwam(trained, tmp_path):
+    exported = export_fastwam(trained[0] / "checkpoints" / "last" / "pretrained_model", tmp_path / "fastwam")
+    result = subprocess.run(
+        [str(BIN / "lerobot-gaussianwam-export"), f"--policy.path={exported}", f"--output_dir={tmp_path / 'again'}"],
+        capture_output=True, text=True,
+    )
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines()[-1] == (
+        f"lerobot-gaussianwam-export: {exported} is a 'fastwam' checkpoint, not a gaussianwam_fastwam one: nothing to export"
+    )
+    assert not (tmp_path / "again").exists()
+
+
+def test_hub_push_uploads_weights_configs_and_a_card_that_says_how_it_was_trained(trained, monkeypatch):
+    from huggingface_hub import ModelCard
+    from lerobot.configs.train import TrainPipelineConfig
+
+    from lerobot_gaussianwam.policies.gaussianwam_fastwam.modeling_gaussianwam_fastwam import GaussianWamFastWamPolicy
+
+    checkpoint = trained[0] / "checkpoints" / "last" / "pretrained_model"
+    policy = GaussianWamFastWamPolicy.from_pretrained(checkpoint)
+    policy.config.repo_id = "someone/gaussianwam-tabletop"
+    cfg = TrainPipelineConfig.from_pretrained(checkpoint)
+    uploaded = {}
+
+    class OfflineApi:
+        def create_repo(self, repo_id, **_):
+            return type("Repo", (), {"repo_id": repo_id})()
+
+        def upload_folder(self, folder_path, **_):
+            for path in Path(folder_path).iterdir():
+                uploaded[path.name] = path.read_bytes()
+            return type("Commit", (), {"repo_url": type("Url", (), {"url": "offline"})()})()
+
+    monkeypatch.setattr("lerobot.policies.pretrained.HfApi", OfflineApi)
+    monkeypatch.setattr(ModelCard, "validate", lambda self, repo_type=None: None)  # the Hub validates cards online
+    policy.push_model_to_hub(cfg)
+    assert {"config.json", "model.safetensors", "train_config.json", "README.md"} <= set(uploaded)
+    card = uploaded["README.md"].decode()
+    assert "## GaussianWAM distillation" in card
+    assert "lambda_sem=0.01, lambda_depth=0.01, lambda_alpha=0.005" in card
+    assert "video-expert layer 2 of 2" in card and "lerobot-gaussianwam-export" in card
