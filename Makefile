@@ -19,7 +19,8 @@ test: $(STAMP)
 	$(VENV)/bin/python -m pytest tests
 
 bench: $(STAMP)
-	$(VENV)/bin/python bench/teacher_throughput.py
+	$(VENV)/bin/python bench/teacher_throughput.py --compile
+	$(VENV)/bin/python bench/train_overhead.py
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache

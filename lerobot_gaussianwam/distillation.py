@@ -22,6 +22,20 @@ TARGET_KEYS = {
     "alpha": "observation.gaussian.alpha",
     "valid": "observation.gaussian.valid",
 }
+# The "Direct CLIP + VGGT" baseline: the teachers' own maps, no Gaussian field, so no coverage.
+DIRECT_TARGET_KEYS = {
+    "semantic": "observation.teacher2d.semantic",
+    "depth": "observation.teacher2d.depth",
+    "valid": "observation.teacher2d.valid",
+}
+
+
+def target_keys(distill_mode: str) -> dict[str, str]:
+    if distill_mode == "gaussian":
+        return TARGET_KEYS
+    if distill_mode == "direct_2d":
+        return DIRECT_TARGET_KEYS
+    raise ValueError(f"unknown distill_mode {distill_mode!r}; expected 'gaussian' or 'direct_2d'")
 
 
 @dataclass
@@ -65,16 +79,18 @@ class GaussianDistillationHeads(nn.Module):
         }
 
 
-def check_targets(batch: dict, grid: tuple[int, int, int], feature_dim: int) -> dict[str, Tensor]:
-    """The four target tensors from a batch, with one clear error for a missing key
-    or a grid that does not match the policy's token grid (frames, h, w)."""
-    missing = [key for key in TARGET_KEYS.values() if key not in batch]
+def check_targets(
+    batch: dict, grid: tuple[int, int, int], feature_dim: int, keys: dict[str, str] = TARGET_KEYS
+) -> dict[str, Tensor]:
+    """The target tensors named by ``keys`` from a batch, with one clear error for a
+    missing key or a grid that does not match the policy's token grid (frames, h, w)."""
+    missing = [key for key in keys.values() if key not in batch]
     if missing:
         raise KeyError(
-            f"the batch has no Gaussian targets {missing}: train on a dataset with a Gaussian cache "
-            "(lerobot-gaussianwam-precompute) or switch every distillation loss off"
+            f"the batch has no distillation targets {missing}: train on a dataset that has them "
+            "or switch every distillation loss off"
         )
-    targets = {name: batch[key] for name, key in TARGET_KEYS.items()}
+    targets = {name: batch[key] for name, key in keys.items()}
     if targets["valid"].ndim == len(grid) + 2:
         # Stored as dataset columns, the targets are loaded at every observation
         # step of the policy; the current observation is step 0.
@@ -93,10 +109,13 @@ def check_targets(batch: dict, grid: tuple[int, int, int], feature_dim: int) -> 
 
 def distillation_losses(
     predictions: dict[str, Tensor],  # semantic [B, F, h, w, C], depth / alpha [B, F, h, w]
-    targets: dict[str, Tensor],  # the same, plus valid [B, F, h, w] bool
+    targets: dict[str, Tensor],  # the same (alpha optional), plus valid [B, F, h, w] bool
     weights: DistillationWeights,
 ) -> tuple[Tensor, dict[str, Tensor]]:  # L_G (scalar), and each term and the valid fraction
-    """Masked losses over the valid cells of the whole batch; exactly 0 (no NaN) when none is valid."""
+    """Masked losses over the valid cells of the whole batch; exactly 0 (no NaN) when none is valid.
+    Without an alpha target (the direct 2D baseline) there is no alpha term."""
+    if weights.use_alpha and "alpha" not in targets:
+        raise ValueError("the alpha loss is on but the targets have no alpha (coverage) map")
     valid = targets["valid"].to(torch.bool)
     mask = valid.float()
     count = mask.sum().clamp(min=1.0)
@@ -109,8 +128,9 @@ def distillation_losses(
     terms = {
         "loss_sem": masked_mean(1.0 - cosine),
         "loss_depth": masked_mean((predictions["depth"] - targets["depth"].float()).abs()),
-        "loss_alpha": masked_mean((predictions["alpha"] - targets["alpha"].float()).abs()),
     }
+    if "alpha" in targets:
+        terms["loss_alpha"] = masked_mean((predictions["alpha"] - targets["alpha"].float()).abs())
     total = predictions["depth"].new_zeros(())
     if weights.use_semantic:
         total = total + weights.lambda_sem * terms["loss_sem"]

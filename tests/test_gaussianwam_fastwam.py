@@ -6,7 +6,7 @@ from lerobot.policies.factory import get_policy_class
 from lerobot.policies.fastwam.configuration_fastwam import FastWAMConfig
 from lerobot.policies.fastwam.modeling_fastwam import FastWAMPolicy
 
-from lerobot_gaussianwam.distillation import TARGET_KEYS
+from lerobot_gaussianwam.distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.modeling_gaussianwam_fastwam import GaussianWamFastWamPolicy
 from lerobot_gaussianwam.policies.tiny_wan import tiny_wan_components
@@ -180,3 +180,20 @@ def test_tiny_preset_is_deterministic_and_round_trips_through_save_and_load(poli
     loaded = GaussianWamFastWamPolicy.from_pretrained(tmp_path, strict=True)
     assert isinstance(loaded.config, GaussianWamFastWamConfig) and loaded.config.preset == "tiny"
     assert torch.equal(loaded.predict_action_chunk(observation()), policy.predict_action_chunk(observation()))
+
+
+def test_direct_2d_baseline_trains_on_the_teacher_maps_without_alpha():
+    torch.manual_seed(0)
+    direct = GaussianWamFastWamPolicy(tiny_config(distill_mode="direct_2d"))
+    batch = training_batch()
+    for name in ("semantic", "depth", "valid"):
+        batch[DIRECT_TARGET_KEYS[name]] = batch.pop(TARGET_KEYS[name])
+    del batch[TARGET_KEYS["alpha"]]
+    _, gaussian_loss, metrics = direct.losses(batch)
+    assert "loss_alpha" not in metrics and {"loss_sem", "loss_depth"} <= set(metrics)
+    gaussian_loss.backward()
+    assert all(p.grad is None for p in direct.distill_heads.alpha.parameters())
+    assert all(p.grad is not None for p in direct.distill_heads.depth.parameters())
+    del batch[DIRECT_TARGET_KEYS["depth"]]
+    with pytest.raises(KeyError, match="observation.teacher2d.depth"):
+        direct.forward(batch)

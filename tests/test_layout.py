@@ -59,3 +59,18 @@ def test_layout_errors():
         TokenLayout("broken", ((0, 0),), (7, 7))
     with pytest.raises(ValueError, match="does not split"):
         fastwam_layout(num_views=3, image_size=(224, 448))
+
+
+def test_direct_teacher_maps_are_valid_on_geometry_only():
+    from lerobot_gaussianwam.teacher.targets import targets_from_teacher_maps
+
+    features = torch.randn(1, 2, 14, 14, 8)
+    depth = torch.rand(1, 2, 14, 14) + 0.5
+    geo = torch.rand(1, 2, 14, 14) > 0.3
+    depth[~geo] = float("nan")
+    maps = targets_from_teacher_maps(features, depth, geo)
+    assert torch.equal(maps.valid, geo) and torch.isfinite(maps.depth).all()
+    torch.testing.assert_close(maps.semantic[geo], features[geo])
+    assert (maps.depth[~geo] == 0).all()
+    tokens = fastwam_layout().compose(maps)
+    assert tokens.valid.shape == (1, 1, 7, 14)

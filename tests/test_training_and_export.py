@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from lerobot_gaussianwam.distillation import TARGET_KEYS
+from lerobot_gaussianwam.distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
 from lerobot_gaussianwam.export import export_fastwam
 from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
 from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
@@ -52,6 +52,9 @@ def test_recorded_dataset_has_cameras_state_actions_and_targets(dataset_root):
     frame = dataset[3]
     assert frame["observation.images.front"].shape == (3, 224, 224)
     assert frame[TARGET_KEYS["semantic"]].shape == (1, 7, 14, 64)
+    assert frame[DIRECT_TARGET_KEYS["semantic"]].shape == (1, 7, 14, 64)
+    # Both target sets are valid on the same geometry, the Gaussian one only where covered.
+    assert (frame[TARGET_KEYS["valid"]] <= frame[DIRECT_TARGET_KEYS["valid"]] + 1e-6).all()
     assert 0.3 < frame[TARGET_KEYS["valid"]].mean() < 1.0
     # The pushed box moves: the state changes along each episode.
     assert not torch.allclose(dataset[0]["observation.state"], dataset[5]["observation.state"])

@@ -6,20 +6,24 @@ displacement (xyz, three zero rotation channels, a zero gripper), and
 ``observation.state`` is the box pose (position, axis-angle) and a zero
 gripper pair, like a LIBERO arm's 8-D state. Both cameras are stored as
 ``observation.images.*``; the simulator teacher's targets, composed to
-FastWAM's token grid, are stored per frame as ``observation.gaussian.*``.
+FastWAM's token grid, are stored per frame as ``observation.gaussian.*``, and
+the teacher's own maps (the direct 2D baseline's targets) as ``observation.teacher2d.*``.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
 
+import draccus
 import numpy as np
 import torch
 
-from ..distillation import TARGET_KEYS
+from ..distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
 from ..teacher.config import TeacherConfig
 from ..teacher.layout import TokenLayout, fastwam_layout
 from ..teacher.pipeline import GaussianTeacher
+from ..teacher.targets import targets_from_teacher_maps
 from ..teachers.sim import sim_teacher_inputs
 from .mujoco_cameras import CameraRenderer, mujoco
 from .tabletop import CAMERAS, tabletop_xml
@@ -61,6 +65,9 @@ def dataset_features(image_size: int, layout: TokenLayout, feature_dim: int) -> 
     features[TARGET_KEYS["semantic"]] = {"dtype": "float32", "shape": (*grid, feature_dim), "names": None}
     for name in ("depth", "alpha", "valid"):
         features[TARGET_KEYS[name]] = {"dtype": "float32", "shape": grid, "names": None}
+    features[DIRECT_TARGET_KEYS["semantic"]] = {"dtype": "float32", "shape": (*grid, feature_dim), "names": None}
+    for name in ("depth", "valid"):
+        features[DIRECT_TARGET_KEYS[name]] = {"dtype": "float32", "shape": grid, "names": None}
     return features
 
 
@@ -97,7 +104,10 @@ def record_tabletop_dataset(
                 frames.append((state, action))
         inputs = [sim_teacher_inputs(v, teacher.config.feature_dim) for v in views]
         batch = {key: torch.cat([i[key] for i in inputs]) for key in inputs[0]}
-        targets = layout.compose(teacher(**batch).targets)
+        result = teacher(**batch)
+        targets = layout.compose(result.targets)
+        obs = result.observation
+        direct = layout.compose(targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid))
         for t, (view, (state, action)) in enumerate(zip(views, frames)):
             frame = {f"observation.images.{name}": view.rgb[v] for v, name in enumerate(CAMERAS)}
             frame["observation.state"] = state
@@ -107,7 +117,32 @@ def record_tabletop_dataset(
             frame[TARGET_KEYS["depth"]] = targets.depth[t].numpy()
             frame[TARGET_KEYS["alpha"]] = targets.alpha[t].numpy()
             frame[TARGET_KEYS["valid"]] = targets.valid[t].float().numpy()
+            frame[DIRECT_TARGET_KEYS["semantic"]] = direct.semantic[t].numpy()
+            frame[DIRECT_TARGET_KEYS["depth"]] = direct.depth[t].numpy()
+            frame[DIRECT_TARGET_KEYS["valid"]] = direct.valid[t].float().numpy()
             dataset.add_frame(frame)
         dataset.save_episode()
     dataset.finalize()
     return dataset
+
+
+@dataclass
+class RecordConfig:
+    root: Path = Path("outputs/tabletop_dataset")
+    repo_id: str = "local/tabletop"
+    num_episodes: int = 2
+    episode_length: int = 12
+    image_size: int = 224
+    teacher: TeacherConfig = field(default_factory=TeacherConfig)
+
+
+def main() -> None:
+    config = draccus.parse(RecordConfig)
+    dataset = record_tabletop_dataset(
+        config.root, config.repo_id, config.num_episodes, config.episode_length, config.image_size, config.teacher
+    )
+    print(f"wrote {dataset.num_episodes} episodes, {dataset.num_frames} frames with Gaussian targets to {config.root}")
+
+
+if __name__ == "__main__":
+    main()

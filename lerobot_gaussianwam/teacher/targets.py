@@ -53,3 +53,18 @@ def targets_from_render(
         alpha=torch.nan_to_num(rendered.alpha, nan=0.0).clamp(0.0, 1.0),
         valid=valid,
     )
+
+
+def targets_from_teacher_maps(
+    features: Tensor,  # [B, V, G, G, C] F_sem on the teacher grid
+    depth: Tensor,  # [B, V, G, G] teacher depth on the grid
+    geo_valid: Tensor,  # [B, V, G, G] bool, M_geo
+) -> TargetMaps:
+    """The "Direct CLIP + VGGT" baseline's targets: the teachers' maps themselves on
+    the grid (no Gaussian field), valid on M_geo. Its alpha is M_geo, for layouts only."""
+    return TargetMaps(
+        semantic=torch.where(geo_valid[..., None], features, 0.0),
+        depth=torch.where(geo_valid, torch.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0), 0.0),
+        alpha=geo_valid.float(),
+        valid=geo_valid.clone(),
+    )

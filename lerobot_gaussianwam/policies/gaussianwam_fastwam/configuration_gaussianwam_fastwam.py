@@ -11,7 +11,7 @@ from lerobot.policies.fastwam.configuration_fastwam import (
     default_video_dit_config,
 )
 
-from ...distillation import DistillationWeights
+from ...distillation import DistillationWeights, target_keys
 from ...teacher.layout import TokenLayout, fastwam_layout
 from ..tiny_wan import TINY_ACTION_DIT, TINY_TOKENIZER_LEN, TINY_VIDEO_DIT
 
@@ -33,8 +33,9 @@ class GaussianWamFastWamConfig(FastWAMConfig):
         distill_layer: 1-based index of the video-expert layer whose output is
             distilled; None means the last one (30 of 30 at full size).
         distill_mode: ``gaussian`` (targets rendered from the fitted Gaussian
-            field) or ``direct_2d`` (the "Direct CLIP + VGGT" baseline: the
-            teachers' raw maps resized to the token grid).
+            field, ``observation.gaussian.*``) or ``direct_2d`` (the "Direct CLIP +
+            VGGT" baseline: the teachers' raw maps resized to the token grid,
+            ``observation.teacher2d.*``; it has no coverage map, so no alpha term).
         head_hidden_dim: hidden width of the distillation MLP heads; 0 for linear heads.
         target_feature_dim: channels of the semantic targets (64 in the paper).
         gaussian_cache: directory of the precomputed targets (default: inside the dataset root).
@@ -89,8 +90,12 @@ class GaussianWamFastWamConfig(FastWAMConfig):
             lambda_alpha=self.lambda_alpha,
             use_semantic=self.use_semantic_loss,
             use_depth=self.use_depth_loss,
-            use_alpha=self.use_alpha_loss,
+            use_alpha=self.use_alpha_loss and self.distill_mode == "gaussian",
         )
+
+    @property
+    def target_keys(self) -> dict[str, str]:
+        return target_keys(self.distill_mode)
 
     @property
     def token_layout(self) -> TokenLayout:

@@ -19,7 +19,8 @@ from .configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
 def gaussianwam_card_section(config: GaussianWamFastWamConfig) -> str:
     c = config
     layer = c.distill_layer or int(c.video_dit_config["num_layers"])
-    losses = [name for name, on in (("semantic", c.use_semantic_loss), ("depth", c.use_depth_loss), ("alpha", c.use_alpha_loss)) if on]
+    w = c.distillation_weights
+    losses = [name for name, on in (("semantic", w.use_semantic), ("depth", w.use_depth), ("alpha", w.use_alpha)) if on]
     targets = (
         "targets rendered from a per-frame 3D Gaussian field fitted to all cameras "
         "(geometry: VGGT or the simulator; semantics: CLIP ViT-B/16 projected to 64-D, or simulator segmentation codes)"
@@ -102,7 +103,9 @@ class GaussianWamFastWamPolicy(FastWAMPolicy):
 
     def losses(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, dict[str, Any]]:
         """FastWAM's loss and L_G (unweighted by lambda_g) of one training batch."""
-        targets = check_targets(batch, self.config.token_layout.token_grid, self.config.target_feature_dim)
+        targets = check_targets(
+            batch, self.config.token_layout.token_grid, self.config.target_feature_dim, self.config.target_keys
+        )
         captured: dict[str, Tensor] = {}
 
         def keep_video_tokens(_module, _inputs, output):
