@@ -8,6 +8,8 @@ gripper pair, like a LIBERO arm's 8-D state. Both cameras are stored as
 ``observation.images.*``; the simulator teacher's targets, composed to
 FastWAM's token grid, are stored per frame as ``observation.gaussian.*``, and
 the teacher's own maps (the direct 2D baseline's targets) as ``observation.teacher2d.*``.
+The simulator's per-camera depth, segmentation and cameras are stored as ``sim.*``
+(``SIM_KEYS``), so that the preprocessing pass can rebuild the targets with the sim teacher.
 """
 
 from __future__ import annotations
@@ -23,8 +25,8 @@ from ..distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
 from ..teacher.config import TeacherConfig
 from ..teacher.layout import TokenLayout, fastwam_layout
 from ..teacher.pipeline import GaussianTeacher
-from ..teacher.targets import targets_from_teacher_maps
-from ..teachers.sim import sim_teacher_inputs
+from ..teacher.targets import TargetMaps, targets_from_teacher_maps
+from ..teachers.sim import SIM_KEYS, sim_teacher_inputs
 from .mujoco_cameras import CameraRenderer, mujoco
 from .tabletop import CAMERAS, tabletop_xml
 
@@ -53,7 +55,7 @@ def _box_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:  # [8]
     return np.concatenate([data.xpos[box], axis_angle, np.zeros(2)]).astype(np.float32)
 
 
-def dataset_features(image_size: int, layout: TokenLayout, feature_dim: int) -> dict:
+def dataset_features(image_size: int, layout: TokenLayout, feature_dim: int, with_targets: bool = True) -> dict:
     frames, height, width = layout.token_grid
     grid = (frames, height, width)
     features = {
@@ -62,6 +64,9 @@ def dataset_features(image_size: int, layout: TokenLayout, feature_dim: int) -> 
     }
     features["observation.state"] = {"dtype": "float32", "shape": (8,), "names": None}
     features["action"] = {"dtype": "float32", "shape": (7,), "names": None}
+    features.update(sim_camera_features(CAMERAS, image_size))
+    if not with_targets:
+        return features
     features[TARGET_KEYS["semantic"]] = {"dtype": "float32", "shape": (*grid, feature_dim), "names": None}
     for name in ("depth", "alpha", "valid"):
         features[TARGET_KEYS[name]] = {"dtype": "float32", "shape": grid, "names": None}
@@ -71,6 +76,27 @@ def dataset_features(image_size: int, layout: TokenLayout, feature_dim: int) -> 
     return features
 
 
+def sim_camera_features(cameras, image_size: int) -> dict:
+    """Per-camera simulator channels for the sim teacher (``SIM_KEYS``)."""
+    features = {}
+    for name in cameras:
+        features[SIM_KEYS["depth"].format(camera=name)] = {"dtype": "float32", "shape": (image_size, image_size), "names": None}
+        features[SIM_KEYS["segmentation"].format(camera=name)] = {"dtype": "int32", "shape": (image_size, image_size), "names": None}
+        features[SIM_KEYS["intrinsics"].format(camera=name)] = {"dtype": "float32", "shape": (3, 3), "names": None}
+        features[SIM_KEYS["extrinsics"].format(camera=name)] = {"dtype": "float32", "shape": (3, 4), "names": None}
+    return features
+
+
+def sim_camera_frame(views) -> dict:
+    frame = {}
+    for v, name in enumerate(views.camera_names):
+        frame[SIM_KEYS["depth"].format(camera=name)] = views.depth[v]
+        frame[SIM_KEYS["segmentation"].format(camera=name)] = views.segmentation[v]
+        frame[SIM_KEYS["intrinsics"].format(camera=name)] = views.intrinsics[v]
+        frame[SIM_KEYS["extrinsics"].format(camera=name)] = views.extrinsics[v]
+    return frame
+
+
 def record_tabletop_dataset(
     root: str | Path,
     repo_id: str = "local/tabletop",
@@ -78,15 +104,17 @@ def record_tabletop_dataset(
     episode_length: int = 12,
     image_size: int = 224,
     teacher_config: TeacherConfig | None = None,
+    with_targets: bool = True,
 ):
-    """Render, fit the teacher on every frame, and write the dataset at ``root``."""
+    """Render, fit the teacher on every frame (unless ``with_targets`` is off: then
+    the targets come from the preprocessing pass), and write the dataset at ``root``."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     teacher = GaussianTeacher(teacher_config or TeacherConfig())
     layout = fastwam_layout(num_views=len(CAMERAS), image_size=(image_size, image_size * len(CAMERAS)))
     dataset = LeRobotDataset.create(
         repo_id=repo_id, fps=FPS, root=root, robot_type="tabletop_pusher", use_videos=False,
-        features=dataset_features(image_size, layout, teacher.config.feature_dim),
+        features=dataset_features(image_size, layout, teacher.config.feature_dim, with_targets),
     )
     for episode in range(num_episodes):
         model, data = _mocap_scene(seed=episode)
@@ -102,28 +130,36 @@ def record_tabletop_dataset(
                     mujoco.mj_step(model, data)
                 action = np.concatenate([step / 0.012, np.zeros(4)]).astype(np.float32)
                 frames.append((state, action))
-        inputs = [sim_teacher_inputs(v, teacher.config.feature_dim) for v in views]
-        batch = {key: torch.cat([i[key] for i in inputs]) for key in inputs[0]}
-        result = teacher(**batch)
-        targets = layout.compose(result.targets)
-        obs = result.observation
-        direct = layout.compose(targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid))
+        if with_targets:
+            inputs = [sim_teacher_inputs(v, teacher.config.feature_dim) for v in views]
+            result = teacher(**{key: torch.cat([i[key] for i in inputs]) for key in inputs[0]})
+            targets = layout.compose(result.targets)
+            obs = result.observation
+            direct = layout.compose(targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid))
         for t, (view, (state, action)) in enumerate(zip(views, frames)):
             frame = {f"observation.images.{name}": view.rgb[v] for v, name in enumerate(CAMERAS)}
             frame["observation.state"] = state
             frame["action"] = action
             frame["task"] = "push the red box"
-            frame[TARGET_KEYS["semantic"]] = targets.semantic[t].numpy()
-            frame[TARGET_KEYS["depth"]] = targets.depth[t].numpy()
-            frame[TARGET_KEYS["alpha"]] = targets.alpha[t].numpy()
-            frame[TARGET_KEYS["valid"]] = targets.valid[t].float().numpy()
-            frame[DIRECT_TARGET_KEYS["semantic"]] = direct.semantic[t].numpy()
-            frame[DIRECT_TARGET_KEYS["depth"]] = direct.depth[t].numpy()
-            frame[DIRECT_TARGET_KEYS["valid"]] = direct.valid[t].float().numpy()
+            frame.update(sim_camera_frame(view))
+            if with_targets:
+                frame.update(_target_columns(targets, direct, t))
             dataset.add_frame(frame)
         dataset.save_episode()
     dataset.finalize()
     return dataset
+
+
+def _target_columns(targets: TargetMaps, direct: TargetMaps, t: int) -> dict:
+    return {
+        TARGET_KEYS["semantic"]: targets.semantic[t].numpy(),
+        TARGET_KEYS["depth"]: targets.depth[t].numpy(),
+        TARGET_KEYS["alpha"]: targets.alpha[t].numpy(),
+        TARGET_KEYS["valid"]: targets.valid[t].float().numpy(),
+        DIRECT_TARGET_KEYS["semantic"]: direct.semantic[t].numpy(),
+        DIRECT_TARGET_KEYS["depth"]: direct.depth[t].numpy(),
+        DIRECT_TARGET_KEYS["valid"]: direct.valid[t].float().numpy(),
+    }
 
 
 @dataclass
@@ -133,15 +169,19 @@ class RecordConfig:
     num_episodes: int = 2
     episode_length: int = 12
     image_size: int = 224
+    # Store the targets as dataset columns; off: leave them to lerobot-gaussianwam-precompute.
+    with_targets: bool = True
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
 
 
 def main() -> None:
     config = draccus.parse(RecordConfig)
     dataset = record_tabletop_dataset(
-        config.root, config.repo_id, config.num_episodes, config.episode_length, config.image_size, config.teacher
+        config.root, config.repo_id, config.num_episodes, config.episode_length, config.image_size, config.teacher,
+        config.with_targets,
     )
-    print(f"wrote {dataset.num_episodes} episodes, {dataset.num_frames} frames with Gaussian targets to {config.root}")
+    what = "with Gaussian targets" if config.with_targets else "with simulator channels for the teacher"
+    print(f"wrote {dataset.num_episodes} episodes, {dataset.num_frames} frames {what} to {config.root}")
 
 
 if __name__ == "__main__":

@@ -13,6 +13,22 @@ from torch import Tensor
 
 from ..sim.mujoco_cameras import CameraViews
 
+# Simulator channels stored in a dataset for camera `observation.images.{camera}`: z-depth
+# (NaN where no geometry), geom segmentation (-1 there), OpenCV intrinsics and
+# camera-from-world extrinsics. Outside `observation.` so that training neither loads
+# them at every observation step nor passes them to the policy.
+SIM_KEYS = {
+    "depth": "sim.{camera}.depth",
+    "segmentation": "sim.{camera}.segmentation",
+    "intrinsics": "sim.{camera}.intrinsics",
+    "extrinsics": "sim.{camera}.extrinsics",
+}
+
+
+def camera_name(camera_key: str) -> str:
+    """`observation.images.front` -> `front`."""
+    return camera_key.removeprefix("observation.images.")
+
 
 def segmentation_codes(ids: Tensor, dim: int = 64, seed: int = 0) -> Tensor:  # [...] int -> [..., dim]
     """Unit codes for segmentation ids; negative ids (no geometry) map to 0."""
@@ -40,4 +56,23 @@ def sim_teacher_inputs(
         "intrinsics": torch.from_numpy(views.intrinsics)[None],
         "extrinsics": torch.from_numpy(views.extrinsics)[None],
         "features": features[None],
+    }
+
+
+def sim_teacher_batch(frames: list[dict], cameras: list[str], feature_dim: int = 64, seed: int = 0) -> dict[str, Tensor]:
+    """The same inputs, for a batch of dataset frames that carry the simulator channels
+    (``SIM_KEYS``) of ``cameras`` (``observation.images.*`` keys, in the policy's order)."""
+    names = [camera_name(c) for c in cameras]
+
+    def stack(kind: str) -> Tensor:
+        return torch.stack([torch.stack([torch.as_tensor(f[SIM_KEYS[kind].format(camera=n)]) for n in names]) for f in frames])
+
+    depth = stack("depth").float()
+    segmentation = stack("segmentation").long()
+    return {
+        "depth": depth,
+        "confidence": (torch.isfinite(depth) & (segmentation >= 0)).float(),
+        "intrinsics": stack("intrinsics").float(),
+        "extrinsics": stack("extrinsics").float(),
+        "features": segmentation_codes(segmentation, feature_dim, seed).permute(0, 1, 4, 2, 3),
     }

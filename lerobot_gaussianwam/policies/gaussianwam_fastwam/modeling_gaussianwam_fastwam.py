@@ -4,6 +4,7 @@ current-observation tokens during training, FastWAM's own path at inference."""
 from __future__ import annotations
 
 import contextlib
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -11,6 +12,7 @@ from torch import Tensor
 
 from lerobot.policies.fastwam.modeling_fastwam import FastWAMPolicy
 
+from ...cache import CacheError, GaussianCache
 from ...distillation import GaussianDistillationHeads, check_targets, distillation_losses
 from ..tiny_wan import tiny_wan_components
 from .configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
@@ -70,6 +72,43 @@ class GaussianWamFastWamPolicy(FastWAMPolicy):
             feature_dim=config.target_feature_dim,
             hidden_dim=config.head_hidden_dim,
         )
+        self.target_cache = self._open_target_cache(kwargs.get("dataset_meta"))
+
+    def _open_target_cache(self, dataset_meta) -> GaussianCache | None:
+        """The precomputed targets: ``config.gaussian_cache``, else ``<dataset root>/gaussian_cache``
+        when it exists. Checked against the dataset and the token layout here, once."""
+        config = self.config
+        if not config.distillation_weights.any_enabled:
+            return None
+        if config.gaussian_cache is not None:
+            root = Path(config.gaussian_cache)
+            if not root.is_dir():
+                raise CacheError(f"gaussian_cache {root} does not exist")
+        elif dataset_meta is not None and (Path(dataset_meta.root) / "gaussian_cache").is_dir():
+            root = Path(dataset_meta.root) / "gaussian_cache"
+        else:
+            return None
+        cache = GaussianCache(root)
+        if dataset_meta is not None:
+            cache.check_dataset(dataset_meta)
+        cache.check_layout(config.token_layout)
+        if cache.manifest.feature_dim != config.target_feature_dim:
+            raise CacheError(
+                f"Gaussian cache {root} has {cache.manifest.feature_dim}-D semantic targets, "
+                f"the policy's target_feature_dim is {config.target_feature_dim}"
+            )
+        return cache
+
+    def _batch_targets(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The batch's own target tensors or, when it has none, the cached ones of its frames."""
+        keys = self.config.target_keys
+        if all(key in batch for key in keys.values()) or self.target_cache is None:
+            return batch
+        if "index" not in batch:
+            raise KeyError("the batch has no `index`, so its Gaussian targets cannot be looked up in the cache")
+        cached = self.target_cache.lookup(batch["index"], direct=self.config.distill_mode == "direct_2d")
+        device = batch["index"].device
+        return {**batch, **{key: value.to(device) for key, value in cached.items()}}
 
     def _build_core_model(self, config: GaussianWamFastWamConfig):
         builder = tiny_wan_components() if config.preset == "tiny" else contextlib.nullcontext()
@@ -104,7 +143,8 @@ class GaussianWamFastWamPolicy(FastWAMPolicy):
     def losses(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, dict[str, Any]]:
         """FastWAM's loss and L_G (unweighted by lambda_g) of one training batch."""
         targets = check_targets(
-            batch, self.config.token_layout.token_grid, self.config.target_feature_dim, self.config.target_keys
+            self._batch_targets(batch), self.config.token_layout.token_grid, self.config.target_feature_dim,
+            self.config.target_keys,
         )
         captured: dict[str, Tensor] = {}
 

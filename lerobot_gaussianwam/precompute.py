@@ -1,0 +1,277 @@
+"""The preprocessing pass: Gaussian targets for every frame of a LeRobotDataset.
+
+    lerobot-gaussianwam-precompute --dataset.repo_id=local/tabletop --dataset.root=outputs/tabletop \\
+        --teacher.geometry=sim --teacher.semantic=sim --layout=fastwam --batch_size=16
+
+Frames are processed shard by shard; each shard is fitted in the same batches
+on every run and written atomically, so a rerun skips finished shards and an
+interrupted pass, rerun, gives the same cache as an uninterrupted one. With
+``--num_shards=N --shard_index=i`` (or under ``accelerate launch``, one share
+per process) each process takes every N-th shard.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import draccus
+import torch
+from tqdm import tqdm
+
+from . import __version__
+from .cache import (
+    CacheError,
+    CacheManifest,
+    atomic_write_bytes,
+    dataset_identity,
+    layout_dict,
+    save_manifest,
+    shard_name,
+    shard_tensors,
+    write_shard,
+)
+from .report.figures import save_teacher_figure
+from .teacher.config import TeacherConfig
+from .teacher.layout import make_layout
+from .teacher.pipeline import GaussianTeacher, TeacherResult
+from .teacher.targets import TargetMaps, targets_from_teacher_maps
+from .teachers.sim import SIM_KEYS, camera_name, sim_teacher_batch
+
+GEOMETRY_TEACHERS = ("sim",)
+SEMANTIC_TEACHERS = ("sim",)
+@dataclass
+class DatasetArgs:
+    repo_id: str = "local/tabletop"
+    root: Path | None = None
+
+
+@dataclass
+class TeacherArgs:
+    geometry: str = "sim"
+    semantic: str = "sim"
+    fit: TeacherConfig = field(default_factory=TeacherConfig)
+
+
+@dataclass
+class PrecomputeConfig:
+    dataset: DatasetArgs = field(default_factory=DatasetArgs)
+    # `observation.images.*` keys in the policy's order; default: all, sorted (as FastWAM sorts them).
+    cameras: list[str] | None = None
+    teacher: TeacherArgs = field(default_factory=TeacherArgs)
+    layout: str = "fastwam"
+    output_dir: Path | None = None  # default: <dataset root>/gaussian_cache
+    batch_size: int = 16
+    shard_size: int = 256
+    device: str = "cpu"
+    num_shards: int = 1
+    shard_index: int = 0
+    report_frames: int = 3  # frames pictured in the quality report
+
+
+def _check_config(config: PrecomputeConfig, meta) -> list[str]:
+    if config.teacher.geometry not in GEOMETRY_TEACHERS:
+        raise ValueError(f"geometry teacher {config.teacher.geometry!r} is not available; choose one of {list(GEOMETRY_TEACHERS)}")
+    if config.teacher.semantic not in SEMANTIC_TEACHERS:
+        raise ValueError(f"semantic teacher {config.teacher.semantic!r} is not available; choose one of {list(SEMANTIC_TEACHERS)}")
+    available = sorted(meta.camera_keys)
+    cameras = list(config.cameras) if config.cameras else available
+    unknown = [c for c in cameras if c not in available]
+    if unknown:
+        raise ValueError(f"cameras {unknown} are not in dataset {meta.repo_id}; it has {available}")
+    if config.teacher.geometry == "sim":
+        missing = [SIM_KEYS["depth"].format(camera=camera_name(c)) for c in cameras
+                   if SIM_KEYS["depth"].format(camera=camera_name(c)) not in meta.features]
+        if missing:
+            raise ValueError(f"the sim teacher needs simulator channels {missing}, which dataset {meta.repo_id} lacks")
+    if not 0 <= config.shard_index < config.num_shards:
+        raise ValueError(f"shard_index must be in 0..{config.num_shards - 1}, got {config.shard_index}")
+    return cameras
+
+
+def _fingerprint(config: PrecomputeConfig, meta, cameras: list[str], layout) -> dict:
+    fit = dataclasses.asdict(config.teacher.fit)
+    fit.pop("compile")  # how it ran, not what it computes
+    return {
+        "dataset": dataset_identity(meta),
+        "cameras": cameras,
+        "teachers": {"geometry": config.teacher.geometry, "semantic": config.teacher.semantic},
+        "teacher_config": fit,
+        "projection_hash": None,  # the sim teacher's codes need no learned projection
+        "layout": layout_dict(layout),
+        "package_version": __version__,
+    }
+
+
+def _process_share() -> tuple[int, int] | None:
+    """(number of processes, this one's index) under ``accelerate launch``."""
+    try:
+        from accelerate import PartialState
+    except ImportError:
+        return None
+    state = PartialState()
+    return (state.num_processes, state.process_index) if state.num_processes > 1 else None
+
+
+@dataclass
+class QualityStats:
+    frames: int = 0
+    valid: float = 0.0
+    coverage: float = 0.0
+    depth_error: list = field(default_factory=list)
+    cosine: list = field(default_factory=list)
+
+    def add(self, result: TeacherResult) -> None:
+        obs, rendered, targets = result.observation, result.rendered, result.targets
+        n = obs.depth.shape[0]
+        self.frames += n
+        self.valid += targets.valid.float().mean((1, 2, 3)).sum().item()
+        geo = obs.geo_valid
+        self.coverage += sum(rendered.alpha[i][geo[i]].mean().item() if geo[i].any() else 0.0 for i in range(n))
+        valid = targets.valid
+        self.depth_error.append(((rendered.depth - obs.depth).abs() / obs.depth)[valid])
+        self.cosine.append(torch.nn.functional.cosine_similarity(rendered.features, obs.features, dim=-1)[valid])
+
+    def summary(self) -> dict:
+        errors = torch.cat(self.depth_error) if self.depth_error else torch.zeros(0)
+        cosine = torch.cat(self.cosine) if self.cosine else torch.zeros(0)
+        return {
+            "frames": self.frames,
+            "valid_fraction": self.valid / max(self.frames, 1),
+            "coverage_on_geometry": self.coverage / max(self.frames, 1),
+            "depth_rel_error_median": errors.median().item() if errors.numel() else None,
+            "depth_rel_error_mean": errors.mean().item() if errors.numel() else None,
+            "semantic_cosine_mean": cosine.mean().item() if cosine.numel() else None,
+            "semantic_cosine_std": cosine.std().item() if cosine.numel() > 1 else None,
+        }
+
+
+def run_precompute(config: PrecomputeConfig) -> dict:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    dataset = LeRobotDataset(config.dataset.repo_id, root=config.dataset.root)
+    meta = dataset.meta
+    cameras = _check_config(config, meta)
+    layout = make_layout(config.layout, num_views=len(cameras))
+    output = Path(config.output_dir) if config.output_dir else Path(meta.root) / "gaussian_cache"
+    manifest = CacheManifest(
+        fingerprint=_fingerprint(config, meta, cameras, layout), shard_size=config.shard_size,
+        num_frames=meta.total_frames, layout=layout_dict(layout), feature_dim=config.teacher.fit.feature_dim,
+    )
+    if (output / "manifest.json").exists():
+        existing = CacheManifest.read(output)
+        if existing.to_json() != manifest.to_json():
+            raise CacheError(f"{output} holds a cache made differently (another dataset, teacher or setting); "
+                             "pass another --output_dir or delete it")
+    else:
+        save_manifest(output, manifest)
+
+    num_shards, shard_index = _process_share() or (config.num_shards, config.shard_index)
+    mine = [k for k in range(manifest.num_shards) if k % num_shards == shard_index]
+    for k in mine:  # leftovers of an interrupted write of one of this process's shards
+        for stale in output.glob(f".{shard_name(k)}.*.tmp"):
+            stale.unlink()
+    todo = [k for k in mine if not (output / shard_name(k)).is_file()]
+    teacher = GaussianTeacher(config.teacher.fit)
+    stats = QualityStats()
+    pictures: list[tuple[int, dict, TeacherResult]] = []
+    start_time = time.perf_counter()
+    frames_todo = sum(manifest.shard_range(k)[1] - manifest.shard_range(k)[0] for k in todo)
+    with tqdm(total=frames_todo, unit="frame", desc="gaussian targets", dynamic_ncols=True) as bar:
+        for k in todo:
+            first, stop = manifest.shard_range(k)
+            gaussian_parts, direct_parts = [], []
+            for begin in range(first, stop, config.batch_size):
+                indices = list(range(begin, min(begin + config.batch_size, stop)))
+                frames = [dataset[i] for i in indices]
+                inputs = {key: v.to(config.device) for key, v in sim_teacher_batch(frames, cameras, teacher.config.feature_dim).items()}
+                result = teacher(**inputs)
+                stats.add(result)
+                obs = result.observation
+                gaussian_parts.append(layout.compose(result.targets))
+                direct_parts.append(layout.compose(targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid)))
+                if len(pictures) < config.report_frames:
+                    pictures.append((indices[0], frames[0], result))
+                bar.update(len(indices))
+            tensors = shard_tensors(torch.arange(first, stop), _cat(gaussian_parts), _cat(direct_parts))
+            write_shard(output, k, {n: t.cpu() for n, t in tensors.items()}, manifest.digest)
+    seconds = time.perf_counter() - start_time
+
+    summary = {
+        "cache": str(output),
+        "frames": meta.total_frames,
+        "shards_total": manifest.num_shards,
+        "shards_written": len(todo),
+        "shards_skipped": len(mine) - len(todo),
+        "seconds": seconds,
+        "frames_per_second": stats.frames / seconds if stats.frames and seconds > 0 else None,
+        **_sizes(output, manifest),
+        "quality": stats.summary(),
+    }
+    if todo:
+        _write_report(output, summary, pictures, cameras)
+    return summary
+
+
+def _cat(parts: list[TargetMaps]) -> TargetMaps:
+    return TargetMaps(*(torch.cat([getattr(p, n) for p in parts]) for n in ("semantic", "depth", "alpha", "valid")))
+
+
+def _sizes(output: Path, manifest: CacheManifest) -> dict:
+    frames, h, w = manifest.layout["frames"], *manifest.layout["view_tokens"]
+    tokens = len(frames) * h * w * len(frames[0])
+    gaussian = tokens * (manifest.feature_dim * 2 + 4 + 2 + 1)  # semantic f16, depth f32, alpha f16, valid u8
+    on_disk = sum(p.stat().st_size for p in output.glob("shard-*.safetensors"))
+    return {"bytes_per_frame_gaussian": gaussian, "bytes_per_frame_on_disk": on_disk / max(manifest.num_frames, 1)}
+
+
+def _write_report(output: Path, summary: dict, pictures, cameras: list[str]) -> None:
+    report = output / "report"
+    for index, frame, result in pictures:  # the first frame of a batch: row 0
+        obs, row = result.observation, 0
+        images = torch.stack([frame[c] for c in cameras]).permute(0, 2, 3, 1).mul(255).round().to(torch.uint8).numpy()
+        save_teacher_figure(
+            report / f"frame_{index:06d}.png", images,
+            torch.where(obs.geo_valid, obs.depth, torch.nan)[row], result.rendered.depth[row],
+            result.rendered.alpha[row], result.targets.valid[row], result.rendered.features[row],
+            view_names=[camera_name(c) for c in cameras], title=f"frame {index}",
+        )
+    atomic_write_bytes(report / "quality.json", json.dumps(summary, indent=2).encode())
+
+
+def print_summary(summary: dict) -> None:
+    q = summary["quality"]
+    fps = summary["frames_per_second"]
+    lines = [
+        f"Gaussian cache     {summary['cache']}",
+        f"frames             {summary['frames']} in {summary['shards_total']} shards "
+        f"({summary['shards_written']} written, {summary['shards_skipped']} already done)",
+        f"throughput         {fps:.2f} frames/s over {summary['seconds']:.1f} s" if fps else "throughput         nothing to do",
+        f"size per frame     {summary['bytes_per_frame_gaussian'] / 1024:.1f} KB of Gaussian targets, "
+        f"{summary['bytes_per_frame_on_disk'] / 1024:.1f} KB on disk with the direct 2D maps",
+    ]
+    if q["frames"]:
+        lines += [
+            f"valid fraction     {q['valid_fraction']:.3f}   coverage on geometry {q['coverage_on_geometry']:.3f}",
+            f"depth rel. error   median {q['depth_rel_error_median']:.4f}, mean {q['depth_rel_error_mean']:.4f}",
+            f"semantic cosine    {q['semantic_cosine_mean']:.4f} +- {q['semantic_cosine_std'] or 0:.4f}",
+            f"report             {summary['cache']}/report/",
+        ]
+    print("\n".join(lines))
+
+
+def main(argv: list[str] | None = None) -> None:
+    config = draccus.parse(PrecomputeConfig, args=argv)
+    try:
+        summary = run_precompute(config)
+    except ValueError as error:  # CacheError included
+        print(f"lerobot-gaussianwam-precompute: {error}")
+        raise SystemExit(2) from None
+    print_summary(summary)
+
+
+if __name__ == "__main__":
+    main()

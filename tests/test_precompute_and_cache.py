@@ -1,0 +1,155 @@
+"""The preprocessing pass, its cache, and training from the cache."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from lerobot_gaussianwam.cache import CacheError, GaussianCache
+from lerobot_gaussianwam.distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
+from lerobot_gaussianwam.precompute import PrecomputeConfig, TeacherArgs, DatasetArgs, run_precompute
+from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
+from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
+from lerobot_gaussianwam.teacher.layout import cosmos_layout, fastwam_layout
+from lerobot_gaussianwam.teacher.pipeline import GaussianTeacher
+from lerobot_gaussianwam.teachers.sim import sim_teacher_batch
+
+BIN = Path(sys.executable).parent
+CAMERAS = ["observation.images.front", "observation.images.side"]
+
+
+def precompute_config(root: Path, output: Path, steps: int = 5, **kwargs) -> PrecomputeConfig:
+    return PrecomputeConfig(
+        dataset=DatasetArgs(repo_id="local/tabletop", root=root), output_dir=output, batch_size=2, shard_size=4,
+        teacher=TeacherArgs(fit=TeacherConfig(optim=FitOptimConfig(steps=steps))), **kwargs,
+    )
+
+
+@pytest.fixture(scope="module")
+def dataset_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("data") / "tabletop"
+    record_tabletop_dataset(root, num_episodes=2, episode_length=5, with_targets=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def cache_dir(dataset_root, tmp_path_factory) -> Path:
+    output = tmp_path_factory.mktemp("cache") / "gaussian_cache"
+    summary = run_precompute(precompute_config(dataset_root, output))
+    assert summary["shards_written"] == 3 and summary["frames"] == 10
+    return output
+
+
+def test_cached_targets_are_the_teachers_on_the_token_grid(dataset_root, cache_dir):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    dataset = LeRobotDataset("local/tabletop", root=dataset_root)
+    frames = [dataset[i] for i in (4, 5)]  # one batch of the pass (shard 1, frames 4-5)
+    teacher = GaussianTeacher(TeacherConfig(optim=FitOptimConfig(steps=5)))
+    expected = fastwam_layout().compose(teacher(**sim_teacher_batch(frames, CAMERAS)).targets)
+    cached = GaussianCache(cache_dir).lookup(torch.tensor([4, 5]))
+    assert torch.equal(cached[TARGET_KEYS["valid"]], expected.valid)
+    # float16 storage loses nothing that matters: directions, depth and coverage agree closely.
+    cosine = torch.nn.functional.cosine_similarity(cached[TARGET_KEYS["semantic"]], expected.semantic, dim=-1)
+    assert cosine[expected.valid].min() > 0.9999
+    torch.testing.assert_close(cached[TARGET_KEYS["depth"]], expected.depth)
+    torch.testing.assert_close(cached[TARGET_KEYS["alpha"]], expected.alpha, atol=5e-4, rtol=0)
+    direct = GaussianCache(cache_dir).lookup(torch.tensor([4]), direct=True)
+    assert set(direct) == set(DIRECT_TARGET_KEYS.values())
+
+
+def test_summary_size_and_report(cache_dir, dataset_root):
+    summary = run_precompute(precompute_config(dataset_root, cache_dir))
+    assert summary["shards_written"] == 0 and summary["shards_skipped"] == 3  # a rerun skips finished shards
+    assert summary["bytes_per_frame_gaussian"] <= 16 * 1024
+    assert sorted(p.name for p in (cache_dir / "report").glob("*.png"))
+    assert (cache_dir / "report" / "quality.json").is_file()
+
+
+def test_a_cache_from_another_dataset_or_layout_is_refused(cache_dir):
+    cache = GaussianCache(cache_dir)
+    other = SimpleNamespace(repo_id="local/tabletop", info={"codebase_version": "v3.0"}, total_frames=11,
+                            total_episodes=2, fps=10, camera_keys=CAMERAS)
+    with pytest.raises(CacheError, match="does not match the dataset .*num_frames: cache 10 vs dataset 11"):
+        cache.check_dataset(other)
+    with pytest.raises(CacheError, match="token layout"):
+        cache.check_layout(cosmos_layout(2))
+    cache.check_layout(fastwam_layout(2))
+
+
+def test_missing_frames_and_corrupt_shards_are_refused(cache_dir, tmp_path):
+    with pytest.raises(CacheError, match="frame index 10 has no target"):
+        GaussianCache(cache_dir).lookup(torch.tensor([3, 10]))
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    for path in cache_dir.glob("*.*"):
+        (broken / path.name).write_bytes(path.read_bytes())
+    (broken / "shard-00001.safetensors").write_bytes((cache_dir / "shard-00001.safetensors").read_bytes()[:200])
+    (broken / "shard-00002.safetensors").unlink()
+    with pytest.raises(CacheError, match="shard-00001.safetensors is corrupt"):
+        GaussianCache(broken).lookup(torch.tensor([5]))
+    with pytest.raises(CacheError, match="has no shard-00002.safetensors"):
+        GaussianCache(broken).lookup(torch.tensor([9]))
+
+
+def test_bad_pass_options_are_refused(dataset_root, tmp_path):
+    with pytest.raises(ValueError, match=r"cameras \['observation.images.top'\] are not in dataset"):
+        run_precompute(precompute_config(dataset_root, tmp_path / "c", cameras=["observation.images.top"]))
+    config = precompute_config(dataset_root, tmp_path / "c")
+    config.teacher.geometry = "vggt"
+    with pytest.raises(ValueError, match="geometry teacher 'vggt' is not available"):
+        run_precompute(config)
+    with pytest.raises(CacheError, match="holds a cache made differently"):
+        run_precompute(precompute_config(dataset_root, tmp_path / "c"))
+        run_precompute(precompute_config(dataset_root, tmp_path / "c", steps=6))
+
+
+def _cache_bytes(root: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in root.iterdir() if p.is_file()}
+
+
+def _precompute_command(dataset_root: Path, output: Path) -> list[str]:
+    return [str(BIN / "lerobot-gaussianwam-precompute"), "--dataset.repo_id=local/tabletop", f"--dataset.root={dataset_root}",
+            f"--output_dir={output}", "--batch_size=2", "--shard_size=4", "--teacher.fit.optim.steps=5"]
+
+
+def test_a_pass_killed_at_any_moment_resumes_to_the_same_bytes(dataset_root, cache_dir, tmp_path):
+    output = tmp_path / "killed"
+    for kill_when in ("shard-00000.safetensors", "shard-00001.safetensors", None):
+        process = subprocess.Popen(_precompute_command(dataset_root, output), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        if kill_when is not None:
+            deadline = time.monotonic() + 300
+            while not (output / kill_when).exists() and process.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.01)
+            os.kill(process.pid, signal.SIGKILL)
+        process.wait(timeout=300)
+    assert _cache_bytes(output) == _cache_bytes(cache_dir)
+    assert not list(output.glob(".*.tmp"))
+
+
+def test_shared_passes_split_the_shards_and_give_the_same_cache(dataset_root, cache_dir, tmp_path):
+    output = tmp_path / "shared"
+    written = [run_precompute(precompute_config(dataset_root, output, num_shards=2, shard_index=i))["shards_written"] for i in (0, 1)]
+    assert written == [2, 1]
+    assert _cache_bytes(output) == _cache_bytes(cache_dir)
+
+
+def test_lerobot_train_reads_the_targets_from_the_cache(dataset_root, cache_dir, tmp_path):
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    result = subprocess.run(
+        [str(BIN / "lerobot-train"), "--policy.type=gaussianwam_fastwam", "--policy.preset=tiny",
+         "--dataset.repo_id=local/tabletop", f"--dataset.root={dataset_root}", f"--policy.gaussian_cache={cache_dir}",
+         "--steps=2", "--batch_size=2", "--policy.device=cpu", "--policy.push_to_hub=false",
+         f"--output_dir={tmp_path / 'run'}", "--log_freq=1", "--save_checkpoint=false", "--num_workers=0",
+         "--wandb.enable=false"],
+        env=env, capture_output=True, text=True, timeout=600, cwd=tmp_path,
+    )
+    log = result.stdout + result.stderr
+    assert result.returncode == 0, log[-3000:]
+    assert "loss_sem:" in log and "loss_alpha:" in log and "step:2 " in log
