@@ -39,7 +39,7 @@ from .teacher.config import TeacherConfig
 from .teacher.layout import make_layout
 from .teacher.pipeline import GaussianTeacher, TeacherResult
 from .teacher.targets import TargetMaps, targets_from_teacher_maps
-from .teachers.sim import SIM_KEYS, camera_name, sim_teacher_batch
+from .teachers.sim import SimChannels, camera_name, sim_teacher_batch
 
 GEOMETRY_TEACHERS = ("sim",)
 SEMANTIC_TEACHERS = ("sim",)
@@ -82,11 +82,6 @@ def _check_config(config: PrecomputeConfig, meta) -> list[str]:
     unknown = [c for c in cameras if c not in available]
     if unknown:
         raise ValueError(f"cameras {unknown} are not in dataset {meta.repo_id}; it has {available}")
-    if config.teacher.geometry == "sim":
-        missing = [SIM_KEYS["depth"].format(camera=camera_name(c)) for c in cameras
-                   if SIM_KEYS["depth"].format(camera=camera_name(c)) not in meta.features]
-        if missing:
-            raise ValueError(f"the sim teacher needs simulator channels {missing}, which dataset {meta.repo_id} lacks")
     if not 0 <= config.shard_index < config.num_shards:
         raise ValueError(f"shard_index must be in 0..{config.num_shards - 1}, got {config.shard_index}")
     return cameras
@@ -180,22 +175,25 @@ def run_precompute(config: PrecomputeConfig) -> dict:
     pictures: list[tuple[int, dict, TeacherResult]] = []
     start_time = time.perf_counter()
     frames_todo = sum(manifest.shard_range(k)[1] - manifest.shard_range(k)[0] for k in todo)
+    channels = SimChannels(meta.root)
     with tqdm(total=frames_todo, unit="frame", desc="gaussian targets", dynamic_ncols=True) as bar:
         for k in todo:
             first, stop = manifest.shard_range(k)
             gaussian_parts, direct_parts = [], []
             for begin in range(first, stop, config.batch_size):
-                indices = list(range(begin, min(begin + config.batch_size, stop)))
-                frames = [dataset[i] for i in indices]
-                inputs = {key: v.to(config.device) for key, v in sim_teacher_batch(frames, cameras, teacher.config.feature_dim).items()}
-                result = teacher(**inputs)
+                end = min(begin + config.batch_size, stop)
+                inputs = sim_teacher_batch(
+                    channels.batch(list(range(begin, end)), cameras), teacher.config.feature_dim,
+                    grid_size=teacher.config.grid_size,
+                )
+                result = teacher(**{key: v.to(config.device) for key, v in inputs.items()})
                 stats.add(result)
                 obs = result.observation
                 gaussian_parts.append(layout.compose(result.targets))
                 direct_parts.append(layout.compose(targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid)))
                 if len(pictures) < config.report_frames:
-                    pictures.append((indices[0], frames[0], result))
-                bar.update(len(indices))
+                    pictures.append((begin, dataset[begin], result))
+                bar.update(end - begin)
             tensors = shard_tensors(torch.arange(first, stop), _cat(gaussian_parts), _cat(direct_parts))
             write_shard(output, k, {n: t.cpu() for n, t in tensors.items()}, manifest.digest)
     seconds = time.perf_counter() - start_time

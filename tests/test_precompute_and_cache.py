@@ -18,7 +18,7 @@ from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
 from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
 from lerobot_gaussianwam.teacher.layout import cosmos_layout, fastwam_layout
 from lerobot_gaussianwam.teacher.pipeline import GaussianTeacher
-from lerobot_gaussianwam.teachers.sim import sim_teacher_batch
+from lerobot_gaussianwam.teachers.sim import SimChannels, sim_teacher_batch
 
 BIN = Path(sys.executable).parent
 CAMERAS = ["observation.images.front", "observation.images.side"]
@@ -47,12 +47,10 @@ def cache_dir(dataset_root, tmp_path_factory) -> Path:
 
 
 def test_cached_targets_are_the_teachers_on_the_token_grid(dataset_root, cache_dir):
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    dataset = LeRobotDataset("local/tabletop", root=dataset_root)
-    frames = [dataset[i] for i in (4, 5)]  # one batch of the pass (shard 1, frames 4-5)
+    channels = SimChannels(dataset_root).batch([4, 5], CAMERAS)  # one batch of the pass (shard 1)
+    assert channels["depth"].shape == (2, 2, 224, 224) and channels["extrinsics"].shape == (2, 2, 3, 4)
     teacher = GaussianTeacher(TeacherConfig(optim=FitOptimConfig(steps=5)))
-    expected = fastwam_layout().compose(teacher(**sim_teacher_batch(frames, CAMERAS)).targets)
+    expected = fastwam_layout().compose(teacher(**sim_teacher_batch(channels)).targets)
     cached = GaussianCache(cache_dir).lookup(torch.tensor([4, 5]))
     assert torch.equal(cached[TARGET_KEYS["valid"]], expected.valid)
     # float16 storage loses nothing that matters: directions, depth and coverage agree closely.
@@ -153,3 +151,10 @@ def test_lerobot_train_reads_the_targets_from_the_cache(dataset_root, cache_dir,
     log = result.stdout + result.stderr
     assert result.returncode == 0, log[-3000:]
     assert "loss_sem:" in log and "loss_alpha:" in log and "step:2 " in log
+
+
+def test_the_sim_teacher_needs_simulator_channels(tmp_path, dataset_root):
+    with pytest.raises(ValueError, match="has no simulator channels"):
+        SimChannels(tmp_path)
+    with pytest.raises(ValueError, match=r"not \['observation.images.top'\]"):
+        SimChannels(dataset_root).batch([0], ["observation.images.top"])

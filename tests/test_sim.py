@@ -68,3 +68,13 @@ def test_scene_seed_moves_objects():
         a, b = ra.render(data_a, ["front"]), rb.render(data_b, ["front"])
     assert not np.array_equal(a.rgb, b.rgb)
     np.testing.assert_array_equal(a.extrinsics, b.extrinsics)
+
+
+def test_pooled_codes_equal_pooling_the_full_code_map():
+    from lerobot_gaussianwam.teacher.cameras import resize_features_to_grid
+    from lerobot_gaussianwam.teachers.sim import pooled_segmentation_codes
+
+    ids = torch.randint(-1, 5, (2, 2, 56, 56))
+    full = segmentation_codes(ids, dim=16).permute(0, 1, 4, 2, 3)
+    expected = resize_features_to_grid(full, 14).permute(0, 1, 4, 2, 3)
+    torch.testing.assert_close(pooled_segmentation_codes(ids, 14, dim=16), expected, atol=1e-6, rtol=1e-5)

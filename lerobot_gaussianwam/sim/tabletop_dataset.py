@@ -8,8 +8,8 @@ gripper pair, like a LIBERO arm's 8-D state. Both cameras are stored as
 ``observation.images.*``; the simulator teacher's targets, composed to
 FastWAM's token grid, are stored per frame as ``observation.gaussian.*``, and
 the teacher's own maps (the direct 2D baseline's targets) as ``observation.teacher2d.*``.
-The simulator's per-camera depth, segmentation and cameras are stored as ``sim.*``
-(``SIM_KEYS``), so that the preprocessing pass can rebuild the targets with the sim teacher.
+The simulator's per-camera depth, segmentation and cameras are stored beside the
+dataset (``teachers.sim.write_sim_episode``), for the preprocessing pass's sim teacher.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from ..teacher.config import TeacherConfig
 from ..teacher.layout import TokenLayout, fastwam_layout
 from ..teacher.pipeline import GaussianTeacher
 from ..teacher.targets import TargetMaps, targets_from_teacher_maps
-from ..teachers.sim import SIM_KEYS, sim_teacher_inputs
+from ..teachers.sim import sim_teacher_inputs, write_sim_episode
 from .mujoco_cameras import CameraRenderer, mujoco
 from .tabletop import CAMERAS, tabletop_xml
 
@@ -64,7 +64,6 @@ def dataset_features(image_size: int, layout: TokenLayout, feature_dim: int, wit
     }
     features["observation.state"] = {"dtype": "float32", "shape": (8,), "names": None}
     features["action"] = {"dtype": "float32", "shape": (7,), "names": None}
-    features.update(sim_camera_features(CAMERAS, image_size))
     if not with_targets:
         return features
     features[TARGET_KEYS["semantic"]] = {"dtype": "float32", "shape": (*grid, feature_dim), "names": None}
@@ -74,27 +73,6 @@ def dataset_features(image_size: int, layout: TokenLayout, feature_dim: int, wit
     for name in ("depth", "valid"):
         features[DIRECT_TARGET_KEYS[name]] = {"dtype": "float32", "shape": grid, "names": None}
     return features
-
-
-def sim_camera_features(cameras, image_size: int) -> dict:
-    """Per-camera simulator channels for the sim teacher (``SIM_KEYS``)."""
-    features = {}
-    for name in cameras:
-        features[SIM_KEYS["depth"].format(camera=name)] = {"dtype": "float32", "shape": (image_size, image_size), "names": None}
-        features[SIM_KEYS["segmentation"].format(camera=name)] = {"dtype": "int32", "shape": (image_size, image_size), "names": None}
-        features[SIM_KEYS["intrinsics"].format(camera=name)] = {"dtype": "float32", "shape": (3, 3), "names": None}
-        features[SIM_KEYS["extrinsics"].format(camera=name)] = {"dtype": "float32", "shape": (3, 4), "names": None}
-    return features
-
-
-def sim_camera_frame(views) -> dict:
-    frame = {}
-    for v, name in enumerate(views.camera_names):
-        frame[SIM_KEYS["depth"].format(camera=name)] = views.depth[v]
-        frame[SIM_KEYS["segmentation"].format(camera=name)] = views.segmentation[v]
-        frame[SIM_KEYS["intrinsics"].format(camera=name)] = views.intrinsics[v]
-        frame[SIM_KEYS["extrinsics"].format(camera=name)] = views.extrinsics[v]
-    return frame
 
 
 def record_tabletop_dataset(
@@ -141,11 +119,12 @@ def record_tabletop_dataset(
             frame["observation.state"] = state
             frame["action"] = action
             frame["task"] = "push the red box"
-            frame.update(sim_camera_frame(view))
             if with_targets:
                 frame.update(_target_columns(targets, direct, t))
             dataset.add_frame(frame)
         dataset.save_episode()
+        first = dataset.meta.total_frames - len(views)
+        write_sim_episode(root, episode, first, views, [f"observation.images.{name}" for name in CAMERAS])
     dataset.finalize()
     return dataset
 
