@@ -21,6 +21,8 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(VENV)/bin/python bench/teacher_throughput.py --compile
 	$(VENV)/bin/python bench/train_overhead.py
+	$(VENV)/bin/python bench/precompute_throughput.py
+	$(VENV)/bin/python bench/cache_loading.py
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache

@@ -27,7 +27,9 @@ def run(command: list[str], cwd: Path) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def dataset_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("data") / "tabletop"
-    record_tabletop_dataset(root, num_episodes=2, episode_length=6, teacher_config=TeacherConfig(optim=FitOptimConfig(steps=10)))
+    record_tabletop_dataset(
+        root, num_episodes=2, episode_length=6, teacher_config=TeacherConfig(optim=FitOptimConfig(steps=10)), with_targets=True
+    )
     return root
 
 

@@ -55,7 +55,7 @@ def _box_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:  # [8]
     return np.concatenate([data.xpos[box], axis_angle, np.zeros(2)]).astype(np.float32)
 
 
-def dataset_features(image_size: int, layout: TokenLayout, feature_dim: int, with_targets: bool = True) -> dict:
+def dataset_features(image_size: int, layout: TokenLayout, feature_dim: int, with_targets: bool = False) -> dict:
     frames, height, width = layout.token_grid
     grid = (frames, height, width)
     features = {
@@ -82,7 +82,7 @@ def record_tabletop_dataset(
     episode_length: int = 12,
     image_size: int = 224,
     teacher_config: TeacherConfig | None = None,
-    with_targets: bool = True,
+    with_targets: bool = False,
 ):
     """Render, fit the teacher on every frame (unless ``with_targets`` is off: then
     the targets come from the preprocessing pass), and write the dataset at ``root``."""
@@ -148,8 +148,8 @@ class RecordConfig:
     num_episodes: int = 2
     episode_length: int = 12
     image_size: int = 224
-    # Store the targets as dataset columns; off: leave them to lerobot-gaussianwam-precompute.
-    with_targets: bool = True
+    # Also store the targets as dataset columns (by default the preprocessing pass caches them).
+    with_targets: bool = False
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
 
 
