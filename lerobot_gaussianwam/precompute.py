@@ -20,6 +20,7 @@ from pathlib import Path
 
 import draccus
 import torch
+from safetensors.torch import save
 from tqdm import tqdm
 
 from . import __version__
@@ -39,10 +40,11 @@ from .teacher.config import TeacherConfig
 from .teacher.layout import make_layout
 from .teacher.pipeline import GaussianTeacher, TeacherResult
 from .teacher.targets import TargetMaps, targets_from_teacher_maps
+from .teachers.clip import CLIP_MODEL_ID, ClipSemanticTeacher
 from .teachers.sim import SimChannels, camera_name, sim_teacher_batch
 
 GEOMETRY_TEACHERS = ("sim",)
-SEMANTIC_TEACHERS = ("sim",)
+SEMANTIC_TEACHERS = ("sim", "clip")
 @dataclass
 class DatasetArgs:
     repo_id: str = "local/tabletop"
@@ -53,6 +55,8 @@ class DatasetArgs:
 class TeacherArgs:
     geometry: str = "sim"
     semantic: str = "sim"
+    clip_model: str = CLIP_MODEL_ID  # a Hub id or a local directory (semantic=clip)
+    projection_seed: int = 0  # seeds the orthogonal CLIP-to-64-D map
     fit: TeacherConfig = field(default_factory=TeacherConfig)
 
 
@@ -87,15 +91,18 @@ def _check_config(config: PrecomputeConfig, meta) -> list[str]:
     return cameras
 
 
-def _fingerprint(config: PrecomputeConfig, meta, cameras: list[str], layout) -> dict:
+def _fingerprint(config: PrecomputeConfig, meta, cameras: list[str], layout, clip: ClipSemanticTeacher | None) -> dict:
     fit = dataclasses.asdict(config.teacher.fit)
     fit.pop("compile")  # how it ran, not what it computes
+    teachers = {"geometry": config.teacher.geometry, "semantic": config.teacher.semantic}
+    if clip is not None:
+        teachers |= {"clip_model": clip.model_id, "projection_seed": config.teacher.projection_seed}
     return {
         "dataset": dataset_identity(meta),
         "cameras": cameras,
-        "teachers": {"geometry": config.teacher.geometry, "semantic": config.teacher.semantic},
+        "teachers": teachers,
         "teacher_config": fit,
-        "projection_hash": None,  # the sim teacher's codes need no learned projection
+        "projection_hash": clip.projection_hash if clip is not None else None,  # sim codes need none
         "layout": layout_dict(layout),
         "package_version": __version__,
     }
@@ -152,8 +159,15 @@ def run_precompute(config: PrecomputeConfig) -> dict:
     cameras = _check_config(config, meta)
     layout = make_layout(config.layout, num_views=len(cameras))
     output = Path(config.output_dir) if config.output_dir else Path(meta.root) / "gaussian_cache"
+    clip = None
+    if config.teacher.semantic == "clip":
+        clip = ClipSemanticTeacher(
+            config.teacher.clip_model, config.teacher.fit.feature_dim, config.device, config.teacher.projection_seed
+        )
+        if clip.grid_size != config.teacher.fit.grid_size:
+            raise ValueError(f"CLIP gives a {clip.grid_size}x{clip.grid_size} token grid, the teacher grid is {config.teacher.fit.grid_size}")
     manifest = CacheManifest(
-        fingerprint=_fingerprint(config, meta, cameras, layout), shard_size=config.shard_size,
+        fingerprint=_fingerprint(config, meta, cameras, layout, clip), shard_size=config.shard_size,
         num_frames=meta.total_frames, layout=layout_dict(layout), feature_dim=config.teacher.fit.feature_dim,
     )
     if (output / "manifest.json").exists():
@@ -163,6 +177,8 @@ def run_precompute(config: PrecomputeConfig) -> dict:
                              "pass another --output_dir or delete it")
     else:
         save_manifest(output, manifest)
+    if clip is not None and not (output / "projection.safetensors").exists():
+        atomic_write_bytes(output / "projection.safetensors", save({"projection": clip.projection}))
 
     num_shards, shard_index = _process_share() or (config.num_shards, config.shard_index)
     mine = [k for k in range(manifest.num_shards) if k % num_shards == shard_index]
@@ -186,13 +202,16 @@ def run_precompute(config: PrecomputeConfig) -> dict:
                     channels.batch(list(range(begin, end)), cameras), teacher.config.feature_dim,
                     grid_size=teacher.config.grid_size,
                 )
+                frames = [dataset[i] for i in range(begin, end)] if clip is not None else None
+                if clip is not None:
+                    inputs["features"] = clip(torch.stack([torch.stack([f[c] for c in cameras]) for f in frames]))
                 result = teacher(**{key: v.to(config.device) for key, v in inputs.items()})
                 stats.add(result)
                 obs = result.observation
                 gaussian_parts.append(layout.compose(result.targets))
                 direct_parts.append(layout.compose(targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid)))
                 if len(pictures) < config.report_frames:
-                    pictures.append((begin, dataset[begin], result))
+                    pictures.append((begin, frames[0] if frames else dataset[begin], result))
                 bar.update(end - begin)
             tensors = shard_tensors(torch.arange(first, stop), _cat(gaussian_parts), _cat(direct_parts))
             write_shard(output, k, {n: t.cpu() for n, t in tensors.items()}, manifest.digest)

@@ -158,3 +158,45 @@ def test_the_sim_teacher_needs_simulator_channels(tmp_path, dataset_root):
         SimChannels(tmp_path)
     with pytest.raises(ValueError, match=r"not \['observation.images.top'\]"):
         SimChannels(dataset_root).batch([0], ["observation.images.top"])
+
+
+@pytest.fixture(scope="module")
+def tiny_clip(tmp_path_factory) -> Path:
+    """A real CLIPVisionModel at small size (random weights), saved like a Hub checkpoint."""
+    from transformers import CLIPVisionConfig, CLIPVisionModel
+
+    torch.manual_seed(0)
+    config = CLIPVisionConfig(image_size=224, patch_size=16, hidden_size=96, intermediate_size=128,
+                              num_hidden_layers=1, num_attention_heads=2)
+    path = tmp_path_factory.mktemp("clip") / "tiny-clip"
+    CLIPVisionModel(config).save_pretrained(path)
+    return path
+
+
+def test_clip_teacher_gives_projected_patch_features(tiny_clip):
+    from lerobot_gaussianwam.teachers.clip import ClipSemanticTeacher, orthogonal_projection
+
+    teacher = ClipSemanticTeacher(str(tiny_clip))
+    images = torch.rand(1, 2, 3, 224, 224)
+    features = teacher(images)
+    assert features.shape == (1, 2, 64, 14, 14) and teacher.grid_size == 14
+    assert torch.equal(features, teacher(images))
+    projection = orthogonal_projection(96, 64)
+    torch.testing.assert_close(projection.T @ projection, torch.eye(64), atol=1e-5, rtol=0)
+    assert ClipSemanticTeacher(str(tiny_clip)).projection_hash == teacher.projection_hash
+    with pytest.raises(ValueError, match=r"images must be \[B, V, 3, H, W\]"):
+        teacher(images[0])
+
+
+def test_precompute_with_clip_semantics_records_its_projection(dataset_root, cache_dir, tiny_clip, tmp_path):
+    config = precompute_config(dataset_root, tmp_path / "clip_cache")
+    config.teacher.semantic = "clip"
+    config.teacher.clip_model = str(tiny_clip)
+    run_precompute(config)
+    cache = GaussianCache(tmp_path / "clip_cache")
+    fingerprint = cache.manifest.fingerprint
+    assert fingerprint["teachers"]["semantic"] == "clip" and fingerprint["projection_hash"]
+    assert (tmp_path / "clip_cache" / "projection.safetensors").is_file()
+    clip_targets = cache.lookup(torch.tensor([0]))[TARGET_KEYS["semantic"]]
+    sim_targets = GaussianCache(cache_dir).lookup(torch.tensor([0]))[TARGET_KEYS["semantic"]]
+    assert not torch.allclose(clip_targets, sim_targets, atol=1e-2)

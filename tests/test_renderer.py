@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from conftest import look_at_extrinsics, pinhole, plane_depth
+from conftest import look_at_extrinsics, pinhole
 from lerobot_gaussianwam.teacher.compositing import composite, composite_reference
 from lerobot_gaussianwam.teacher.config import RenderConfig, TeacherConfig
 from lerobot_gaussianwam.teacher.gaussians import init_gaussian_field, quat_to_rotmat, rotmat_to_quat

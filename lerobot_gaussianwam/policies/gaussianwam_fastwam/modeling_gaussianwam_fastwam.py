@@ -7,7 +7,6 @@ import contextlib
 from pathlib import Path
 from typing import Any
 
-import torch
 from torch import Tensor
 
 from lerobot.policies.fastwam.modeling_fastwam import FastWAMPolicy
