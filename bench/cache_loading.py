@@ -56,7 +56,7 @@ def main() -> None:
             lookup.append(time.perf_counter() - start)
         load_s, lookup_s = statistics.median(load), statistics.median(lookup)
         print(f"median per batch of {args.batch_size}: dataset {load_s * 1e3:.1f} ms, cached targets {lookup_s * 1e3:.2f} ms")
-        print(f"target loading / dataset loading: {lookup_s / load_s:.3f}")
+        print(f"target loading / dataset loading: {lookup_s / load_s:.4f}")
 
 
 if __name__ == "__main__":
