@@ -37,8 +37,7 @@ class DemoConfig:
 def fit_statistics(result: TeacherResult) -> dict[str, float]:
     obs, rendered, targets = result.observation, result.rendered, result.targets
     geo, valid = obs.geo_valid, targets.valid
-    cosine = torch.nn.functional.cosine_similarity(rendered.features, obs.features, dim=-1)
-    depth_error = ((rendered.depth - obs.depth).abs() / obs.depth)[valid]
+    depth_error, cosine = result.valid_cell_errors()
     return {
         "L_fit initial": result.history.loss[0].mean().item(),
         "L_fit final": result.history.loss[-1].mean().item(),
@@ -47,7 +46,7 @@ def fit_statistics(result: TeacherResult) -> dict[str, float]:
         "coverage on M_geo": rendered.alpha[geo].mean().item(),
         "coverage off M_geo": rendered.alpha[~geo].mean().item() if (~geo).any() else 0.0,
         "depth rel. error (median)": depth_error.median().item() if depth_error.numel() else float("nan"),
-        "semantic cosine (mean)": cosine[valid].mean().item() if valid.any() else float("nan"),
+        "semantic cosine (mean)": cosine.mean().item() if cosine.numel() else float("nan"),
     }
 
 

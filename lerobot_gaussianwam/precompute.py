@@ -39,7 +39,7 @@ from .report.figures import save_teacher_figure
 from .teacher.config import TeacherConfig
 from .teacher.layout import make_layout
 from .teacher.pipeline import GaussianTeacher, TeacherResult
-from .teacher.targets import TargetMaps, targets_from_teacher_maps
+from .teacher.targets import TargetMaps
 from .teachers.clip import CLIP_MODEL_ID, ClipSemanticTeacher
 from .teachers.sim import SimChannels, camera_name, sim_teacher_batch
 
@@ -133,9 +133,9 @@ class QualityStats:
         self.valid += targets.valid.float().mean((1, 2, 3)).sum().item()
         geo = obs.geo_valid
         self.coverage += sum(rendered.alpha[i][geo[i]].mean().item() if geo[i].any() else 0.0 for i in range(n))
-        valid = targets.valid
-        self.depth_error.append(((rendered.depth - obs.depth).abs() / obs.depth)[valid])
-        self.cosine.append(torch.nn.functional.cosine_similarity(rendered.features, obs.features, dim=-1)[valid])
+        depth_error, cosine = result.valid_cell_errors()
+        self.depth_error.append(depth_error)
+        self.cosine.append(cosine)
 
     def summary(self) -> dict:
         errors = torch.cat(self.depth_error) if self.depth_error else torch.zeros(0)
@@ -207,9 +207,9 @@ def run_precompute(config: PrecomputeConfig) -> dict:
                     inputs["features"] = clip(torch.stack([torch.stack([f[c] for c in cameras]) for f in frames]))
                 result = teacher(**{key: v.to(config.device) for key, v in inputs.items()})
                 stats.add(result)
-                obs = result.observation
-                gaussian_parts.append(layout.compose(result.targets))
-                direct_parts.append(layout.compose(targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid)))
+                gaussian, direct = result.token_targets(layout)
+                gaussian_parts.append(gaussian)
+                direct_parts.append(direct)
                 if len(pictures) < config.report_frames:
                     pictures.append((begin, frames[0] if frames else dataset[begin], result))
                 bar.update(end - begin)

@@ -25,7 +25,7 @@ from ..distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
 from ..teacher.config import TeacherConfig
 from ..teacher.layout import TokenLayout, fastwam_layout
 from ..teacher.pipeline import GaussianTeacher
-from ..teacher.targets import TargetMaps, targets_from_teacher_maps
+from ..teacher.targets import TargetMaps
 from ..teachers.sim import sim_teacher_inputs, write_sim_episode
 from .mujoco_cameras import CameraRenderer, mujoco
 from .tabletop import CAMERAS, tabletop_xml
@@ -111,9 +111,7 @@ def record_tabletop_dataset(
         if with_targets:
             inputs = [sim_teacher_inputs(v, teacher.config.feature_dim) for v in views]
             result = teacher(**{key: torch.cat([i[key] for i in inputs]) for key in inputs[0]})
-            targets = layout.compose(result.targets)
-            obs = result.observation
-            direct = layout.compose(targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid))
+            targets, direct = result.token_targets(layout)
         for t, (view, (state, action)) in enumerate(zip(views, frames)):
             frame = {f"observation.images.{name}": view.rgb[v] for v, name in enumerate(CAMERAS)}
             frame["observation.state"] = state

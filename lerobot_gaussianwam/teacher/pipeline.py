@@ -12,7 +12,8 @@ from .config import TeacherConfig
 from .fitting import FitHistory, GridObservation, fit_gaussian_field, render_field
 from .gaussians import GaussianField, init_gaussian_field
 from .renderer import RenderOutput
-from .targets import TargetMaps, targets_from_render
+from .layout import TokenLayout
+from .targets import TargetMaps, targets_from_render, targets_from_teacher_maps
 
 
 @dataclass
@@ -22,6 +23,21 @@ class TeacherResult:
     history: FitHistory
     rendered: RenderOutput  # the fitted field rendered into every view
     targets: TargetMaps  # per view, on the teacher grid
+
+    def valid_cell_errors(self) -> tuple[Tensor, Tensor]:  # each [number of T_valid cells]
+        """Relative depth error of the rendering against the teacher, and cosine of the
+        rendered features with the teacher's, on the cells of T_valid."""
+        obs, rendered, valid = self.observation, self.rendered, self.targets.valid
+        depth_error = (rendered.depth - obs.depth).abs() / obs.depth
+        cosine = torch.nn.functional.cosine_similarity(rendered.features, obs.features, dim=-1)
+        return depth_error[valid], cosine[valid]
+
+    def token_targets(self, layout: TokenLayout) -> tuple[TargetMaps, TargetMaps]:
+        """On the layout's token grid: the Gaussian targets, and the teachers' own maps
+        (the direct 2D baseline's targets)."""
+        obs = self.observation
+        direct = targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid)
+        return layout.compose(self.targets), layout.compose(direct)
 
 
 class GaussianTeacher:
