@@ -73,6 +73,13 @@ def save_teacher_figure(
         axes[v, 0].set_ylabel(names[v], fontsize=9)
     if title:
         fig.suptitle(title, fontsize=10)
+    return save_figure(fig, path)
+
+
+def save_figure(fig, path: str | Path) -> Path:
+    """Save a matplotlib figure as PNG under a temporary name, rename it into place, close it."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

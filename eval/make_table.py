@@ -1,0 +1,39 @@
+"""The paper's results table from evaluation logs.
+
+    python eval/make_table.py --log "FastWAM=outputs/eval/fastwam/episodes.jsonl" \
+        --log "FastWAM + GaussianWAM=outputs/eval/gaussianwam/episodes.jsonl" --output_dir=outputs/eval/table
+
+writes table.md, table.json and bars.png (LIBERO, Camera, Robot, Lang., Light,
+BG, Noise, Layout, Overall), from the per-episode logs an evaluation run appends to.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from lerobot_gaussianwam.cache import atomic_write_bytes
+from lerobot_gaussianwam.evaluation.results import ResultLog, markdown_table, save_bar_plot, success_table
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--log", action="append", required=True, help="METHOD=path/to/episodes.jsonl (repeatable)")
+    parser.add_argument("--output_dir", type=Path, required=True)
+    args = parser.parse_args(argv)
+    rows = {}
+    for item in args.log:
+        method, sep, path = item.partition("=")
+        if not sep:
+            parser.error(f"--log takes METHOD=PATH, got {item!r}")
+        rows[method] = success_table(ResultLog(path).read())
+    atomic_write_bytes(args.output_dir / "table.md", markdown_table(rows).encode())
+    atomic_write_bytes(args.output_dir / "table.json", json.dumps(rows, indent=2).encode())
+    save_bar_plot(args.output_dir / "bars.png", rows)
+    print(markdown_table(rows), end="")
+    print(f"wrote {args.output_dir}/table.md, table.json, bars.png")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,134 @@
+"""Evaluation results: one line per finished episode, and the paper's table from them.
+
+The log is append-only JSON lines, flushed and fsynced after every episode, so a
+crash loses nothing already run and a rerun skips what is done. The table has
+the columns of the paper's Table 1: LIBERO (the clean suites), the seven
+LIBERO-Plus perturbation dimensions, and Overall (over every perturbed episode).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import defaultdict
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from ..report.figures import save_figure
+
+# (column, perturbation dimension); "clean" is plain LIBERO.
+COLUMNS = (
+    ("LIBERO", "clean"),
+    ("Camera", "camera"),
+    ("Robot", "robot"),
+    ("Lang.", "language"),
+    ("Light", "light"),
+    ("BG", "background"),
+    ("Noise", "noise"),
+    ("Layout", "layout"),
+)
+DIMENSIONS = tuple(dimension for _, dimension in COLUMNS)
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    suite: str  # libero_spatial, libero_object, libero_goal, libero_10
+    dimension: str  # one of DIMENSIONS
+    level: int  # 0 = clean
+    task: int
+    episode: int
+    success: bool
+
+    @property
+    def key(self) -> tuple:
+        return (self.suite, self.dimension, self.level, self.task, self.episode)
+
+    def __post_init__(self) -> None:
+        if self.dimension not in DIMENSIONS:
+            raise ValueError(f"unknown perturbation dimension {self.dimension!r}; expected one of {list(DIMENSIONS)}")
+
+
+class ResultLog:
+    """Append-only JSON-lines log of finished episodes."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+
+    def read(self) -> list[EpisodeResult]:
+        if not self.path.exists():
+            return []
+        results = []
+        lines = self.path.read_text().splitlines()
+        for number, line in enumerate(lines, 1):
+            if not line.strip():
+                continue
+            try:
+                results.append(EpisodeResult(**json.loads(line)))
+            except (json.JSONDecodeError, TypeError) as error:
+                if number == len(lines):  # a line cut short by a crash mid-write: that episode reruns
+                    break
+                raise ValueError(f"{self.path}:{number} is not an episode result ({error})") from None
+        return results
+
+    def done(self) -> set[tuple]:
+        return {r.key for r in self.read()}
+
+    def append(self, result: EpisodeResult) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        text = self.path.read_text() if self.path.exists() else ""
+        if text and not text.endswith("\n"):
+            # Drop the line a crash left unfinished (its episode was not recorded, so it reruns).
+            with open(self.path, "r+") as f:
+                f.truncate(len(text[: text.rfind("\n") + 1].encode()))
+        with open(self.path, "a") as f:
+            f.write(json.dumps(asdict(result)) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def success_table(results: list[EpisodeResult]) -> dict[str, float | None]:
+    """Success rate (%) per column; LIBERO is level 0 of the clean runs, the others
+    every level >= 1 of their dimension, Overall every perturbed episode. None: no episode."""
+    by_dimension: dict[str, list[bool]] = defaultdict(list)
+    for r in results:
+        if r.dimension == "clean" or r.level == 0:
+            by_dimension["clean"].append(r.success)
+        else:
+            by_dimension[r.dimension].append(r.success)
+    table: dict[str, float | None] = {}
+    for column, dimension in COLUMNS:
+        runs = by_dimension.get(dimension, [])
+        table[column] = 100.0 * sum(runs) / len(runs) if runs else None
+    perturbed = [s for d, runs in by_dimension.items() if d != "clean" for s in runs]
+    table["Overall"] = 100.0 * sum(perturbed) / len(perturbed) if perturbed else None
+    return table
+
+
+def markdown_table(rows: dict[str, dict[str, float | None]]) -> str:
+    """``{method: success_table(...)}`` as a markdown table."""
+    header = ["Method", *(c for c, _ in COLUMNS), "Overall"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for method, table in rows.items():
+        cells = ["--" if table[c] is None else f"{table[c]:.2f}" for c in header[1:]]
+        lines.append("| " + " | ".join([method, *cells]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def save_bar_plot(path: str | Path, rows: dict[str, dict[str, float | None]]) -> Path:
+    """Grouped bars: one group per column, one bar per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    columns = [*(c for c, _ in COLUMNS), "Overall"]
+    width = 0.8 / max(len(rows), 1)
+    fig, ax = plt.subplots(figsize=(10, 3.6))
+    for i, (method, table) in enumerate(rows.items()):
+        values = [table[c] if table[c] is not None else 0.0 for c in columns]
+        ax.bar([x + i * width for x in range(len(columns))], values, width, label=method)
+    ax.set_xticks([x + width * (len(rows) - 1) / 2 for x in range(len(columns))], columns)
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 100)
+    ax.legend(fontsize=8)
+    return save_figure(fig, path)

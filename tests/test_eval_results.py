@@ -1,0 +1,50 @@
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from lerobot_gaussianwam.evaluation.results import EpisodeResult, ResultLog, markdown_table, success_table
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def result(dimension, level, success, task=0, episode=0, suite="libero_spatial"):
+    return EpisodeResult(suite, dimension, level, task, episode, success)
+
+
+def test_table_columns_follow_the_paper():
+    results = [result("clean", 0, True), result("clean", 0, False, episode=1),
+               result("camera", 1, True), result("camera", 3, False), result("camera", 0, True, episode=2),
+               result("noise", 2, True)]
+    table = success_table(results)
+    assert list(table) == ["LIBERO", "Camera", "Robot", "Lang.", "Light", "BG", "Noise", "Layout", "Overall"]
+    assert table["LIBERO"] == pytest.approx(200 / 3)  # level 0 of a perturbation is a clean run
+    assert table["Camera"] == 50.0 and table["Noise"] == 100.0 and table["Robot"] is None
+    assert table["Overall"] == pytest.approx(200 / 3)
+    text = markdown_table({"FastWAM": table})
+    assert text.splitlines()[0].startswith("| Method | LIBERO | Camera |") and "| -- |" in text
+
+
+def test_log_survives_a_crash_mid_line_and_resumes(tmp_path):
+    log = ResultLog(tmp_path / "episodes.jsonl")
+    log.append(result("clean", 0, True))
+    log.append(result("light", 2, False, task=3))
+    with open(log.path, "a") as f:
+        f.write('{"suite": "libero_spatial", "dimen')  # the process died while writing
+    assert log.done() == {("libero_spatial", "clean", 0, 0, 0), ("libero_spatial", "light", 2, 3, 0)}
+    log.append(result("light", 2, True, task=4))
+    assert len(log.read()) == 3
+    with pytest.raises(ValueError, match="unknown perturbation dimension 'lighting'"):
+        result("lighting", 1, True)
+
+
+def test_make_table_cli_writes_markdown_json_and_plot(tmp_path):
+    log = ResultLog(tmp_path / "a.jsonl")
+    for i, success in enumerate([True, True, False]):
+        log.append(result("robot", 1, success, episode=i))
+    out = tmp_path / "table"
+    run = subprocess.run([sys.executable, str(ROOT / "eval" / "make_table.py"), f"--log=GaussianWAM={log.path}",
+                          f"--output_dir={out}"], capture_output=True, text=True, check=True)
+    assert "| GaussianWAM | -- | -- | 66.67 |" in run.stdout
+    assert (out / "table.json").is_file() and (out / "bars.png").read_bytes()[:4] == b"\x89PNG"
