@@ -39,7 +39,6 @@ from .teacher.targets import TargetMaps
 
 MANIFEST = "manifest.json"
 CACHE_VERSION = 1
-HALF_PRECISION = ("semantic", "alpha", "direct_semantic")
 
 
 class CacheError(ValueError):

@@ -77,14 +77,17 @@ def save_teacher_figure(
 
 
 def save_figure(fig, path: str | Path) -> Path:
-    """Save a matplotlib figure as PNG under a temporary name, rename it into place, close it."""
+    """Save a matplotlib figure as PNG in one atomic write, and close it."""
+    import io
+
     import matplotlib.pyplot as plt
 
+    from ..cache import atomic_write_bytes
+
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)
-    tmp.replace(path)
+    path = Path(path)
+    atomic_write_bytes(path, buffer.getvalue())
     return path

@@ -75,12 +75,6 @@ def rotmat_to_quat(rotmats: Tensor) -> Tensor:  # [..., 3, 3] -> [..., 4] (w, x,
     return torch.where(quat[..., :1] < 0, -quat, quat)
 
 
-def covariances(quats: Tensor, scales: Tensor) -> Tensor:  # [..., 4], [..., 3] -> [..., 3, 3]
-    """Sigma = R S S^T R^T."""
-    rs = quat_to_rotmat(quats) * scales[..., None, :]
-    return rs @ rs.transpose(-1, -2)
-
-
 def cell_footprints(
     depth: Tensor,  # [B, V, G, G]
     intrinsics: Tensor,  # [B, V, 3, 3] of the grid
