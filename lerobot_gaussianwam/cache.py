@@ -123,12 +123,16 @@ class CacheManifest:
             raise CacheError(f"{root} is not a Gaussian cache: it has no {MANIFEST}")
         try:
             data = json.loads(path.read_text())
-            return cls(
+            manifest = cls(
                 fingerprint=data["fingerprint"], shard_size=int(data["shard_size"]), num_frames=int(data["num_frames"]),
                 layout=data["layout"], feature_dim=int(data["feature_dim"]), version=int(data["version"]),
             )
         except (ValueError, KeyError, TypeError) as error:
             raise CacheError(f"{path} is not a valid cache manifest: {error}") from None
+        if manifest.version != CACHE_VERSION:
+            raise CacheError(f"{path} is a version {manifest.version} cache; this package reads version "
+                             f"{CACHE_VERSION}: rerun lerobot-gaussianwam-precompute into a new --output_dir")
+        return manifest
 
 
 def dataset_identity(meta) -> dict:

@@ -42,9 +42,12 @@ from .teacher.pipeline import GaussianTeacher, TeacherResult
 from .teacher.targets import TargetMaps
 from .teachers.clip import CLIP_MODEL_ID, ClipSemanticTeacher
 from .teachers.sim import SimChannels, camera_name, sim_teacher_batch
+from .teachers.vggt import VGGT_MODEL_ID, VGGTGeometryTeacher
 
-GEOMETRY_TEACHERS = ("sim",)
+GEOMETRY_TEACHERS = ("sim", "vggt")
 SEMANTIC_TEACHERS = ("sim", "clip")
+GEOMETRY_KEYS = ("depth", "confidence", "intrinsics", "extrinsics")
+
 @dataclass
 class DatasetArgs:
     repo_id: str = "local/tabletop"
@@ -55,6 +58,7 @@ class DatasetArgs:
 class TeacherArgs:
     geometry: str = "sim"
     semantic: str = "sim"
+    vggt_model: str = VGGT_MODEL_ID  # a Hub id or a local directory (geometry=vggt)
     clip_model: str = CLIP_MODEL_ID  # a Hub id or a local directory (semantic=clip)
     projection_seed: int = 0  # seeds the orthogonal CLIP-to-64-D map
     fit: TeacherConfig = field(default_factory=TeacherConfig)
@@ -86,6 +90,11 @@ def _check_config(config: PrecomputeConfig, meta) -> list[str]:
     unknown = [c for c in cameras if c not in available]
     if unknown:
         raise ValueError(f"cameras {unknown} are not in dataset {meta.repo_id}; it has {available}")
+    mask = config.teacher.fit.geometry
+    if config.teacher.geometry == "vggt" and mask.mode == "absolute" and mask.threshold < 1.0:
+        # VGGT's confidences are 1 + exp(.) >= 1: an absolute threshold below 1 would keep every cell.
+        raise ValueError(f"--teacher.fit.geometry.threshold={mask.threshold} keeps every VGGT cell (its confidences "
+                         "are >= 1); use --teacher.fit.geometry.mode=quantile or a threshold above 1")
     if not 0 <= config.shard_index < config.num_shards:
         raise ValueError(f"shard_index must be in 0..{config.num_shards - 1}, got {config.shard_index}")
     return cameras
@@ -95,6 +104,8 @@ def _fingerprint(config: PrecomputeConfig, meta, cameras: list[str], layout, cli
     fit = dataclasses.asdict(config.teacher.fit)
     fit.pop("compile")  # how it ran, not what it computes
     teachers = {"geometry": config.teacher.geometry, "semantic": config.teacher.semantic}
+    if config.teacher.geometry == "vggt":
+        teachers |= {"vggt_model": config.teacher.vggt_model, "vggt_preprocess": "crop"}
     if clip is not None:
         teachers |= {"clip_model": clip.model_id, "projection_seed": config.teacher.projection_seed}
     return {
@@ -186,26 +197,34 @@ def run_precompute(config: PrecomputeConfig) -> dict:
         for stale in output.glob(f".{shard_name(k)}.*.tmp"):
             stale.unlink()
     todo = [k for k in mine if not (output / shard_name(k)).is_file()]
+    vggt = VGGTGeometryTeacher(config.teacher.vggt_model, config.device) if config.teacher.geometry == "vggt" and todo else None
     teacher = GaussianTeacher(config.teacher.fit)
     stats = QualityStats()
     pictures: list[tuple[int, dict, TeacherResult]] = []
     start_time = time.perf_counter()
     frames_todo = sum(manifest.shard_range(k)[1] - manifest.shard_range(k)[0] for k in todo)
-    channels = SimChannels(meta.root)
+    uses_sim = "sim" in (config.teacher.geometry, config.teacher.semantic)
+    channels = SimChannels(meta.root) if uses_sim and todo else None
     with tqdm(total=frames_todo, unit="frame", desc="gaussian targets", dynamic_ncols=True) as bar:
         for k in todo:
             first, stop = manifest.shard_range(k)
             gaussian_parts, direct_parts = [], []
             for begin in range(first, stop, config.batch_size):
                 end = min(begin + config.batch_size, stop)
-                inputs = sim_teacher_batch(
-                    channels.batch(list(range(begin, end)), cameras), teacher.config.feature_dim,
-                    grid_size=teacher.config.grid_size,
-                )
-                frames = [dataset[i] for i in range(begin, end)] if clip is not None else None
-                if clip is not None:
-                    inputs["features"] = clip(torch.stack([torch.stack([f[c] for c in cameras]) for f in frames]))
-                result = teacher(**{key: v.to(config.device) for key, v in inputs.items()})
+                inputs = {}
+                if channels is not None:
+                    inputs = sim_teacher_batch(
+                        channels.batch(list(range(begin, end)), cameras), teacher.config.feature_dim,
+                        grid_size=teacher.config.grid_size,
+                    )
+                frames = [dataset[i] for i in range(begin, end)] if clip is not None or vggt is not None else None
+                if frames is not None:
+                    images = torch.stack([torch.stack([f[c] for c in cameras]) for f in frames])  # [B, V, 3, H, W]
+                    if vggt is not None:
+                        inputs |= vggt(images)
+                    if clip is not None:
+                        inputs["features"] = clip(images)
+                result = teacher(**{key: inputs[key].to(config.device) for key in (*GEOMETRY_KEYS, "features")})
                 stats.add(result)
                 gaussian, direct = result.token_targets(layout)
                 gaussian_parts.append(gaussian)

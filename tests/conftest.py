@@ -56,3 +56,17 @@ def tabletop_views():
     model, data = make_tabletop(seed=0)
     with CameraRenderer(model, 112, 112) as renderer:
         return renderer.render(data, CAMERAS)
+
+
+@pytest.fixture(scope="session")
+def tiny_vggt_dir(tmp_path_factory):
+    """A VGGT at toy size with random weights, saved like a checkpoint directory."""
+    from lerobot_gaussianwam.teachers.vggt import save_vggt
+    from lerobot_gaussianwam.teachers.vggt_model import VGGT, tiny_vggt_config
+
+    torch.manual_seed(0)
+    model = VGGT(tiny_vggt_config())
+    with torch.no_grad():  # a camera head whose fields of view are plausible (~1 rad), as a trained one's are
+        model.camera_head.pose_branch.fc2.weight[7:] *= 0.01
+        model.camera_head.pose_branch.fc2.bias[7:] = 0.25  # four refinement steps add up to ~1
+    return save_vggt(model, tmp_path_factory.mktemp("vggt-tiny"))

@@ -1,5 +1,6 @@
 """The preprocessing pass, its cache, and training from the cache."""
 
+import json
 import os
 import signal
 import subprocess
@@ -94,14 +95,21 @@ def test_missing_frames_and_corrupt_shards_are_refused(cache_dir, tmp_path):
         GaussianCache(broken).lookup(torch.tensor([5]))
     with pytest.raises(CacheError, match="has no shard-00002.safetensors"):
         GaussianCache(broken).lookup(torch.tensor([9]))
+    manifest = json.loads((broken / "manifest.json").read_text())
+    (broken / "manifest.json").write_text(json.dumps(manifest | {"version": 99}))
+    with pytest.raises(CacheError, match="is a version 99 cache; this package reads version 1"):
+        GaussianCache(broken)
 
 
 def test_bad_pass_options_are_refused(dataset_root, tmp_path):
     with pytest.raises(ValueError, match=r"cameras \['observation.images.top'\] are not in dataset"):
         run_precompute(precompute_config(dataset_root, tmp_path / "c", cameras=["observation.images.top"]))
     config = precompute_config(dataset_root, tmp_path / "c")
-    config.teacher.geometry = "vggt"
-    with pytest.raises(ValueError, match="geometry teacher 'vggt' is not available"):
+    config.teacher.geometry = "dust3r"
+    with pytest.raises(ValueError, match="geometry teacher 'dust3r' is not available"):
+        run_precompute(config)
+    config.teacher.geometry = "vggt"  # with the default absolute confidence threshold of 0.5
+    with pytest.raises(ValueError, match="keeps every VGGT cell"):
         run_precompute(config)
     with pytest.raises(CacheError, match="holds a cache made differently"):
         run_precompute(precompute_config(dataset_root, tmp_path / "c"))
@@ -200,3 +208,24 @@ def test_precompute_with_clip_semantics_records_its_projection(dataset_root, cac
     clip_targets = cache.lookup(torch.tensor([0]))[TARGET_KEYS["semantic"]]
     sim_targets = GaussianCache(cache_dir).lookup(torch.tensor([0]))[TARGET_KEYS["semantic"]]
     assert not torch.allclose(clip_targets, sim_targets, atol=1e-2)
+
+
+def test_precompute_with_vggt_geometry(dataset_root, cache_dir, tiny_vggt_dir, tmp_path):
+    from lerobot_gaussianwam.teacher.config import GeometryMaskConfig
+
+    config = precompute_config(dataset_root, tmp_path / "vggt_cache")
+    config.teacher.geometry = "vggt"
+    config.teacher.vggt_model = str(tiny_vggt_dir)
+    config.teacher.fit.geometry = GeometryMaskConfig(mode="quantile", quantile=0.25)
+    summary = run_precompute(config)
+    cache = GaussianCache(tmp_path / "vggt_cache")
+    assert cache.manifest.fingerprint["teachers"] == {
+        "geometry": "vggt", "semantic": "sim", "vggt_model": str(tiny_vggt_dir), "vggt_preprocess": "crop",
+    }
+    assert summary["frames"] == 10 and summary["quality"]["frames"] == 10
+    targets = cache.lookup(torch.arange(10))
+    valid = targets[TARGET_KEYS["valid"]]
+    # the quarter least confident cells of every view are dropped, the rest is covered
+    assert 0.6 < valid.float().mean() < 0.8
+    sim_depth = GaussianCache(cache_dir).lookup(torch.arange(10))[TARGET_KEYS["depth"]]
+    assert not torch.allclose(targets[TARGET_KEYS["depth"]], sim_depth, atol=1e-2)
