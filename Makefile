@@ -9,7 +9,11 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	@test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install --quiet --upgrade pip
-	$(VENV)/bin/python -m pip install --quiet -e '.[test]'
+	$(VENV)/bin/python -m pip install --quiet -e '.[test,libero]'
+	@# hf-libero pulls opencv-python beside lerobot's opencv-python-headless; both write cv2/.
+	@# Reinstalling the headless wheel last leaves one consistent cv2 that needs no GUI libraries.
+	$(VENV)/bin/python -m pip install --quiet --no-deps --force-reinstall \
+		"opencv-python-headless==$$($(VENV)/bin/python -c 'from importlib.metadata import version; print(version("opencv-python-headless"))')"
 	@touch $(STAMP)
 
 demo: $(STAMP)
@@ -23,6 +27,7 @@ bench: $(STAMP)
 	$(VENV)/bin/python bench/train_overhead.py
 	$(VENV)/bin/python bench/precompute_throughput.py
 	$(VENV)/bin/python bench/cache_loading.py
+	$(VENV)/bin/python bench/env_throughput.py
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache

@@ -1,0 +1,61 @@
+"""``--env.type=libero_perturbed``: lerobot's LIBERO env with one LIBERO-Plus perturbation.
+
+    lerobot-eval --policy.path=... --env.type=libero_perturbed --env.task=libero_spatial \\
+        --env.perturbation=camera --env.level=3 --eval.n_episodes=10
+
+Everything else (suites, ``--env.task_ids``, cameras, image size, ``--env.hard_reset``)
+is lerobot's ``--env.type=libero``; level 0 is exactly that env.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+
+import gymnasium as gym
+from lerobot.envs.configs import EnvConfig, LiberoEnv
+
+from .perturbations import MAX_LEVEL, NOISE_KINDS, PERTURBATIONS, perturb
+
+
+def _wrapped(factory, perturbation: str, level: int, seed: int, kwargs: dict):
+    return perturb(factory(), perturbation, level, seed, **kwargs)
+
+
+@EnvConfig.register_subclass("libero_perturbed")
+@dataclass
+class LiberoPerturbedEnv(LiberoEnv):
+    task: str = "libero_spatial"
+    # camera | robot | language | light | background | noise | layout
+    perturbation: str = "camera"
+    level: int = 0  # 0 = clean, 1-5 = growing severity
+    perturbation_seed: int = 0  # with the episode number, draws each episode's perturbation
+    noise_kind: str | None = None  # noise only: one of NOISE_KINDS; default: drawn per episode
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.perturbation not in PERTURBATIONS:
+            raise ValueError(f"--env.perturbation={self.perturbation!r} is not one of {sorted(PERTURBATIONS)}")
+        if not 0 <= self.level <= MAX_LEVEL:
+            raise ValueError(f"--env.level must be in 0..{MAX_LEVEL}, got {self.level}")
+        if self.noise_kind is not None and (self.perturbation != "noise" or self.noise_kind not in NOISE_KINDS):
+            raise ValueError(f"--env.noise_kind applies to --env.perturbation=noise and is one of {list(NOISE_KINDS)}")
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False):
+        from lerobot.envs.libero import create_libero_envs
+
+        kwargs = {"kind": self.noise_kind} if self.perturbation == "noise" else {}
+
+        def vectorise(factories):
+            wrapped = [partial(_wrapped, f, self.perturbation, self.level, self.perturbation_seed, kwargs) for f in factories]
+            if use_async_envs:
+                return gym.vector.AsyncVectorEnv(wrapped, context="forkserver",
+                                                 autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
+            return gym.vector.SyncVectorEnv(wrapped, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
+
+        return create_libero_envs(
+            task=self.task, n_envs=n_envs, camera_name=self.camera_name, init_states=self.init_states,
+            gym_kwargs=self.gym_kwargs, env_cls=vectorise, control_mode=self.control_mode,
+            episode_length=self.episode_length, camera_name_mapping=self.camera_name_mapping,
+            is_libero_plus=self.is_libero_plus,
+        )
