@@ -10,11 +10,9 @@ BG, Noise, Layout, Overall), from the per-episode logs an evaluation run appends
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
-from lerobot_gaussianwam.cache import atomic_write_bytes
-from lerobot_gaussianwam.evaluation.results import ResultLog, markdown_table, save_bar_plot, success_table
+from lerobot_gaussianwam.evaluation.results import ResultLog, markdown_table, success_table, write_tables
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -28,9 +26,7 @@ def main(argv: list[str] | None = None) -> None:
         if not sep:
             parser.error(f"--log takes METHOD=PATH, got {item!r}")
         rows[method] = success_table(ResultLog(path).read())
-    atomic_write_bytes(args.output_dir / "table.md", markdown_table(rows).encode())
-    atomic_write_bytes(args.output_dir / "table.json", json.dumps(rows, indent=2).encode())
-    save_bar_plot(args.output_dir / "bars.png", rows)
+    write_tables(args.output_dir, rows)
     print(markdown_table(rows), end="")
     print(f"wrote {args.output_dir}/table.md, table.json, bars.png")
 

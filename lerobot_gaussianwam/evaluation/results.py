@@ -14,6 +14,7 @@ from collections import defaultdict
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from ..cache import atomic_write_bytes
 from ..report.figures import save_figure
 
 # (column, perturbation dimension); "clean" is plain LIBERO.
@@ -132,3 +133,11 @@ def save_bar_plot(path: str | Path, rows: dict[str, dict[str, float | None]]) ->
     ax.set_ylim(0, 100)
     ax.legend(fontsize=8)
     return save_figure(fig, path)
+
+
+def write_tables(output_dir: str | Path, rows: dict[str, dict[str, float | None]]) -> None:
+    """table.md, table.json and bars.png of the given rows, each written atomically."""
+    output_dir = Path(output_dir)
+    atomic_write_bytes(output_dir / "table.md", markdown_table(rows).encode())
+    atomic_write_bytes(output_dir / "table.json", json.dumps(rows, indent=2).encode())
+    save_bar_plot(output_dir / "bars.png", rows)

@@ -1,0 +1,35 @@
+"""Evaluate one checkpoint on LIBERO and the LIBERO-Plus dimensions, resumable, and write the table.
+
+    python eval/run_benchmark.py --policy_path=outputs/train/checkpoints/last/pretrained_model \\
+        --suites='[libero_object]' --dimensions='[clean,camera,noise]' --levels='[1,3,5]' \\
+        --n_episodes=10 --output_dir=outputs/eval/gaussianwam --method="FastWAM + GaussianWAM"
+
+Appends every finished episode to <output_dir>/episodes.jsonl (a rerun skips what is
+logged) and writes table.md, table.json, bars.png and sources.json (which dimensions
+came from procedural wrappers) there. Several runs' logs combine with eval/make_table.py.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import draccus
+
+from lerobot_gaussianwam.evaluation.results import markdown_table
+from lerobot_gaussianwam.evaluation.runner import BenchmarkConfig, run_benchmark
+
+
+def main(argv: list[str] | None = None) -> None:
+    logging.basicConfig(level=logging.INFO)
+    try:
+        config = draccus.parse(BenchmarkConfig, args=argv)
+        summary = run_benchmark(config)
+    except (ValueError, draccus.utils.ParsingError) as error:
+        print(f"run_benchmark: {error.__cause__ or error}")
+        raise SystemExit(2) from None
+    print(markdown_table({config.method: summary["table"]}), end="")
+    print(f"{summary['episodes_run']} episodes run, {summary['episodes_logged']} logged in {config.output_dir}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,72 @@
+"""The benchmark runner: one lerobot-eval rollout per logged episode, crash-safe and resumable."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from lerobot_gaussianwam.evaluation.results import ResultLog
+from lerobot_gaussianwam.evaluation.runner import BenchmarkConfig, PolicyRunner, run_benchmark
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    """An untrained tiny gaussianwam_fastwam for LIBERO's inputs, saved as lerobot saves a checkpoint."""
+    from lerobot.envs.configs import LiberoEnv
+    from lerobot.policies import make_policy, make_pre_post_processors
+
+    from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
+
+    path = tmp_path_factory.mktemp("policy") / "pretrained_model"
+    config = GaussianWamFastWamConfig(preset="tiny", device="cpu")
+    policy = make_policy(cfg=config, env_cfg=LiberoEnv(observation_height=64, observation_width=64))
+    policy.save_pretrained(path)
+    for processor in make_pre_post_processors(policy_cfg=config, dataset_stats=None):
+        processor.save_pretrained(path)
+    return path
+
+
+def test_runner_logs_each_episode_survives_a_crash_and_resumes(checkpoint, tmp_path, monkeypatch):
+    config = BenchmarkConfig(
+        policy_path=checkpoint, suites=["libero_object"], dimensions=["clean", "noise"], levels=[2], task_ids=[0],
+        n_episodes=2, episode_length=3, observation_size=64, output_dir=tmp_path / "run", method="tiny",
+    )
+    original = PolicyRunner.episode
+    seeds = []
+
+    def crash_on_the_third(self, env, env_cfg, seed):
+        if len(seeds) == 2:
+            raise RuntimeError("simulated crash")
+        seeds.append(seed)
+        return original(self, env, env_cfg, seed)
+
+    monkeypatch.setattr(PolicyRunner, "episode", crash_on_the_third)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        run_benchmark(config)
+    log = ResultLog(tmp_path / "run" / "episodes.jsonl")
+    assert [r.key for r in log.read()] == [("libero_object", "clean", 0, 0, 0), ("libero_object", "clean", 0, 0, 1)]
+
+    def counting(self, env, env_cfg, seed):
+        seeds.append(seed)
+        return original(self, env, env_cfg, seed)
+
+    monkeypatch.setattr(PolicyRunner, "episode", counting)
+    summary = run_benchmark(config)
+    assert summary["episodes_run"] == 2 and summary["episodes_logged"] == 4
+    assert seeds == [1000, 1001, 1000, 1001]  # episode k of every cell runs with seed + k
+    assert {r.key for r in log.read()} >= {("libero_object", "noise", 2, 0, 0), ("libero_object", "noise", 2, 0, 1)}
+    table = json.loads((tmp_path / "run" / "table.json").read_text())["tiny"]
+    assert table["LIBERO"] == 0.0 and table["Noise"] == 0.0 and table["Camera"] is None  # untrained: no success
+    assert "| tiny |" in (tmp_path / "run" / "table.md").read_text()
+    assert (tmp_path / "run" / "bars.png").stat().st_size > 0
+    assert "procedural" in json.loads((tmp_path / "run" / "sources.json").read_text())["noise"]
+    assert run_benchmark(config)["episodes_run"] == 0  # all logged: nothing reruns
+
+
+def test_runner_refuses_unknown_suites_dimensions_and_levels():
+    with pytest.raises(ValueError, match="unknown LIBERO suites"):
+        BenchmarkConfig(suites=["libero_99"])
+    with pytest.raises(ValueError, match="unknown dimensions"):
+        BenchmarkConfig(dimensions=["weather"])
+    with pytest.raises(ValueError, match="levels are 1..5"):
+        BenchmarkConfig(levels=[0])
