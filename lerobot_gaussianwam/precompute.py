@@ -205,6 +205,8 @@ def run_precompute(config: PrecomputeConfig) -> dict:
     frames_todo = sum(manifest.shard_range(k)[1] - manifest.shard_range(k)[0] for k in todo)
     uses_sim = "sim" in (config.teacher.geometry, config.teacher.semantic)
     channels = SimChannels(meta.root) if uses_sim and todo else None
+    # The stored images are the mirror of the simulator's cameras (LIBERO's policy images are).
+    mirrored_images = channels is not None and channels.image_flip == "horizontal"
     with tqdm(total=frames_todo, unit="frame", desc="gaussian targets", dynamic_ncols=True) as bar:
         for k in todo:
             first, stop = manifest.shard_range(k)
@@ -224,9 +226,13 @@ def run_precompute(config: PrecomputeConfig) -> dict:
                         inputs |= vggt(images)
                     if clip is not None:
                         inputs["features"] = clip(images)
+                if mirrored_images and (clip is not None) == (vggt is None):
+                    # features from the stored images meet sim geometry, or sim codes meet VGGT's geometry
+                    # of the stored images: bring the features into the geometry's (mirrored) layout
+                    inputs["features"] = inputs["features"].flip(-1)
                 result = teacher(**{key: inputs[key].to(config.device) for key in (*GEOMETRY_KEYS, "features")})
                 stats.add(result)
-                gaussian, direct = result.token_targets(layout)
+                gaussian, direct = result.token_targets(layout, mirror=mirrored_images and vggt is None)
                 gaussian_parts.append(gaussian)
                 direct_parts.append(direct)
                 if len(pictures) < config.report_frames:

@@ -32,11 +32,14 @@ class TeacherResult:
         cosine = torch.nn.functional.cosine_similarity(rendered.features, obs.features, dim=-1)
         return depth_error[valid], cosine[valid]
 
-    def token_targets(self, layout: TokenLayout) -> tuple[TargetMaps, TargetMaps]:
+    def token_targets(self, layout: TokenLayout, mirror: bool = False) -> tuple[TargetMaps, TargetMaps]:
         """On the layout's token grid: the Gaussian targets, and the teachers' own maps
-        (the direct 2D baseline's targets)."""
+        (the direct 2D baseline's targets). ``mirror`` flips every view left-right first,
+        for images stored as the mirror of the cameras the teacher was fitted in."""
         obs = self.observation
         direct = targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid)
+        if mirror:
+            return layout.compose(self.targets.mirrored()), layout.compose(direct.mirrored())
         return layout.compose(self.targets), layout.compose(direct)
 
 

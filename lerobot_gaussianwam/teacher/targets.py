@@ -24,6 +24,10 @@ class TargetMaps:
     alpha: Tensor  # [B, S, H, W]
     valid: Tensor  # [B, S, H, W] bool
 
+    def mirrored(self) -> "TargetMaps":
+        """Every map flipped left-right (along W)."""
+        return TargetMaps(self.semantic.flip(-2), self.depth.flip(-1), self.alpha.flip(-1), self.valid.flip(-1))
+
     def __post_init__(self) -> None:
         lead = tuple(self.valid.shape)
         if len(lead) != 4:

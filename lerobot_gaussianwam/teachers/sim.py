@@ -24,6 +24,7 @@ from torch import Tensor
 from ..sim.mujoco_cameras import CameraViews
 
 SIM_CHANNELS_DIR = "sim_channels"
+IMAGE_FLIPS = ("none", "horizontal")
 
 
 def camera_name(camera_key: str) -> str:
@@ -99,10 +100,13 @@ def write_sim_episode(
     first_index: int,
     views: list[CameraViews],
     camera_keys: list[str],
+    image_flip: str = "none",
 ) -> Path:
     """Store an episode's per-frame depth [T, V, H, W] (NaN where no geometry), geom
     segmentation (-1 there), intrinsics [T, V, 3, 3] and OpenCV camera-from-world
-    extrinsics [T, V, 3, 4], for frames ``first_index ..`` (global indices)."""
+    extrinsics [T, V, 3, 4], for frames ``first_index ..`` (global indices).
+    ``image_flip="horizontal"`` records that the dataset's images are the left-right
+    mirror of these cameras' views (LIBERO's policy images are)."""
     from ..cache import atomic_write_bytes
 
     tensors = {
@@ -114,7 +118,11 @@ def write_sim_episode(
     }
     tensors = {k: v.contiguous() for k, v in tensors.items()}
     path = Path(dataset_root) / SIM_CHANNELS_DIR / f"episode_{episode_index:06d}.safetensors"
-    atomic_write_bytes(path, save(tensors, metadata={"cameras": json.dumps(list(camera_keys))}))
+    if image_flip not in IMAGE_FLIPS:
+        raise ValueError(f"image_flip must be one of {IMAGE_FLIPS}, got {image_flip!r}")
+    # One metadata entry: safetensors writes a metadata map in per-process hash order.
+    metadata = {"channels": json.dumps({"cameras": list(camera_keys), "image_flip": image_flip})}
+    atomic_write_bytes(path, save(tensors, metadata=metadata))
     return path
 
 
@@ -128,7 +136,9 @@ class SimChannels:
             raise ValueError(f"{Path(dataset_root)} has no simulator channels ({SIM_CHANNELS_DIR}/): the sim teacher needs them")
         self._episodes = [load_file(f) for f in files]
         with safe_open(files[0], "pt") as f:
-            self.cameras = json.loads(f.metadata()["cameras"])
+            metadata = f.metadata()
+        info = json.loads(metadata["channels"]) if "channels" in metadata else {"cameras": json.loads(metadata["cameras"])}
+        self.cameras, self.image_flip = info["cameras"], info.get("image_flip", "none")
         self._starts = torch.tensor([int(e["index"][0]) for e in self._episodes])
 
     def batch(self, indices: list[int], cameras: list[str]) -> dict[str, Tensor]:  # each [B, V, ...]

@@ -1,0 +1,154 @@
+"""``lerobot-gaussianwam-record``: a LeRobotDataset recorded from LIBERO, with simulator channels.
+
+    lerobot-gaussianwam-record --env.task=libero_object --num_episodes=4 --episode_length=60 \\
+        --output_dir=outputs/libero_object_sim
+
+Episode e replays task ``task_ids[e % n]`` from LIBERO's init state e and moves the
+arm with exploratory motion: smooth random end-effector deltas (each axis a sum
+of two sines with per-episode frequencies and phases, plus a slow descent
+towards the table) and the gripper closing halfway through. LIBERO's own
+demonstrations are not reachable offline; this covers the arm moving through the
+scene, objects moving when it touches them.
+
+Stored as lerobot's LIBERO env gives observations to a policy after its
+``LiberoProcessorStep``: ``observation.images.image`` (agentview) and
+``observation.images.image2`` (wrist), both rotated 180 degrees from robosuite's
+buffers, ``observation.state`` (eef position, axis-angle, gripper qpos: 8),
+``action`` (7, OSC delta pose + gripper) and ``task``. Beside the dataset
+(``sim_channels/``, as the tabletop recorder does): per camera the depth,
+segmentation, intrinsics and OpenCV extrinsics of the physical pinhole camera;
+because the stored images are the horizontal mirror of that camera's view,
+the channels carry ``image_flip = "horizontal"`` and the preprocessing pass
+mirrors its targets to the stored images.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import draccus
+import numpy as np
+import torch
+
+from ..teachers.sim import write_sim_episode
+from .mujoco_cameras import CameraRenderer
+
+CAMERAS = {"agentview": "observation.images.image", "robot0_eye_in_hand": "observation.images.image2"}
+RAW_KEYS = {"agentview": "image", "robot0_eye_in_hand": "image2"}  # lerobot's names in observation["pixels"]
+IMAGE_FLIP = "horizontal"
+
+
+@dataclass
+class RecordEnvArgs:
+    task: str = "libero_object"  # a LIBERO suite
+    task_ids: list[int] | None = None  # default: task 0
+
+
+@dataclass
+class LiberoRecordConfig:
+    env: RecordEnvArgs = field(default_factory=RecordEnvArgs)
+    num_episodes: int = 2
+    episode_length: int = 60
+    output_dir: Path = Path("outputs/libero_dataset")
+    repo_id: str = "local/libero"
+    image_size: int = 128
+    seed: int = 0
+
+
+def exploratory_actions(length: int, seed: int) -> np.ndarray:  # [length, 7] in [-1, 1]
+    rng = np.random.default_rng(seed)
+    t = np.arange(length)[:, None]
+    freqs = rng.uniform(0.02, 0.08, size=(2, 6))
+    phases = rng.uniform(0, 2 * np.pi, size=(2, 6))
+    amplitude = np.array([0.6, 0.6, 0.4, 0.15, 0.15, 0.15])
+    motion = amplitude * 0.5 * (np.sin(2 * np.pi * freqs[0] * t + phases[0]) + np.sin(2 * np.pi * freqs[1] * t + phases[1]))
+    motion[:, 2] -= 0.25  # drift down towards the objects
+    gripper = np.where(t[:, 0] < length // 2, -1.0, 1.0)[:, None]
+    return np.clip(np.concatenate([motion, gripper], axis=1), -1, 1).astype(np.float32)
+
+
+def policy_state(robot_state: dict) -> np.ndarray:
+    """The 8-D observation.state that lerobot's LiberoProcessorStep builds."""
+    from lerobot.processor.env_processor import LiberoProcessorStep
+
+    quat = torch.as_tensor(np.asarray(robot_state["eef"]["quat"]), dtype=torch.float32)[None]
+    axis_angle = LiberoProcessorStep()._quat2axisangle(quat)[0].numpy()
+    return np.concatenate([robot_state["eef"]["pos"], axis_angle, robot_state["gripper"]["qpos"]]).astype(np.float32)
+
+
+def policy_image(raw: np.ndarray) -> np.ndarray:
+    """robosuite's buffer as the policy sees it after LiberoProcessorStep (180-degree turn)."""
+    return np.ascontiguousarray(raw[::-1, ::-1])
+
+
+def dataset_features(image_size: int) -> dict:
+    features = {
+        key: {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
+        for key in CAMERAS.values()
+    }
+    features["observation.state"] = {"dtype": "float32", "shape": (8,), "names": None}
+    features["action"] = {"dtype": "float32", "shape": (7,), "names": None}
+    return features
+
+
+def record_libero_dataset(config: LiberoRecordConfig):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.envs.libero import LiberoEnv, _get_suite
+
+    from .. import envs  # noqa: F401  (LIBERO offline set-up)
+
+    suite = _get_suite(config.env.task)
+    task_ids = config.env.task_ids or [0]
+    unknown = [t for t in task_ids if not 0 <= t < len(suite.tasks)]
+    if unknown:
+        raise ValueError(f"{config.env.task} has tasks 0..{len(suite.tasks) - 1}, not {unknown}")
+    dataset = LeRobotDataset.create(
+        repo_id=config.repo_id, fps=20, root=config.output_dir, robot_type="panda", use_videos=False,
+        features=dataset_features(config.image_size),
+    )
+    size = config.image_size
+    libero_envs = {}
+    try:
+        for episode in range(config.num_episodes):
+            task_id = task_ids[episode % len(task_ids)]
+            if task_id not in libero_envs:
+                libero_envs[task_id] = LiberoEnv(suite, task_id, config.env.task, obs_type="pixels_agent_pos",
+                                                 observation_width=size, observation_height=size)
+            env = libero_envs[task_id]
+            env.init_state_id = episode
+            obs, _ = env.reset(seed=config.seed + episode)
+            sim = env._env.env.sim
+            views = []
+            with CameraRenderer(sim.model._model, size, size) as renderer:
+                for action in exploratory_actions(config.episode_length, config.seed + episode):
+                    views.append(renderer.render(sim.data._data, list(CAMERAS)))
+                    frame = {key: policy_image(obs["pixels"][RAW_KEYS[cam]]) for cam, key in CAMERAS.items()}
+                    frame |= {"observation.state": policy_state(obs["robot_state"]), "action": action,
+                              "task": env.task_description}
+                    dataset.add_frame(frame)
+                    obs, _, terminated, _, _ = env.step(action)
+                    if terminated:
+                        break
+            dataset.save_episode()
+            first = dataset.meta.total_frames - len(views)
+            write_sim_episode(config.output_dir, episode, first, views, list(CAMERAS.values()), image_flip=IMAGE_FLIP)
+    finally:
+        for env in libero_envs.values():
+            env.close()
+    dataset.finalize()
+    return dataset
+
+
+def main(argv: list[str] | None = None) -> None:
+    config = draccus.parse(LiberoRecordConfig, args=argv)
+    try:
+        dataset = record_libero_dataset(config)
+    except ValueError as error:
+        print(f"lerobot-gaussianwam-record: {error}")
+        raise SystemExit(2) from None
+    print(f"recorded {dataset.meta.total_episodes} episodes, {dataset.meta.total_frames} frames to {config.output_dir}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,95 @@
+"""lerobot-gaussianwam-record: a LeRobotDataset from LIBERO with simulator channels that the
+preprocessing pass reads."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from lerobot_gaussianwam.teacher.cameras import backproject_depth, project, world_to_camera
+from lerobot_gaussianwam.teachers.sim import SimChannels
+
+BIN = Path(sys.executable).parent
+CAMERAS = ["observation.images.image", "observation.images.image2"]
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("libero") / "libero_object_sim"
+    run = subprocess.run(
+        [str(BIN / "lerobot-gaussianwam-record"), "--env.task=libero_object", "--env.task_ids=[0]",
+         "--num_episodes=2", "--episode_length=6", "--image_size=64", f"--output_dir={root}"],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "recorded 2 episodes, 12 frames" in run.stdout
+    return root
+
+
+def test_recorded_dataset_loads_with_policy_inputs(recorded):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    dataset = LeRobotDataset("local/libero", root=recorded)
+    assert dataset.meta.total_frames == 12 and dataset.meta.total_episodes == 2
+    frame = dataset[7]
+    assert frame["observation.images.image"].shape == frame["observation.images.image2"].shape == (3, 64, 64)
+    assert frame["observation.state"].shape == (8,) and frame["action"].shape == (7,)
+    assert "alphabet soup" in frame["task"]
+    # the arm moves: the end effector is elsewhere at the end of the episode
+    assert torch.linalg.norm(dataset[11]["observation.state"][:3] - dataset[6]["observation.state"][:3]) > 0.01
+
+
+def test_stored_images_are_the_mirror_of_the_channels_cameras(recorded):
+    """The images are what lerobot's LIBERO env gives a policy; the channels are the physical
+    pinhole cameras, whose views are their left-right mirror."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    channels = SimChannels(recorded)
+    assert channels.image_flip == "horizontal" and channels.cameras == CAMERAS
+    image = LeRobotDataset("local/libero", root=recorded)[0]["observation.images.image"]
+    segmentation = channels.batch([0], CAMERAS)["segmentation"][0, 0]
+    # edges of the image follow the edges of the segmentation, mirrored
+    gray = image.mean(0)
+    image_edges = (gray[:, 1:] - gray[:, :-1]).abs() > 0.08
+    seg_edges = segmentation[:, 1:] != segmentation[:, :-1]
+    mirrored, straight = (image_edges & seg_edges.flip(-1)).sum(), (image_edges & seg_edges).sum()
+    upside_down = (image_edges & seg_edges.flip(-2)).sum()
+    assert mirrored > 1.4 * max(straight, upside_down), (mirrored, straight, upside_down)
+
+
+def test_depth_and_cameras_reproject_between_the_two_cameras(recorded):
+    batch = SimChannels(recorded).batch([0, 6], CAMERAS)
+    for i in range(2):
+        depth, intrinsics, extrinsics = batch["depth"][i], batch["intrinsics"][i], batch["extrinsics"][i]
+        points = backproject_depth(depth[0].double(), intrinsics[0].double(), extrinsics[0].double())
+        points = points[torch.isfinite(points).all(-1)]
+        in_wrist = world_to_camera(points, extrinsics[1].double())
+        uv = project(in_wrist, intrinsics[1].double())
+        inside = (in_wrist[:, 2] > 0.05) & (uv >= 0).all(-1) & (uv[:, 0] < 64) & (uv[:, 1] < 64)
+        cols, rows = uv[inside].floor().long().unbind(-1)
+        wrist_depth = depth[1].double()[rows, cols]
+        predicted = in_wrist[inside, 2]
+        seen = torch.isfinite(wrist_depth)
+        relative = ((wrist_depth[seen] - predicted[seen]).abs() / predicted[seen])
+        assert seen.sum() > 50
+        # most agentview points the wrist camera sees land on its depth (the rest are occluded)
+        assert (relative < 0.05).float().mean() > 0.5, relative.median()
+
+
+def test_the_pass_runs_on_the_recorded_dataset(recorded, tmp_path):
+    from lerobot_gaussianwam.cache import GaussianCache
+    from lerobot_gaussianwam.distillation import TARGET_KEYS
+    from lerobot_gaussianwam.precompute import DatasetArgs, PrecomputeConfig, TeacherArgs, run_precompute
+    from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
+
+    config = PrecomputeConfig(
+        dataset=DatasetArgs(repo_id="local/libero", root=recorded), output_dir=tmp_path / "cache", batch_size=6,
+        teacher=TeacherArgs(fit=TeacherConfig(optim=FitOptimConfig(steps=5))),
+    )
+    summary = run_precompute(config)
+    assert summary["frames"] == 12
+    valid = GaussianCache(tmp_path / "cache").lookup(torch.arange(12))[TARGET_KEYS["valid"]]
+    assert 0.3 < valid.float().mean() <= 1.0
