@@ -254,7 +254,7 @@ def run_precompute(config: PrecomputeConfig) -> dict:
         "quality": stats.summary(),
     }
     if todo:
-        _write_report(output, summary, pictures, cameras)
+        _write_report(output, summary, pictures, cameras, mirror_images=mirrored_images and vggt is None)
     return summary
 
 
@@ -270,11 +270,13 @@ def _sizes(output: Path, manifest: CacheManifest) -> dict:
     return {"bytes_per_frame_gaussian": gaussian, "bytes_per_frame_on_disk": on_disk / max(manifest.num_frames, 1)}
 
 
-def _write_report(output: Path, summary: dict, pictures, cameras: list[str]) -> None:
+def _write_report(output: Path, summary: dict, pictures, cameras: list[str], mirror_images: bool = False) -> None:
     report = output / "report"
     for index, frame, result in pictures:  # the first frame of a batch: row 0
         obs, row = result.observation, 0
-        images = torch.stack([frame[c] for c in cameras]).permute(0, 2, 3, 1).mul(255).round().to(torch.uint8).numpy()
+        images = torch.stack([frame[c] for c in cameras])
+        images = images.flip(-1) if mirror_images else images  # shown as the teacher's cameras see them
+        images = images.permute(0, 2, 3, 1).mul(255).round().to(torch.uint8).numpy()
         save_teacher_figure(
             report / f"frame_{index:06d}.png", images,
             torch.where(obs.geo_valid, obs.depth, torch.nan)[row], result.rendered.depth[row],

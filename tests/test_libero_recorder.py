@@ -91,5 +91,56 @@ def test_the_pass_runs_on_the_recorded_dataset(recorded, tmp_path):
     )
     summary = run_precompute(config)
     assert summary["frames"] == 12
-    valid = GaussianCache(tmp_path / "cache").lookup(torch.arange(12))[TARGET_KEYS["valid"]]
+    cache = GaussianCache(tmp_path / "cache")
+    valid = cache.lookup(torch.arange(12))[TARGET_KEYS["valid"]]
     assert 0.3 < valid.float().mean() <= 1.0
+    # the targets are mirrored to the stored images: the teacher's own depth map, flipped left-right
+    from lerobot_gaussianwam.distillation import DIRECT_TARGET_KEYS
+    from lerobot_gaussianwam.teacher.layout import make_layout
+    from lerobot_gaussianwam.teacher.pipeline import GaussianTeacher
+    from lerobot_gaussianwam.teacher.targets import targets_from_teacher_maps
+    from lerobot_gaussianwam.teachers.sim import sim_teacher_batch
+
+    inputs = sim_teacher_batch(SimChannels(recorded).batch([0], CAMERAS), 64, grid_size=14)
+    obs = GaussianTeacher(TeacherConfig()).prepare(**inputs)
+    direct = targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid)
+    layout = make_layout("fastwam", num_views=2)
+    cached = cache.lookup(torch.tensor([0]), direct=True)[DIRECT_TARGET_KEYS["depth"]].flatten()
+    torch.testing.assert_close(cached, layout.compose(direct.mirrored()).depth.flatten().float())
+    assert not torch.allclose(cached, layout.compose(direct).depth.flatten().float())
+
+
+def test_scripted_controller_reaches_the_object_and_closes_on_it():
+    import lerobot_gaussianwam  # noqa: F401
+    from lerobot.envs.libero import LiberoEnv, _get_suite
+
+    from lerobot_gaussianwam.sim.libero_recorder import GraspScript
+
+    env = LiberoEnv(_get_suite("libero_object"), 0, "libero_object", obs_type="pixels_agent_pos",
+                    observation_width=32, observation_height=32, hard_reset=False)
+    try:
+        obs, _ = env.reset(seed=0)
+        problem = env._env.env
+        script = GraspScript(problem, length=60, seed=0)
+        start = np.linalg.norm(obs["robot_state"]["eef"]["pos"][:2] - problem.sim.data.body_xpos[script.grasp_body][:2])
+        grippers = []
+        for t in range(int(script.phase_ends[1])):  # above, then down
+            action = script(t, np.asarray(obs["robot_state"]["eef"]["pos"]))
+            grippers.append(action[-1])
+            obs, *_ = env.step(action)
+        eef = obs["robot_state"]["eef"]["pos"]
+        target = problem.sim.data.body_xpos[script.grasp_body]
+        assert np.linalg.norm(eef[:2] - target[:2]) < min(0.04, 0.5 * start)
+        assert eef[2] - target[2] < 0.08  # down at the object
+        assert set(grippers) == {-1.0} and script.phase(int(script.phase_ends[1]))[1] == 1.0  # then it closes
+    finally:
+        env.close()
+
+
+def test_recorder_refuses_unknown_tasks_and_controllers(tmp_path):
+    run = subprocess.run([str(BIN / "lerobot-gaussianwam-record"), "--controller=teleop", f"--output_dir={tmp_path / 'x'}"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 2 and "--controller must be scripted or explore" in run.stdout
+    run = subprocess.run([str(BIN / "lerobot-gaussianwam-record"), "--env.task_ids=[99]", f"--output_dir={tmp_path / 'y'}"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 2 and "has tasks 0..9, not [99]" in run.stdout

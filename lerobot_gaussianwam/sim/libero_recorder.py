@@ -3,12 +3,16 @@
     lerobot-gaussianwam-record --env.task=libero_object --num_episodes=4 --episode_length=60 \\
         --output_dir=outputs/libero_object_sim
 
-Episode e replays task ``task_ids[e % n]`` from LIBERO's init state e and moves the
-arm with exploratory motion: smooth random end-effector deltas (each axis a sum
-of two sines with per-episode frequencies and phases, plus a slow descent
-towards the table) and the gripper closing halfway through. LIBERO's own
-demonstrations are not reachable offline; this covers the arm moving through the
-scene, objects moving when it touches them.
+Episode e starts task ``task_ids[e % n]`` from LIBERO's init state e. LIBERO's own
+demonstrations are not reachable offline, so the actions come from one of two sources
+(``--controller``):
+- ``scripted`` (default): a waypoint controller on the simulator state that goes above
+  the task's first object of interest, descends, closes the gripper, lifts, and carries
+  it over the second object of interest (the basket, plate, ...) where it opens; the
+  waypoints get a per-episode jitter. It does not always succeed, but the arm and the
+  grasped object move through the scene as in a demonstration.
+- ``explore``: smooth random end-effector deltas (each axis a sum of two sines with
+  per-episode frequencies and phases, drifting down) and the gripper closing halfway.
 
 Stored as lerobot's LIBERO env gives observations to a policy after its
 ``LiberoProcessorStep``: ``observation.images.image`` (agentview) and
@@ -54,6 +58,11 @@ class LiberoRecordConfig:
     repo_id: str = "local/libero"
     image_size: int = 128
     seed: int = 0
+    controller: str = "scripted"  # scripted | explore
+
+    def __post_init__(self) -> None:
+        if self.controller not in ("scripted", "explore"):
+            raise ValueError(f"--controller must be scripted or explore, got {self.controller!r}")
 
 
 def exploratory_actions(length: int, seed: int) -> np.ndarray:  # [length, 7] in [-1, 1]
@@ -66,6 +75,45 @@ def exploratory_actions(length: int, seed: int) -> np.ndarray:  # [length, 7] in
     motion[:, 2] -= 0.25  # drift down towards the objects
     gripper = np.where(t[:, 0] < length // 2, -1.0, 1.0)[:, None]
     return np.clip(np.concatenate([motion, gripper], axis=1), -1, 1).astype(np.float32)
+
+
+class GraspScript:
+    """Waypoints on the simulator state: above the object, down, close, lift, over the
+    place target, open. Actions are OSC position deltas (1 = 5 cm a step) towards them."""
+
+    PHASES = (("above", 0.3, -1.0), ("down", 0.2, -1.0), ("close", 0.1, 1.0), ("lift", 0.15, 1.0),
+              ("carry", 0.2, 1.0), ("open", 0.05, -1.0))
+
+    def __init__(self, problem, length: int, seed: int) -> None:
+        interest = list(problem.obj_of_interest)
+        if not interest:
+            raise ValueError("the task names no object of interest to grasp")
+        self.problem = problem
+        self.grasp_body = problem.obj_body_id[interest[0]]
+        self.place_body = problem.obj_body_id[interest[1]] if len(interest) > 1 else None
+        self.jitter = np.random.default_rng(seed).uniform(-0.015, 0.015, size=3)
+        ends = np.cumsum([fraction for _, fraction, _ in self.PHASES])
+        self.phase_ends = np.round(ends / ends[-1] * length).astype(int)
+
+    def phase(self, t: int) -> tuple[str, float]:
+        index = min(int(np.searchsorted(self.phase_ends, t, side="right")), len(self.PHASES) - 1)
+        name, _, gripper = self.PHASES[index]
+        return name, gripper
+
+    def __call__(self, t: int, eef_pos: np.ndarray) -> np.ndarray:
+        positions = self.problem.sim.data.body_xpos
+        grasp = positions[self.grasp_body] + self.jitter * np.array([1, 1, 0])
+        name, gripper = self.phase(t)
+        if name == "above":
+            target = grasp + np.array([0.0, 0.0, 0.12])
+        elif name in ("down", "close"):
+            target = grasp + np.array([0.0, 0.0, 0.01 + max(self.jitter[2], 0.0)])
+        elif name == "lift" or self.place_body is None:
+            target = eef_pos * np.array([1, 1, 0]) + np.array([0.0, 0.0, grasp[2] + 0.2])
+        else:
+            target = positions[self.place_body] + np.array([0.0, 0.0, 0.2])
+        delta = np.clip((target - eef_pos) / 0.05, -1.0, 1.0)
+        return np.concatenate([delta, np.zeros(3), [gripper]]).astype(np.float32)
 
 
 def policy_state(robot_state: dict) -> np.ndarray:
@@ -120,8 +168,11 @@ def record_libero_dataset(config: LiberoRecordConfig):
             obs, _ = env.reset(seed=config.seed + episode)
             sim = env._env.env.sim
             views = []
+            script = GraspScript(env._env.env, config.episode_length, config.seed + episode)
+            explore = exploratory_actions(config.episode_length, config.seed + episode)
             with CameraRenderer(sim.model._model, size, size) as renderer:
-                for action in exploratory_actions(config.episode_length, config.seed + episode):
+                for t in range(config.episode_length):
+                    action = script(t, np.asarray(obs["robot_state"]["eef"]["pos"])) if config.controller == "scripted" else explore[t]
                     views.append(renderer.render(sim.data._data, list(CAMERAS)))
                     frame = {key: policy_image(obs["pixels"][RAW_KEYS[cam]]) for cam, key in CAMERAS.items()}
                     frame |= {"observation.state": policy_state(obs["robot_state"]), "action": action,
@@ -141,11 +192,11 @@ def record_libero_dataset(config: LiberoRecordConfig):
 
 
 def main(argv: list[str] | None = None) -> None:
-    config = draccus.parse(LiberoRecordConfig, args=argv)
     try:
+        config = draccus.parse(LiberoRecordConfig, args=argv)
         dataset = record_libero_dataset(config)
-    except ValueError as error:
-        print(f"lerobot-gaussianwam-record: {error}")
+    except (ValueError, draccus.utils.ParsingError) as error:  # bad suite, task ids or controller
+        print(f"lerobot-gaussianwam-record: {error.__cause__ or error}")
         raise SystemExit(2) from None
     print(f"recorded {dataset.meta.total_episodes} episodes, {dataset.meta.total_frames} frames to {config.output_dir}")
 
