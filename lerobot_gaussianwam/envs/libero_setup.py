@@ -11,6 +11,7 @@ LIBERO env imports ``libero.libero.envs``.
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import os
 from pathlib import Path
@@ -49,7 +50,11 @@ def default_config_dir() -> Path:
 
 
 def own_config_dir() -> Path:
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "lerobot_gaussianwam" / "libero"
+    """One config directory per installation (keyed by hf-libero's location), so two
+    environments on one machine never rewrite each other's paths."""
+    package_dir = libero_package_dir()
+    key = hashlib.sha256(str(package_dir).encode()).hexdigest()[:12] if package_dir else "none"
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "lerobot_gaussianwam" / "libero" / key
 
 
 def config_yaml(package_dir: Path, assets: Path) -> str:
@@ -72,7 +77,7 @@ def configure_libero() -> Path | None:
     own = own_config_dir()
     config_dir = Path(os.environ.setdefault("LIBERO_CONFIG_PATH", str(default_config_dir())))
     config_file, wanted = config_dir / "config.yaml", config_yaml(package_dir, assets)
-    # A config of the user's is left alone; ours follows the installation (a new venv moves the paths).
+    # A config of the user's is left alone; ours follows the installation (e.g. a reinstall elsewhere).
     if not config_file.is_file() or (config_dir == own and config_file.read_text() != wanted):
         atomic_write_bytes(config_file, wanted.encode())
     import libero.libero as libero_paths  # reads only the config path; no simulator import

@@ -300,15 +300,21 @@ class BackgroundPerturbation(LiberoPerturbation):
 
     def apply(self, sim) -> None:
         model, rng, s = sim.model, self.rng, self.level
+        colours = {}
         for mat in range(model.nmat):
             name = model.material(mat).name
             if name.startswith("robot") or not any(key in name for key in BACKGROUND_MATERIALS):
                 continue
             colour = np.append(rng.uniform(0.1, 0.9, size=3), 1.0)
-            rgba = model.mat_rgba[mat]
-            self.set_model("mat_rgba", mat, (1 - 0.18 * s) * rgba + 0.18 * s * colour)
-            if s >= 3:
-                self.set_model("mat_texid", mat, np.full_like(model.mat_texid[mat], -1))
+            colours[mat] = (1 - 0.18 * s) * model.mat_rgba[mat] + 0.18 * s * colour
+            self.set_model("mat_rgba", mat, colours[mat])
+        if s >= 3:
+            # The renderer copies material textures when its context is made, so a texture is
+            # dropped by detaching the material from the geom (which then draws its own rgba).
+            for geom in range(model.ngeom):
+                if int(model.geom_matid[geom]) in colours:
+                    self.set_model("geom_rgba", geom, colours[int(model.geom_matid[geom])])
+                    self.set_model("geom_matid", geom, -1)
 
 
 # ----------------------------------------------------------------------------- sensor noise

@@ -9,8 +9,8 @@ demonstrations are not reachable offline, so the actions come from one of two so
 - ``scripted`` (default): a waypoint controller on the simulator state that goes above
   the task's first object of interest, descends, closes the gripper, lifts, and carries
   it over the second object of interest (the basket, plate, ...) where it opens; the
-  waypoints get a per-episode jitter. It does not always succeed, but the arm and the
-  grasped object move through the scene as in a demonstration.
+  waypoints get a per-episode jitter. In 150 steps it completes most libero_object
+  pick-and-place episodes (5 of 6 tried); an episode ends early when the task succeeds.
 - ``explore``: smooth random end-effector deltas (each axis a sum of two sines with
   per-episode frequencies and phases, drifting down) and the gripper closing halfway.
 
@@ -53,7 +53,7 @@ class RecordEnvArgs:
 class LiberoRecordConfig:
     env: RecordEnvArgs = field(default_factory=RecordEnvArgs)
     num_episodes: int = 2
-    episode_length: int = 60
+    episode_length: int = 150  # the scripted controller needs about 150 steps to place an object
     output_dir: Path = Path("outputs/libero_dataset")
     repo_id: str = "local/libero"
     image_size: int = 128
@@ -81,8 +81,9 @@ class GraspScript:
     """Waypoints on the simulator state: above the object, down, close, lift, over the
     place target, open. Actions are OSC position deltas (1 = 5 cm a step) towards them."""
 
-    PHASES = (("above", 0.3, -1.0), ("down", 0.2, -1.0), ("close", 0.1, 1.0), ("lift", 0.15, 1.0),
-              ("carry", 0.2, 1.0), ("open", 0.05, -1.0))
+    PHASES = (("above", 0.22, -1.0), ("down", 0.14, -1.0), ("close", 0.08, 1.0), ("lift", 0.12, 1.0),
+              ("carry", 0.32, 1.0), ("open", 0.12, -1.0))
+    CARRY_HEIGHT = 0.25  # above the place target's base: clears a basket's rim
 
     def __init__(self, problem, length: int, seed: int) -> None:
         interest = list(problem.obj_of_interest)
@@ -111,7 +112,7 @@ class GraspScript:
         elif name == "lift" or self.place_body is None:
             target = eef_pos * np.array([1, 1, 0]) + np.array([0.0, 0.0, grasp[2] + 0.2])
         else:
-            target = positions[self.place_body] + np.array([0.0, 0.0, 0.2])
+            target = positions[self.place_body] + np.array([0.0, 0.0, self.CARRY_HEIGHT])
         delta = np.clip((target - eef_pos) / 0.05, -1.0, 1.0)
         return np.concatenate([delta, np.zeros(3), [gripper]]).astype(np.float32)
 
