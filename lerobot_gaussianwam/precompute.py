@@ -226,9 +226,9 @@ def run_precompute(config: PrecomputeConfig) -> dict:
                         inputs |= vggt(images)
                     if clip is not None:
                         inputs["features"] = clip(images)
-                if mirrored_images and (clip is not None) == (vggt is None):
-                    # features from the stored images meet sim geometry, or sim codes meet VGGT's geometry
-                    # of the stored images: bring the features into the geometry's (mirrored) layout
+                if mirrored_images and (clip is not None) != (vggt is not None):
+                    # One teacher saw the stored images, the other the simulator's cameras: bring the
+                    # features into the geometry's layout.
                     inputs["features"] = inputs["features"].flip(-1)
                 result = teacher(**{key: inputs[key].to(config.device) for key in (*GEOMETRY_KEYS, "features")})
                 stats.add(result)

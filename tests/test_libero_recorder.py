@@ -144,3 +144,15 @@ def test_recorder_refuses_unknown_tasks_and_controllers(tmp_path):
     run = subprocess.run([str(BIN / "lerobot-gaussianwam-record"), "--env.task_ids=[99]", f"--output_dir={tmp_path / 'y'}"],
                          capture_output=True, text=True, timeout=300)
     assert run.returncode == 2 and "has tasks 0..9, not [99]" in run.stdout
+
+
+def test_exploratory_actions_are_smooth_bounded_and_seeded():
+    from lerobot_gaussianwam.sim.libero_recorder import exploratory_actions
+
+    actions = exploratory_actions(40, seed=3)
+    assert actions.shape == (40, 7) and np.abs(actions).max() <= 1.0
+    assert np.array_equal(actions, exploratory_actions(40, seed=3)) and not np.array_equal(actions, exploratory_actions(40, seed=4))
+    # smooth: two sines of amplitude 0.3 at <= 0.08 cycles a step change by <= 2 * 0.3 * 2 pi * 0.08 a step
+    assert np.abs(np.diff(actions[:, :6], axis=0)).max() <= 2 * 0.3 * 2 * np.pi * 0.08
+    assert set(actions[:20, 6]) == {-1.0} and set(actions[20:, 6]) == {1.0}  # the gripper closes halfway
+    assert actions[:, 2].mean() < 0  # drifting down towards the objects

@@ -74,7 +74,6 @@ class PolicyRunner:
 
     def __init__(self, path: Path, device: str, env_cfg) -> None:
         from lerobot.configs.policies import PreTrainedConfig
-        from lerobot.envs.factory import make_env_pre_post_processors
         from lerobot.policies import make_policy, make_pre_post_processors
 
         self.policy_cfg = PreTrainedConfig.from_pretrained(path)
@@ -85,12 +84,12 @@ class PolicyRunner:
             policy_cfg=self.policy_cfg, pretrained_path=str(path),
             preprocessor_overrides={"device_processor": {"device": device}},
         )
-        self._env_processors = make_env_pre_post_processors
 
     def episode(self, env, env_cfg, seed: int) -> bool:
+        from lerobot.envs.factory import make_env_pre_post_processors
         from lerobot.scripts.lerobot_eval import eval_policy
 
-        env_pre, env_post = self._env_processors(env_cfg=env_cfg, policy_cfg=self.policy_cfg)
+        env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=self.policy_cfg)
         with torch.no_grad():
             info = eval_policy(env, self.policy, env_pre, env_post, self.preprocessor, self.postprocessor,
                                n_episodes=1, start_seed=seed)

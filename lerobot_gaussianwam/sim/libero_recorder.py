@@ -169,11 +169,14 @@ def record_libero_dataset(config: LiberoRecordConfig):
             obs, _ = env.reset(seed=config.seed + episode)
             sim = env._env.env.sim
             views = []
-            script = GraspScript(env._env.env, config.episode_length, config.seed + episode)
-            explore = exploratory_actions(config.episode_length, config.seed + episode)
+            if config.controller == "scripted":
+                controller = GraspScript(env._env.env, config.episode_length, config.seed + episode)
+            else:
+                explore = exploratory_actions(config.episode_length, config.seed + episode)
+                controller = lambda t, _: explore[t]  # noqa: E731
             with CameraRenderer(sim.model._model, size, size) as renderer:
                 for t in range(config.episode_length):
-                    action = script(t, np.asarray(obs["robot_state"]["eef"]["pos"])) if config.controller == "scripted" else explore[t]
+                    action = controller(t, np.asarray(obs["robot_state"]["eef"]["pos"]))
                     views.append(renderer.render(sim.data._data, list(CAMERAS)))
                     frame = {key: policy_image(obs["pixels"][RAW_KEYS[cam]]) for cam, key in CAMERAS.items()}
                     frame |= {"observation.state": policy_state(obs["robot_state"]), "action": action,
