@@ -157,7 +157,7 @@ class VGGTGeometryTeacher:
         if images.ndim != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be [B, V, 3, H, W], got {list(images.shape)}")
         height, width = images.shape[-2:]
-        x, crop_top = self.preprocess(images)
+        x, _ = self.preprocess(images)
         with self._autocast():
             out = self.model(x.to(self.device))
         pose_enc = out["pose_enc"].float().cpu()
@@ -168,31 +168,37 @@ class VGGTGeometryTeacher:
         extrinsics, intrinsics = pose_encoding_to_cameras(pose_enc, tuple(x.shape[-2:]))
         depth = out["depth"].float().cpu()
         confidence = out["depth_conf"].float().cpu()
+        resized = preprocess_size(height, width, self.config.img_size, self.config.patch_size)
         return {
-            "depth": self._to_camera_grid(depth, crop_top, (height, width), fill=math.nan),
-            "confidence": self._to_camera_grid(confidence, crop_top, (height, width), fill=0.0),
-            "intrinsics": self._to_camera_intrinsics(intrinsics, crop_top, (height, width)),
+            "depth": to_camera_grid(depth, resized, (height, width), fill=math.nan),
+            "confidence": to_camera_grid(confidence, resized, (height, width), fill=0.0),
+            "intrinsics": to_camera_intrinsics(intrinsics, resized, (height, width)),
             "extrinsics": extrinsics,
         }
 
-    def _resized_size(self, image_size: tuple[int, int]) -> tuple[int, int]:
-        resized_height, resized_width, _ = preprocess_size(*image_size, self.config.img_size, self.config.patch_size)
-        return resized_height, resized_width
 
-    def _to_camera_grid(self, maps: Tensor, crop_top: int, image_size: tuple[int, int], fill: float) -> Tensor:
-        """[B, V, h, w] on the preprocessed grid -> [B, V, H, W] on the camera's."""
-        resized_height, resized_width = self._resized_size(image_size)
-        full = maps.new_full((*maps.shape[:2], resized_height, resized_width), fill)
-        full[:, :, crop_top:crop_top + maps.shape[2]] = maps
-        out = F.interpolate(full.flatten(0, 1)[:, None], size=image_size, mode="bilinear", align_corners=False)[:, 0]
-        return out.unflatten(0, maps.shape[:2])
+def to_camera_grid(
+    maps: Tensor,  # [B, V, h, w] on the (cropped) preprocessed grid
+    resized: tuple[int, int, int],  # preprocess_size(...): resized height, width, rows cropped from the top
+    image_size: tuple[int, int],  # (H, W) of the camera
+    fill: float,  # the value of rows cut by the crop
+) -> Tensor:  # [B, V, H, W]
+    resized_height, resized_width, crop_top = resized
+    full = maps.new_full((*maps.shape[:2], resized_height, resized_width), fill)
+    full[:, :, crop_top:crop_top + maps.shape[2]] = maps
+    out = F.interpolate(full.flatten(0, 1)[:, None], size=image_size, mode="bilinear", align_corners=False)[:, 0]
+    return out.unflatten(0, maps.shape[:2])
 
-    def _to_camera_intrinsics(self, intrinsics: Tensor, crop_top: int, image_size: tuple[int, int]) -> Tensor:
-        """K of the (cropped) preprocessed image -> K of the camera image: undo the
-        crop (a shift of the principal point), then the resize (a scale)."""
-        resized_height, resized_width = self._resized_size(image_size)
-        height, width = image_size
-        k = intrinsics.clone()
-        k[..., 1, 2] += crop_top
-        scale = torch.tensor([width / resized_width, height / resized_height, 1.0], dtype=k.dtype)
-        return k * scale[:, None]
+
+def to_camera_intrinsics(
+    intrinsics: Tensor,  # [B, V, 3, 3] of the (cropped) preprocessed image
+    resized: tuple[int, int, int],  # preprocess_size(...)
+    image_size: tuple[int, int],  # (H, W) of the camera
+) -> Tensor:  # [B, V, 3, 3] of the camera image
+    """Undo the crop (a shift of the principal point), then the resize (a scale)."""
+    resized_height, resized_width, crop_top = resized
+    height, width = image_size
+    k = intrinsics.clone()
+    k[..., 1, 2] += crop_top
+    scale = torch.tensor([width / resized_width, height / resized_height, 1.0], dtype=k.dtype)
+    return k * scale[:, None]

@@ -27,6 +27,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..teacher.gaussians import quat_to_rotmat
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -434,13 +436,7 @@ class VGGT(nn.Module):
 
 
 def quat_xyzw_to_rotmat(quats: Tensor) -> Tensor:  # [..., 4] (x, y, z, w), any norm -> [..., 3, 3]
-    x, y, z, w = quats.unbind(-1)
-    s = 2.0 / (quats * quats).sum(-1)
-    return torch.stack([
-        1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w),
-        s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w),
-        s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y),
-    ], dim=-1).reshape(*quats.shape[:-1], 3, 3)
+    return quat_to_rotmat(quats[..., [3, 0, 1, 2]])  # the project's (w, x, y, z) conversion normalises
 
 
 def pose_encoding_to_cameras(
