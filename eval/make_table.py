@@ -4,7 +4,9 @@
         --log "FastWAM + GaussianWAM=outputs/eval/gaussianwam/episodes.jsonl" --output_dir=outputs/eval/table
 
 writes table.md, table.json and bars.png (LIBERO, Camera, Robot, Lang., Light,
-BG, Noise, Layout, Overall), from the per-episode logs an evaluation run appends to.
+BG, Noise, Layout, Overall), from the per-episode logs an evaluation run appends to,
+and sources.json: how many episodes of each column came from LIBERO-Plus's official
+tasks and how many from the procedural wrappers, over all the logs.
 """
 
 from __future__ import annotations
@@ -12,7 +14,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from lerobot_gaussianwam.evaluation.results import ResultLog, markdown_table, success_table, write_tables
+from lerobot_gaussianwam.evaluation.results import (
+    ResultLog,
+    dimension_sources,
+    markdown_table,
+    success_table,
+    write_tables,
+)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -20,15 +28,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--log", action="append", required=True, help="METHOD=path/to/episodes.jsonl (repeatable)")
     parser.add_argument("--output_dir", type=Path, required=True)
     args = parser.parse_args(argv)
-    rows = {}
+    rows, everything = {}, []
     for item in args.log:
         method, sep, path = item.partition("=")
         if not sep:
             parser.error(f"--log takes METHOD=PATH, got {item!r}")
-        rows[method] = success_table(ResultLog(path).read())
-    write_tables(args.output_dir, rows)
+        results = ResultLog(path).read()
+        rows[method] = success_table(results)
+        everything += results
+    write_tables(args.output_dir, rows, sources=dimension_sources(everything))
     print(markdown_table(rows), end="")
-    print(f"wrote {args.output_dir}/table.md, table.json, bars.png")
+    print(f"wrote {args.output_dir}/table.md, table.json, sources.json, bars.png")
 
 
 if __name__ == "__main__":

@@ -59,8 +59,29 @@ def test_runner_logs_each_episode_survives_a_crash_and_resumes(checkpoint, tmp_p
     assert table["LIBERO"] == 0.0 and table["Noise"] == 0.0 and table["Camera"] is None  # untrained: no success
     assert "| tiny |" in (tmp_path / "run" / "table.md").read_text()
     assert (tmp_path / "run" / "bars.png").stat().st_size > 0
-    assert "procedural" in json.loads((tmp_path / "run" / "sources.json").read_text())["noise"]
+    assert json.loads((tmp_path / "run" / "sources.json").read_text()) == {
+        "LIBERO": {"LIBERO": 2}, "Noise": {"procedural wrappers": 2}}
     assert run_benchmark(config)["episodes_run"] == 0  # all logged: nothing reruns
+
+
+def test_runner_runs_official_liberoplus_tasks_and_says_so(checkpoint, tmp_path):
+    from lerobot_gaussianwam.envs.libero_plus import official_task_name
+
+    config = BenchmarkConfig(
+        policy_path=checkpoint, suites=["libero_object"], dimensions=["camera", "light"], levels=[1],
+        task_ids=[0], official_tasks=True, official_task_ids=[5], n_episodes=1, episode_length=2,
+        observation_size=64, output_dir=tmp_path / "run", method="tiny",
+    )
+    assert config.cells() == [("libero_object", "camera", None), ("libero_object", "light", 1)]
+    assert run_benchmark(config)["episodes_run"] == 2
+    results = {r.dimension: r for r in ResultLog(tmp_path / "run" / "episodes.jsonl").read()}
+    assert results["camera"].level is None and results["camera"].task == 5
+    assert results["camera"].task_name == official_task_name("libero_object", "camera", 5)
+    assert results["light"].level == 1
+    sources = json.loads((tmp_path / "run" / "sources.json").read_text())
+    assert sources == {"Camera": {"official LIBERO-Plus tasks": 1}, "Light": {"procedural wrappers": 1}}
+    table = (tmp_path / "run" / "table.md").read_text()
+    assert "- official LIBERO-Plus tasks: Camera" in table and "- procedural wrappers: Light" in table
 
 
 def test_runner_refuses_unknown_suites_dimensions_and_levels():
@@ -70,3 +91,5 @@ def test_runner_refuses_unknown_suites_dimensions_and_levels():
         BenchmarkConfig(dimensions=["weather"])
     with pytest.raises(ValueError, match="levels are 1..5"):
         BenchmarkConfig(levels=[0])
+    with pytest.raises(ValueError, match="add --official_tasks=true"):
+        BenchmarkConfig(official_task_ids=[0])

@@ -4,7 +4,14 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_gaussianwam.evaluation.results import EpisodeResult, ResultLog, markdown_table, success_table
+from lerobot_gaussianwam.evaluation.results import (
+    EpisodeResult,
+    ResultLog,
+    dimension_sources,
+    markdown_table,
+    sources_note,
+    success_table,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -24,6 +31,24 @@ def test_table_columns_follow_the_paper():
     assert table["Overall"] == pytest.approx(200 / 3)
     text = markdown_table({"FastWAM": table})
     assert text.splitlines()[0].startswith("| Method | LIBERO | Camera |") and "| -- |" in text
+
+
+def test_official_and_procedural_episodes_pool_per_column_and_are_told_apart(tmp_path):
+    results = [result("camera", None, True), result("camera", 2, False), result("noise", None, False),
+               result("clean", 0, True), result("robot", 0, True, episode=1)]
+    table = success_table(results)
+    assert table["Camera"] == 50.0 and table["Noise"] == 0.0 and table["LIBERO"] == 100.0
+    sources = dimension_sources(results)
+    assert sources == {"LIBERO": {"LIBERO": 2}, "Camera": {"official LIBERO-Plus tasks": 1, "procedural wrappers": 1},
+                       "Noise": {"official LIBERO-Plus tasks": 1}}
+    assert sources_note(sources).splitlines() == [
+        "- LIBERO: LIBERO", "- official LIBERO-Plus tasks: Camera, Noise", "- procedural wrappers: Camera"]
+    log = ResultLog(tmp_path / "episodes.jsonl")
+    log.path.write_text('{"suite": "libero_goal", "dimension": "light", "level": 3, "task": 1, "episode": 0, '
+                        '"success": true}\n')  # a line written before task names were logged
+    log.append(EpisodeResult("libero_goal", "camera", None, 0, 0, False, task_name="x_view_0_0_100_2_4_initstate_0"))
+    assert [(r.level, r.task_name, r.source) for r in log.read()] == [
+        (3, None, "procedural wrappers"), (None, "x_view_0_0_100_2_4_initstate_0", "official LIBERO-Plus tasks")]
 
 
 def test_log_survives_a_crash_mid_line_and_resumes(tmp_path):
@@ -47,4 +72,5 @@ def test_make_table_cli_writes_markdown_json_and_plot(tmp_path):
     run = subprocess.run([sys.executable, str(ROOT / "eval" / "make_table.py"), f"--log=GaussianWAM={log.path}",
                           f"--output_dir={out}"], capture_output=True, text=True, check=True)
     assert "| GaussianWAM | -- | -- | 66.67 |" in run.stdout
+    assert "- procedural wrappers: Robot" in (out / "table.md").read_text()
     assert (out / "table.json").is_file() and (out / "bars.png").read_bytes()[:4] == b"\x89PNG"

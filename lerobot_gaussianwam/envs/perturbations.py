@@ -429,6 +429,8 @@ PERTURBATIONS: dict[str, type[LiberoPerturbation]] = {
     for cls in (CameraPerturbation, RobotInitPerturbation, LanguagePerturbation, LightPerturbation,
                 BackgroundPerturbation, SensorNoisePerturbation, LayoutPerturbation)
 }
+# The dimensions whose official LIBERO-Plus tasks run on LIBERO's own assets (envs/libero_plus.py).
+OFFICIAL_DIMENSIONS = ("camera", "robot", "language", "noise", "layout")
 
 
 def perturb(env: gym.Env, name: str, level: int, seed: int = 0, **kwargs) -> gym.Env:

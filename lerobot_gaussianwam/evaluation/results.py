@@ -4,6 +4,9 @@ The log is append-only JSON lines, flushed and fsynced after every episode, so a
 crash loses nothing already run and a rerun skips what is done. The table has
 the columns of the paper's Table 1: LIBERO (the clean suites), the seven
 LIBERO-Plus perturbation dimensions, and Overall (over every perturbed episode).
+A perturbed episode comes either from the procedural wrappers (``level`` 1-5) or
+from one of LIBERO-Plus's official tasks (``level`` None, ``task_name`` set); the
+table says which source each column used.
 """
 
 from __future__ import annotations
@@ -29,16 +32,25 @@ COLUMNS = (
     ("Layout", "layout"),
 )
 DIMENSIONS = tuple(dimension for _, dimension in COLUMNS)
+OFFICIAL = "official LIBERO-Plus tasks"
+PROCEDURAL = "procedural wrappers"
 
 
 @dataclass(frozen=True)
 class EpisodeResult:
     suite: str  # libero_spatial, libero_object, libero_goal, libero_10
     dimension: str  # one of DIMENSIONS
-    level: int  # 0 = clean
-    task: int
+    level: int | None  # 0 = clean, 1-5 = a procedural level, None = an official LIBERO-Plus task
+    task: int  # the task's index in the suite (official tasks: among that dimension's official tasks)
     episode: int
     success: bool
+    task_name: str | None = None  # official tasks: LIBERO-Plus's task name
+
+    @property
+    def source(self) -> str:
+        if self.dimension == "clean" or self.level == 0:
+            return "LIBERO"
+        return OFFICIAL if self.level is None else PROCEDURAL
 
     @property
     def key(self) -> tuple:
@@ -92,10 +104,7 @@ def success_table(results: list[EpisodeResult]) -> dict[str, float | None]:
     every level >= 1 of their dimension, Overall every perturbed episode. None: no episode."""
     by_dimension: dict[str, list[bool]] = defaultdict(list)
     for r in results:
-        if r.dimension == "clean" or r.level == 0:
-            by_dimension["clean"].append(r.success)
-        else:
-            by_dimension[r.dimension].append(r.success)
+        by_dimension["clean" if r.source == "LIBERO" else r.dimension].append(r.success)
     table: dict[str, float | None] = {}
     for column, dimension in COLUMNS:
         runs = by_dimension.get(dimension, [])
@@ -103,6 +112,24 @@ def success_table(results: list[EpisodeResult]) -> dict[str, float | None]:
     perturbed = [s for d, runs in by_dimension.items() if d != "clean" for s in runs]
     table["Overall"] = 100.0 * sum(perturbed) / len(perturbed) if perturbed else None
     return table
+
+
+def dimension_sources(results: list[EpisodeResult]) -> dict[str, dict[str, int]]:
+    """Episodes per column and source: ``{"Camera": {"official LIBERO-Plus tasks": 40}, ...}``."""
+    columns = dict((dimension, column) for column, dimension in COLUMNS)
+    sources: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
+    for r in results:
+        sources[columns["clean" if r.source == "LIBERO" else r.dimension]][r.source] += 1
+    return {column: dict(sources[column]) for column, _ in COLUMNS if column in sources}
+
+
+def sources_note(sources: dict[str, dict[str, int]]) -> str:
+    """One line a column group per source, e.g. "official LIBERO-Plus tasks: Camera, Noise"."""
+    by_source: dict[str, list[str]] = defaultdict(list)
+    for column, counts in sources.items():
+        for source in counts:
+            by_source[source].append(column)
+    return "".join(f"- {source}: {', '.join(columns)}\n" for source, columns in by_source.items())
 
 
 def markdown_table(rows: dict[str, dict[str, float | None]]) -> str:
@@ -135,9 +162,15 @@ def save_bar_plot(path: str | Path, rows: dict[str, dict[str, float | None]]) ->
     return save_figure(fig, path)
 
 
-def write_tables(output_dir: str | Path, rows: dict[str, dict[str, float | None]]) -> None:
-    """table.md, table.json and bars.png of the given rows, each written atomically."""
+def write_tables(output_dir: str | Path, rows: dict[str, dict[str, float | None]],
+                 sources: dict[str, dict[str, int]] | None = None) -> None:
+    """table.md (with the sources under it), table.json and bars.png of the given rows,
+    and sources.json when ``sources`` is given, each written atomically."""
     output_dir = Path(output_dir)
-    atomic_write_bytes(output_dir / "table.md", markdown_table(rows).encode())
+    text = markdown_table(rows)
+    if sources:
+        text += "\nEpisodes by source:\n" + sources_note(sources)
+        atomic_write_bytes(output_dir / "sources.json", json.dumps(sources, indent=2).encode())
+    atomic_write_bytes(output_dir / "table.md", text.encode())
     atomic_write_bytes(output_dir / "table.json", json.dumps(rows, indent=2).encode())
     save_bar_plot(output_dir / "bars.png", rows)
