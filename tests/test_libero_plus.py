@@ -130,6 +130,14 @@ def test_each_official_task_changes_its_dimension_only(clean, official, dimensio
         assert len(observation["init_states"]) == 50  # the base task's init states
 
 
+def test_clean_instructions_are_lerobots_for_every_libero_task():
+    from lerobot.envs.libero import _get_suite
+
+    for name in libero_plus.SUITES:
+        for task in _get_suite(name).tasks:
+            assert libero_plus.libero_instruction(task.name) == task.language, task.name
+
+
 def test_the_language_task_instruction_is_its_bddl_paraphrase(official, clean):
     instruction = official["language"]["instruction"]
     assert "alphabet soup" in instruction and "basket" in instruction and instruction != clean["instruction"]
