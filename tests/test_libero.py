@@ -94,6 +94,32 @@ def test_each_perturbation_changes_the_scene_deterministically_and_after_every_r
     assert not differs(reset_at(wrapper), clean, "image")
 
 
+def test_layout_adds_distractor_objects_that_stand_clear_of_the_scene(libero_env, clean):
+    import mujoco
+
+    scene = libero_env._env.env
+    clean_objects = set(scene.objects_dict)
+    wrapper = perturb(libero_env, "layout", level=5, seed=4)
+    reset_at(wrapper)
+    scene, sim = libero_env._env.env, libero_env._env.env.sim
+    added = sorted(set(scene.objects_dict) - clean_objects)
+    assert len(added) == 3 and set(scene.objects_dict) >= clean_objects  # (5 + 1) // 2 of them
+    categories = {name.rsplit("_", 1)[0] for name in added}
+    assert not categories & {name.rsplit("_", 1)[0] for name in clean_objects}
+
+    def position(name):
+        return sim.data.xpos[mujoco.mj_name2id(sim.model._model, mujoco.mjtObj.mjOBJ_BODY, f"{name}_main")]
+
+    heights = [position(name)[2] for name in clean_objects]
+    for name in added:  # settled on the floor, on a spot of its own
+        assert abs(position(name)[2] - np.median(heights)) < 0.08, name
+        assert min(np.linalg.norm(position(name)[:2] - position(other)[:2]) for other in clean_objects) > 0.06, name
+    assert not libero_env._env.check_success()
+    wrapper.level = 0  # the next episode is built from the clean task file again
+    obs = reset_at(wrapper)
+    assert set(libero_env._env.env.objects_dict) == clean_objects and not differs(obs, clean, "image")
+
+
 def test_perturbations_grow_with_the_level(libero_env, clean):
     def distance(level: int) -> float:
         obs = reset_at(perturb(libero_env, "camera", level=level, seed=2))
@@ -138,7 +164,8 @@ def test_perturbations_are_reapplied_after_hard_resets(name):
         first, second = reset_at(wrapper), reset_at(wrapper)
         assert differs(first, clean, "image") and differs(second, clean, "image") and differs(first, second, "image")
         assert not differs(reset_at(perturb(env, name, level=3, seed=1)), first, "image")
-        assert not differs(reset_at(env), clean, "image")
+        # level 0 is the clean env again (for layout: built from the clean task file again)
+        assert not differs(reset_at(perturb(env, name, level=0)), clean, "image")
     finally:
         env.close()
 

@@ -19,21 +19,41 @@ Dimensions (the names of ``--env.perturbation``):
   light       intensity, direction, colour and shadows of the scene lights
   background  colour of the floor, walls and table materials, textures dropped
   noise       motion blur, gaussian noise, zoom, fog or glass blur on the agentview image
-  layout      placement shifts of the task objects
+  layout      distractor objects added on free spots, placement shifts of the objects
+
+Added objects need a new model: the layout wrapper builds the env again from an
+edited copy of the task's BDDL file (distractors.py) and carries LIBERO's init
+states over to it; a later episode without additions is built from the clean file.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import tempfile
+from dataclasses import dataclass
 from functools import cached_property
 from importlib import resources
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torchvision.transforms.v2 import functional as TF
+
+from .distractors import (
+    Distractor,
+    JointLayout,
+    carry_init_states,
+    choose_distractors,
+    footprint_radii,
+    object_positions,
+    placements,
+    with_distractors,
+    write_bddl,
+)
 
 MAX_LEVEL = 5
 AGENTVIEW = "agentview"
@@ -43,6 +63,28 @@ NOISE_KINDS = ("motion_blur", "gaussian", "zoom", "fog", "glass_blur")
 
 def dummy_action() -> np.ndarray:
     return np.array([0.0] * 6 + [-1.0])
+
+
+@dataclass
+class CleanScene:
+    """What a LIBERO env was built from, kept to carry states over and to build it again."""
+
+    bddl_file: str
+    init_states: np.ndarray | None  # [n, 1 + nq + nv]
+    joints: JointLayout
+    problem: dict  # the parsed BDDL file
+    radii: dict[str, float]  # footprint radius of each object and fixture, m
+    scratch: Path  # where the edited BDDL files go (removed with the env)
+
+    @classmethod
+    def of(cls, libero) -> CleanScene:
+        from libero.libero.envs.bddl_utils import robosuite_parse_problem
+
+        sim = libero._env.env.sim
+        libero._perturbation_scratch = tempfile.TemporaryDirectory(prefix="libero_scene_")
+        return cls(libero._task_bddl_file, libero._init_states, JointLayout.of(sim.model._model),
+                   robosuite_parse_problem(libero._task_bddl_file),
+                   footprint_radii(sim.model._model, sim.data._data), Path(libero._perturbation_scratch.name))
 
 
 class LiberoPerturbation(gym.Wrapper):
@@ -74,14 +116,15 @@ class LiberoPerturbation(gym.Wrapper):
     # -- the reset protocol
 
     def reset(self, *, seed=None, options=None):
+        self.rng = np.random.default_rng([self.seed, self.episode])
+        self.episode += 1
+        self._build_scene(self.added_objects() if self.level > 0 else [])
         settle_steps = self.libero.num_steps_wait
         self.libero.num_steps_wait = 0
         try:
             obs, info = self.env.reset(seed=seed, options=options)
         finally:
             self.libero.num_steps_wait = settle_steps
-        self.rng = np.random.default_rng([self.seed, self.episode])
-        self.episode += 1
         self._restore_model()
         self.sim.forward()
         if self.level > 0:
@@ -100,6 +143,10 @@ class LiberoPerturbation(gym.Wrapper):
 
     # -- what a dimension changes
 
+    def added_objects(self) -> list[Distractor]:
+        """Objects to add to the scene's BDDL file for this episode; level > 0 only."""
+        return []
+
     def apply(self, sim) -> None:
         """Change the simulator (model or state) for this episode; level > 0 only."""
 
@@ -114,6 +161,47 @@ class LiberoPerturbation(gym.Wrapper):
         array = getattr(self.sim.model, field)
         self.libero._perturbation_clean_values.setdefault((field, index), np.array(array[index], copy=True))
         array[index] = value
+
+    # An added object needs a new model, built from an edited BDDL file; the clean file, its
+    # init states and joint layout also live on the inner env, so that the next episode
+    # without additions (of any wrapper) is built from the clean file again.
+
+    @property
+    def clean_scene(self) -> CleanScene:
+        inner = self.libero
+        if getattr(inner, "_perturbation_clean_scene", None) is None:
+            inner._ensure_env()
+            inner._perturbation_clean_scene = CleanScene.of(inner)
+        return inner._perturbation_clean_scene
+
+    def _build_scene(self, added: list[Distractor]) -> None:
+        inner, clean = self.libero, self.clean_scene
+        if not added:
+            if inner._task_bddl_file != clean.bddl_file:
+                self._rebuild(clean.bddl_file, added)
+            return
+        text = with_distractors(Path(clean.bddl_file).read_text(), added)
+        name = f"{Path(clean.bddl_file).stem}_{hashlib.sha256(text.encode()).hexdigest()[:12]}.bddl"
+        # LIBERO places every object at build time with np.random; seeded, the build repeats.
+        np.random.seed(int(self.rng.integers(2**31)))
+        self._rebuild(str(write_bddl(clean.scratch / name, text)), added)
+
+    def _rebuild(self, bddl_file: str, added: list[Distractor]) -> None:
+        inner, clean = self.libero, self.clean_scene
+        inner.close()
+        inner._task_bddl_file = bddl_file
+        inner._ensure_env()
+        inner._init_states = clean.init_states
+        if added and clean.init_states is not None:
+            sim = inner._env.env.sim
+            inner._init_states = carry_init_states(clean.init_states, clean.joints, JointLayout.of(sim.model._model),
+                                                   sim.get_state().flatten())
+        if not inner.hard_reset:
+            # LIBERO's first soft reset after a build settles differently from the later ones
+            # (which a freshly made env's user sees from its second episode on): spend it here.
+            init_state_id = inner.init_state_id
+            inner.reset()
+            inner.init_state_id = init_state_id
 
     def _restore_model(self) -> None:
         model, inner = self.sim.model, self.libero
@@ -402,18 +490,31 @@ class SensorNoisePerturbation(LiberoPerturbation):
 
 
 class LayoutPerturbation(LiberoPerturbation):
-    """Shifts every task object on the table by up to 1 cm x level in x and y, and turns it
-    about the vertical by up to 6 deg x level, before the scene settles."""
+    """Adds (level + 1) // 2 distractor objects (LIBERO groceries not in the scene, on free
+    spots of the table; see distractors.py), then shifts every other free object by up to
+    1 cm x level in x and y and turns it about the vertical by up to 6 deg x level, before
+    the scene settles. The additions rebuild the env from an edited BDDL file each episode."""
 
     name = "layout"
+    added: list[Distractor] = []
+
+    def added_objects(self) -> list[Distractor]:
+        clean, inner = self.clean_scene, self.libero
+        positions = None
+        if clean.init_states is not None:  # this episode's init state says where things are
+            state = clean.init_states[inner.init_state_id % len(clean.init_states)]
+            positions = object_positions(placements(clean.problem), clean.joints, state)
+        self.added = choose_distractors(clean.problem, (self.level + 1) // 2, self.rng, clean.radii, positions)
+        return self.added
 
     def apply(self, sim) -> None:
         import mujoco
 
         model, data, rng, s = sim.model, sim.data, self.rng, self.level
+        added = tuple(f"{d.name}_joint" for d in self.added)
         for j in range(model.njnt):
-            if model.jnt_type[j] != mujoco.mjtJoint.mjJNT_FREE:
-                continue
+            if model.jnt_type[j] != mujoco.mjtJoint.mjJNT_FREE or model.joint(j).name.startswith(added):
+                continue  # the distractors stand on free spots already
             address = int(model.jnt_qposadr[j])
             data.qpos[address:address + 2] += 0.01 * s * rng.uniform(-1.0, 1.0, size=2)
             angle = math.radians(6.0 * s) * rng.uniform(-1.0, 1.0)
