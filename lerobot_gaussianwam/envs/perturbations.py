@@ -496,7 +496,7 @@ class LayoutPerturbation(LiberoPerturbation):
     the scene settles. The additions rebuild the env from an edited BDDL file each episode."""
 
     name = "layout"
-    added: list[Distractor] = []
+    added: tuple[Distractor, ...] = ()  # this episode's distractors
 
     def added_objects(self) -> list[Distractor]:
         clean, inner = self.clean_scene, self.libero
@@ -504,8 +504,8 @@ class LayoutPerturbation(LiberoPerturbation):
         if clean.init_states is not None:  # this episode's init state says where things are
             state = clean.init_states[inner.init_state_id % len(clean.init_states)]
             positions = object_positions(placements(clean.problem), clean.joints, state)
-        self.added = choose_distractors(clean.problem, (self.level + 1) // 2, self.rng, clean.radii, positions)
-        return self.added
+        self.added = tuple(choose_distractors(clean.problem, (self.level + 1) // 2, self.rng, clean.radii, positions))
+        return list(self.added)
 
     def apply(self, sim) -> None:
         import mujoco
