@@ -24,7 +24,7 @@ from functools import partial
 import gymnasium as gym
 from lerobot.envs.configs import EnvConfig, LiberoEnv
 
-from .perturbations import MAX_LEVEL, NOISE_KINDS, OFFICIAL_DIMENSIONS, PERTURBATIONS, perturb
+from .perturbations import MAX_LEVEL, NOISE_KINDS, PERTURBATIONS, check_official_dimension, perturb
 
 
 def _wrapped(factory, perturbation: str, level: int, seed: int, kwargs: dict):
@@ -79,11 +79,7 @@ class LiberoPlusOfficialEnv(LiberoEnv):
 
     def __post_init__(self):
         super().__post_init__()
-        if self.perturbation in ("light", "background"):
-            raise ValueError(f"LIBERO-Plus's official {self.perturbation} tasks need its own assets, which are not "
-                             f"on PyPI; use --env.type=libero_perturbed --env.perturbation={self.perturbation}")
-        if self.perturbation not in OFFICIAL_DIMENSIONS:
-            raise ValueError(f"--env.perturbation={self.perturbation!r} is not one of {list(OFFICIAL_DIMENSIONS)}")
+        check_official_dimension(self.perturbation)
         if "," in self.task:
             raise ValueError(f"--env.type=libero_plus_official takes one suite, got --env.task={self.task!r}")
 

@@ -74,17 +74,14 @@ class CleanScene:
     joints: JointLayout
     problem: dict  # the parsed BDDL file
     radii: dict[str, float]  # footprint radius of each object and fixture, m
-    scratch: Path  # where the edited BDDL files go (removed with the env)
 
     @classmethod
     def of(cls, libero) -> CleanScene:
         from libero.libero.envs.bddl_utils import robosuite_parse_problem
 
         sim = libero._env.env.sim
-        libero._perturbation_scratch = tempfile.TemporaryDirectory(prefix="libero_scene_")
         return cls(libero._task_bddl_file, libero._init_states, JointLayout.of(sim.model._model),
-                   robosuite_parse_problem(libero._task_bddl_file),
-                   footprint_radii(sim.model._model, sim.data._data), Path(libero._perturbation_scratch.name))
+                   robosuite_parse_problem(libero._task_bddl_file), footprint_radii(sim.model._model, sim.data._data))
 
 
 class LiberoPerturbation(gym.Wrapper):
@@ -182,9 +179,12 @@ class LiberoPerturbation(gym.Wrapper):
             return
         text = with_distractors(Path(clean.bddl_file).read_text(), added)
         name = f"{Path(clean.bddl_file).stem}_{hashlib.sha256(text.encode()).hexdigest()[:12]}.bddl"
+        if getattr(inner, "_perturbation_scratch", None) is None:  # edited files live as long as the env
+            inner._perturbation_scratch = tempfile.TemporaryDirectory(prefix="libero_scene_")
+        path = write_bddl(Path(inner._perturbation_scratch.name) / name, text)
         # LIBERO places every object at build time with np.random; seeded, the build repeats.
         np.random.seed(int(self.rng.integers(2**31)))
-        self._rebuild(str(write_bddl(clean.scratch / name, text)), added)
+        self._rebuild(str(path), added)
 
     def _rebuild(self, bddl_file: str, added: list[Distractor]) -> None:
         inner, clean = self.libero, self.clean_scene
@@ -530,8 +530,19 @@ PERTURBATIONS: dict[str, type[LiberoPerturbation]] = {
     for cls in (CameraPerturbation, RobotInitPerturbation, LanguagePerturbation, LightPerturbation,
                 BackgroundPerturbation, SensorNoisePerturbation, LayoutPerturbation)
 }
-# The dimensions whose official LIBERO-Plus tasks run on LIBERO's own assets (envs/libero_plus.py).
+# The dimensions whose official LIBERO-Plus tasks run on LIBERO's own assets (envs/libero_plus.py);
+# the others' need LIBERO-Plus's own assets, which are on the Hub only.
 OFFICIAL_DIMENSIONS = ("camera", "robot", "language", "noise", "layout")
+NEED_LIBERO_PLUS_ASSETS = ("light", "background")
+
+
+def check_official_dimension(dimension: str) -> None:
+    """Raise a ValueError that says why, unless LIBERO-Plus's official ``dimension`` tasks run here."""
+    if dimension in NEED_LIBERO_PLUS_ASSETS:
+        raise ValueError(f"LIBERO-Plus's official {dimension} tasks need its own assets, which are not on PyPI; "
+                         f"use --env.type=libero_perturbed --env.perturbation={dimension}")
+    if dimension not in OFFICIAL_DIMENSIONS:
+        raise ValueError(f"--env.perturbation={dimension!r} is not one of {list(OFFICIAL_DIMENSIONS)}")
 
 
 def perturb(env: gym.Env, name: str, level: int, seed: int = 0, **kwargs) -> gym.Env:

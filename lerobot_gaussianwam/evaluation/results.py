@@ -32,6 +32,7 @@ COLUMNS = (
     ("Layout", "layout"),
 )
 DIMENSIONS = tuple(dimension for _, dimension in COLUMNS)
+CLEAN = "LIBERO"  # the sources of an episode
 OFFICIAL = "official LIBERO-Plus tasks"
 PROCEDURAL = "procedural wrappers"
 
@@ -44,12 +45,12 @@ class EpisodeResult:
     task: int  # the task's index in the suite (official tasks: among that dimension's official tasks)
     episode: int
     success: bool
-    task_name: str | None = None  # official tasks: LIBERO-Plus's task name
+    task_name: str | None = None  # the task's name (LIBERO's, or LIBERO-Plus's for an official task)
 
     @property
     def source(self) -> str:
         if self.dimension == "clean" or self.level == 0:
-            return "LIBERO"
+            return CLEAN
         return OFFICIAL if self.level is None else PROCEDURAL
 
     @property
@@ -104,7 +105,7 @@ def success_table(results: list[EpisodeResult]) -> dict[str, float | None]:
     every level >= 1 of their dimension, Overall every perturbed episode. None: no episode."""
     by_dimension: dict[str, list[bool]] = defaultdict(list)
     for r in results:
-        by_dimension["clean" if r.source == "LIBERO" else r.dimension].append(r.success)
+        by_dimension["clean" if r.source == CLEAN else r.dimension].append(r.success)
     table: dict[str, float | None] = {}
     for column, dimension in COLUMNS:
         runs = by_dimension.get(dimension, [])
@@ -119,12 +120,12 @@ def dimension_sources(results: list[EpisodeResult]) -> dict[str, dict[str, int]]
     columns = dict((dimension, column) for column, dimension in COLUMNS)
     sources: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
     for r in results:
-        sources[columns["clean" if r.source == "LIBERO" else r.dimension]][r.source] += 1
+        sources[columns["clean" if r.source == CLEAN else r.dimension]][r.source] += 1
     return {column: dict(sources[column]) for column, _ in COLUMNS if column in sources}
 
 
 def sources_note(sources: dict[str, dict[str, int]]) -> str:
-    """One line a column group per source, e.g. "official LIBERO-Plus tasks: Camera, Noise"."""
+    """One markdown line per source naming its columns, e.g. "- official LIBERO-Plus tasks: Camera, Noise"."""
     by_source: dict[str, list[str]] = defaultdict(list)
     for column, counts in sources.items():
         for source in counts:

@@ -170,4 +170,4 @@ def run_benchmark(config: BenchmarkConfig, runner: PolicyRunner | None = None) -
     results = log.read()
     rows = {config.method: success_table(results)}
     write_tables(config.output_dir, rows, sources=dimension_sources(results))
-    return {"episodes_run": ran, "episodes_logged": len(log.read()), "table": rows[config.method]}
+    return {"episodes_run": ran, "episodes_logged": len(results), "table": rows[config.method]}
