@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import lerobot_gaussianwam  # noqa: F401  (sets LIBERO up offline)
+from lerobot_gaussianwam.cache import atomic_write_bytes
 from lerobot_gaussianwam.envs.distractors import (
     DISTRACTOR_RADIUS,
     Distractor,
@@ -15,7 +16,6 @@ from lerobot_gaussianwam.envs.distractors import (
     free_spots,
     placements,
     with_distractors,
-    write_bddl,
 )
 
 TASK = "libero_spatial/pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate.bddl"
@@ -37,7 +37,8 @@ def parse(path: Path) -> dict:
 def test_the_edited_bddl_declares_places_and_keeps_everything_else(bddl_file, tmp_path):
     clean = parse(bddl_file)
     added = [Distractor("ketchup_91", "ketchup", "main_table", 0.1, -0.2), Distractor("milk_92", "milk", "main_table", -0.15, 0.0)]
-    problem = parse(write_bddl(tmp_path / "edited.bddl", with_distractors(bddl_file.read_text(), added)))
+    atomic_write_bytes(tmp_path / "edited.bddl", with_distractors(bddl_file.read_text(), added).encode())
+    problem = parse(tmp_path / "edited.bddl")
     assert problem["objects"]["ketchup"] == ["ketchup_91"] and problem["objects"]["milk"] == ["milk_92"]
     assert ["on", "ketchup_91", "main_table_ketchup_91_distractor_region"] in problem["initial_state"]
     region = problem["regions"]["main_table_milk_92_distractor_region"]

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -205,11 +204,3 @@ def carry_init_states(states: np.ndarray,  # [n, 1 + nq_old + nv_old]
         new_start, new_end = new.qvel[name]
         carried[:, 1 + new.nq + new_start:1 + new.nq + new_end] = states[:, 1 + old.nq + start:1 + old.nq + end]
     return carried
-
-
-def write_bddl(path: Path, text: str) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_suffix(".tmp")
-    temporary.write_text(text)
-    temporary.replace(path)
-    return path

@@ -56,12 +56,12 @@ def default_config_dir() -> Path:
     return own_config_dir()
 
 
-def own_config_dir() -> Path:
-    """One config directory per installation (keyed by hf-libero's location), so two
+def own_config_dir(package: str = "libero") -> Path:
+    """One config directory per installation of ``package`` (keyed by its location), so two
     environments on one machine never rewrite each other's paths."""
-    package_dir = libero_package_dir()
+    package_dir = libero_package_dir(package)
     key = hashlib.sha256(str(package_dir).encode()).hexdigest()[:12] if package_dir else "none"
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "lerobot_gaussianwam" / "libero" / key
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "lerobot_gaussianwam" / package / key
 
 
 def config_yaml(package_dir: Path, assets: Path) -> str:

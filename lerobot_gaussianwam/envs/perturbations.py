@@ -43,6 +43,7 @@ import torch
 import torch.nn.functional as F
 from torchvision.transforms.v2 import functional as TF
 
+from ..cache import atomic_write_bytes
 from .distractors import (
     Distractor,
     JointLayout,
@@ -52,7 +53,6 @@ from .distractors import (
     object_positions,
     placements,
     with_distractors,
-    write_bddl,
 )
 
 MAX_LEVEL = 5
@@ -181,7 +181,8 @@ class LiberoPerturbation(gym.Wrapper):
         name = f"{Path(clean.bddl_file).stem}_{hashlib.sha256(text.encode()).hexdigest()[:12]}.bddl"
         if getattr(inner, "_perturbation_scratch", None) is None:  # edited files live as long as the env
             inner._perturbation_scratch = tempfile.TemporaryDirectory(prefix="libero_scene_")
-        path = write_bddl(Path(inner._perturbation_scratch.name) / name, text)
+        path = Path(inner._perturbation_scratch.name) / name
+        atomic_write_bytes(path, text.encode())
         # LIBERO places every object at build time with np.random; seeded, the build repeats.
         np.random.seed(int(self.rng.integers(2**31)))
         self._rebuild(str(path), added)
