@@ -22,7 +22,7 @@ import torch
 from lerobot.policies.fastwam.modeling_fastwam import FastWAMPolicy
 
 from lerobot_gaussianwam.distillation import TARGET_KEYS
-from lerobot_gaussianwam.export import export_fastwam, plain_fastwam_config
+from lerobot_gaussianwam.distillation.export import export_plain_policy
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.modeling_gaussianwam_fastwam import GaussianWamFastWamPolicy
 from lerobot_gaussianwam.policies.tiny_wan import tiny_wan_components
@@ -82,7 +82,7 @@ def main() -> None:
     torch.manual_seed(0)
     ours = GaussianWamFastWamPolicy(config)
     with tiny_wan_components():
-        base = FastWAMPolicy(plain_fastwam_config(config))
+        base = FastWAMPolicy(config.plain_config())
     base.load_state_dict({k: v for k, v in ours.state_dict().items() if not k.startswith("distill_heads.")})
     optimizers = {
         name: torch.optim.AdamW(policy.get_optim_params(), lr=1e-4) for name, policy in (("ours", ours), ("base", base))
@@ -99,7 +99,7 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         ours.save_pretrained(Path(tmp) / "trained")
-        exported_dir = export_fastwam(Path(tmp) / "trained", Path(tmp) / "exported")
+        exported_dir = export_plain_policy(Path(tmp) / "trained", Path(tmp) / "exported")
         with tiny_wan_components():
             exported = FastWAMPolicy.from_pretrained(exported_dir)
     # `base` is a plain fastwam built directly, holding the same weights.

@@ -21,7 +21,7 @@ from .report.figures import save_teacher_figure
 from .sim.mujoco_cameras import CameraRenderer
 from .sim.tabletop import CAMERAS, make_tabletop
 from .teacher.config import TeacherConfig
-from .teacher.layout import fastwam_layout
+from .policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import fastwam_layout
 from .teacher.pipeline import GaussianTeacher, TeacherResult
 from .teachers.sim import sim_teacher_inputs
 
@@ -59,7 +59,7 @@ def run_demo(config: DemoConfig) -> Path:
     start = time.perf_counter()
     result = teacher(**inputs)
     seconds = time.perf_counter() - start
-    tokens = fastwam_layout(num_views=len(CAMERAS)).compose(result.targets)
+    tokens = fastwam_layout([f"observation.images.{name}" for name in CAMERAS]).compose(result.targets)
 
     obs = result.observation
     path = save_teacher_figure(

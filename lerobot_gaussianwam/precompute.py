@@ -1,9 +1,11 @@
 """The preprocessing pass: Gaussian targets for every frame of a LeRobotDataset.
 
     lerobot-gaussianwam-precompute --dataset.repo_id=local/tabletop --dataset.root=outputs/tabletop \\
-        --teacher.geometry=sim --teacher.semantic=sim --layout=fastwam --batch_size=16
+        --policy.type=gaussianwam_fastwam --teacher.geometry=sim --teacher.semantic=sim --batch_size=16
 
-Frames are processed shard by shard; each shard is fitted in the same batches
+The targets are composed on the token layout of the policy they are for, in
+the order that policy tiles its cameras: ``--policy.type=...`` with the same
+``--policy.*`` flags as training, or ``--policy.path=`` a checkpoint. Frames are processed shard by shard; each shard is fitted in the same batches
 on every run and written atomically, so a rerun skips finished shards and an
 interrupted pass, rerun, gives the same cache as an uninterrupted one. With
 ``--num_shards=N --shard_index=i`` (or under ``accelerate launch``, one share
@@ -14,30 +16,24 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import draccus
 import torch
+from lerobot.configs import PreTrainedConfig, parser
 from safetensors.torch import save
 from tqdm import tqdm
 
 from . import __version__
-from .cache import (
-    CacheError,
-    CacheManifest,
-    atomic_write_bytes,
-    dataset_identity,
-    layout_dict,
-    save_manifest,
-    shard_name,
-    shard_tensors,
-    write_shard,
-)
+from .cache import CacheError, CacheManifest, dataset_identity, save_manifest, shard_name, shard_tensors, write_shard
+from .distillation.config import DistillationConfig, configured_for_dataset
+from .files import atomic_write_bytes
 from .report.figures import save_teacher_figure
 from .teacher.config import TeacherConfig
-from .teacher.layout import make_layout
+from .teacher.layout import TokenLayout, layout_dict
 from .teacher.pipeline import GaussianTeacher, TeacherResult
 from .teacher.targets import TargetMaps
 from .teachers.clip import CLIP_MODEL_ID, ClipSemanticTeacher
@@ -67,10 +63,11 @@ class TeacherArgs:
 @dataclass
 class PrecomputeConfig:
     dataset: DatasetArgs = field(default_factory=DatasetArgs)
-    # `observation.images.*` keys in the policy's order; default: all, sorted (as FastWAM sorts them).
-    cameras: list[str] | None = None
+    # The GaussianWAM policy the targets are for: its token layout and camera order.
+    policy: PreTrainedConfig | None = None
     teacher: TeacherArgs = field(default_factory=TeacherArgs)
-    layout: str = "fastwam"
+    # Also store the teachers' own maps on the token grid (what distill_mode=direct_2d trains on).
+    direct_2d: bool = False
     output_dir: Path | None = None  # default: <dataset root>/gaussian_cache
     batch_size: int = 16
     shard_size: int = 256
@@ -79,17 +76,27 @@ class PrecomputeConfig:
     shard_index: int = 0
     report_frames: int = 3  # frames pictured in the quality report
 
+    @classmethod
+    def __get_path_fields__(cls) -> list[str]:
+        return ["policy"]  # --policy.path=CHECKPOINT, resolved by main()
 
-def _check_config(config: PrecomputeConfig, meta) -> list[str]:
+
+def policy_layout(policy: PreTrainedConfig | None, meta) -> TokenLayout:
+    """The token layout (camera order included) of the policy the targets are for,
+    with the dataset's cameras, exactly as the policy will see them in training."""
+    if policy is None:
+        raise ValueError("the pass composes its targets for a policy: pass --policy.type=gaussianwam_fastwam (with the "
+                         "--policy.* flags you will train with) or --policy.path=CHECKPOINT")
+    if not isinstance(policy, DistillationConfig):
+        raise ValueError(f"policy type {policy.type!r} has no Gaussian token layout; use a GaussianWAM policy type")
+    return configured_for_dataset(policy, meta).token_layout
+
+
+def _check_config(config: PrecomputeConfig, meta) -> None:
     if config.teacher.geometry not in GEOMETRY_TEACHERS:
         raise ValueError(f"geometry teacher {config.teacher.geometry!r} is not available; choose one of {list(GEOMETRY_TEACHERS)}")
     if config.teacher.semantic not in SEMANTIC_TEACHERS:
         raise ValueError(f"semantic teacher {config.teacher.semantic!r} is not available; choose one of {list(SEMANTIC_TEACHERS)}")
-    available = sorted(meta.camera_keys)
-    cameras = list(config.cameras) if config.cameras else available
-    unknown = [c for c in cameras if c not in available]
-    if unknown:
-        raise ValueError(f"cameras {unknown} are not in dataset {meta.repo_id}; it has {available}")
     mask = config.teacher.fit.geometry
     if config.teacher.geometry == "vggt" and mask.mode == "absolute" and mask.threshold < 1.0:
         # VGGT's confidences are 1 + exp(.) >= 1: an absolute threshold below 1 would keep every cell.
@@ -97,10 +104,9 @@ def _check_config(config: PrecomputeConfig, meta) -> list[str]:
                          "are >= 1); use --teacher.fit.geometry.mode=quantile or a threshold above 1")
     if not 0 <= config.shard_index < config.num_shards:
         raise ValueError(f"shard_index must be in 0..{config.num_shards - 1}, got {config.shard_index}")
-    return cameras
 
 
-def _fingerprint(config: PrecomputeConfig, meta, cameras: list[str], layout, clip: ClipSemanticTeacher | None) -> dict:
+def _fingerprint(config: PrecomputeConfig, meta, layout: TokenLayout, clip: ClipSemanticTeacher | None) -> dict:
     fit = dataclasses.asdict(config.teacher.fit)
     fit.pop("compile")  # how it ran, not what it computes
     teachers = {"geometry": config.teacher.geometry, "semantic": config.teacher.semantic}
@@ -110,11 +116,12 @@ def _fingerprint(config: PrecomputeConfig, meta, cameras: list[str], layout, cli
         teachers |= {"clip_model": clip.model_id, "projection_seed": config.teacher.projection_seed}
     return {
         "dataset": dataset_identity(meta),
-        "cameras": cameras,
+        "cameras": list(layout.cameras),
         "teachers": teachers,
         "teacher_config": fit,
         "projection_hash": clip.projection_hash if clip is not None else None,  # sim codes need none
         "layout": layout_dict(layout),
+        "direct_2d": config.direct_2d,
         "package_version": __version__,
     }
 
@@ -167,8 +174,9 @@ def run_precompute(config: PrecomputeConfig) -> dict:
 
     dataset = LeRobotDataset(config.dataset.repo_id, root=config.dataset.root)
     meta = dataset.meta
-    cameras = _check_config(config, meta)
-    layout = make_layout(config.layout, num_views=len(cameras))
+    _check_config(config, meta)
+    layout = policy_layout(config.policy, meta)
+    cameras = list(layout.cameras)
     output = Path(config.output_dir) if config.output_dir else Path(meta.root) / "gaussian_cache"
     clip = None
     if config.teacher.semantic == "clip":
@@ -178,8 +186,9 @@ def run_precompute(config: PrecomputeConfig) -> dict:
         if clip.grid_size != config.teacher.fit.grid_size:
             raise ValueError(f"CLIP gives a {clip.grid_size}x{clip.grid_size} token grid, the teacher grid is {config.teacher.fit.grid_size}")
     manifest = CacheManifest(
-        fingerprint=_fingerprint(config, meta, cameras, layout, clip), shard_size=config.shard_size,
+        fingerprint=_fingerprint(config, meta, layout, clip), shard_size=config.shard_size,
         num_frames=meta.total_frames, layout=layout_dict(layout), feature_dim=config.teacher.fit.feature_dim,
+        direct_2d=config.direct_2d,
     )
     if (output / "manifest.json").exists():
         existing = CacheManifest.read(output)
@@ -238,7 +247,8 @@ def run_precompute(config: PrecomputeConfig) -> dict:
                 if len(pictures) < config.report_frames:
                     pictures.append((begin, frames[0] if frames else dataset[begin], result))
                 bar.update(end - begin)
-            tensors = shard_tensors(torch.arange(first, stop), _cat(gaussian_parts), _cat(direct_parts))
+            direct = _cat(direct_parts) if config.direct_2d else None
+            tensors = shard_tensors(torch.arange(first, stop), _cat(gaussian_parts), direct)
             write_shard(output, k, {n: t.cpu() for n, t in tensors.items()}, manifest.digest)
     seconds = time.perf_counter() - start_time
 
@@ -250,6 +260,7 @@ def run_precompute(config: PrecomputeConfig) -> dict:
         "shards_skipped": len(mine) - len(todo),
         "seconds": seconds,
         "frames_per_second": stats.frames / seconds if stats.frames and seconds > 0 else None,
+        "direct_2d": config.direct_2d,
         **_sizes(output, manifest),
         "quality": stats.summary(),
     }
@@ -295,7 +306,8 @@ def print_summary(summary: dict) -> None:
         f"({summary['shards_written']} written, {summary['shards_skipped']} already done)",
         f"throughput         {fps:.2f} frames/s over {summary['seconds']:.1f} s" if fps else "throughput         nothing to do",
         f"size per frame     {summary['bytes_per_frame_gaussian'] / 1024:.1f} KB of Gaussian targets, "
-        f"{summary['bytes_per_frame_on_disk'] / 1024:.1f} KB on disk with the direct 2D maps",
+        f"{summary['bytes_per_frame_on_disk'] / 1024:.1f} KB on disk"
+        + (" with the direct 2D maps" if summary["direct_2d"] else ""),
     ]
     if q["frames"]:
         lines += [
@@ -307,9 +319,19 @@ def print_summary(summary: dict) -> None:
     print("\n".join(lines))
 
 
+def parse_cli(args: list[str]) -> PrecomputeConfig:
+    """The pass's config from its command line; ``--policy.path=CHECKPOINT`` (with any
+    ``--policy.*`` overrides) reads the policy's config from a checkpoint, as lerobot-train does."""
+    policy_path = parser.get_path_arg("policy", args)
+    config = draccus.parse(PrecomputeConfig, args=parser.filter_path_args(["policy"], args))
+    if policy_path:
+        config.policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=parser.get_cli_overrides("policy", args))
+    return config
+
+
 def main(argv: list[str] | None = None) -> None:
-    config = draccus.parse(PrecomputeConfig, args=argv)
     try:
+        config = parse_cli(sys.argv[1:] if argv is None else argv)
         summary = run_precompute(config)
     except ValueError as error:  # CacheError included
         print(f"lerobot-gaussianwam-precompute: {error}")

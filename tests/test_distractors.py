@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import lerobot_gaussianwam  # noqa: F401  (sets LIBERO up offline)
-from lerobot_gaussianwam.cache import atomic_write_bytes
+from lerobot_gaussianwam.files import atomic_write_bytes
 from lerobot_gaussianwam.envs.distractors import (
     DISTRACTOR_RADIUS,
     Distractor,

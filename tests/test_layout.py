@@ -1,8 +1,11 @@
 import pytest
 import torch
 
-from lerobot_gaussianwam.teacher.layout import TokenLayout, cosmos_layout, fastwam_layout, make_layout
+from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import fastwam_layout
+from lerobot_gaussianwam.teacher.layout import TokenLayout, layout_dict
 from lerobot_gaussianwam.teacher.targets import TargetMaps
+
+TWO_CAMERAS = ["observation.images.front", "observation.images.side"]
 
 
 def maps_with_view_values(views=2, grid=14, channels=4):
@@ -17,7 +20,7 @@ def maps_with_view_values(views=2, grid=14, channels=4):
 
 
 def test_fastwam_layout_puts_two_views_side_by_side_on_7_by_14_tokens():
-    layout = fastwam_layout(num_views=2)
+    layout = fastwam_layout(TWO_CAMERAS)
     assert layout.token_grid == (1, 7, 14) and layout.num_tokens == 98
     tokens = layout.compose(maps_with_view_values())
     assert tokens.depth.shape == (1, 1, 7, 14) and tokens.semantic.shape == (1, 1, 7, 14, 4)
@@ -25,8 +28,20 @@ def test_fastwam_layout_puts_two_views_side_by_side_on_7_by_14_tokens():
     assert tokens.valid.all()
 
 
-def test_cosmos_layout_keeps_each_view_a_14_by_14_frame():
-    layout = cosmos_layout(num_views=2)
+def test_fastwam_layout_tiles_the_cameras_in_sorted_key_order_at_any_count():
+    layout = fastwam_layout(["observation.images.image2", "observation.images.image"])
+    assert layout.cameras == ("observation.images.image", "observation.images.image2")
+    three = fastwam_layout(["observation.images.head_camera", "observation.images.left_camera",
+                            "observation.images.right_camera"], image_size=(224, 672))
+    assert three.token_grid == (1, 7, 21) and three.view_tokens == (7, 7)
+    tokens = three.compose(maps_with_view_values(views=3))
+    assert [tokens.depth[0, 0, 0, 7 * v].item() for v in range(3)] == [1.0, 2.0, 3.0]
+    assert layout_dict(three) == {"name": "fastwam", "frames": [[0, 1, 2]], "view_tokens": [7, 7],
+                                  "cameras": list(three.cameras)}
+
+
+def test_a_layout_of_one_frame_per_view_keeps_each_view_whole():
+    layout = TokenLayout("per_view", ((0,), (1,)), (14, 14), ("observation.images.wrist", "observation.images.agent"))
     assert layout.token_grid == (2, 14, 14)
     maps = maps_with_view_values()
     maps.depth[0, 1, 3, 5] = 7.0
@@ -44,7 +59,7 @@ def test_pooling_averages_valid_cells_only_and_needs_a_majority():
     # Token (0, 1) of view 0: only one of four cells valid -> token invalid.
     maps.valid[0, 0, 0:2, 2:4] = False
     maps.valid[0, 0, 0, 2] = True
-    tokens = fastwam_layout().compose(maps)
+    tokens = fastwam_layout(TWO_CAMERAS).compose(maps)
     assert tokens.depth[0, 0, 0, 0].item() == pytest.approx(2.0)
     assert tokens.valid[0, 0, 0, 0] and not tokens.valid[0, 0, 0, 1]
     assert tokens.depth[0, 0, 0, 1] == 0 and (tokens.semantic[0, 0, 0, 1] == 0).all()
@@ -52,13 +67,13 @@ def test_pooling_averages_valid_cells_only_and_needs_a_majority():
 
 def test_layout_errors():
     with pytest.raises(ValueError, match="expects 2 views, the targets have 3"):
-        fastwam_layout(num_views=2).compose(maps_with_view_values(views=3))
-    with pytest.raises(ValueError, match="unknown layout 'grid'"):
-        make_layout("grid")
+        fastwam_layout(TWO_CAMERAS).compose(maps_with_view_values(views=3))
     with pytest.raises(ValueError, match="each view 0..V-1 once"):
         TokenLayout("broken", ((0, 0),), (7, 7))
-    with pytest.raises(ValueError, match="does not split"):
-        fastwam_layout(num_views=3, image_size=(224, 448))
+    with pytest.raises(ValueError, match=r"cameras \['a', 'a'\] must name its 2 views once each"):
+        TokenLayout("broken", ((0, 1),), (7, 7), ("a", "a"))
+    with pytest.raises(ValueError, match="image size 224x448 does not split into 3 views of 32-px tokens"):
+        fastwam_layout(["a", "b", "c"], image_size=(224, 448))
 
 
 def test_direct_teacher_maps_are_valid_on_geometry_only():
@@ -72,5 +87,5 @@ def test_direct_teacher_maps_are_valid_on_geometry_only():
     assert torch.equal(maps.valid, geo) and torch.isfinite(maps.depth).all()
     torch.testing.assert_close(maps.semantic[geo], features[geo])
     assert (maps.depth[~geo] == 0).all()
-    tokens = fastwam_layout().compose(maps)
+    tokens = fastwam_layout(TWO_CAMERAS).compose(maps)
     assert tokens.valid.shape == (1, 1, 7, 14)

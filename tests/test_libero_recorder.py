@@ -81,31 +81,32 @@ def test_depth_and_cameras_reproject_between_the_two_cameras(recorded):
 
 def test_the_pass_runs_on_the_recorded_dataset(recorded, tmp_path):
     from lerobot_gaussianwam.cache import GaussianCache
-    from lerobot_gaussianwam.distillation import TARGET_KEYS
+    from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import (
+        GaussianWamFastWamConfig,
+        fastwam_layout,
+    )
     from lerobot_gaussianwam.precompute import DatasetArgs, PrecomputeConfig, TeacherArgs, run_precompute
     from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
+    from lerobot_gaussianwam.teacher.pipeline import GaussianTeacher
+    from lerobot_gaussianwam.teacher.targets import targets_from_teacher_maps
+    from lerobot_gaussianwam.teachers.sim import sim_teacher_batch
 
     config = PrecomputeConfig(
         dataset=DatasetArgs(repo_id="local/libero", root=recorded), output_dir=tmp_path / "cache", batch_size=6,
+        policy=GaussianWamFastWamConfig(preset="tiny", device="cpu"), direct_2d=True,
         teacher=TeacherArgs(fit=TeacherConfig(optim=FitOptimConfig(steps=5))),
     )
     summary = run_precompute(config)
     assert summary["frames"] == 12
     cache = GaussianCache(tmp_path / "cache")
-    valid = cache.lookup(torch.arange(12))[TARGET_KEYS["valid"]]
+    valid = cache.lookup(torch.arange(12))["valid"]
     assert 0.3 < valid.float().mean() <= 1.0
     # the targets are mirrored to the stored images: the teacher's own depth map, flipped left-right
-    from lerobot_gaussianwam.distillation import DIRECT_TARGET_KEYS
-    from lerobot_gaussianwam.teacher.layout import make_layout
-    from lerobot_gaussianwam.teacher.pipeline import GaussianTeacher
-    from lerobot_gaussianwam.teacher.targets import targets_from_teacher_maps
-    from lerobot_gaussianwam.teachers.sim import sim_teacher_batch
-
     inputs = sim_teacher_batch(SimChannels(recorded).batch([0], CAMERAS), 64, grid_size=14)
     obs = GaussianTeacher(TeacherConfig()).prepare(**inputs)
     direct = targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid)
-    layout = make_layout("fastwam", num_views=2)
-    cached = cache.lookup(torch.tensor([0]), direct=True)[DIRECT_TARGET_KEYS["depth"]].flatten()
+    layout = fastwam_layout(CAMERAS)
+    cached = cache.lookup(torch.tensor([0]), direct=True)["depth"].flatten()
     torch.testing.assert_close(cached, layout.compose(direct.mirrored()).depth.flatten().float())
     assert not torch.allclose(cached, layout.compose(direct).depth.flatten().float())
 

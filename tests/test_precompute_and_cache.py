@@ -13,12 +13,16 @@ import pytest
 import torch
 
 from lerobot_gaussianwam.cache import CacheError, GaussianCache
-from lerobot_gaussianwam.distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
+from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import (
+    GaussianWamFastWamConfig,
+    fastwam_layout,
+)
 from lerobot_gaussianwam.precompute import PrecomputeConfig, TeacherArgs, DatasetArgs, run_precompute
 from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
 from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
-from lerobot_gaussianwam.teacher.layout import cosmos_layout, fastwam_layout
+from lerobot_gaussianwam.teacher.layout import TokenLayout
 from lerobot_gaussianwam.teacher.pipeline import GaussianTeacher
+from lerobot_gaussianwam.teacher.targets import targets_from_teacher_maps
 from lerobot_gaussianwam.teachers.sim import SimChannels, sim_teacher_batch
 
 BIN = Path(sys.executable).parent
@@ -26,6 +30,7 @@ CAMERAS = ["observation.images.front", "observation.images.side"]
 
 
 def precompute_config(root: Path, output: Path, steps: int = 5, **kwargs) -> PrecomputeConfig:
+    kwargs.setdefault("policy", GaussianWamFastWamConfig(preset="tiny", device="cpu"))
     return PrecomputeConfig(
         dataset=DatasetArgs(repo_id="local/tabletop", root=root), output_dir=output, batch_size=2, shard_size=4,
         teacher=TeacherArgs(fit=TeacherConfig(optim=FitOptimConfig(steps=steps))), **kwargs,
@@ -51,24 +56,43 @@ def test_cached_targets_are_the_teachers_on_the_token_grid(dataset_root, cache_d
     channels = SimChannels(dataset_root).batch([4, 5], CAMERAS)  # one batch of the pass (shard 1)
     assert channels["depth"].shape == (2, 2, 224, 224) and channels["extrinsics"].shape == (2, 2, 3, 4)
     teacher = GaussianTeacher(TeacherConfig(optim=FitOptimConfig(steps=5)))
-    expected = fastwam_layout().compose(teacher(**sim_teacher_batch(channels)).targets)
+    expected = fastwam_layout(CAMERAS).compose(teacher(**sim_teacher_batch(channels)).targets)
     cached = GaussianCache(cache_dir).lookup(torch.tensor([4, 5]))
-    assert torch.equal(cached[TARGET_KEYS["valid"]], expected.valid)
+    assert torch.equal(cached["valid"], expected.valid)
     # float16 storage loses nothing that matters: directions, depth and coverage agree closely.
-    cosine = torch.nn.functional.cosine_similarity(cached[TARGET_KEYS["semantic"]], expected.semantic, dim=-1)
+    cosine = torch.nn.functional.cosine_similarity(cached["semantic"], expected.semantic, dim=-1)
     assert cosine[expected.valid].min() > 0.9999
-    torch.testing.assert_close(cached[TARGET_KEYS["depth"]], expected.depth)
-    torch.testing.assert_close(cached[TARGET_KEYS["alpha"]], expected.alpha, atol=5e-4, rtol=0)
-    direct = GaussianCache(cache_dir).lookup(torch.tensor([4]), direct=True)
-    assert set(direct) == set(DIRECT_TARGET_KEYS.values())
+    torch.testing.assert_close(cached["depth"], expected.depth)
+    torch.testing.assert_close(cached["alpha"], expected.alpha, atol=5e-4, rtol=0)
+    assert GaussianCache(cache_dir).manifest.layout["cameras"] == CAMERAS
 
 
 def test_summary_size_and_report(cache_dir, dataset_root):
     summary = run_precompute(precompute_config(dataset_root, cache_dir))
     assert summary["shards_written"] == 0 and summary["shards_skipped"] == 3  # a rerun skips finished shards
     assert summary["bytes_per_frame_gaussian"] <= 16 * 1024
+    # the default cache holds the Gaussian targets only: index, semantic, depth, alpha, valid and headers
+    assert summary["bytes_per_frame_on_disk"] <= 16 * 1024
     assert sorted(p.name for p in (cache_dir / "report").glob("*.png"))
     assert (cache_dir / "report" / "quality.json").is_file()
+
+
+def test_the_direct_2d_maps_are_stored_only_when_asked_for(dataset_root, cache_dir, tmp_path):
+    with pytest.raises(CacheError, match="has no direct 2D maps, which distill_mode=direct_2d trains on: rerun "
+                                         "lerobot-gaussianwam-precompute with --direct_2d=true"):
+        GaussianCache(cache_dir).lookup(torch.tensor([4]), direct=True)
+    summary = run_precompute(precompute_config(dataset_root, tmp_path / "direct", direct_2d=True))
+    assert summary["bytes_per_frame_on_disk"] > 1.8 * summary["bytes_per_frame_gaussian"]
+    cache = GaussianCache(tmp_path / "direct")
+    assert cache.manifest.direct_2d
+    direct = cache.lookup(torch.tensor([4, 5]), direct=True)
+    obs = GaussianTeacher(TeacherConfig()).prepare(**sim_teacher_batch(SimChannels(dataset_root).batch([4, 5], CAMERAS)))
+    expected = fastwam_layout(CAMERAS).compose(targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid))
+    assert set(direct) == {"semantic", "depth", "valid"}
+    assert torch.equal(direct["valid"], expected.valid)
+    torch.testing.assert_close(direct["depth"], expected.depth)
+    # the Gaussian targets are the same with or without the direct maps beside them
+    assert torch.equal(cache.lookup(torch.arange(10))["semantic"], GaussianCache(cache_dir).lookup(torch.arange(10))["semantic"])
 
 
 def test_a_cache_from_another_dataset_or_layout_is_refused(cache_dir):
@@ -78,8 +102,12 @@ def test_a_cache_from_another_dataset_or_layout_is_refused(cache_dir):
     with pytest.raises(CacheError, match="does not match the dataset .*num_frames: cache 10 vs dataset 11"):
         cache.check_dataset(other)
     with pytest.raises(CacheError, match="token layout"):
-        cache.check_layout(cosmos_layout(2))
-    cache.check_layout(fastwam_layout(2))
+        cache.check_layout(TokenLayout("per_view", ((0,), (1,)), (14, 14), tuple(CAMERAS)))
+    with pytest.raises(CacheError, match=r"composed its views in the camera order \['observation.images.front', "
+                                         r"'observation.images.side'\], the policy tiles its cameras as "
+                                         r"\['observation.images.side', 'observation.images.front'\]"):
+        cache.check_layout(TokenLayout("fastwam", ((0, 1),), (7, 7), tuple(reversed(CAMERAS))))
+    cache.check_layout(fastwam_layout(CAMERAS))
 
 
 def test_missing_frames_and_corrupt_shards_are_refused(cache_dir, tmp_path):
@@ -97,13 +125,21 @@ def test_missing_frames_and_corrupt_shards_are_refused(cache_dir, tmp_path):
         GaussianCache(broken).lookup(torch.tensor([9]))
     manifest = json.loads((broken / "manifest.json").read_text())
     (broken / "manifest.json").write_text(json.dumps(manifest | {"version": 99}))
-    with pytest.raises(CacheError, match="is a version 99 cache; this package reads version 1"):
+    with pytest.raises(CacheError, match="is a version 99 cache; this package reads version 2"):
         GaussianCache(broken)
 
 
 def test_bad_pass_options_are_refused(dataset_root, tmp_path):
-    with pytest.raises(ValueError, match=r"cameras \['observation.images.top'\] are not in dataset"):
-        run_precompute(precompute_config(dataset_root, tmp_path / "c", cameras=["observation.images.top"]))
+    from lerobot.policies.act.configuration_act import ACTConfig
+
+    with pytest.raises(ValueError, match="the pass composes its targets for a policy: pass --policy.type="):
+        run_precompute(precompute_config(dataset_root, tmp_path / "c", policy=None))
+    with pytest.raises(ValueError, match="policy type 'act' has no Gaussian token layout"):
+        run_precompute(precompute_config(dataset_root, tmp_path / "c", policy=ACTConfig(device="cpu")))
+    wide = GaussianWamFastWamConfig(preset="tiny", device="cpu", image_size=(224, 480))
+    with pytest.raises(ValueError, match="image size 224x480 does not split into 2 views of 32-px tokens"):
+        run_precompute(precompute_config(dataset_root, tmp_path / "c", policy=wide))
+    assert not (tmp_path / "c").exists()
     config = precompute_config(dataset_root, tmp_path / "c")
     config.teacher.geometry = "dust3r"
     with pytest.raises(ValueError, match="geometry teacher 'dust3r' is not available"):
@@ -122,7 +158,8 @@ def _cache_bytes(root: Path) -> dict[str, bytes]:
 
 def _precompute_command(dataset_root: Path, output: Path) -> list[str]:
     return [str(BIN / "lerobot-gaussianwam-precompute"), "--dataset.repo_id=local/tabletop", f"--dataset.root={dataset_root}",
-            f"--output_dir={output}", "--batch_size=2", "--shard_size=4", "--teacher.fit.optim.steps=5"]
+            "--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", f"--output_dir={output}", "--batch_size=2",
+            "--shard_size=4", "--teacher.fit.optim.steps=5"]
 
 
 def test_a_pass_killed_at_any_moment_resumes_to_the_same_bytes(dataset_root, cache_dir, tmp_path):
@@ -205,8 +242,8 @@ def test_precompute_with_clip_semantics_records_its_projection(dataset_root, cac
     fingerprint = cache.manifest.fingerprint
     assert fingerprint["teachers"]["semantic"] == "clip" and fingerprint["projection_hash"]
     assert (tmp_path / "clip_cache" / "projection.safetensors").is_file()
-    clip_targets = cache.lookup(torch.tensor([0]))[TARGET_KEYS["semantic"]]
-    sim_targets = GaussianCache(cache_dir).lookup(torch.tensor([0]))[TARGET_KEYS["semantic"]]
+    clip_targets = cache.lookup(torch.tensor([0]))["semantic"]
+    sim_targets = GaussianCache(cache_dir).lookup(torch.tensor([0]))["semantic"]
     assert not torch.allclose(clip_targets, sim_targets, atol=1e-2)
 
 
@@ -224,8 +261,8 @@ def test_precompute_with_vggt_geometry(dataset_root, cache_dir, tiny_vggt_dir, t
     }
     assert summary["frames"] == 10 and summary["quality"]["frames"] == 10
     targets = cache.lookup(torch.arange(10))
-    valid = targets[TARGET_KEYS["valid"]]
+    valid = targets["valid"]
     # the quarter least confident cells of every view are dropped, the rest is covered
     assert 0.6 < valid.float().mean() < 0.8
-    sim_depth = GaussianCache(cache_dir).lookup(torch.arange(10))[TARGET_KEYS["depth"]]
-    assert not torch.allclose(targets[TARGET_KEYS["depth"]], sim_depth, atol=1e-2)
+    sim_depth = GaussianCache(cache_dir).lookup(torch.arange(10))["depth"]
+    assert not torch.allclose(targets["depth"], sim_depth, atol=1e-2)

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from lerobot_gaussianwam.distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
-from lerobot_gaussianwam.export import export_fastwam
+from lerobot_gaussianwam.distillation.export import export_plain_policy
 from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
 from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
 
@@ -90,7 +90,7 @@ def test_export_gives_a_plain_fastwam_that_acts_identically(trained, tmp_path):
     from lerobot_gaussianwam.policies.tiny_wan import tiny_wan_components
 
     checkpoint = trained[0] / "checkpoints" / "last" / "pretrained_model"
-    exported = export_fastwam(checkpoint, tmp_path / "fastwam")
+    exported = export_plain_policy(checkpoint, tmp_path / "fastwam")
     assert sorted(p.name for p in exported.iterdir()) == sorted(
         ["README.md", "config.json", "model.safetensors"] + [p.name for p in checkpoint.glob("policy_*processor*")]
     )
@@ -112,7 +112,7 @@ def test_export_gives_a_plain_fastwam_that_acts_identically(trained, tmp_path):
 
 
 def test_exported_config_decodes_without_the_plugin(trained, tmp_path):
-    exported = export_fastwam(trained[0] / "checkpoints" / "last" / "pretrained_model", tmp_path / "fastwam")
+    exported = export_plain_policy(trained[0] / "checkpoints" / "last" / "pretrained_model", tmp_path / "fastwam")
     code = (
         "import sys; import lerobot.policies; from lerobot.configs import PreTrainedConfig;"
         f"c = PreTrainedConfig.from_pretrained({str(exported)!r});"
@@ -123,7 +123,7 @@ def test_exported_config_decodes_without_the_plugin(trained, tmp_path):
 
 
 def test_export_refuses_a_checkpoint_that_is_not_gaussianwam(trained, tmp_path):
-    exported = export_fastwam(trained[0] / "checkpoints" / "last" / "pretrained_model", tmp_path / "fastwam")
+    exported = export_plain_policy(trained[0] / "checkpoints" / "last" / "pretrained_model", tmp_path / "fastwam")
     result = subprocess.run(
         [str(BIN / "lerobot-gaussianwam-export"), f"--policy.path={exported}", f"--output_dir={tmp_path / 'again'}"],
         capture_output=True, text=True,

@@ -41,7 +41,7 @@ import numpy as np
 import torch
 from lerobot.envs.libero import LiberoEnv
 
-from ..cache import atomic_write_bytes
+from ..files import atomic_write_bytes
 from .libero_setup import LiberoPlusUnavailable, config_yaml, installed_assets_dir, libero_package_dir, own_config_dir
 from .perturbations import OFFICIAL_DIMENSIONS, check_official_dimension
 

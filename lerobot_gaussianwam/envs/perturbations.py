@@ -43,7 +43,7 @@ import torch
 import torch.nn.functional as F
 from torchvision.transforms.v2 import functional as TF
 
-from ..cache import atomic_write_bytes
+from ..files import atomic_write_bytes
 from .distractors import (
     Distractor,
     JointLayout,

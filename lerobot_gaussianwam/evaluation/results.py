@@ -17,7 +17,7 @@ from collections import defaultdict
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from ..cache import atomic_write_bytes
+from ..files import atomic_write_bytes
 from ..report.figures import save_figure
 
 # (column, perturbation dimension); "clean" is plain LIBERO.

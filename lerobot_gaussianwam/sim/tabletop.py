@@ -12,6 +12,8 @@ import numpy as np
 from .mujoco_cameras import mujoco
 
 CAMERAS = ("front", "side")
+# Where each camera stands; all of them look at the table's centre.
+CAMERA_POSITIONS = {"front": (0.0, -0.95, 1.05), "side": (0.75, -0.45, 0.9)}
 TABLE_HEIGHT = 0.4
 
 _OBJECTS = (
@@ -32,8 +34,9 @@ def _look_at_xyaxes(position: np.ndarray, target: np.ndarray) -> str:
     return " ".join(f"{v:.6f}" for v in (*right, *up))
 
 
-def tabletop_xml(seed: int = 0) -> str:
-    """MJCF of the scene; ``seed`` places the objects on the table."""
+def tabletop_xml(seed: int = 0, camera_positions: dict[str, tuple[float, float, float]] = CAMERA_POSITIONS) -> str:
+    """MJCF of the scene; ``seed`` places the objects on the table, ``camera_positions``
+    names the cameras and says where they stand."""
     rng = np.random.default_rng(seed)
     top = TABLE_HEIGHT
     bodies = []
@@ -48,7 +51,7 @@ def tabletop_xml(seed: int = 0) -> str:
         )
     target = np.array([0.0, 0.0, top])
     cameras = []
-    for name, position in (("front", [0.0, -0.95, 1.05]), ("side", [0.75, -0.45, 0.9])):
+    for name, position in camera_positions.items():
         xyaxes = _look_at_xyaxes(np.array(position), target)
         cameras.append(f'<camera name="{name}" pos="{" ".join(map(str, position))}" xyaxes="{xyaxes}" fovy="50"/>')
     return f"""
@@ -71,8 +74,10 @@ def tabletop_xml(seed: int = 0) -> str:
 </mujoco>"""
 
 
-def make_tabletop(seed: int = 0) -> tuple[mujoco.MjModel, mujoco.MjData]:
-    model = mujoco.MjModel.from_xml_string(tabletop_xml(seed))
+def make_tabletop(
+    seed: int = 0, camera_positions: dict[str, tuple[float, float, float]] = CAMERA_POSITIONS
+) -> tuple[mujoco.MjModel, mujoco.MjData]:
+    model = mujoco.MjModel.from_xml_string(tabletop_xml(seed, camera_positions))
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     return model, data

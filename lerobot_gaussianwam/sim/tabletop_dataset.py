@@ -23,7 +23,8 @@ import torch
 
 from ..distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
 from ..teacher.config import TeacherConfig
-from ..teacher.layout import TokenLayout, fastwam_layout
+from ..policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import fastwam_layout
+from ..teacher.layout import TokenLayout
 from ..teacher.pipeline import GaussianTeacher
 from ..teacher.targets import TargetMaps
 from ..teachers.sim import sim_teacher_inputs, write_sim_episode
@@ -31,6 +32,10 @@ from .mujoco_cameras import CameraRenderer, mujoco
 from .tabletop import CAMERAS, tabletop_xml
 
 FPS = 10
+
+
+def camera_keys() -> list[str]:
+    return [f"observation.images.{name}" for name in CAMERAS]
 
 
 def _mocap_scene(seed: int) -> tuple[mujoco.MjModel, mujoco.MjData]:
@@ -89,7 +94,8 @@ def record_tabletop_dataset(
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     teacher = GaussianTeacher(teacher_config or TeacherConfig())
-    layout = fastwam_layout(num_views=len(CAMERAS), image_size=(image_size, image_size * len(CAMERAS)))
+    # The views in sorted camera order, as FastWAM tiles them (CAMERAS is sorted).
+    layout = fastwam_layout(camera_keys(), image_size=(image_size, image_size * len(CAMERAS)))
     dataset = LeRobotDataset.create(
         repo_id=repo_id, fps=FPS, root=root, robot_type="tabletop_pusher", use_videos=False,
         features=dataset_features(image_size, layout, teacher.config.feature_dim, with_targets),
@@ -122,7 +128,7 @@ def record_tabletop_dataset(
             dataset.add_frame(frame)
         dataset.save_episode()
         first = dataset.meta.total_frames - len(views)
-        write_sim_episode(root, episode, first, views, [f"observation.images.{name}" for name in CAMERAS])
+        write_sim_episode(root, episode, first, views, camera_keys())
     dataset.finalize()
     return dataset
 

@@ -1,12 +1,14 @@
 """Where the teacher's per-view maps land on a policy's visual token grid.
 
-A layout is the single place a policy reads its token grid from: the
-preprocessing pass composes targets with it, the policy checks the cache
-against it and restores its hidden tokens to the same (frames, h, w) grid.
+A layout is the single place a policy reads its token grid from: each base
+policy's config builds its own (camera order included), the preprocessing pass
+composes targets with it, the targets step checks the cache against it and the
+policy restores its hidden tokens to the same (frames, h, w) grid.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -20,14 +22,16 @@ from .targets import TargetMaps
 class TokenLayout:
     """Views tiled left to right inside token frames.
 
-    ``frames[f]`` lists the views (indices in the policy's camera order) placed
-    side by side in token frame f; each view occupies ``view_tokens`` = (h, w)
-    tokens. Tokens are ordered (frame, row, column).
+    ``frames[f]`` lists the views (indices into ``cameras``, the policy's camera
+    order) placed side by side in token frame f; each view occupies
+    ``view_tokens`` = (h, w) tokens. Tokens are ordered (frame, row, column).
+    ``cameras`` names the dataset key of every view (empty: views unnamed).
     """
 
     name: str
     frames: tuple[tuple[int, ...], ...]
     view_tokens: tuple[int, int]
+    cameras: tuple[str, ...] = ()
     # A token is valid when at least this fraction of its teacher cells is valid
     # (project's choice: a majority).
     min_valid_fraction: float = 0.5
@@ -39,6 +43,8 @@ class TokenLayout:
         widths = {len(frame) for frame in self.frames}
         if len(widths) != 1:
             raise ValueError(f"layout {self.name!r}: every frame must tile the same number of views")
+        if self.cameras and (len(self.cameras) != len(views) or len(set(self.cameras)) != len(self.cameras)):
+            raise ValueError(f"layout {self.name!r}: cameras {list(self.cameras)} must name its {len(views)} views once each")
 
     @property
     def num_views(self) -> int:
@@ -96,26 +102,32 @@ def _masked_pool(maps: TargetMaps, size: tuple[int, int], min_valid_fraction: fl
     )
 
 
-def fastwam_layout(num_views: int = 2, image_size: tuple[int, int] = (224, 448), token_stride: int = 32) -> TokenLayout:
-    """FastWAM: the cameras side by side in one image (224 x 448 for two), one token
-    per 32 x 32 pixels (Wan2.2 VAE 16x, patch 2), so 7 x 14 tokens and 7 x 7 per view."""
+def tiled_layout(
+    name: str,
+    cameras: Sequence[str],
+    image_size: tuple[int, int],  # (H, W) of the cameras side by side
+    token_stride: int,
+) -> TokenLayout:
+    """The cameras side by side in one image of ``image_size``, each ``W / V`` wide,
+    one token per ``token_stride`` x ``token_stride`` pixels: one token frame."""
     height, width = image_size
-    if height % token_stride or width % (token_stride * num_views):
-        raise ValueError(f"image {image_size} does not split into {num_views} views of {token_stride}-px tokens")
-    view_tokens = (height // token_stride, width // token_stride // num_views)
-    return TokenLayout("fastwam", (tuple(range(num_views)),), view_tokens)
+    views = len(cameras)
+    if views == 0:
+        raise ValueError(f"layout {name!r} needs at least one camera")
+    if height % token_stride or width % (token_stride * views):
+        raise ValueError(
+            f"image size {height}x{width} does not split into {views} views of {token_stride}-px tokens: "
+            f"the height must be a multiple of {token_stride} and the width of {token_stride * views}"
+        )
+    view_tokens = (height // token_stride, width // token_stride // views)
+    return TokenLayout(name, (tuple(range(views)),), view_tokens, tuple(cameras))
 
 
-def cosmos_layout(num_views: int = 2, view_tokens: tuple[int, int] = (14, 14)) -> TokenLayout:
-    """Cosmos Policy: each camera its own latent frame of 14 x 14 tokens (224 px,
-    Wan2.1 VAE 8x, patch 2), in the policy's camera order (wrist, then third-person)."""
-    return TokenLayout("cosmos", tuple((v,) for v in range(num_views)), view_tokens)
-
-
-LAYOUTS = {"fastwam": fastwam_layout, "cosmos": cosmos_layout}
-
-
-def make_layout(name: str, num_views: int = 2) -> TokenLayout:
-    if name not in LAYOUTS:
-        raise ValueError(f"unknown layout {name!r}; expected one of {sorted(LAYOUTS)}")
-    return LAYOUTS[name](num_views=num_views)
+def layout_dict(layout: TokenLayout) -> dict:
+    """The layout as recorded in a cache manifest (JSON types)."""
+    return {
+        "name": layout.name,
+        "frames": [list(f) for f in layout.frames],
+        "view_tokens": list(layout.view_tokens),
+        "cameras": list(layout.cameras),
+    }

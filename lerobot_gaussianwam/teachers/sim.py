@@ -107,7 +107,7 @@ def write_sim_episode(
     extrinsics [T, V, 3, 4], for frames ``first_index ..`` (global indices).
     ``image_flip="horizontal"`` records that the dataset's images are the left-right
     mirror of these cameras' views (LIBERO's policy images are)."""
-    from ..cache import atomic_write_bytes
+    from ..files import atomic_write_bytes
 
     tensors = {
         "index": torch.arange(first_index, first_index + len(views), dtype=torch.int64),

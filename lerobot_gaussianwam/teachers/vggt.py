@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..cache import atomic_write_bytes
+from ..files import atomic_write_bytes
 from .vggt_model import VGGT, VGGTConfig, pose_encoding_to_cameras
 
 VGGT_MODEL_ID = "facebook/VGGT-1B"

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.fastwam.configuration_fastwam import (
@@ -11,64 +14,48 @@ from lerobot.policies.fastwam.configuration_fastwam import (
     default_video_dit_config,
 )
 
-from ...distillation import DistillationWeights, target_keys
-from ...teacher.layout import TokenLayout, fastwam_layout
+from ...distillation.config import DistillationConfig
+from ...teacher.layout import TokenLayout, tiled_layout
 from ..tiny_wan import TINY_ACTION_DIT, TINY_TOKENIZER_LEN, TINY_VIDEO_DIT
 
 PRESETS = ("full", "tiny")
-DISTILL_MODES = ("gaussian", "direct_2d")
+# One video token per 32 x 32 pixels: the Wan2.2 VAE's 16x downsampling, then the DiT's 2 x 2 patches.
+FASTWAM_TOKEN_STRIDE = 32
+
+
+def fastwam_layout(cameras: Sequence[str] = ("observation.images.image",), image_size: tuple[int, int] = (224, 448)) -> TokenLayout:
+    """FastWAM's current-observation tokens: the cameras, in sorted key order (as FastWAM
+    stacks them), side by side in one ``image_size`` image, one token frame; 7 x 14 tokens
+    (7 x 7 a view) for two cameras at the default 224 x 448."""
+    return tiled_layout("fastwam", sorted(cameras), image_size, FASTWAM_TOKEN_STRIDE)
 
 
 @PreTrainedConfig.register_subclass("gaussianwam_fastwam")
 @dataclass
-class GaussianWamFastWamConfig(FastWAMConfig):
-    """FastWAM trained with Gaussian distillation (everything of ``FastWAMConfig``, plus):
+class GaussianWamFastWamConfig(FastWAMConfig, DistillationConfig):
+    """FastWAM trained with Gaussian distillation: every field of ``FastWAMConfig``,
+    the distillation settings of ``DistillationConfig`` (``lambda_*``, ``use_*_loss``,
+    ``distill_layer`` counting the video expert's layers, ``distill_mode``,
+    ``head_hidden_dim``, ``target_feature_dim``, ``gaussian_cache``), and:
 
     Args:
-        lambda_g: weight of L_G beside FastWAM's own loss.
-        lambda_sem, lambda_depth, lambda_alpha: weights of the three distillation
-            terms inside L_G (the paper's 0.01, 0.01, 0.005).
-        use_semantic_loss, use_depth_loss, use_alpha_loss: the paper's ablation
-            switches (w/o semantic / depth / alpha).
-        distill_layer: 1-based index of the video-expert layer whose output is
-            distilled; None means the last one (30 of 30 at full size).
-        distill_mode: ``gaussian`` (targets rendered from the fitted Gaussian
-            field, ``observation.gaussian.*``) or ``direct_2d`` (the "Direct CLIP +
-            VGGT" baseline: the teachers' raw maps resized to the token grid,
-            ``observation.teacher2d.*``; it has no coverage map, so no alpha term).
-        head_hidden_dim: hidden width of the distillation MLP heads; 0 for linear heads.
-        target_feature_dim: channels of the semantic targets (64 in the paper).
-        gaussian_cache: directory of the precomputed targets (default: inside the dataset root).
         preset: ``full`` (paper size, Wan2.2 components from the Hub) or ``tiny``
             (a real FastWAM at small size built offline from seeded components,
             for tests, demos and CPU experiments; it fixes the expert sizes).
     """
 
-    lambda_g: float = 1.0
-    lambda_sem: float = 0.01
-    lambda_depth: float = 0.01
-    lambda_alpha: float = 0.005
-    use_semantic_loss: bool = True
-    use_depth_loss: bool = True
-    use_alpha_loss: bool = True
-    distill_layer: int | None = None
-    distill_mode: str = "gaussian"
-    head_hidden_dim: int = 256
-    target_feature_dim: int = 64
-    gaussian_cache: str | None = None
     preset: str = "full"
+
+    base_name = "FastWAM"
+    distill_site = "video-expert layer"
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
             raise ValueError(f"unknown preset {self.preset!r}; expected one of {list(PRESETS)}")
-        if self.distill_mode not in DISTILL_MODES:
-            raise ValueError(f"unknown distill_mode {self.distill_mode!r}; expected one of {list(DISTILL_MODES)}")
         if self.preset == "tiny":
             self._apply_tiny_preset()
         super().__post_init__()
-        num_layers = int(self.video_dit_config["num_layers"])
-        if self.distill_layer is not None and not 1 <= self.distill_layer <= num_layers:
-            raise ValueError(f"distill_layer must be in 1..{num_layers} (the video expert's layers), got {self.distill_layer}")
+        self.check_distillation_settings()
 
     def _apply_tiny_preset(self) -> None:
         self.video_dit_config = {**default_video_dit_config(self.action_dim), **TINY_VIDEO_DIT}
@@ -78,26 +65,32 @@ class GaussianWamFastWamConfig(FastWAMConfig):
         self.tokenizer_max_len = TINY_TOKENIZER_LEN
         self.context_len = TINY_TOKENIZER_LEN
 
-    @property
-    def distill_layer_index(self) -> int:  # 0-based
-        return (self.distill_layer or int(self.video_dit_config["num_layers"])) - 1
+    def set_dataset_feature_metadata(self, dataset_features: dict[str, Any]) -> None:
+        super().set_dataset_feature_metadata(dataset_features)
+        self.check_distillation_settings()  # the cameras changed: the image must still split into their tokens
 
     @property
-    def distillation_weights(self) -> DistillationWeights:
-        return DistillationWeights(
-            lambda_sem=self.lambda_sem,
-            lambda_depth=self.lambda_depth,
-            lambda_alpha=self.lambda_alpha,
-            use_semantic=self.use_semantic_loss,
-            use_depth=self.use_depth_loss,
-            use_alpha=self.use_alpha_loss and self.distill_mode == "gaussian",
-        )
-
-    @property
-    def target_keys(self) -> dict[str, str]:
-        return target_keys(self.distill_mode)
+    def num_distill_layers(self) -> int:
+        return int(self.video_dit_config["num_layers"])
 
     @property
     def token_layout(self) -> TokenLayout:
-        """The cameras side by side, one token per 32 x 32 pixels of the concatenated image."""
-        return fastwam_layout(num_views=max(len(self.image_features), 1), image_size=tuple(self.image_size))
+        return fastwam_layout(list(self.image_features), tuple(self.image_size))
+
+    @property
+    def base_description(self) -> str:
+        return f"FastWAM (`{self.preset}` preset)"
+
+    def plain_config(self) -> FastWAMConfig:
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(FastWAMConfig) if f.init}
+        values["pretrained_path"] = None  # FastWAM sets its own from base_model_id
+        return FastWAMConfig(**values)
+
+    def plain_loading_note(self) -> str:
+        if self.preset != "tiny":
+            return ""
+        return (
+            "Tiny preset: build it inside `lerobot_gaussianwam.policies.tiny_wan.tiny_wan_components()`, "
+            "which supplies the seeded small Wan components FastWAM would otherwise download:\n\n"
+            "```python\nwith tiny_wan_components():\n    policy = FastWAMPolicy.from_pretrained(path)\n```"
+        )

@@ -1,11 +1,12 @@
-"""Processors of GaussianWAM on FastWAM: FastWAM's own (the targets are batch
-keys under ``observation.gaussian.*``, which LeRobot's pipeline passes through)."""
+"""Processors of GaussianWAM on FastWAM: FastWAM's own, with the ``gaussianwam_targets``
+step in the preprocessor when the policy trains from a Gaussian cache."""
 
 from __future__ import annotations
 
 import torch
 from lerobot.policies.fastwam.processor_fastwam import make_fastwam_pre_post_processors
 
+from ...distillation.processor import add_targets_step
 from .configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
 
 
@@ -13,4 +14,5 @@ def make_gaussianwam_fastwam_pre_post_processors(
     config: GaussianWamFastWamConfig,
     dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
 ):
-    return make_fastwam_pre_post_processors(config, dataset_stats)
+    preprocessor, postprocessor = make_fastwam_pre_post_processors(config, dataset_stats)
+    return add_targets_step(config, preprocessor), postprocessor

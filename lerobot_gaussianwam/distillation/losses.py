@@ -1,4 +1,4 @@
-"""Gaussian distillation: heads on a WAM's current-observation tokens and the masked losses.
+"""The heads on a WAM's current-observation tokens and the masked losses L_G.
 
     T_sem_hat = phi_sem(H), T_depth_hat = phi_depth(H), T_alpha_hat = sigmoid(phi_alpha(H))
     L_G = lambda_sem L_sem + lambda_depth L_depth + lambda_alpha L_alpha
@@ -14,38 +14,19 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-# Batch keys of the targets on the policy's token grid [B, frames, h, w(, C)].
-# Under `observation.` so that LeRobot's preprocessor passes them to the policy.
-TARGET_KEYS = {
-    "semantic": "observation.gaussian.semantic",
-    "depth": "observation.gaussian.depth",
-    "alpha": "observation.gaussian.alpha",
-    "valid": "observation.gaussian.valid",
-}
-# The "Direct CLIP + VGGT" baseline: the teachers' own maps, no Gaussian field, so no coverage.
-DIRECT_TARGET_KEYS = {
-    "semantic": "observation.teacher2d.semantic",
-    "depth": "observation.teacher2d.depth",
-    "valid": "observation.teacher2d.valid",
-}
+from .targets import TARGET_KEYS
 
 
-def target_keys(distill_mode: str) -> dict[str, str]:
-    if distill_mode == "gaussian":
-        return TARGET_KEYS
-    if distill_mode == "direct_2d":
-        return DIRECT_TARGET_KEYS
-    raise ValueError(f"unknown distill_mode {distill_mode!r}; expected 'gaussian' or 'direct_2d'")
-
-
-@dataclass
+@dataclass(frozen=True)
 class DistillationWeights:
-    lambda_sem: float = 0.01  # paper
-    lambda_depth: float = 0.01  # paper
-    lambda_alpha: float = 0.005  # paper
-    use_semantic: bool = True
-    use_depth: bool = True
-    use_alpha: bool = True
+    """The weights and switches of L_G's three terms (defaults: ``DistillationConfig``)."""
+
+    lambda_sem: float
+    lambda_depth: float
+    lambda_alpha: float
+    use_semantic: bool
+    use_depth: bool
+    use_alpha: bool
 
     @property
     def any_enabled(self) -> bool:
@@ -87,8 +68,9 @@ def check_targets(
     missing = [key for key in keys.values() if key not in batch]
     if missing:
         raise KeyError(
-            f"the batch has no distillation targets {missing}: train on a dataset that has them "
-            "or switch every distillation loss off"
+            f"the batch has no distillation targets {missing}: give the preprocessor a gaussianwam_targets "
+            "step with a cache from lerobot-gaussianwam-precompute, train on a dataset that has them as "
+            "columns, or switch every distillation loss off"
         )
     targets = {name: batch[key] for name, key in keys.items()}
     if targets["valid"].ndim == len(grid) + 2:

@@ -1,0 +1,109 @@
+"""Export a trained GaussianWAM checkpoint as its plain base policy.
+
+    lerobot-gaussianwam-export --policy.path=outputs/train/checkpoints/last/pretrained_model --output_dir=outputs/plain
+
+The result has the base's own config.json (e.g. type ``fastwam``), model.safetensors
+without the distillation heads, and the processors without the targets step: it is
+the deployed policy, which plain lerobot loads with no plugin (``lerobot-eval
+--policy.path=...``). It works for every base: the checkpoint's config says what
+its plain form is (``DistillationConfig.plain_config``).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import draccus
+from safetensors.torch import load_file, save_file
+
+from ..files import atomic_directory
+from .config import DistillationConfig
+from .policy import HEADS_ATTRIBUTE
+from .processor import GaussianTargetsStep
+
+PREPROCESSOR = "policy_preprocessor"
+
+
+@dataclass
+class PolicyPath:
+    path: Path
+
+
+@dataclass
+class ExportConfig:
+    policy: PolicyPath
+    output_dir: Path
+
+
+def gaussianwam_policy_types() -> list[str]:
+    """The registered policy types that carry GaussianWAM distillation."""
+    import lerobot_gaussianwam  # noqa: F401  (registers the plugin's policy types)
+    from lerobot.configs import PreTrainedConfig
+
+    return sorted(name for name, cls in PreTrainedConfig.get_known_choices().items() if issubclass(cls, DistillationConfig))
+
+
+def _read_config(checkpoint: Path) -> DistillationConfig:
+    from lerobot.configs import PreTrainedConfig
+
+    config_file = checkpoint / "config.json"
+    if not config_file.is_file():
+        raise ValueError(f"{checkpoint} is not a policy checkpoint: it has no config.json")
+    policy_type = json.loads(config_file.read_text()).get("type")
+    known = gaussianwam_policy_types()
+    if policy_type not in known:
+        raise ValueError(f"{checkpoint} is a {policy_type!r} checkpoint, not a {' or '.join(known)} one: nothing to export")
+    return PreTrainedConfig.from_pretrained(checkpoint)
+
+
+def export_plain_policy(checkpoint: str | Path, output_dir: str | Path) -> Path:
+    """Write the plain base checkpoint; ``output_dir`` appears whole or not at all."""
+    from lerobot.processor import PolicyProcessorPipeline
+
+    checkpoint, output_dir = Path(checkpoint), Path(output_dir)
+    config = _read_config(checkpoint)
+    weights = checkpoint / "model.safetensors"
+    if not weights.is_file():
+        raise ValueError(f"{checkpoint} has no model.safetensors")
+    state = {k: v for k, v in load_file(weights).items() if not k.startswith(f"{HEADS_ATTRIBUTE}.")}
+    with atomic_directory(output_dir) as staging:
+        config.plain_config().save_pretrained(staging)
+        save_file(state, staging / "model.safetensors", metadata={"format": "pt"})
+        if (checkpoint / f"{PREPROCESSOR}.json").is_file():
+            preprocessor = PolicyProcessorPipeline.from_pretrained(checkpoint, config_filename=f"{PREPROCESSOR}.json")
+            preprocessor.steps = [s for s in preprocessor.steps if not isinstance(s, GaussianTargetsStep)]
+            preprocessor.save_pretrained(staging)
+        for processor_file in checkpoint.glob("policy_postprocessor*"):
+            shutil.copy2(processor_file, staging / processor_file.name)
+        (staging / "README.md").write_text(_exported_card(checkpoint, config))
+    return output_dir
+
+
+def _exported_card(checkpoint: Path, config: DistillationConfig) -> str:
+    note = config.plain_loading_note()
+    return (
+        f"# {config.base_name} (trained with GaussianWAM)\n\n"
+        f"Inference-only export of the `{config.type}` checkpoint `{checkpoint}`: a plain "
+        f"`{config.plain_config().type}` policy (no distillation heads, no targets step in the preprocessor). "
+        "Load it with plain lerobot (`lerobot-eval --policy.path=...`)."
+        + (f"\n\n{note}\n" if note else "\n")
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    config = draccus.parse(ExportConfig, args=argv)
+    try:
+        path = export_plain_policy(config.policy.path, config.output_dir)
+    except ValueError as error:
+        print(f"lerobot-gaussianwam-export: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
+    plain_type = json.loads((path / "config.json").read_text())["type"]
+    print(f"wrote a plain {plain_type} checkpoint to {path}")
+
+
+if __name__ == "__main__":
+    main()
