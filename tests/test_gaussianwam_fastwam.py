@@ -7,6 +7,7 @@ from lerobot.policies.fastwam.configuration_fastwam import FastWAMConfig
 from lerobot.policies.fastwam.modeling_fastwam import FastWAMPolicy
 
 from lerobot_gaussianwam.distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
+from lerobot_gaussianwam.distillation.policy import distillation_card_section
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.modeling_gaussianwam_fastwam import GaussianWamFastWamPolicy
 from lerobot_gaussianwam.policies.tiny_wan import tiny_wan_components
@@ -197,3 +198,66 @@ def test_direct_2d_baseline_trains_on_the_teacher_maps_without_alpha():
     del batch[DIRECT_TARGET_KEYS["depth"]]
     with pytest.raises(KeyError, match="observation.teacher2d.depth"):
         direct.forward(batch)
+
+
+def _plain_tiny_fastwam(config: GaussianWamFastWamConfig) -> FastWAMPolicy:
+    with tiny_wan_components():
+        return FastWAMPolicy(config.plain_config())
+
+
+def test_with_distillation_off_the_policy_trains_bitwise_like_fastwam():
+    config = tiny_config(use_semantic_loss=False, use_depth_loss=False, use_alpha_loss=False)
+    torch.manual_seed(0)
+    ours = GaussianWamFastWamPolicy(config)
+    ours_next_draw = torch.rand(4)
+    torch.manual_seed(0)
+    base = _plain_tiny_fastwam(config)
+    assert torch.equal(ours_next_draw, torch.rand(4))  # the same random stream after construction
+    assert not hasattr(ours, "distill_heads")
+    assert list(ours.state_dict()) == list(base.state_dict())
+    assert all(torch.equal(a, b) for a, b in zip(ours.state_dict().values(), base.state_dict().values()))
+    assert len(ours.get_optim_params()) == len(base.get_optim_params())
+    batch = {k: v for k, v in training_batch().items() if not k.startswith("observation.gaussian")}
+    for policy in (ours, base):
+        optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3)
+        torch.manual_seed(1)
+        loss, _ = policy.forward(batch)
+        loss.backward()
+        optimizer.step()
+        policy.step_loss = loss.detach()
+    assert torch.equal(ours.step_loss, base.step_loss)
+    assert all(torch.equal(a, b) for a, b in zip(ours.state_dict().values(), base.state_dict().values()))
+    assert "Off for this run: the policy is a plain FastWAM" in distillation_card_section(config)
+
+
+def test_with_distillation_on_the_heads_are_the_only_addition():
+    config = tiny_config()
+    torch.manual_seed(0)
+    ours = GaussianWamFastWamPolicy(config)
+    torch.manual_seed(0)
+    base = _plain_tiny_fastwam(config)
+    heads = [k for k in ours.state_dict() if k.startswith("distill_heads.")]
+    assert len(heads) == 12  # 3 heads x (2 linear layers x weight, bias)
+    assert [k for k in ours.state_dict() if k not in heads] == list(base.state_dict())
+    assert len(ours.get_optim_params()) == len(base.get_optim_params()) + 12
+
+
+def test_an_image_size_that_does_not_split_into_tokens_is_refused_when_the_config_is_built():
+    with pytest.raises(ValueError, match="image size 200x448 does not split into 1 views of 32-px tokens"):
+        tiny_config(image_size=(200, 448))
+    # without distillation the policy is FastWAM, which takes the size as it is
+    assert tiny_config(image_size=(200, 448), use_semantic_loss=False, use_depth_loss=False,
+                       use_alpha_loss=False).image_size == (200, 448)
+    config = tiny_config(image_size=(224, 480))  # one camera of 15 tokens: fine
+    two_cameras = {f"observation.images.{name}": {"dtype": "image", "shape": (240, 320, 3)} for name in ("front", "side")}
+    two_cameras["observation.state"] = {"dtype": "float32", "shape": (8,)}
+    with pytest.raises(ValueError, match="image size 224x480 does not split into 2 views of 32-px tokens: the height "
+                                         "must be a multiple of 32 and the width of 64"):
+        config.set_dataset_feature_metadata(two_cameras)  # as make_policy does with the dataset's cameras
+    three_cameras = {f"observation.images.{name}": {"dtype": "image", "shape": (240, 320, 3)}
+                     for name in ("head_camera", "left_camera", "right_camera")}
+    three_cameras["observation.state"] = {"dtype": "float32", "shape": (8,)}
+    wide = tiny_config(image_size=(224, 672))
+    wide.set_dataset_feature_metadata(three_cameras)
+    assert wide.token_layout.token_grid == (1, 7, 21)
+    assert wide.token_layout.cameras == tuple(sorted(k for k in three_cameras if "images" in k))
