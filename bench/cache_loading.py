@@ -1,62 +1,141 @@
-"""Cost of joining cached targets to training batches, relative to the dataset's own loading.
+"""Cost of joining cached targets to training batches at LIBERO's size, relative to the dataset's own loading.
 
-Loads batches of a tabletop dataset as lerobot-train does for FastWAM (9
-observation steps, 32 actions), and times the cache lookup of the same batch's
-frame indices. The last line is the ratio (target: <= 0.05).
+Writes a synthetic cache of ``--frames`` frames (default 270,000, LIBERO's four suites)
+in the project's own shard format (2 cameras on FastWAM's 7 x 14 token grid, 64-D,
+256 frames a shard: about 3.5 GB), evicts it from the page cache, then times the
+``gaussianwam_targets`` processor step, the path lerobot-train runs, on uniformly
+random batches of ``--batch_size`` frame indices. Nothing is read before the first
+timed batch: the first pass over the batches reads every row from disk, as a first
+epoch does; a second pass over the same batches finds the rows in the page cache, as
+later epochs do (LIBERO's cache fits in memory). The denominator is LeRobotDataset's own loading of a batch of the same
+size as lerobot-train loads it for FastWAM (9 observation steps of 2 cameras, 32
+actions), from a small recorded tabletop dataset (PNG frames; LIBERO's video
+datasets decode slower, so the ratio is an upper bound for them). The last lines
+are the median lookup per batch, from disk and from the page cache, and the ratio of
+the first to the dataset's loading (goals: <= 2 ms, <= 0.05).
 
-    python bench/cache_loading.py --batch_size=8 --batches=10
+    python bench/cache_loading.py --frames=270000 --batch_size=32 --batches=200
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import tempfile
 import time
 from pathlib import Path
 
 import torch
+from tqdm import tqdm
 
-from lerobot_gaussianwam.cache import GaussianCache
-from lerobot_gaussianwam.precompute import DatasetArgs, PrecomputeConfig, TeacherArgs, run_precompute
-from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
-from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
+from lerobot_gaussianwam.cache import CacheManifest, save_manifest, shard_tensors, write_shard
+from lerobot_gaussianwam.distillation.processor import GaussianTargetsStep
+from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import fastwam_layout
+from lerobot_gaussianwam.teacher.layout import layout_dict
+from lerobot_gaussianwam.teacher.targets import TargetMaps
+
+CAMERAS = ["observation.images.front", "observation.images.side"]
+
+
+def write_synthetic_cache(root: Path, frames: int, shard_size: int) -> None:
+    layout = fastwam_layout(CAMERAS)
+    grid = layout.token_grid
+    manifest = CacheManifest(fingerprint={"dataset": {}, "synthetic": True}, shard_size=shard_size, num_frames=frames,
+                             layout=layout_dict(layout), feature_dim=64)
+    save_manifest(root, manifest)
+    g = torch.Generator().manual_seed(0)
+    for shard in tqdm(range(manifest.num_shards), desc="synthetic cache", unit="shard"):
+        start, stop = manifest.shard_range(shard)
+        n = stop - start
+        targets = TargetMaps(
+            semantic=torch.randn(n, *grid, 64, generator=g, dtype=torch.float16),
+            depth=torch.rand(n, *grid, generator=g),
+            alpha=torch.rand(n, *grid, generator=g),
+            valid=torch.rand(n, *grid, generator=g) > 0.3,
+        )
+        path = write_shard(root, shard, shard_tensors(torch.arange(start, stop), targets), manifest.digest)
+        evict_from_page_cache(path)
+
+
+def evict_from_page_cache(path: Path) -> None:
+    """Drop a file's pages from the OS cache, so the first read of each row goes to disk."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+    finally:
+        os.close(fd)
+
+
+def dataset_batch_seconds(batch_size: int, batches: int, root: Path) -> list[float]:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
+
+    record_tabletop_dataset(root, num_episodes=2, episode_length=48)
+    fps = 10
+    steps = [i / fps for i in range(0, 33, 4)]
+    delta = {camera: steps for camera in CAMERAS} | {"observation.state": steps, "action": [i / fps for i in range(32)]}
+    dataset = LeRobotDataset("local/tabletop", root=root, delta_timestamps=delta)
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=True, num_workers=0,
+                                         generator=torch.Generator().manual_seed(0))
+    seconds, batch_iter = [], iter(loader)
+    for _ in range(batches):
+        start = time.perf_counter()
+        try:
+            next(batch_iter)
+        except StopIteration:
+            batch_iter = iter(loader)
+            next(batch_iter)
+        seconds.append(time.perf_counter() - start)
+    return seconds
+
+
+def lookup_seconds(cache_dir: Path, frames: int, batch_size: int, batches: int) -> tuple[list[float], list[float]]:
+    """Seconds of the step on each batch: a first pass from a cold page cache, then the same batches again."""
+    from lerobot.processor import TransitionKey
+    from lerobot.processor.converters import create_transition
+
+    step = GaussianTargetsStep(cache_dir=str(cache_dir), layout=layout_dict(fastwam_layout(CAMERAS)), feature_dim=64)
+    g = torch.Generator().manual_seed(1)
+    indices = [torch.randint(0, frames, (batch_size,), generator=g) for _ in range(batches)]
+    passes = []
+    for _ in range(2):
+        seconds = []
+        for index in indices:
+            transition = create_transition(observation={"observation.state": torch.zeros(batch_size, 8)},
+                                           complementary_data={"index": index})
+            start = time.perf_counter()
+            out = step(transition)  # the very first call also opens the cache (manifest and checks)
+            seconds.append(time.perf_counter() - start)
+            assert out[TransitionKey.OBSERVATION]["observation.gaussian.semantic"].shape == (batch_size, 1, 7, 14, 64)
+        passes.append(seconds)
+    return passes[0], passes[1]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--batch_size", type=int, default=8)
-    parser.add_argument("--batches", type=int, default=10)
+    parser.add_argument("--frames", type=int, default=270_000)
+    parser.add_argument("--shard_size", type=int, default=256)
+    parser.add_argument("--batch_size", type=int, default=32)
+    parser.add_argument("--batches", type=int, default=200)
+    parser.add_argument("--dataset_batches", type=int, default=20)
     args = parser.parse_args()
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     with tempfile.TemporaryDirectory() as tmp:
-        root = Path(tmp) / "tabletop"
-        record_tabletop_dataset(root, num_episodes=2, episode_length=48, with_targets=False)
-        run_precompute(PrecomputeConfig(
-            dataset=DatasetArgs(repo_id="local/tabletop", root=root), batch_size=16, shard_size=16,
-            teacher=TeacherArgs(fit=TeacherConfig(optim=FitOptimConfig(steps=2))),
-        ))
-        fps = 10
-        delta = {f"observation.images.{c}": [i / fps for i in range(0, 33, 4)] for c in ("front", "side")}
-        delta |= {"observation.state": [i / fps for i in range(0, 33, 4)], "action": [i / fps for i in range(32)]}
-        dataset = LeRobotDataset("local/tabletop", root=root, delta_timestamps=delta)
-        loader = torch.utils.data.DataLoader(dataset, batch_size=args.batch_size, shuffle=True, num_workers=0,
-                                             generator=torch.Generator().manual_seed(0))
-        cache = GaussianCache(root / "gaussian_cache")
-        cache.lookup(torch.arange(len(dataset)))  # warm: shards read once, as in a long run
-        load, lookup = [], []
-        batches = iter(loader)
-        for _ in range(args.batches):
-            start = time.perf_counter()
-            batch = next(batches)
-            load.append(time.perf_counter() - start)
-            start = time.perf_counter()
-            cache.lookup(batch["index"])
-            lookup.append(time.perf_counter() - start)
-        load_s, lookup_s = statistics.median(load), statistics.median(lookup)
-        print(f"median per batch of {args.batch_size}: dataset {load_s * 1e3:.1f} ms, cached targets {lookup_s * 1e3:.2f} ms")
-        print(f"target loading / dataset loading: {lookup_s / load_s:.4f}")
+        cache_dir = Path(tmp) / "gaussian_cache"
+        write_synthetic_cache(cache_dir, args.frames, args.shard_size)
+        size = sum(p.stat().st_size for p in cache_dir.glob("shard-*.safetensors"))
+        cold, warm = lookup_seconds(cache_dir, args.frames, args.batch_size, args.batches)
+        load = dataset_batch_seconds(args.batch_size, args.dataset_batches, Path(tmp) / "tabletop")
+    load_s, cold_s, warm_s = statistics.median(load), statistics.median(cold), statistics.median(warm)
+    print(f"cache: {args.frames} frames in {-(-args.frames // args.shard_size)} shards, {size / 1e9:.2f} GB, started cold")
+    print(f"targets step, {args.batches} random batches of {args.batch_size} from disk: first {cold[0] * 1e3:.2f} ms, "
+          f"90th percentile {sorted(cold)[int(0.9 * len(cold))] * 1e3:.2f} ms, max {max(cold) * 1e3:.2f} ms")
+    print(f"LeRobotDataset, {args.dataset_batches} batches of {args.batch_size}: median {load_s * 1e3:.1f} ms")
+    print(f"median targets lookup per batch, from disk: {cold_s * 1e3:.3f} ms")
+    print(f"median targets lookup per batch, from the page cache: {warm_s * 1e3:.3f} ms")
+    print(f"target loading (from disk) / dataset loading: {cold_s / load_s:.4f}")
 
 
 if __name__ == "__main__":

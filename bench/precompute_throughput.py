@@ -13,6 +13,7 @@ import argparse
 import tempfile
 from pathlib import Path
 
+from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
 from lerobot_gaussianwam.precompute import DatasetArgs, PrecomputeConfig, TeacherArgs, print_summary, run_precompute
 from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
 from lerobot_gaussianwam.teacher.config import TeacherConfig
@@ -29,6 +30,7 @@ def main() -> None:
         record_tabletop_dataset(root, num_episodes=2, episode_length=args.frames // 2, with_targets=False)
         config = PrecomputeConfig(
             dataset=DatasetArgs(repo_id="local/tabletop", root=root), batch_size=args.batch_size,
+            policy=GaussianWamFastWamConfig(preset="tiny", device="cpu"),
             shard_size=args.batch_size * 2, teacher=TeacherArgs(fit=TeacherConfig(compile=args.compile)),
         )
         summary = run_precompute(config)

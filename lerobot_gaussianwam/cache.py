@@ -2,38 +2,48 @@
 
 A cache is a directory with ``manifest.json`` (what the targets were made from:
 its fingerprint) and safetensors shards ``shard-00000.safetensors``, ... Shard
-k holds the global frame indices ``[k * shard_size, (k + 1) * shard_size)``:
+k holds the global frame indices ``[k * shard_size, (k + 1) * shard_size)`` as
 
-    index            [n]                  int64, global frame index
-    semantic         [n, F, h, w, C]      float16   T_sem on the token grid
-    depth            [n, F, h, w]         float32   T_depth
-    alpha            [n, F, h, w]         float16   T_alpha
-    valid            [n, F, h, w]         uint8     T_valid
+    index     [n]        int64   global frame index
+    records   [n, R]     uint8   one record of R bytes per frame
 
-and, only in a cache made with the direct 2D maps (``manifest.direct_2d``):
+A record is the frame's targets on the token grid [F, h, w] of the layout
+(``manifest.layout``, camera order included), little-endian, back to back:
 
-    direct_semantic  [n, F, h, w, C]      float16   the teachers' own maps (direct 2D baseline)
-    direct_depth     [n, F, h, w]         float32
-    direct_valid     [n, F, h, w]         uint8     M_geo on the token grid
+    depth            [F, h, w]      float32   T_depth
+    semantic         [F, h, w, C]   float16   T_sem
+    alpha            [F, h, w]      float16   T_alpha
+    valid            [F, h, w]      uint8     T_valid
 
-The token grid is the layout's (``manifest.layout``, camera order included).
+followed, only in a cache made with the direct 2D maps (``manifest.direct_2d``),
+by the teachers' own maps (the direct 2D baseline's targets):
+
+    direct_depth     [F, h, w]      float32
+    direct_semantic  [F, h, w, C]   float16
+    direct_valid     [F, h, w]      uint8     M_geo on the token grid
+
+(``record_fields`` gives the byte offsets). A frame is one contiguous read: a
+random training batch costs one read per frame, whatever the cache's size, and
+the reads of a batch are all requested before the first is waited for
+(``bench/cache_loading.py``: 1.7 ms a batch of 32 from disk at LIBERO's size).
+
 Every file is written under a temporary name and renamed, so a shard on disk
 is always whole; a rerun recomputes only the shards that are missing, in the
 same batches, so an interrupted and resumed pass writes the same bytes as an
-uninterrupted one. The reader memory-maps the shards and copies out only the
-rows a batch asks for.
+uninterrupted one.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors import SafetensorError, safe_open
 from safetensors.torch import save
 from torch import Tensor
 
@@ -42,14 +52,45 @@ from .teacher.layout import TokenLayout, layout_dict
 from .teacher.targets import TargetMaps
 
 MANIFEST = "manifest.json"
-# 2: direct 2D maps optional (manifest.direct_2d), the layout records its camera order.
+# 2: one record per frame; direct 2D maps optional (manifest.direct_2d); the layout records its camera order.
 CACHE_VERSION = 2
-GAUSSIAN_FIELDS = ("semantic", "depth", "alpha", "valid")
-DIRECT_FIELDS = ("semantic", "depth", "valid")
+_WILL_NEED = getattr(os, "POSIX_FADV_WILLNEED", None)  # not on every OS; reads are then requested one by one
 
 
 class CacheError(ValueError):
     """A cache that cannot serve a dataset: mismatched, incomplete or corrupt."""
+
+
+@dataclass(frozen=True)
+class RecordField:
+    name: str
+    dtype: np.dtype
+    shape: tuple[int, ...]  # of one frame
+    offset: int  # bytes from the start of the record
+
+    @property
+    def nbytes(self) -> int:
+        return int(np.prod(self.shape)) * self.dtype.itemsize
+
+
+def record_fields(token_grid: tuple[int, int, int], feature_dim: int, direct_2d: bool) -> tuple[RecordField, ...]:
+    """The fields of a frame's record, in order, with their byte offsets."""
+    grid = tuple(token_grid)
+    specs = [("depth", "<f4", grid), ("semantic", "<f2", (*grid, feature_dim)), ("alpha", "<f2", grid), ("valid", "|u1", grid)]
+    if direct_2d:
+        specs += [("direct_depth", "<f4", grid), ("direct_semantic", "<f2", (*grid, feature_dim)), ("direct_valid", "|u1", grid)]
+    fields, offset = [], 0
+    for name, dtype, shape in specs:
+        field = RecordField(name, np.dtype(dtype), shape, offset)
+        fields.append(field)
+        offset += field.nbytes
+    return tuple(fields)
+
+
+def layout_token_grid(layout: dict) -> tuple[int, int, int]:
+    """(frames, h, w) of a layout as the manifest records it."""
+    frames, (height, width) = layout["frames"], layout["view_tokens"]
+    return len(frames), height, width * len(frames[0])
 
 
 def shard_name(shard: int) -> str:
@@ -58,20 +99,19 @@ def shard_name(shard: int) -> str:
 
 def shard_tensors(indices: Tensor, gaussian: TargetMaps, direct: TargetMaps | None = None) -> dict[str, Tensor]:
     """The tensors of one shard from the token-grid targets of its frames (batch = frames)."""
-    tensors = {
-        "index": indices.to(torch.int64).contiguous(),
-        "semantic": gaussian.semantic.to(torch.float16).contiguous(),
-        "depth": gaussian.depth.to(torch.float32).contiguous(),
-        "alpha": gaussian.alpha.to(torch.float16).contiguous(),
-        "valid": gaussian.valid.to(torch.uint8).contiguous(),
+    grid, feature_dim = tuple(gaussian.valid.shape[1:]), gaussian.semantic.shape[-1]
+    maps = {
+        "depth": gaussian.depth, "semantic": gaussian.semantic, "alpha": gaussian.alpha, "valid": gaussian.valid,
     }
     if direct is not None:
-        tensors |= {
-            "direct_semantic": direct.semantic.to(torch.float16).contiguous(),
-            "direct_depth": direct.depth.to(torch.float32).contiguous(),
-            "direct_valid": direct.valid.to(torch.uint8).contiguous(),
-        }
-    return tensors
+        maps |= {"direct_depth": direct.depth, "direct_semantic": direct.semantic, "direct_valid": direct.valid}
+    columns = []
+    for field in record_fields(grid, feature_dim, direct is not None):
+        values = maps[field.name].detach().cpu().numpy().astype(field.dtype)
+        if values.shape[1:] != field.shape:
+            raise ValueError(f"{field.name} targets have shape {list(values.shape[1:])}, the record holds {list(field.shape)}")
+        columns.append(np.ascontiguousarray(values).view(np.uint8).reshape(len(values), field.nbytes))
+    return {"index": indices.to(torch.int64).contiguous(), "records": torch.from_numpy(np.concatenate(columns, axis=1))}
 
 
 def write_shard(root: Path, shard: int, tensors: dict[str, Tensor], fingerprint: str) -> Path:
@@ -102,6 +142,10 @@ class CacheManifest:
     def digest(self) -> str:
         text = json.dumps(self.fingerprint, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    @property
+    def record(self) -> tuple[RecordField, ...]:
+        return record_fields(layout_token_grid(self.layout), self.feature_dim, self.direct_2d)
 
     def shard_range(self, shard: int) -> tuple[int, int]:
         start = shard * self.shard_size
@@ -150,35 +194,69 @@ def dataset_identity(meta) -> dict:
     }
 
 
+def read_safetensors_header(path: Path) -> tuple[dict, int]:
+    """A safetensors file's header (tensor dtypes, shapes and data offsets, ``__metadata__``)
+    and where its data begins. The format is the published one: an 8-byte little-endian
+    header length, then the header as JSON. Read by hand because ``safe_open`` reads much
+    of a file when it opens it (measured on a cold 3.4 MB shard: 1.9 ms, against 0.12 ms
+    for the header alone), which a random batch touching 32 shards pays 32 times."""
+    with open(path, "rb") as f:
+        prefix = f.read(8)
+        if len(prefix) != 8:
+            raise ValueError("shorter than a safetensors header")
+        (length,) = struct.unpack("<Q", prefix)
+        header = json.loads(f.read(length))
+    return header, 8 + length
+
+
 class _Shard:
-    """One shard, memory-mapped: its fields as row-sliceable views."""
+    """Where one shard's records are on disk. Opening reads only the header: the shard's
+    own metadata must name this cache's fingerprint and this shard, and it must hold one
+    record per frame of the shard."""
 
-    def __init__(self, path: Path, start: int, stop: int, fields: tuple[str, ...]) -> None:
+    def __init__(self, path: Path, shard: int, frames: int, digest: str, record_bytes: int) -> None:
         try:
-            handle = safe_open(path, framework="np")
-            index = handle.get_tensor("index")
-            self.slices = {name: handle.get_slice(name) for name in fields}
-        except (SafetensorError, OSError, RuntimeError) as error:
+            header, data_start = read_safetensors_header(path)
+            stamp = json.loads(header.get("__metadata__", {}).get("gaussian_cache", "{}"))
+            records, index = header["records"], header["index"]
+            begin, end = records["data_offsets"]
+        except (OSError, ValueError, KeyError, TypeError) as error:
             raise CacheError(f"Gaussian cache shard {path} is corrupt ({error}); delete it and rerun the pass") from None
-        if not np.array_equal(index, np.arange(start, stop)):
-            raise CacheError(f"Gaussian cache shard {path} does not hold frames {start}..{stop - 1}; delete it and rerun")
-        self._handle = handle  # keeps the mapping open
+        if stamp != {"fingerprint": digest, "shard": shard} or index["shape"] != [frames]:
+            raise CacheError(f"Gaussian cache shard {path} is not shard {shard} of this cache ({frames} frames); "
+                             "delete it and rerun the pass")
+        if records["dtype"] != "U8" or records["shape"] != [frames, record_bytes] or end - begin != frames * record_bytes:
+            raise CacheError(f"Gaussian cache shard {path} holds records of shape {records['shape']}, the manifest "
+                             f"says [{frames}, {record_bytes}]; delete it and rerun the pass")
+        if path.stat().st_size < data_start + end:
+            raise CacheError(f"Gaussian cache shard {path} is corrupt (truncated); delete it and rerun the pass")
+        self.path, self.start, self.record_bytes = path, data_start + begin, record_bytes
 
-    def row(self, name: str, offset: int) -> np.ndarray:  # [1, ...]
-        return self.slices[name][offset : offset + 1]
+    def open_record(self, offset: int, span: tuple[int, int]):
+        """Frame ``offset``'s record bytes ``span``: an open file positioned at them, their
+        read already requested from the OS (so the reads of a batch overlap)."""
+        f = open(self.path, "rb", buffering=0)
+        position = self.start + offset * self.record_bytes + span[0]
+        if _WILL_NEED is not None:
+            os.posix_fadvise(f.fileno(), position, span[1] - span[0], _WILL_NEED)
+        f.seek(position)
+        return f
+
+    def read(self, f, buffer: np.ndarray) -> None:
+        with f:
+            if f.readinto(memoryview(buffer)) != len(buffer):
+                raise CacheError(f"Gaussian cache shard {self.path} is corrupt (truncated); delete it and rerun the pass")
 
 
 class GaussianCache:
-    """Reads the targets of any frames by global index.
-
-    Shards are memory-mapped when first touched and stay mapped (no file
-    descriptor is held), so a batch costs one row copy per frame and field,
-    whatever the cache's size.
-    """
+    """Reads the targets of any frames by global index: one read of each frame's record
+    (no shard is loaded, no file is held open), so a batch costs the same at any cache size."""
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
         self.manifest = CacheManifest.read(self.root)
+        self._record = self.manifest.record
+        self._record_bytes = sum(f.nbytes for f in self._record)
         self._shards: dict[int, _Shard] = {}
 
     @property
@@ -230,8 +308,8 @@ class GaussianCache:
             path = self.root / shard_name(shard)
             if not path.is_file():
                 raise CacheError(f"Gaussian cache {self.root} has no {path.name}: run the preprocessing pass to completion")
-            names = GAUSSIAN_FIELDS + (tuple(f"direct_{n}" for n in DIRECT_FIELDS) if self.manifest.direct_2d else ())
-            opened = self._shards[shard] = _Shard(path, *self.manifest.shard_range(shard), names)
+            start, stop = self.manifest.shard_range(shard)
+            opened = self._shards[shard] = _Shard(path, shard, stop - start, self.manifest.digest, self._record_bytes)
         return opened
 
     def lookup(self, indices: Tensor, direct: bool = False) -> dict[str, Tensor]:
@@ -242,23 +320,30 @@ class GaussianCache:
             self.check_direct_2d()
         indices = torch.as_tensor(indices).reshape(-1).to(torch.int64).cpu()
         num_frames = self.manifest.num_frames
-        if indices.numel() and (indices.min() < 0 or indices.max() >= num_frames):
+        if indices.numel() == 0:
+            raise CacheError("no frame indices to look up")
+        if indices.min() < 0 or indices.max() >= num_frames:
             bad = indices[(indices < 0) | (indices >= num_frames)][0].item()
             raise CacheError(f"frame index {bad} has no target in Gaussian cache {self.root} ({num_frames} frames)")
-        fields = DIRECT_FIELDS if direct else GAUSSIAN_FIELDS
-        stored = {name: f"direct_{name}" if direct else name for name in fields}
+        fields = [f for f in self._record if f.name.startswith("direct_") == direct]
+        span = (fields[0].offset, fields[-1].offset + fields[-1].nbytes)
+        buffer = np.empty((len(indices), span[1] - span[0]), dtype=np.uint8)
         shards, offsets = np.divmod(indices.numpy(), self.manifest.shard_size)
-        rows: dict[str, list[np.ndarray]] = {name: [] for name in fields}
-        for shard, offset in zip(shards.tolist(), offsets.tolist()):
-            opened = self._shard(shard)
-            for name in fields:
-                rows[name].append(opened.row(stored[name], offset))
+        # Every read is requested before the first is waited for: on a cold cache the disk
+        # serves them together instead of one after another.
+        pending = [(self._shard(k), self._shard(k).open_record(o, span)) for k, o in zip(shards.tolist(), offsets.tolist())]
+        try:
+            for row, (shard, f) in enumerate(pending):
+                shard.read(f, buffer[row])
+        finally:
+            for _, f in pending:
+                f.close()
         out = {}
-        for name in fields:
-            if not rows[name]:
-                raise CacheError("no frame indices to look up")
-            stacked = torch.from_numpy(np.concatenate(rows[name]))
-            out[name] = stacked.bool() if name == "valid" else stacked.float()
+        for field in fields:
+            start = field.offset - span[0]
+            column = np.ascontiguousarray(buffer[:, start : start + field.nbytes]).view(field.dtype)
+            values = torch.from_numpy(column.reshape(len(indices), *field.shape))
+            out[field.name.removeprefix("direct_")] = values.bool() if field.name.endswith("valid") else values.float()
         return out
 
 

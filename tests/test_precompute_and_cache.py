@@ -123,6 +123,9 @@ def test_missing_frames_and_corrupt_shards_are_refused(cache_dir, tmp_path):
         GaussianCache(broken).lookup(torch.tensor([5]))
     with pytest.raises(CacheError, match="has no shard-00002.safetensors"):
         GaussianCache(broken).lookup(torch.tensor([9]))
+    (broken / "shard-00001.safetensors").write_bytes((cache_dir / "shard-00000.safetensors").read_bytes())
+    with pytest.raises(CacheError, match=r"shard-00001.safetensors is not shard 1 of this cache \(4 frames\)"):
+        GaussianCache(broken).lookup(torch.tensor([5]))
     manifest = json.loads((broken / "manifest.json").read_text())
     (broken / "manifest.json").write_text(json.dumps(manifest | {"version": 99}))
     with pytest.raises(CacheError, match="is a version 99 cache; this package reads version 2"):

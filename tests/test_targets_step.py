@@ -234,3 +234,20 @@ def test_a_checkpoint_trained_from_a_cache_evaluates_and_exports_without_it(data
                     "--steps=4"], cwd=tmp_path, check=False)
     assert resumed.returncode != 0
     assert f"Gaussian cache {(data / 'gaussian_cache').resolve()} does not exist: training needs its targets" in resumed.stderr
+
+
+def test_the_direct_2d_baseline_reads_the_teachers_own_maps_through_the_step(dataset_root, tmp_path):
+    run_precompute(PrecomputeConfig(
+        dataset=DatasetArgs(repo_id=REPO_ID, root=dataset_root), batch_size=5, shard_size=4, output_dir=tmp_path / "direct",
+        policy=GaussianWamFastWamConfig(preset="tiny", device="cpu"), direct_2d=True,
+        teacher=TeacherArgs(fit=TeacherConfig(optim=FitOptimConfig(steps=3))),
+    ))
+    preprocessor = training_preprocessor(dataset_root)
+    insert_targets_step(preprocessor, GaussianTargetsStep(cache_dir=str(tmp_path / "direct"), distill_mode="direct_2d"))
+    preprocessor.steps = [s for s in preprocessor.steps if not (isinstance(s, GaussianTargetsStep) and s.distill_mode == "gaussian")]
+    batch = first_batch(dataset_root)
+    out = preprocessor(batch)
+    direct = GaussianCache(tmp_path / "direct").lookup(batch["index"], direct=True)
+    assert set(DIRECT_TARGET_KEYS) == set(direct) and not any(key in out for key in TARGET_KEYS.values())
+    for name, key in DIRECT_TARGET_KEYS.items():
+        assert torch.equal(out[key], direct[name]), name

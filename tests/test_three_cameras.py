@@ -1,0 +1,130 @@
+"""Three cameras end to end (pass, cache, layout, training, export) on a dataset shaped like
+RoboTwin 2.0's: head, left and right cameras at 240 x 320, 14-D joint state and actions."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from lerobot_gaussianwam.cache import GaussianCache
+
+BIN = Path(sys.executable).parent
+REPO_ID = "local/robotwin_like"
+CAMERAS = {"head_camera": (0.0, -0.9, 1.1), "left_camera": (-0.7, -0.5, 0.9), "right_camera": (0.7, -0.5, 0.9)}
+POLICY_FLAGS = ["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--policy.image_size=[224,672]",
+                "--policy.proprio_dim=14", "--policy.action_dim=14"]
+
+
+def run(command: list[str], cwd: Path) -> str:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    result = subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result.stdout + result.stderr
+
+
+def record_three_camera_dataset(root: Path, episodes: int = 2, length: int = 6) -> None:
+    """The tabletop seen by RoboTwin's three cameras, with simulator channels beside it."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_gaussianwam.sim.mujoco_cameras import CameraRenderer, mujoco
+    from lerobot_gaussianwam.sim.tabletop import make_tabletop
+    from lerobot_gaussianwam.teachers.sim import write_sim_episode
+
+    keys = [f"observation.images.{name}" for name in CAMERAS]
+    features = {key: {"dtype": "image", "shape": (240, 320, 3), "names": ["height", "width", "channels"]} for key in keys}
+    features["observation.state"] = {"dtype": "float32", "shape": (14,), "names": None}
+    features["action"] = {"dtype": "float32", "shape": (14,), "names": None}
+    dataset = LeRobotDataset.create(repo_id=REPO_ID, fps=25, root=root, robot_type="aloha-agilex", use_videos=False,
+                                    features=features)
+    for episode in range(episodes):
+        model, data = make_tabletop(seed=episode, camera_positions=CAMERAS)
+        rng = np.random.default_rng(episode)
+        joints = rng.uniform(-0.5, 0.5, 14).astype(np.float32)
+        views = []
+        with CameraRenderer(model, 240, 320) as renderer:
+            for _ in range(length):
+                view = renderer.render(data, tuple(CAMERAS))
+                views.append(view)
+                action = (joints + rng.normal(0, 0.05, 14)).astype(np.float32)
+                dataset.add_frame({**{key: view.rgb[v] for v, key in enumerate(keys)}, "observation.state": joints,
+                                   "action": action, "task": "lift the red box"})
+                joints = action
+                for _ in range(5):
+                    mujoco.mj_step(model, data)
+        dataset.save_episode()
+        write_sim_episode(root, episode, dataset.meta.total_frames - length, views, keys)
+    dataset.finalize()
+
+
+@pytest.fixture(scope="module")
+def dataset_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("robotwin") / "data"
+    record_three_camera_dataset(root)
+    run([str(BIN / "lerobot-gaussianwam-precompute"), f"--dataset.repo_id={REPO_ID}", f"--dataset.root={root}",
+         *POLICY_FLAGS, "--batch_size=6", "--teacher.fit.optim.steps=5"], cwd=root.parent)
+    return root
+
+
+def test_the_pass_composes_three_views_side_by_side_in_sorted_camera_order(dataset_root):
+    cache = GaussianCache(dataset_root / "gaussian_cache")
+    assert cache.manifest.layout == {"name": "fastwam", "frames": [[0, 1, 2]], "view_tokens": [7, 7],
+                                     "cameras": [f"observation.images.{n}" for n in sorted(CAMERAS)]}
+    targets = cache.lookup(torch.arange(12))
+    assert targets["semantic"].shape == (12, 1, 7, 21, 64) and targets["valid"].shape == (12, 1, 7, 21)
+    for view in range(3):
+        valid = targets["valid"][..., 7 * view : 7 * (view + 1)]
+        assert 0.3 < valid.float().mean() < 1.0, view  # each camera sees the table, and floor beyond it
+    # the three views are three different cameras
+    depth = targets["depth"][0, 0]
+    assert not torch.allclose(depth[:, :7], depth[:, 7:14]) and not torch.allclose(depth[:, 7:14], depth[:, 14:])
+
+
+@pytest.fixture(scope="module")
+def trained(dataset_root) -> tuple[Path, str]:
+    output = dataset_root.parent / "train"
+    log = run([str(BIN / "lerobot-train"), *POLICY_FLAGS, f"--dataset.repo_id={REPO_ID}", f"--dataset.root={dataset_root}",
+               "--steps=2", "--batch_size=2", "--policy.device=cpu", "--policy.push_to_hub=false", f"--output_dir={output}",
+               "--log_freq=1", "--save_freq=2", "--num_workers=0", "--wandb.enable=false"], cwd=dataset_root.parent)
+    return output / "checkpoints" / "last" / "pretrained_model", log
+
+
+def test_three_camera_training_distills_and_exports_to_a_plain_fastwam(trained, tmp_path):
+    from lerobot.policies.fastwam.modeling_fastwam import FastWAMPolicy
+
+    from lerobot_gaussianwam.distillation.export import export_plain_policy
+    from lerobot_gaussianwam.policies.gaussianwam_fastwam.modeling_gaussianwam_fastwam import GaussianWamFastWamPolicy
+    from lerobot_gaussianwam.policies.tiny_wan import tiny_wan_components
+
+    checkpoint, log = trained
+    for name in ("loss_sem:", "loss_depth:", "loss_alpha:", "gaussian_valid_fraction:", "step:2 "):
+        assert name in log, name
+    config = json.loads((checkpoint / "config.json").read_text())
+    assert config["image_size"] == [224, 672] and sorted(config["input_features"]) == sorted(
+        [f"observation.images.{n}" for n in CAMERAS] + ["observation.state"])
+    exported = export_plain_policy(checkpoint, tmp_path / "plain")
+    with tiny_wan_components():
+        plain = FastWAMPolicy.from_pretrained(exported, strict=True)
+    ours = GaussianWamFastWamPolicy.from_pretrained(checkpoint)
+    g = torch.Generator().manual_seed(0)
+    observation = {f"observation.images.{n}": torch.rand(1, 3, 240, 320, generator=g) for n in CAMERAS}
+    observation |= {"observation.state": torch.randn(1, 14, generator=g), "task": ["lift the red box"]}
+    chunk = plain.predict_action_chunk(observation)
+    assert chunk.shape == (1, 32, 14)
+    assert torch.equal(chunk, ours.predict_action_chunk(observation))
+
+
+def test_the_pass_from_the_checkpoint_gives_the_same_cache(dataset_root, trained, tmp_path):
+    checkpoint, _ = trained
+    run([str(BIN / "lerobot-gaussianwam-precompute"), f"--dataset.repo_id={REPO_ID}", f"--dataset.root={dataset_root}",
+         f"--policy.path={checkpoint}", f"--output_dir={tmp_path / 'again'}", "--batch_size=6",
+         "--teacher.fit.optim.steps=5"], cwd=tmp_path)
+    first, again = dataset_root / "gaussian_cache", tmp_path / "again"
+    assert sorted(p.name for p in again.glob("*.safetensors")) == sorted(p.name for p in first.glob("*.safetensors"))
+    for shard in first.glob("*.safetensors"):
+        assert (again / shard.name).read_bytes() == shard.read_bytes(), shard.name
+    assert (again / "manifest.json").read_text() == (first / "manifest.json").read_text()
