@@ -55,6 +55,7 @@ MANIFEST = "manifest.json"
 # 2: one record per frame; direct 2D maps optional (manifest.direct_2d); the layout records its camera order.
 CACHE_VERSION = 2
 _WILL_NEED = getattr(os, "POSIX_FADV_WILLNEED", None)  # not on every OS; reads are then requested one by one
+READ_AHEAD = 64  # frames whose reads are in flight together (each holds a file open meanwhile)
 
 
 class CacheError(ValueError):
@@ -199,7 +200,8 @@ def read_safetensors_header(path: Path) -> tuple[dict, int]:
     and where its data begins. The format is the published one: an 8-byte little-endian
     header length, then the header as JSON. Read by hand because ``safe_open`` reads much
     of a file when it opens it (measured on a cold 3.4 MB shard: 1.9 ms, against 0.12 ms
-    for the header alone), which a random batch touching 32 shards pays 32 times."""
+    for the header alone), and the first batches of a run open a new shard for almost
+    every frame (1,055 shards at LIBERO's size)."""
     with open(path, "rb") as f:
         prefix = f.read(8)
         if len(prefix) != 8:
@@ -329,15 +331,19 @@ class GaussianCache:
         span = (fields[0].offset, fields[-1].offset + fields[-1].nbytes)
         buffer = np.empty((len(indices), span[1] - span[0]), dtype=np.uint8)
         shards, offsets = np.divmod(indices.numpy(), self.manifest.shard_size)
-        # Every read is requested before the first is waited for: on a cold cache the disk
-        # serves them together instead of one after another.
-        pending = [(self._shard(k), self._shard(k).open_record(o, span)) for k, o in zip(shards.tolist(), offsets.tolist())]
-        try:
-            for row, (shard, f) in enumerate(pending):
-                shard.read(f, buffer[row])
-        finally:
-            for _, f in pending:
-                f.close()
+        # The reads of up to READ_AHEAD frames are requested before the first is waited for:
+        # on a cold cache the disk serves them together instead of one after another.
+        for first in range(0, len(indices), READ_AHEAD):
+            pending = []
+            try:
+                for shard, offset in zip(shards[first : first + READ_AHEAD].tolist(), offsets[first : first + READ_AHEAD].tolist()):
+                    opened = self._shard(shard)
+                    pending.append((opened, opened.open_record(offset, span)))
+                for row, (opened, f) in enumerate(pending, start=first):
+                    opened.read(f, buffer[row])
+            finally:
+                for _, f in pending:
+                    f.close()
         out = {}
         for field in fields:
             start = field.offset - span[0]

@@ -76,7 +76,8 @@ def test_lookup_returns_exactly_the_written_targets_across_many_shards(tmp_path)
         part = TargetMaps(*(getattr(written, n)[start:stop] for n in ("semantic", "depth", "alpha", "valid")))
         write_shard(tmp_path, shard, shard_tensors(torch.arange(start, stop), part), manifest.digest)
     cache = GaussianCache(tmp_path)
-    for indices in (torch.tensor([36, 0, 17, 17, 4, 5]), torch.randint(0, frames, (32,), generator=g), torch.arange(frames)):
+    batches = (torch.tensor([36, 0, 17, 17, 4, 5]), torch.randint(0, frames, (150,), generator=g), torch.arange(frames))
+    for indices in batches:  # repeated, unsorted, more frames than are read at once
         found = cache.lookup(indices)
         for name in ("semantic", "depth", "alpha", "valid"):
             assert torch.equal(found[name], getattr(written, name)[indices]), name
