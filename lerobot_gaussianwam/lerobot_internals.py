@@ -20,3 +20,21 @@ def runtime_dataset_meta(policy_config) -> Any | None:
     check that the cache was made from this dataset.
     """
     return getattr(policy_config, "_runtime_dataset_meta", None)
+
+
+def take_fastwam_auto_base(config) -> str | None:
+    """The base checkpoint FastWAM made this config's ``pretrained_path`` by itself, taken
+    back out of it (``pretrained_path`` becomes None); None when FastWAM did not.
+
+    FastWAMConfig starts a fresh run from ``base_model_id`` by setting ``pretrained_path``
+    to it and marking that with the private ``_auto_pretrained_path``. lerobot-train then
+    loads the processors of that checkpoint too, not the policy's own, and a GaussianWAM
+    policy's own preprocessor carries the targets step; no public API tells the two
+    kinds of ``pretrained_path`` apart.
+    """
+    if not getattr(config, "_auto_pretrained_path", False):
+        return None
+    base = str(config.pretrained_path)
+    config.pretrained_path = None
+    config._auto_pretrained_path = False
+    return base

@@ -261,3 +261,27 @@ def test_an_image_size_that_does_not_split_into_tokens_is_refused_when_the_confi
     wide.set_dataset_feature_metadata(three_cameras)
     assert wide.token_layout.token_grid == (1, 7, 21)
     assert wide.token_layout.cameras == tuple(sorted(k for k in three_cameras if "images" in k))
+
+
+def test_a_new_policy_starts_from_base_weights_and_a_trained_one_never_reads_them(tmp_path):
+    torch.manual_seed(7)
+    base = _plain_tiny_fastwam(tiny_config())
+    base.save_pretrained(tmp_path / "base")
+    torch.manual_seed(0)
+    ours = GaussianWamFastWamPolicy(tiny_config(base_weights=str(tmp_path / "base")))
+    for name, value in base.state_dict().items():
+        assert torch.equal(ours.state_dict()[name], value), name
+    ours.save_pretrained(tmp_path / "trained")
+    (tmp_path / "base" / "model.safetensors").unlink()
+    loaded = GaussianWamFastWamPolicy.from_pretrained(tmp_path / "trained")
+    assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), ours.state_dict().values()))
+
+
+def test_the_paper_size_config_starts_from_fastwam_base_through_its_own_processors():
+    from pathlib import Path
+
+    config = GaussianWamFastWamConfig(device="cpu")
+    # the targets step lives in this policy's preprocessor: lerobot-train must build it, not load fastwam_base's
+    assert config.pretrained_path is None and config.base_weights == "lerobot/fastwam_base"
+    plain = GaussianWamFastWamConfig(device="cpu", use_semantic_loss=False, use_depth_loss=False, use_alpha_loss=False)
+    assert plain.pretrained_path == Path("lerobot/fastwam_base") and plain.base_weights is None  # FastWAM's own way

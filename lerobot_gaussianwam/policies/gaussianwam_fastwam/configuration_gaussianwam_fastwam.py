@@ -15,6 +15,7 @@ from lerobot.policies.fastwam.configuration_fastwam import (
 )
 
 from ...distillation.config import DistillationConfig
+from ...lerobot_internals import take_fastwam_auto_base
 from ...teacher.layout import TokenLayout, tiled_layout
 from ..tiny_wan import TINY_ACTION_DIT, TINY_TOKENIZER_LEN, TINY_VIDEO_DIT
 
@@ -42,9 +43,17 @@ class GaussianWamFastWamConfig(FastWAMConfig, DistillationConfig):
         preset: ``full`` (paper size, Wan2.2 components from the Hub) or ``tiny``
             (a real FastWAM at small size built offline from seeded components,
             for tests, demos and CPU experiments; it fixes the expert sizes).
+        base_weights: a FastWAM checkpoint (Hub id or directory with model.safetensors)
+            whose weights a new policy starts from, tensors of another shape and the
+            heads left as initialised. By default, with distillation on, FastWAM's own
+            ``base_model_id`` when the architecture matches it (plain FastWAM starts
+            from it too, by making it the pretrained checkpoint, which would give
+            training the base's processors, without the targets step). Loading a
+            trained checkpoint never reads it.
     """
 
     preset: str = "full"
+    base_weights: str | None = None
 
     base_name = "FastWAM"
     distill_site = "video-expert layer"
@@ -55,6 +64,8 @@ class GaussianWamFastWamConfig(FastWAMConfig, DistillationConfig):
         if self.preset == "tiny":
             self._apply_tiny_preset()
         super().__post_init__()
+        if self.distillation_enabled:
+            self.base_weights = take_fastwam_auto_base(self) or self.base_weights
         self.check_distillation_settings()
 
     def _apply_tiny_preset(self) -> None:
