@@ -252,3 +252,19 @@ def test_the_direct_2d_baseline_reads_the_teachers_own_maps_through_the_step(dat
     assert set(DIRECT_TARGET_KEYS) == set(direct) and not any(key in out for key in TARGET_KEYS.values())
     for name, key in DIRECT_TARGET_KEYS.items():
         assert torch.equal(out[key], direct[name]), name
+
+
+def test_training_a_checkpoint_on_another_dataset_than_its_cache_is_refused(dataset_root, tmp_path):
+    from types import SimpleNamespace
+
+    from lerobot_gaussianwam.distillation.processor import check_checkpoint_step
+
+    training_preprocessor(dataset_root).save_pretrained(tmp_path / "checkpoint")
+    same = LeRobotDataset(REPO_ID, root=dataset_root).meta
+    check_checkpoint_step(tmp_path / "checkpoint", same)  # resuming on its own dataset
+    other = SimpleNamespace(repo_id="lerobot/libero_object_image", info={"codebase_version": "v3.0"}, total_frames=66984,
+                            total_episodes=454, fps=10, camera_keys=["observation.images.image", "observation.images.image2"])
+    with pytest.raises(CacheError, match=r"reads the Gaussian cache .* of dataset 'local/tabletop' \(10 frames\), not of "
+                                         r"'lerobot/libero_object_image' \(66984 frames\): to train on this dataset from "
+                                         r"its weights, export it"):
+        check_checkpoint_step(tmp_path / "checkpoint", other)

@@ -23,6 +23,7 @@ from torch import Tensor, nn
 
 from .config import DistillationConfig
 from .losses import GaussianDistillationHeads, check_targets, distillation_losses
+from .processor import check_checkpoint_step
 
 HEADS_ATTRIBUTE = "distill_heads"  # its parameters are the ``distill_heads.*`` of model.safetensors
 
@@ -34,6 +35,8 @@ class GaussianDistillationPolicy:
 
     def __init__(self, config: DistillationConfig, dataset_stats: dict[str, dict[str, Tensor]] | None = None, **kwargs: Any):
         super().__init__(config, dataset_stats, **kwargs)
+        if config.distillation_enabled:
+            check_checkpoint_step(config.pretrained_path, kwargs.get("dataset_meta"))
         # Built only when trained: with distillation off the policy is the base, with the same
         # parameters, state-dict keys and random draws.
         if config.distillation_enabled:

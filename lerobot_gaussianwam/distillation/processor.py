@@ -19,6 +19,7 @@ cache; the cache is opened at the first training batch.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -158,3 +159,23 @@ def add_targets_step(config: DistillationConfig, preprocessor, dataset_meta=None
     ``targets_step_for`` gives no step)."""
     step = targets_step_for(config, dataset_meta)
     return insert_targets_step(preprocessor, step) if step is not None else preprocessor
+
+
+def check_checkpoint_step(checkpoint: str | Path | None, dataset_meta) -> None:
+    """Refuse to train on ``dataset_meta`` from a checkpoint whose saved targets step reads
+    another dataset's cache: lerobot-train reuses a checkpoint's processors as they were
+    saved, so its targets would be looked up by this dataset's frame indices in the wrong
+    cache. (Resuming on the same dataset passes.)"""
+    path = Path(checkpoint) / "policy_preprocessor.json" if checkpoint is not None else None
+    if dataset_meta is None or path is None or not path.is_file():
+        return
+    expected = dataset_identity(dataset_meta)
+    for entry in json.loads(path.read_text()).get("steps", []):
+        saved = entry.get("config", {}).get("dataset") if entry.get("registry_name") == STEP_NAME else None
+        if saved is not None and saved != expected:
+            raise CacheError(
+                f"checkpoint {checkpoint} reads the Gaussian cache {entry['config'].get('cache_dir')} of dataset "
+                f"{saved.get('repo_id')!r} ({saved.get('num_frames')} frames), not of {expected['repo_id']!r} "
+                f"({expected['num_frames']} frames): to train on this dataset from its weights, export it "
+                "(lerobot-gaussianwam-export) and start a new run with --policy.base_weights=<the export>"
+            )
