@@ -48,7 +48,7 @@ from safetensors.torch import save
 from torch import Tensor
 
 from .files import atomic_write_bytes
-from .teacher.layout import TokenLayout, layout_dict
+from .teacher.layout import TokenLayout, layout_dict, layout_from_dict
 from .teacher.targets import TargetMaps
 
 MANIFEST = "manifest.json"
@@ -86,12 +86,6 @@ def record_fields(token_grid: tuple[int, int, int], feature_dim: int, direct_2d:
         fields.append(field)
         offset += field.nbytes
     return tuple(fields)
-
-
-def layout_token_grid(layout: dict) -> tuple[int, int, int]:
-    """(frames, h, w) of a layout as the manifest records it."""
-    frames, (height, width) = layout["frames"], layout["view_tokens"]
-    return len(frames), height, width * len(frames[0])
 
 
 def shard_name(shard: int) -> str:
@@ -146,7 +140,7 @@ class CacheManifest:
 
     @property
     def record(self) -> tuple[RecordField, ...]:
-        return record_fields(layout_token_grid(self.layout), self.feature_dim, self.direct_2d)
+        return record_fields(layout_from_dict(self.layout).token_grid, self.feature_dim, self.direct_2d)
 
     def shard_range(self, shard: int) -> tuple[int, int]:
         start = shard * self.shard_size

@@ -5,8 +5,8 @@
 
 The targets are composed on the token layout of the policy they are for, in
 the order that policy tiles its cameras: ``--policy.type=...`` with the same
-``--policy.*`` flags as training, or ``--policy.path=`` a checkpoint. Frames are processed shard by shard; each shard is fitted in the same batches
-on every run and written atomically, so a rerun skips finished shards and an
+``--policy.*`` flags as training, or ``--policy.path=`` a checkpoint. Frames
+are processed shard by shard; each shard is fitted in the same batches on every run and written atomically, so a rerun skips finished shards and an
 interrupted pass, rerun, gives the same cache as an uninterrupted one. With
 ``--num_shards=N --shard_index=i`` (or under ``accelerate launch``, one share
 per process) each process takes every N-th shard.
@@ -76,10 +76,6 @@ class PrecomputeConfig:
     shard_index: int = 0
     report_frames: int = 3  # frames pictured in the quality report
 
-    @classmethod
-    def __get_path_fields__(cls) -> list[str]:
-        return ["policy"]  # --policy.path=CHECKPOINT, resolved by main()
-
 
 def policy_layout(policy: PreTrainedConfig | None, meta) -> TokenLayout:
     """The token layout (camera order included) of the policy the targets are for,
@@ -116,7 +112,6 @@ def _fingerprint(config: PrecomputeConfig, meta, layout: TokenLayout, clip: Clip
         teachers |= {"clip_model": clip.model_id, "projection_seed": config.teacher.projection_seed}
     return {
         "dataset": dataset_identity(meta),
-        "cameras": list(layout.cameras),
         "teachers": teachers,
         "teacher_config": fit,
         "projection_hash": clip.projection_hash if clip is not None else None,  # sim codes need none
@@ -243,7 +238,8 @@ def run_precompute(config: PrecomputeConfig) -> dict:
                 stats.add(result)
                 gaussian, direct = result.token_targets(layout, mirror=mirrored_images and vggt is None)
                 gaussian_parts.append(gaussian)
-                direct_parts.append(direct)
+                if config.direct_2d:
+                    direct_parts.append(direct)
                 if len(pictures) < config.report_frames:
                     pictures.append((begin, frames[0] if frames else dataset[begin], result))
                 bar.update(end - begin)
@@ -274,9 +270,7 @@ def _cat(parts: list[TargetMaps]) -> TargetMaps:
 
 
 def _sizes(output: Path, manifest: CacheManifest) -> dict:
-    frames, h, w = manifest.layout["frames"], *manifest.layout["view_tokens"]
-    tokens = len(frames) * h * w * len(frames[0])
-    gaussian = tokens * (manifest.feature_dim * 2 + 4 + 2 + 1)  # semantic f16, depth f32, alpha f16, valid u8
+    gaussian = sum(field.nbytes for field in manifest.record if not field.name.startswith("direct_"))
     on_disk = sum(p.stat().st_size for p in output.glob("shard-*.safetensors"))
     return {"bytes_per_frame_gaussian": gaussian, "bytes_per_frame_on_disk": on_disk / max(manifest.num_frames, 1)}
 

@@ -244,8 +244,8 @@ def test_the_direct_2d_baseline_reads_the_teachers_own_maps_through_the_step(dat
         teacher=TeacherArgs(fit=TeacherConfig(optim=FitOptimConfig(steps=3))),
     ))
     preprocessor = training_preprocessor(dataset_root)
-    insert_targets_step(preprocessor, GaussianTargetsStep(cache_dir=str(tmp_path / "direct"), distill_mode="direct_2d"))
-    preprocessor.steps = [s for s in preprocessor.steps if not (isinstance(s, GaussianTargetsStep) and s.distill_mode == "gaussian")]
+    position = next(i for i, s in enumerate(preprocessor.steps) if isinstance(s, GaussianTargetsStep))
+    preprocessor.steps[position] = GaussianTargetsStep(cache_dir=str(tmp_path / "direct"), distill_mode="direct_2d")
     batch = first_batch(dataset_root)
     out = preprocessor(batch)
     direct = GaussianCache(tmp_path / "direct").lookup(batch["index"], direct=True)

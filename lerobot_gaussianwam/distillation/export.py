@@ -70,8 +70,9 @@ def export_plain_policy(checkpoint: str | Path, output_dir: str | Path) -> Path:
     if not weights.is_file():
         raise ValueError(f"{checkpoint} has no model.safetensors")
     state = {k: v for k, v in load_file(weights).items() if not k.startswith(f"{HEADS_ATTRIBUTE}.")}
+    plain = config.plain_config()
     with atomic_directory(output_dir) as staging:
-        config.plain_config().save_pretrained(staging)
+        plain.save_pretrained(staging)
         save_file(state, staging / "model.safetensors", metadata={"format": "pt"})
         if (checkpoint / f"{PREPROCESSOR}.json").is_file():
             preprocessor = PolicyProcessorPipeline.from_pretrained(checkpoint, config_filename=f"{PREPROCESSOR}.json")
@@ -79,16 +80,16 @@ def export_plain_policy(checkpoint: str | Path, output_dir: str | Path) -> Path:
             preprocessor.save_pretrained(staging)
         for processor_file in checkpoint.glob("policy_postprocessor*"):
             shutil.copy2(processor_file, staging / processor_file.name)
-        (staging / "README.md").write_text(_exported_card(checkpoint, config))
+        (staging / "README.md").write_text(_exported_card(checkpoint, config, plain.type))
     return output_dir
 
 
-def _exported_card(checkpoint: Path, config: DistillationConfig) -> str:
+def _exported_card(checkpoint: Path, config: DistillationConfig, plain_type: str) -> str:
     note = config.plain_loading_note()
     return (
         f"# {config.base_name} (trained with GaussianWAM)\n\n"
         f"Inference-only export of the `{config.type}` checkpoint `{checkpoint}`: a plain "
-        f"`{config.plain_config().type}` policy (no distillation heads, no targets step in the preprocessor). "
+        f"`{plain_type}` policy (no distillation heads, no targets step in the preprocessor). "
         "Load it with plain lerobot (`lerobot-eval --policy.path=...`)."
         + (f"\n\n{note}\n" if note else "\n")
     )

@@ -35,11 +35,10 @@ class GaussianDistillationPolicy:
 
     def __init__(self, config: DistillationConfig, dataset_stats: dict[str, dict[str, Tensor]] | None = None, **kwargs: Any):
         super().__init__(config, dataset_stats, **kwargs)
-        if config.distillation_enabled:
-            check_checkpoint_step(config.pretrained_path, kwargs.get("dataset_meta"))
         # Built only when trained: with distillation off the policy is the base, with the same
         # parameters, state-dict keys and random draws.
         if config.distillation_enabled:
+            check_checkpoint_step(config.pretrained_path, kwargs.get("dataset_meta"))
             self.distill_heads = GaussianDistillationHeads(
                 token_dim=self.distill_token_dim,
                 feature_dim=config.target_feature_dim,

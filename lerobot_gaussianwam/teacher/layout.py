@@ -131,3 +131,10 @@ def layout_dict(layout: TokenLayout) -> dict:
         "view_tokens": list(layout.view_tokens),
         "cameras": list(layout.cameras),
     }
+
+
+def layout_from_dict(data: dict) -> TokenLayout:
+    """The inverse of ``layout_dict``."""
+    return TokenLayout(
+        data["name"], tuple(tuple(f) for f in data["frames"]), tuple(data["view_tokens"]), tuple(data.get("cameras", ()))
+    )
