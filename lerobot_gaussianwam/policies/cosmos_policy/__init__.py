@@ -1,0 +1,3 @@
+from .configuration_cosmos_policy import CosmosConfig
+
+__all__ = ["CosmosConfig"]

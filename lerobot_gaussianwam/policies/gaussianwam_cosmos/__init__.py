@@ -1,0 +1,3 @@
+from .configuration_gaussianwam_cosmos import GaussianWamCosmosConfig
+
+__all__ = ["GaussianWamCosmosConfig"]

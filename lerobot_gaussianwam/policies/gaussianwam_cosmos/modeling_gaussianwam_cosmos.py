@@ -1,0 +1,41 @@
+"""GaussianWAM on Cosmos Policy: the distillation heads read a DiT block's tokens of the
+clean current-observation latent frames (wrist, agentview) during training; inference
+is Cosmos Policy's own sampler."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from torch import Tensor, nn
+
+from ...distillation.policy import GaussianDistillationPolicy
+from ..cosmos_policy import latent_layout
+from ..cosmos_policy.modeling_cosmos_policy import CosmosPolicy
+from .configuration_gaussianwam_cosmos import GaussianWamCosmosConfig
+
+
+class GaussianWamCosmosPolicy(GaussianDistillationPolicy, CosmosPolicy):
+    """Cosmos Policy plus lambda_g * L_G on the output of a DiT block.
+
+    The heads live in ``self.distill_heads`` beside ``self.transformer`` (only when
+    distillation is on); the exported inference checkpoint drops them. The diffusion
+    loss gives the current-observation tokens no gradient (their frames are clean
+    conditioning); only L_G acts on them, through the blocks up to the chosen one.
+    """
+
+    config_class = GaussianWamCosmosConfig
+    name = "gaussianwam_cosmos"
+
+    @property
+    def distill_token_dim(self) -> int:
+        return int(self.config.dit_config["num_attention_heads"] * self.config.dit_config["attention_head_dim"])
+
+    def distill_layer_module(self, index: int) -> nn.Module:
+        return self.transformer.transformer_blocks[index]
+
+    def distill_hidden_tokens(self, output: Any) -> Tensor:  # [B, 9 * h * w, D], tokens in (frame, row, column) order
+        return output
+
+    def current_observation_start(self) -> int:
+        rows, columns = self.config.token_grid
+        return latent_layout.WRIST * rows * columns  # 392 at 224 px: frames 2 (wrist) and 3 (agentview)
