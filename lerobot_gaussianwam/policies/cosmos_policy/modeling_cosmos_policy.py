@@ -47,16 +47,14 @@ class FrozenComponents:
     holds the DiT only), built at first use."""
 
     def __init__(self, config: CosmosConfig) -> None:
-        if config.preset == "tiny":
-            self.vae = WanLatentEncoder(tiny_vae())
+        tiny = config.preset == "tiny"
+        self.vae = WanLatentEncoder(tiny_vae() if tiny else pretrained_vae(config.vae_id))
+        if config.text_embeddings:
+            self.text = PrecomputedTextEmbeddings(embeddings_path(config))
+        elif tiny:
             self.text = tiny_text_encoder(config.dit_config["text_embed_dim"])
         else:
-            self.vae = WanLatentEncoder(pretrained_vae(config.vae_id))
-            self.text = (
-                PrecomputedTextEmbeddings(embeddings_path(config))
-                if config.text_embeddings
-                else pretrained_text_encoder(config.text_encoder_id, config.text_max_tokens)
-            )
+            self.text = pretrained_text_encoder(config.text_encoder_id, config.text_max_tokens)
 
     def to(self, device: torch.device) -> FrozenComponents:
         self.vae.to(device)
@@ -82,6 +80,13 @@ class CosmosPolicy(PreTrainedPolicy):
         self.augmentation = ImageAugmentation(config.crop_area, config.rotation_degrees)
         self.sigma_distribution = SigmaDistribution()
         self.reset()
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *args: Any, **kwargs: Any):
+        policy = super().from_pretrained(pretrained_name_or_path, *args, **kwargs)
+        if policy.config.pretrained_path is None:  # lerobot sets it from --policy.path; a direct call does not
+            policy.config.pretrained_path = pretrained_name_or_path
+        return policy
 
     # Components.
 

@@ -111,11 +111,11 @@ def read_dataset_statistics(path: str | Path) -> dict[str, dict[str, Tensor]]:
     """``libero_dataset_statistics.json`` as lerobot's normalisation stats of
     ``observation.state`` (the 9-D proprio) and ``action``."""
     raw = json.loads(Path(path).read_text())
+    missing = [f"{p}_{s}" for p in ("actions", "proprio") for s in ("min", "max") if f"{p}_{s}" not in raw]
+    if missing:
+        raise ValueError(f"{path} has no {missing}: not a Cosmos Policy dataset statistics file")
     stats = {}
     for prefix, feature in (("proprio", "observation.state"), ("actions", "action")):
-        missing = [f"{prefix}_{s}" for s in ("min", "max") if f"{prefix}_{s}" not in raw]
-        if missing:
-            raise ValueError(f"{path} has no {missing}: not a Cosmos Policy dataset statistics file")
         stats[feature] = {
             name: torch.tensor(raw[f"{prefix}_{name}"], dtype=torch.float32)
             for name in ("min", "max", "mean", "std")

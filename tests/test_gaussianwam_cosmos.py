@@ -1,0 +1,126 @@
+"""gaussianwam_cosmos: Cosmos Policy with the Gaussian distillation heads on a DiT block's
+current-observation tokens (latent frames 2 and 3)."""
+
+import pytest
+import torch
+from lerobot.policies.factory import get_policy_class
+
+from lerobot_gaussianwam.distillation import TARGET_KEYS
+from lerobot_gaussianwam.distillation.policy import distillation_card_section
+from lerobot_gaussianwam.policies.cosmos_policy.configuration_cosmos_policy import CosmosConfig
+from lerobot_gaussianwam.policies.cosmos_policy.modeling_cosmos_policy import CosmosPolicy
+from lerobot_gaussianwam.policies.gaussianwam_cosmos.configuration_gaussianwam_cosmos import GaussianWamCosmosConfig
+from lerobot_gaussianwam.policies.gaussianwam_cosmos.modeling_gaussianwam_cosmos import GaussianWamCosmosPolicy
+from test_cosmos_policy import features, training_batch
+
+BATCH = 2
+
+
+def tiny_config(**kwargs) -> GaussianWamCosmosConfig:
+    return GaussianWamCosmosConfig(preset="tiny", device="cpu", **features(), **kwargs)
+
+
+def batch_with_targets(valid_fraction: float = 0.7, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed + 100)
+    return {
+        **training_batch(BATCH, seed),
+        TARGET_KEYS["semantic"]: torch.randn(BATCH, 2, 14, 14, 64, generator=g),
+        TARGET_KEYS["depth"]: torch.rand(BATCH, 2, 14, 14, generator=g) + 0.5,
+        TARGET_KEYS["alpha"]: torch.rand(BATCH, 2, 14, 14, generator=g),
+        TARGET_KEYS["valid"]: torch.rand(BATCH, 2, 14, 14, generator=g) < valid_fraction,
+    }
+
+
+@pytest.fixture(scope="module")
+def policy() -> GaussianWamCosmosPolicy:
+    torch.manual_seed(0)
+    return GaussianWamCosmosPolicy(tiny_config())
+
+
+def test_the_layout_is_one_latent_frame_a_view_wrist_first_and_the_paper_defaults_hold():
+    config = GaussianWamCosmosConfig(**features())
+    assert get_policy_class("gaussianwam_cosmos") is GaussianWamCosmosPolicy
+    layout = config.token_layout
+    assert (layout.name, layout.frames, layout.view_tokens) == ("cosmos", ((0,), (1,)), (14, 14))
+    assert layout.cameras == ("observation.images.image2", "observation.images.image")
+    assert layout.token_grid == (2, 14, 14)
+    assert config.distill_layer_index == 27 and config.num_distill_layers == 28  # the last of 28 DiT blocks
+    assert (config.lambda_sem, config.lambda_depth, config.lambda_alpha) == (0.01, 0.01, 0.005)
+    assert config.image_augmentation is False
+    assert tiny_config().token_layout == layout  # the tiny preset shares the full one's layout
+
+
+def test_augmentation_that_would_move_the_images_off_their_targets_is_refused():
+    with pytest.raises(ValueError, match="image_augmentation crops and rotates the images, away from their cached Gaussian targets"):
+        tiny_config(image_augmentation=True)
+    assert tiny_config(image_augmentation=True, lambda_g=0.0).image_augmentation  # plain Cosmos Policy may augment
+
+
+def test_the_heads_read_the_tokens_of_latent_frames_two_and_three(policy):
+    tokens = torch.arange(9 * 196, dtype=torch.float32)[None, :, None].expand(1, -1, 3)
+    current = policy.current_observation_tokens(tokens)
+    assert current.shape == (1, 2, 14, 14, 3)
+    assert current[0, 0, 0, 0, 0] == 392 and current[0, 1, 0, 0, 0] == 588 and current[0, 1, 13, 13, 0] == 783
+
+
+def test_training_adds_and_logs_the_distillation_losses_on_the_chosen_block(policy):
+    policy.train()
+    torch.manual_seed(0)
+    loss, metrics = policy.forward(batch_with_targets())
+    for name in ("loss_action", "loss_value", "loss_sem", "loss_depth", "loss_alpha", "loss_gaussian"):
+        assert name in metrics, name
+    expected = 0.01 * metrics["loss_sem"] + 0.01 * metrics["loss_depth"] + 0.005 * metrics["loss_alpha"]
+    assert metrics["loss_gaussian"] == pytest.approx(expected, rel=1e-5)
+    torch.manual_seed(0)
+    base_loss, _ = CosmosPolicy.forward(policy, batch_with_targets())
+    assert loss.item() == pytest.approx(base_loss.item() + expected, rel=1e-5)
+    assert all(not block._forward_hooks for block in policy.transformer.transformer_blocks)
+    policy.zero_grad(set_to_none=True)
+    _, gaussian_loss, _ = policy.losses(batch_with_targets())
+    gaussian_loss.backward()
+    blocks = policy.transformer.transformer_blocks
+    assert blocks[0].attn1.to_q.weight.grad.abs().sum() > 0  # L_G trains the blocks up to the distilled one
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in policy.transformer.proj_out.parameters())
+    policy.zero_grad(set_to_none=True)
+
+
+def test_the_targets_must_be_on_the_cosmos_grid(policy):
+    batch = batch_with_targets()
+    batch[TARGET_KEYS["valid"]] = batch[TARGET_KEYS["valid"]][:, :1]
+    with pytest.raises(ValueError, match=r"on a \[1, 14, 14\] grid, the policy's token grid is \[2, 14, 14\]"):
+        policy.forward(batch)
+
+
+def test_with_distillation_off_the_policy_trains_bitwise_like_cosmos_policy():
+    config = tiny_config(use_semantic_loss=False, use_depth_loss=False, use_alpha_loss=False)
+    torch.manual_seed(0)
+    ours = GaussianWamCosmosPolicy(config)
+    torch.manual_seed(0)
+    base = CosmosPolicy(config.plain_config())
+    assert not hasattr(ours, "distill_heads") and list(ours.state_dict()) == list(base.state_dict())
+    losses = []
+    for model in (ours, base):
+        model.train()
+        torch.manual_seed(1)
+        losses.append(model.forward(training_batch())[0])
+    assert torch.equal(losses[0], losses[1])
+    assert "Off for this run: the policy is a plain Cosmos Policy" in distillation_card_section(config)
+
+
+def test_with_distillation_on_the_heads_are_the_only_addition():
+    config = tiny_config()
+    torch.manual_seed(0)
+    ours = GaussianWamCosmosPolicy(config)
+    base = CosmosPolicy(config.plain_config())
+    heads = [k for k in ours.state_dict() if k.startswith("distill_heads.")]
+    assert len(heads) == 12
+    assert [k for k in ours.state_dict() if k not in heads] == list(base.state_dict())
+    assert len(ours.get_optim_params()) == len(base.get_optim_params()) + 12
+    assert isinstance(config.plain_config(), CosmosConfig) and config.plain_config().type == "cosmos_policy"
+
+
+def test_the_distill_layer_picks_the_hooked_block():
+    policy = GaussianWamCosmosPolicy(tiny_config(distill_layer=1))
+    assert policy.distill_layer_module(policy.config.distill_layer_index) is policy.transformer.transformer_blocks[0]
+    with pytest.raises(ValueError, match=r"distill_layer must be in 1..2 \(the DiT blocks\), got 3"):
+        tiny_config(distill_layer=3)
