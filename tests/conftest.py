@@ -70,3 +70,26 @@ def tiny_vggt_dir(tmp_path_factory):
         model.camera_head.pose_branch.fc2.weight[7:] *= 0.01
         model.camera_head.pose_branch.fc2.bias[7:] = 0.25  # four refinement steps add up to ~1
     return save_vggt(model, tmp_path_factory.mktemp("vggt-tiny"))
+
+
+@pytest.fixture
+def offline_hub(monkeypatch) -> dict:
+    """Stands in for the Hub during ``push_model_to_hub``: fills with the uploaded files (name -> bytes)."""
+    from pathlib import Path
+
+    from huggingface_hub import ModelCard
+
+    uploaded: dict[str, bytes] = {}
+
+    class OfflineApi:
+        def create_repo(self, repo_id, **_):
+            return type("Repo", (), {"repo_id": repo_id})()
+
+        def upload_folder(self, folder_path, **_):
+            for path in Path(folder_path).iterdir():
+                uploaded[path.name] = path.read_bytes()
+            return type("Commit", (), {"repo_url": type("Url", (), {"url": "offline"})()})()
+
+    monkeypatch.setattr("lerobot.policies.pretrained.HfApi", OfflineApi)
+    monkeypatch.setattr(ModelCard, "validate", lambda self, repo_type=None: None)  # the Hub validates cards online
+    return uploaded

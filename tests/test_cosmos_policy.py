@@ -268,3 +268,33 @@ def test_a_saved_tiny_checkpoint_reloads_to_the_same_actions_in_a_new_process(po
     run = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     torch.testing.assert_close(torch.load(tmp_path / "actions.pt"), expected, rtol=0, atol=0)
+
+
+# Images.
+
+
+def test_augmentation_moves_all_images_of_a_sample_alike_and_samples_differently():
+    from lerobot_gaussianwam.policies.cosmos_policy.images import ImageAugmentation, augment
+
+    image = torch.rand(1, 1, 3, 32, 32, generator=torch.Generator().manual_seed(0))
+    images = image.expand(2, 3, 3, 32, 32)  # two samples of three identical images
+    out = augment(images, ImageAugmentation(), generator=torch.Generator().manual_seed(1))
+    assert out.shape == images.shape and 0 <= out.min() and out.max() <= 1
+    assert torch.equal(out[0, 0], out[0, 1]) and torch.equal(out[0, 0], out[0, 2])
+    assert not torch.allclose(out[0, 0], out[1, 0])
+
+
+def test_inference_images_are_mirrored_jpeg_compressed_and_centre_cropped_as_the_release_evaluates():
+    from lerobot_gaussianwam.policies.cosmos_policy.images import centre_crop, jpeg_roundtrip
+
+    ramp = torch.linspace(0, 1, 224).expand(1, 3, 224, 224)
+    cropped = centre_crop(ramp, 0.9)  # the centre 212 x 212, resized back to 224
+    assert cropped.shape == (1, 3, 224, 224)
+    assert abs(cropped[0, 0, 0, 0].item() - 6 / 223) < 0.01 and abs(cropped[0, 0, 0, -1].item() - 217 / 223) < 0.01
+    flat = torch.full((2, 3, 16, 16), 0.5)
+    assert (jpeg_roundtrip(flat, 95) - 0.5).abs().max() < 2 / 255
+    config = CosmosConfig(preset="tiny", flip_images=True, jpeg_quality=95, **features())
+    policy = CosmosPolicy(config)
+    batch = {"observation.images.image": ramp[:, :, :64, :64].contiguous(), "observation.images.image2": ramp[:, :, :64, :64].contiguous()}
+    prepared = policy.camera_images(batch, step=None, training=False)[L.AGENTVIEW]
+    assert prepared[0, 0, 100, 0] > prepared[0, 0, 100, -1]  # mirrored: the bright side is now on the left

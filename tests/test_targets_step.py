@@ -1,14 +1,12 @@
 """The gaussianwam_targets processor step: cached targets joined to training batches of any policy."""
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from cli import BIN, lerobot_train, run_cli
 
 from lerobot.configs import PreTrainedConfig
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -25,7 +23,6 @@ from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
 from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
 from lerobot_gaussianwam.teacher.targets import TargetMaps
 
-BIN = Path(sys.executable).parent
 REPO_ID = "local/tabletop"
 
 
@@ -186,14 +183,6 @@ def test_a_cache_that_does_not_fit_the_policy_or_the_dataset_is_refused(dataset_
         GaussianTargetsStep(**(config | {"distill_mode": "both"}))
 
 
-def _run(command: list[str], cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
-    result = subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
-    if check:
-        assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    return result
-
-
 def test_a_checkpoint_trained_from_a_cache_evaluates_and_exports_without_it(dataset_root, tmp_path):
     from lerobot.policies.fastwam.modeling_fastwam import FastWAMPolicy
 
@@ -202,10 +191,8 @@ def test_a_checkpoint_trained_from_a_cache_evaluates_and_exports_without_it(data
 
     data = tmp_path / "data"
     shutil.copytree(dataset_root, data)  # the cache inside is found by default and then taken away
-    result = _run([str(BIN / "lerobot-train"), "--policy.type=gaussianwam_fastwam", "--policy.preset=tiny",
-                   f"--dataset.repo_id={REPO_ID}", f"--dataset.root={data}", "--steps=2", "--batch_size=2",
-                   "--policy.device=cpu", "--policy.push_to_hub=false", f"--output_dir={tmp_path / 'run'}",
-                   "--log_freq=1", "--save_freq=2", "--num_workers=0", "--wandb.enable=false"], cwd=tmp_path)
+    result = lerobot_train(["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"], REPO_ID, data, tmp_path / "run",
+                           steps=2, cwd=tmp_path)
     assert "loss_sem:" in result.stdout + result.stderr
     checkpoint = tmp_path / "run" / "checkpoints" / "last" / "pretrained_model"
     shutil.rmtree(data / "gaussian_cache")
@@ -231,7 +218,7 @@ def test_a_checkpoint_trained_from_a_cache_evaluates_and_exports_without_it(data
     torch.testing.assert_close(plain.predict_action_chunk(plain_pre(observation)),
                                policy.predict_action_chunk(preprocessor(observation)), rtol=0, atol=0)
 
-    resumed = _run([str(BIN / "lerobot-train"), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true",
+    resumed = run_cli([str(BIN / "lerobot-train"), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true",
                     "--steps=4"], cwd=tmp_path, check=False)
     assert resumed.returncode != 0
     assert f"Gaussian cache {(data / 'gaussian_cache').resolve()} does not exist: training needs its targets" in resumed.stderr

@@ -2,18 +2,15 @@
 RoboTwin 2.0's: head, left and right cameras at 240 x 320, 14-D joint state and actions."""
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from cli import BIN, lerobot_train, run_cli
 
 from lerobot_gaussianwam.cache import GaussianCache
 
-BIN = Path(sys.executable).parent
 REPO_ID = "local/robotwin_like"
 CAMERAS = {"head_camera": (0.0, -0.9, 1.1), "left_camera": (-0.7, -0.5, 0.9), "right_camera": (0.7, -0.5, 0.9)}
 POLICY_FLAGS = ["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--policy.image_size=[224,672]",
@@ -21,9 +18,7 @@ POLICY_FLAGS = ["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--
 
 
 def run(command: list[str], cwd: Path) -> str:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
-    result = subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    result = run_cli(command, cwd)
     return result.stdout + result.stderr
 
 
@@ -87,9 +82,8 @@ def test_the_pass_composes_three_views_side_by_side_in_sorted_camera_order(datas
 @pytest.fixture(scope="module")
 def trained(dataset_root) -> tuple[Path, str]:
     output = dataset_root.parent / "train"
-    log = run([str(BIN / "lerobot-train"), *POLICY_FLAGS, f"--dataset.repo_id={REPO_ID}", f"--dataset.root={dataset_root}",
-               "--steps=2", "--batch_size=2", "--policy.device=cpu", "--policy.push_to_hub=false", f"--output_dir={output}",
-               "--log_freq=1", "--save_freq=2", "--num_workers=0", "--wandb.enable=false"], cwd=dataset_root.parent)
+    result = lerobot_train(POLICY_FLAGS, REPO_ID, dataset_root, output, steps=2, cwd=dataset_root.parent)
+    log = result.stdout + result.stderr
     return output / "checkpoints" / "last" / "pretrained_model", log
 
 

@@ -1,27 +1,18 @@
 """lerobot-train on a locally recorded tabletop dataset, resume, export, Hub upload content."""
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import torch
+from cli import BIN, lerobot_train, run_cli
 
 from lerobot_gaussianwam.distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
 from lerobot_gaussianwam.distillation.export import export_plain_policy
 from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
 from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
-
-BIN = Path(sys.executable).parent
-
-
-def run(command: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
-    result = subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    return result
 
 
 @pytest.fixture(scope="module")
@@ -36,13 +27,8 @@ def dataset_root(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def trained(dataset_root, tmp_path_factory) -> tuple[Path, str]:
     output = tmp_path_factory.mktemp("train") / "run"
-    result = run(
-        [str(BIN / "lerobot-train"), "--policy.type=gaussianwam_fastwam", "--policy.preset=tiny",
-         "--dataset.repo_id=local/tabletop", f"--dataset.root={dataset_root}", "--steps=4", "--batch_size=2",
-         "--policy.device=cpu", "--policy.push_to_hub=false", f"--output_dir={output}", "--log_freq=1",
-         "--save_freq=4", "--num_workers=0", "--wandb.enable=false"],
-        cwd=dataset_root.parent,
-    )
+    result = lerobot_train(["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"], "local/tabletop", dataset_root,
+                           output, steps=4, cwd=dataset_root.parent)
     return output, result.stdout + result.stderr
 
 
@@ -78,7 +64,7 @@ def test_lerobot_train_logs_the_distillation_losses_and_saves_a_checkpoint(train
 def test_resume_continues_from_the_checkpoint(trained, dataset_root):
     output, _ = trained
     config = output / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-    result = run([str(BIN / "lerobot-train"), f"--config_path={config}", "--resume=true", "--steps=6"], cwd=dataset_root.parent)
+    result = run_cli([str(BIN / "lerobot-train"), f"--config_path={config}", "--resume=true", "--steps=6"], cwd=dataset_root.parent)
     log = result.stdout + result.stderr
     assert "step:5 " in log and "step:6 " in log and "step:1 " not in log
 
@@ -130,13 +116,12 @@ def test_export_refuses_a_checkpoint_that_is_not_gaussianwam(trained, tmp_path):
     )
     assert result.returncode == 2
     assert result.stderr.strip().splitlines()[-1] == (
-        f"lerobot-gaussianwam-export: {exported} is a 'fastwam' checkpoint, not a gaussianwam_fastwam one: nothing to export"
+        f"lerobot-gaussianwam-export: {exported} is a 'fastwam' checkpoint, not a gaussianwam_cosmos or gaussianwam_fastwam one: nothing to export"
     )
     assert not (tmp_path / "again").exists()
 
 
-def test_hub_push_uploads_weights_configs_and_a_card_that_says_how_it_was_trained(trained, monkeypatch):
-    from huggingface_hub import ModelCard
+def test_hub_push_uploads_weights_configs_and_a_card_that_says_how_it_was_trained(trained, offline_hub):
     from lerobot.configs.train import TrainPipelineConfig
 
     from lerobot_gaussianwam.policies.gaussianwam_fastwam.modeling_gaussianwam_fastwam import GaussianWamFastWamPolicy
@@ -145,22 +130,9 @@ def test_hub_push_uploads_weights_configs_and_a_card_that_says_how_it_was_traine
     policy = GaussianWamFastWamPolicy.from_pretrained(checkpoint)
     policy.config.repo_id = "someone/gaussianwam-tabletop"
     cfg = TrainPipelineConfig.from_pretrained(checkpoint)
-    uploaded = {}
-
-    class OfflineApi:
-        def create_repo(self, repo_id, **_):
-            return type("Repo", (), {"repo_id": repo_id})()
-
-        def upload_folder(self, folder_path, **_):
-            for path in Path(folder_path).iterdir():
-                uploaded[path.name] = path.read_bytes()
-            return type("Commit", (), {"repo_url": type("Url", (), {"url": "offline"})()})()
-
-    monkeypatch.setattr("lerobot.policies.pretrained.HfApi", OfflineApi)
-    monkeypatch.setattr(ModelCard, "validate", lambda self, repo_type=None: None)  # the Hub validates cards online
     policy.push_model_to_hub(cfg)
-    assert {"config.json", "model.safetensors", "train_config.json", "README.md"} <= set(uploaded)
-    card = uploaded["README.md"].decode()
+    assert {"config.json", "model.safetensors", "train_config.json", "README.md"} <= set(offline_hub)
+    card = offline_hub["README.md"].decode()
     assert "## GaussianWAM distillation" in card
     assert "lambda_sem=0.01, lambda_depth=0.01, lambda_alpha=0.005" in card
     assert "video-expert layer 2 of 2" in card and "lerobot-gaussianwam-export" in card

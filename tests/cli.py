@@ -1,0 +1,29 @@
+"""Running the package's and lerobot's command lines from tests, offline."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+
+
+def run_cli(command: list[str], cwd: Path, check: bool = True, timeout: int = 900) -> subprocess.CompletedProcess:
+    """``command`` with the Hub and wandb offline; with ``check``, a failure shows the end of its output."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    result = subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    if check:
+        assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result
+
+
+def lerobot_train(policy_flags: list[str], repo_id: str, root: Path, output: Path, steps: int, cwd: Path, check: bool = True):
+    """lerobot-train on the CPU at batch size 2, logging every step and saving at the last one."""
+    return run_cli(
+        [str(BIN / "lerobot-train"), *policy_flags, f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
+         f"--steps={steps}", "--batch_size=2", "--policy.device=cpu", "--policy.push_to_hub=false",
+         f"--output_dir={output}", "--log_freq=1", f"--save_freq={steps}", "--num_workers=0", "--wandb.enable=false"],
+        cwd=cwd, check=check,
+    )

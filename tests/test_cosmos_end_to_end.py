@@ -1,0 +1,149 @@
+"""gaussianwam_cosmos end to end: a LIBERO dataset recorded here, the pass for the cosmos
+layout, lerobot-train with the distillation losses, resume, export, lerobot-eval on LIBERO
+and LIBERO-Plus, the benchmark runner and the Hub card."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from cli import BIN, lerobot_train, run_cli
+
+from lerobot_gaussianwam.distillation.export import export_plain_policy
+
+EPISODE_LENGTH = 20  # longer than one action chunk (16), so frames have a future and a discounted value
+
+
+@pytest.fixture(scope="module")
+def dataset_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("libero") / "libero_object_sim"
+    run_cli([str(BIN / "lerobot-gaussianwam-record"), "--env.task=libero_object", "--env.task_ids=[0]", "--num_episodes=2",
+         f"--episode_length={EPISODE_LENGTH}", "--image_size=64", f"--output_dir={root}"], cwd=root.parent)
+    run_cli([str(BIN / "lerobot-gaussianwam-precompute"), "--dataset.repo_id=local/libero", f"--dataset.root={root}",
+         "--policy.type=gaussianwam_cosmos", "--policy.preset=tiny", "--teacher.fit.optim.steps=5", "--batch_size=8"],
+        cwd=root.parent)
+    return root
+
+
+@pytest.fixture(scope="module")
+def trained(dataset_root, tmp_path_factory) -> tuple[Path, str]:
+    output = tmp_path_factory.mktemp("train") / "run"
+    result = lerobot_train(["--policy.type=gaussianwam_cosmos", "--policy.preset=tiny"], "local/libero", dataset_root,
+                           output, steps=2, cwd=dataset_root.parent)
+    return output, result.stdout + result.stderr
+
+
+def checkpoint_of(trained) -> Path:
+    return trained[0] / "checkpoints" / "last" / "pretrained_model"
+
+
+def test_the_cache_is_on_the_cosmos_layout(dataset_root):
+    from lerobot_gaussianwam.cache import GaussianCache
+
+    cache = GaussianCache(dataset_root / "gaussian_cache")
+    assert cache.manifest.layout["name"] == "cosmos"
+    assert cache.manifest.layout["cameras"] == ["observation.images.image2", "observation.images.image"]
+    targets = cache.lookup(torch.arange(2 * EPISODE_LENGTH))
+    assert targets["semantic"].shape == (2 * EPISODE_LENGTH, 2, 14, 14, 64)
+    assert 0.3 < targets["valid"].float().mean() <= 1.0
+
+
+def test_lerobot_train_logs_the_distillation_losses_and_saves_a_checkpoint(trained):
+    _, log = trained
+    for name in ("loss_sem:", "loss_depth:", "loss_alpha:", "loss_action:", "loss_value:", "step:2 "):
+        assert name in log, name
+    checkpoint = checkpoint_of(trained)
+    assert json.loads((checkpoint / "config.json").read_text())["type"] == "gaussianwam_cosmos"
+    steps = [s["registry_name"] for s in json.loads((checkpoint / "policy_preprocessor.json").read_text())["steps"]]
+    assert "gaussianwam_targets" in steps and "cosmos_value" in steps
+    from safetensors import safe_open
+
+    with safe_open(checkpoint / "model.safetensors", "pt") as f:
+        keys = list(f.keys())
+    assert any(k.startswith("distill_heads.") for k in keys) and any(k.startswith("transformer.") for k in keys)
+    assert not any(k.startswith(("vae", "_frozen")) for k in keys)  # the frozen VAE and T5 are not saved
+
+
+def test_resume_continues_from_the_checkpoint(trained, dataset_root):
+    config = checkpoint_of(trained) / "train_config.json"
+    result = run_cli([str(BIN / "lerobot-train"), f"--config_path={config}", "--resume=true", "--steps=3"], cwd=dataset_root.parent)
+    log = result.stdout + result.stderr
+    assert "step:3 " in log and "step:1 " not in log
+
+
+@pytest.fixture(scope="module")
+def exported(trained, tmp_path_factory) -> Path:
+    return export_plain_policy(checkpoint_of(trained), tmp_path_factory.mktemp("export") / "cosmos_policy")
+
+
+def test_the_export_is_a_plain_cosmos_policy_that_acts_bitwise_like_the_checkpoint(trained, exported):
+    from lerobot_gaussianwam.policies.cosmos_policy.modeling_cosmos_policy import CosmosPolicy
+    from lerobot_gaussianwam.policies.gaussianwam_cosmos.modeling_gaussianwam_cosmos import GaussianWamCosmosPolicy
+
+    assert json.loads((exported / "config.json").read_text())["type"] == "cosmos_policy"
+    steps = [s["registry_name"] for s in json.loads((exported / "policy_preprocessor.json").read_text())["steps"]]
+    assert "gaussianwam_targets" not in steps
+    trained_policy = GaussianWamCosmosPolicy.from_pretrained(checkpoint_of(trained))
+    plain = CosmosPolicy.from_pretrained(exported, strict=True)
+    assert type(plain) is CosmosPolicy
+    g = torch.Generator().manual_seed(0)
+    obs = {
+        "observation.images.image": torch.rand(1, 3, 64, 64, generator=g),
+        "observation.images.image2": torch.rand(1, 3, 64, 64, generator=g),
+        "observation.state": torch.rand(1, 8, generator=g) * 2 - 1,
+        "task": ["pick up the alphabet soup and place it in the basket"],
+    }
+    assert torch.equal(plain.predict_action_chunk(obs), trained_policy.predict_action_chunk(obs))
+    heads = sum(p.numel() for p in trained_policy.distill_heads.parameters())
+    assert sum(p.numel() for p in plain.parameters()) == sum(p.numel() for p in trained_policy.parameters()) - heads
+
+
+def eval_args(policy: Path, output: Path, env: list[str]) -> list[str]:
+    return [
+        str(BIN / "lerobot-eval"), f"--policy.path={policy}", "--policy.device=cpu", *env,
+        "--env.task=libero_object", "--env.task_ids=[0]", f"--env.episode_length={EPISODE_LENGTH}",
+        "--env.observation_height=64", "--env.observation_width=64",
+        "--eval.n_episodes=1", "--eval.batch_size=1", f"--output_dir={output}",
+    ]
+
+
+def test_lerobot_eval_runs_the_trained_checkpoint_on_libero(trained, tmp_path):
+    run_cli(eval_args(checkpoint_of(trained), tmp_path / "eval", ["--env.type=libero"]), cwd=tmp_path)
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1
+
+
+def test_lerobot_eval_runs_the_export_on_a_perturbed_libero(exported, tmp_path):
+    env = ["--env.type=libero_perturbed", "--env.perturbation=camera", "--env.level=2"]
+    run_cli(eval_args(exported, tmp_path / "eval", env), cwd=tmp_path)
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1
+
+
+def test_the_benchmark_runner_takes_the_export(exported, tmp_path):
+    result = run_cli(
+        [sys.executable, "eval/run_benchmark.py", f"--policy_path={exported}", "--suites=[libero_object]",
+         "--dimensions=[clean,noise]", "--levels=[1]", "--task_ids=[0]", "--n_episodes=1",
+         f"--episode_length={EPISODE_LENGTH}", "--observation_size=64", f"--output_dir={tmp_path / 'bench'}",
+         "--method=Cosmos Policy + GaussianWAM"],
+        cwd=Path(__file__).parents[1],
+    )
+    assert "2 episodes run, 2 logged" in result.stdout
+    assert "Cosmos Policy + GaussianWAM" in (tmp_path / "bench" / "table.md").read_text()
+
+
+def test_hub_push_carries_the_card_section(trained, offline_hub):
+    from lerobot.configs.train import TrainPipelineConfig
+
+    from lerobot_gaussianwam.policies.gaussianwam_cosmos.modeling_gaussianwam_cosmos import GaussianWamCosmosPolicy
+
+    checkpoint = checkpoint_of(trained)
+    policy = GaussianWamCosmosPolicy.from_pretrained(checkpoint)
+    policy.config.repo_id = "someone/gaussianwam-cosmos-libero"
+    policy.push_model_to_hub(TrainPipelineConfig.from_pretrained(checkpoint))
+    assert {"config.json", "model.safetensors", "train_config.json", "README.md"} <= set(offline_hub)
+    card = offline_hub["README.md"].decode()
+    assert "This Cosmos Policy (`tiny` preset) was trained with GaussianWAM" in card
+    assert "DiT block 2 of 2" in card and "2 x 14x14 token grid" in card
+    assert "`observation.images.image2`, `observation.images.image`" in card
