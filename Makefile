@@ -34,6 +34,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(VENV)/bin/python bench/teacher_throughput.py --compile
 	$(VENV)/bin/python bench/train_overhead.py
+	$(VENV)/bin/python bench/cosmos_overhead.py
 	$(VENV)/bin/python bench/precompute_throughput.py
 	$(VENV)/bin/python bench/cache_loading.py
 	$(VENV)/bin/python bench/env_throughput.py --official

@@ -147,3 +147,12 @@ def test_hub_push_carries_the_card_section(trained, offline_hub):
     assert "This Cosmos Policy (`tiny` preset) was trained with GaussianWAM" in card
     assert "DiT block 2 of 2" in card and "2 x 14x14 token grid" in card
     assert "`observation.images.image2`, `observation.images.image`" in card
+
+
+def test_plain_cosmos_policy_trains_with_lerobot_train_with_its_augmentation(dataset_root, tmp_path):
+    result = lerobot_train(["--policy.type=cosmos_policy", "--policy.preset=tiny"], "local/libero", dataset_root,
+                           tmp_path / "run", steps=1, cwd=tmp_path)
+    log = result.stdout + result.stderr
+    assert "loss_action:" in log and "loss_sem:" not in log
+    config = json.loads((tmp_path / "run" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
+    assert config["type"] == "cosmos_policy" and config["image_augmentation"] is True
