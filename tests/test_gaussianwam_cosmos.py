@@ -124,3 +124,17 @@ def test_the_distill_layer_picks_the_hooked_block():
     assert policy.distill_layer_module(policy.config.distill_layer_index) is policy.transformer.transformer_blocks[0]
     with pytest.raises(ValueError, match=r"distill_layer must be in 1..2 \(the DiT blocks\), got 3"):
         tiny_config(distill_layer=3)
+
+
+def test_a_new_policy_starts_from_a_cosmos_policy_checkpoint_and_a_trained_one_never_reads_it(tmp_path):
+    torch.manual_seed(7)
+    base = CosmosPolicy(tiny_config().plain_config())
+    base.save_pretrained(tmp_path / "base")  # e.g. a converted release (lerobot-gaussianwam-cosmos-convert)
+    torch.manual_seed(0)
+    ours = GaussianWamCosmosPolicy(tiny_config(base_weights=str(tmp_path / "base")))
+    for name, value in base.state_dict().items():
+        assert torch.equal(ours.state_dict()[name], value), name
+    ours.save_pretrained(tmp_path / "trained")
+    (tmp_path / "base" / "model.safetensors").unlink()
+    loaded = GaussianWamCosmosPolicy.from_pretrained(tmp_path / "trained")
+    assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), ours.state_dict().values()))

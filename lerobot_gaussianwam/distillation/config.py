@@ -49,6 +49,10 @@ class DistillationConfig:
         gaussian_cache: directory of the precomputed targets; None means
             ``<dataset root>/gaussian_cache`` when it exists. Used when the
             preprocessor is made for training; the trained policy never needs it.
+        base_weights: a plain base checkpoint (Hub id or directory with
+            model.safetensors) whose weights a new policy starts from, tensors of
+            another shape and the heads left as initialised (logged). Loading a trained
+            checkpoint never reads it.
     """
 
     lambda_g: float = 1.0
@@ -63,6 +67,7 @@ class DistillationConfig:
     head_hidden_dim: int = 256
     target_feature_dim: int = 64
     gaussian_cache: str | None = None
+    base_weights: str | None = None
 
     # What a base says about itself, for messages and the model card.
     base_name: ClassVar[str] = "the base policy"  # e.g. "FastWAM"

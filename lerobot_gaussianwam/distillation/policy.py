@@ -21,6 +21,7 @@ from typing import Any
 
 from torch import Tensor, nn
 
+from .base_weights import base_weights_file, is_loading_checkpoint, load_matching_weights, loading_checkpoint
 from .config import DistillationConfig
 from .losses import GaussianDistillationHeads, check_targets, distillation_losses
 from .processor import check_checkpoint_step
@@ -44,6 +45,13 @@ class GaussianDistillationPolicy:
                 feature_dim=config.target_feature_dim,
                 hidden_dim=config.head_hidden_dim,
             )
+        if config.base_weights and not is_loading_checkpoint():
+            load_matching_weights(self, base_weights_file(config.base_weights))
+
+    @classmethod
+    def from_pretrained(cls, *args: Any, **kwargs: Any):
+        with loading_checkpoint():  # the checkpoint's own weights replace the base's, which are not read
+            return super().from_pretrained(*args, **kwargs)
 
     # What a base supplies.
 

@@ -43,17 +43,13 @@ class GaussianWamFastWamConfig(FastWAMConfig, DistillationConfig):
         preset: ``full`` (paper size, Wan2.2 components from the Hub) or ``tiny``
             (a real FastWAM at small size built offline from seeded components,
             for tests, demos and CPU experiments; it fixes the expert sizes).
-        base_weights: a FastWAM checkpoint (Hub id or directory with model.safetensors)
-            whose weights a new policy starts from, tensors of another shape and the
-            heads left as initialised. By default, with distillation on, FastWAM's own
-            ``base_model_id`` when the architecture matches it (plain FastWAM starts
-            from it too, by making it the pretrained checkpoint, which would give
-            training the base's processors, without the targets step). Loading a
-            trained checkpoint never reads it.
+        base_weights: (of ``DistillationConfig``) by default, with distillation on,
+            FastWAM's own ``base_model_id`` when the architecture matches it (plain
+            FastWAM starts from it too, by making it the pretrained checkpoint, which
+            would give training the base's processors, without the targets step).
     """
 
     preset: str = "full"
-    base_weights: str | None = None
 
     base_name = "FastWAM"
     distill_site = "video-expert layer"
