@@ -17,7 +17,8 @@ def runtime_dataset_meta(policy_config) -> Any | None:
     only for reward models; ``make_policy`` keeps it on the config as
     ``_runtime_dataset_meta`` (lerobot's own groot processor reads it the same way).
     The targets step needs it to find ``<dataset root>/gaussian_cache`` and to
-    check that the cache was made from this dataset.
+    check that the cache was made from this dataset; Cosmos Policy's value step
+    reads the episodes' ends from it.
     """
     return getattr(policy_config, "_runtime_dataset_meta", None)
 

@@ -298,3 +298,13 @@ def test_inference_images_are_mirrored_jpeg_compressed_and_centre_cropped_as_the
     batch = {"observation.images.image": ramp[:, :, :64, :64].contiguous(), "observation.images.image2": ramp[:, :, :64, :64].contiguous()}
     prepared = policy.camera_images(batch, step=None, training=False)[L.AGENTVIEW]
     assert prepared[0, 0, 100, 0] > prepared[0, 0, 100, -1]  # mirrored: the bright side is now on the left
+
+
+def test_a_value_step_without_episodes_or_for_another_dataset_says_so():
+    from lerobot.processor import TransitionKey
+
+    batch = {TransitionKey.COMPLEMENTARY_DATA: {"index": torch.tensor([25]), "episode_index": torch.tensor([0])}}
+    with pytest.raises(ValueError, match="the cosmos_value step knows no episodes: make the processors with the dataset's metadata"):
+        CosmosValueStep()(batch)
+    with pytest.raises(ValueError, match="a frame index lies past its episode's end: the cosmos_value step was made for another dataset"):
+        CosmosValueStep(episode_ends=torch.tensor([20]))(batch)

@@ -171,3 +171,18 @@ def test_a_converted_release_loads_with_lerobot_and_acts_from_lerobots_libero_ob
     assert actions.shape == (1, 7) and torch.isfinite(actions).all()
     with pytest.raises(KeyError, match=r"no precomputed text embedding for \['open the drawer'\]"):
         policy.predict_action_chunk({**batch, "task": ["open the drawer"]})
+
+
+def test_the_convert_cli_names_the_missing_release_file(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    bin_dir = Path(sys.executable).parent
+    run = subprocess.run([str(bin_dir / "lerobot-gaussianwam-cosmos-convert"), f"--source={tmp_path}", f"--output_dir={tmp_path / 'out'}"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 2
+    assert run.stderr.strip().splitlines()[-1] == (
+        f"lerobot-gaussianwam-cosmos-convert: {tmp_path} has no file matching 'libero_dataset_statistics.json'"
+    )
+    assert not (tmp_path / "out").exists()
