@@ -1,15 +1,34 @@
-"""End-to-end teacher demo on a MuJoCo tabletop rendered here, no downloads.
+"""``lerobot-gaussianwam-demo`` (``make demo``): the main job end to end, offline.
 
-    lerobot-gaussianwam-demo --output_dir=outputs/demo --seed=0 --teacher.optim.steps=50
+    lerobot-gaussianwam-demo --output_dir=outputs/demo
 
-Renders RGB, depth and segmentation from two cameras, builds the simulator
-teacher's inputs (exact depth and cameras, segmentation codes as semantic
-features), fits the Gaussian field to both views, composes the targets to
-FastWAM's token grid and writes ``teacher.png``.
+Stages, each the package's or lerobot's own command line, run one after the other
+with their output shown:
+
+1. teacher: the Gaussian teacher fitted to a MuJoCo tabletop rendered here
+   (``teacher.png``: images, depth, rendered depth, coverage, T_valid, features);
+2. record: a small libero_object dataset with the scripted controller
+   (``lerobot-gaussianwam-record``);
+3. precompute: the preprocessing pass with the simulator teacher, for the tiny
+   gaussianwam_fastwam's token layout, with its quality pictures;
+4. train: ``lerobot-train --policy.type=gaussianwam_fastwam --policy.preset=tiny``;
+5. export: the plain FastWAM (``lerobot-gaussianwam-export``);
+6. evaluate: ``lerobot-eval`` on one clean and one perturbed LIBERO episode. It runs the
+   trained checkpoint, which acts bitwise like its export: the tiny export is a plain
+   ``fastwam`` whose small Wan components only this package builds
+   (``tiny_wan_components``), and lerobot-eval would fetch the paper-size ones.
+
+At the end it prints where everything went and the results table. ``--stages``
+runs a subset (e.g. ``--stages=[teacher]`` for the teacher figure alone).
 """
 
 from __future__ import annotations
 
+import json
+import os
+import shlex
+import subprocess
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,21 +36,42 @@ from pathlib import Path
 import draccus
 import torch
 
+from .evaluation.results import EpisodeResult, markdown_table, success_table
+from .files import atomic_write_bytes
+from .policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import fastwam_layout
 from .report.figures import save_teacher_figure
 from .sim.mujoco_cameras import CameraRenderer
 from .sim.tabletop import CAMERAS, make_tabletop
 from .teacher.config import TeacherConfig
-from .policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import fastwam_layout
 from .teacher.pipeline import GaussianTeacher, TeacherResult
 from .teachers.sim import sim_teacher_inputs
+
+STAGES = ("teacher", "record", "precompute", "train", "export", "evaluate")
+SUITE = "libero_object"
+REPO_ID = "local/libero_demo"
 
 
 @dataclass
 class DemoConfig:
     output_dir: Path = Path("outputs/demo")
-    seed: int = 0  # places the objects on the table
-    image_size: int = 224
+    seed: int = 0  # places the tabletop's objects; seeds the recorder and training
+    image_size: int = 224  # of the tabletop teacher figure
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
+    stages: list[str] = field(default_factory=lambda: list(STAGES))
+    episodes: int = 4  # recorded with the scripted controller
+    episode_length: int = 40
+    camera_size: int = 128  # the recorded and evaluated LIBERO cameras
+    fit_steps: int = 50  # of the preprocessing pass
+    train_steps: int = 40
+    batch_size: int = 4
+    eval_episode_length: int = 64
+    perturbation: str = "camera"  # the perturbed episode's LIBERO-Plus dimension, at ``level``
+    level: int = 3
+
+    def __post_init__(self) -> None:
+        unknown = [s for s in self.stages if s not in STAGES]
+        if unknown:
+            raise ValueError(f"unknown demo stages {unknown}; choose from {list(STAGES)}")
 
 
 def fit_statistics(result: TeacherResult) -> dict[str, float]:
@@ -50,14 +90,14 @@ def fit_statistics(result: TeacherResult) -> dict[str, float]:
     }
 
 
-def run_demo(config: DemoConfig) -> Path:
+def run_teacher_figure(config: DemoConfig) -> Path:
+    """Fit the teacher to one tabletop scene and write ``teacher.png``."""
     model, data = make_tabletop(config.seed)
     with CameraRenderer(model, config.image_size, config.image_size) as renderer:
         views = renderer.render(data, CAMERAS)
     inputs = sim_teacher_inputs(views, config.teacher.feature_dim, seed=config.seed)
-    teacher = GaussianTeacher(config.teacher)
     start = time.perf_counter()
-    result = teacher(**inputs)
+    result = GaussianTeacher(config.teacher)(**inputs)
     seconds = time.perf_counter() - start
     tokens = fastwam_layout([f"observation.images.{name}" for name in CAMERAS]).compose(result.targets)
 
@@ -83,8 +123,112 @@ def run_demo(config: DemoConfig) -> Path:
     return path
 
 
-def main() -> None:
-    run_demo(draccus.parse(DemoConfig))
+class Paths:
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self.dataset = root / "libero_object_sim"
+        self.cache = self.dataset / "gaussian_cache"
+        self.train = root / "train"
+        self.checkpoint = self.train / "checkpoints" / "last" / "pretrained_model"
+        self.export = root / "fastwam"
+        self.eval = root / "eval"
+        self.table = root / "table.md"
+
+
+def _command(name: str) -> str:
+    return str(Path(sys.executable).parent / name)
+
+
+def stage_commands(config: DemoConfig, paths: Paths) -> dict[str, list[list[str]]]:
+    """Each stage's command lines, as a user would type them."""
+    policy = ["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"]
+    env = [f"--env.task={SUITE}", "--env.task_ids=[0]", f"--env.episode_length={config.eval_episode_length}",
+           f"--env.observation_height={config.camera_size}", f"--env.observation_width={config.camera_size}"]
+    evaluate = [_command("lerobot-eval"), f"--policy.path={paths.checkpoint}", "--policy.device=cpu", *env,
+                "--eval.n_episodes=1", "--eval.batch_size=1", f"--seed={config.seed}"]
+    return {
+        "record": [[_command("lerobot-gaussianwam-record"), f"--env.task={SUITE}", "--env.task_ids=[0]",
+                    f"--num_episodes={config.episodes}", f"--episode_length={config.episode_length}",
+                    f"--image_size={config.camera_size}", f"--repo_id={REPO_ID}", f"--seed={config.seed}",
+                    f"--output_dir={paths.dataset}"]],
+        "precompute": [[_command("lerobot-gaussianwam-precompute"), f"--dataset.repo_id={REPO_ID}",
+                        f"--dataset.root={paths.dataset}", *policy, f"--teacher.fit.optim.steps={config.fit_steps}",
+                        "--batch_size=8"]],
+        "train": [[_command("lerobot-train"), *policy, f"--dataset.repo_id={REPO_ID}", f"--dataset.root={paths.dataset}",
+                   f"--steps={config.train_steps}", f"--batch_size={config.batch_size}", "--policy.device=cpu",
+                   "--policy.push_to_hub=false", f"--output_dir={paths.train}", f"--log_freq={max(1, config.train_steps // 10)}",
+                   f"--save_freq={config.train_steps}", "--num_workers=0", "--wandb.enable=false", f"--seed={config.seed}"]],
+        "export": [[_command("lerobot-gaussianwam-export"), f"--policy.path={paths.checkpoint}", f"--output_dir={paths.export}"]],
+        "evaluate": [
+            [*evaluate, "--env.type=libero", f"--output_dir={paths.eval / 'clean'}"],
+            [*evaluate, "--env.type=libero_perturbed", f"--env.perturbation={config.perturbation}",
+             f"--env.level={config.level}", f"--output_dir={paths.eval / config.perturbation}"],
+        ],
+    }
+
+
+def run_stage_command(command: list[str], cwd: Path) -> None:
+    """Run one command line with its output shown as it comes; a failure stops the demo."""
+    print("$ " + shlex.join(command), flush=True)
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}  # the demo needs nothing from the Hub
+    result = subprocess.run(command, cwd=cwd, env=env)
+    if result.returncode != 0:
+        raise SystemExit(f"lerobot-gaussianwam-demo: {Path(command[0]).name} failed (exit {result.returncode})")
+
+
+def results_table(config: DemoConfig, paths: Paths) -> str:
+    """The table of the evaluated episodes, written to ``table.md``."""
+    results = []
+    for dimension, level in (("clean", 0), (config.perturbation, config.level)):
+        overall = json.loads((paths.eval / dimension / "eval_info.json").read_text())["overall"]
+        successes = round(overall["pc_success"] / 100 * overall["n_episodes"])
+        results += [EpisodeResult(SUITE, dimension, level, 0, k, k < successes) for k in range(overall["n_episodes"])]
+    table = markdown_table({"FastWAM + GaussianWAM (tiny, demo)": success_table(results)})
+    atomic_write_bytes(paths.table, table.encode())
+    return table
+
+
+def run_pipeline(config: DemoConfig) -> dict[str, Path]:
+    paths = Paths(Path(config.output_dir).resolve())
+    paths.root.mkdir(parents=True, exist_ok=True)
+    commands = stage_commands(config, paths)
+    stages = [s for s in STAGES if s in config.stages]
+    seconds = {}
+    for number, stage in enumerate(stages, start=1):
+        print(f"\n=== [{number}/{len(stages)}] {stage} ===", flush=True)
+        start = time.perf_counter()
+        if stage == "teacher":
+            run_teacher_figure(config)
+        else:
+            for command in commands[stage]:
+                run_stage_command(command, cwd=paths.root)
+        seconds[stage] = time.perf_counter() - start
+    outputs = {
+        "teacher figure": paths.root / "teacher.png",
+        "dataset": paths.dataset,
+        "Gaussian cache and its quality pictures": paths.cache / "report",
+        "trained checkpoint": paths.checkpoint,
+        "exported plain FastWAM": paths.export,
+        "evaluation": paths.eval,
+    }
+    print("\n=== done ===")
+    for stage, value in seconds.items():
+        print(f"  {stage:<12} {value:7.1f} s")
+    if "evaluate" in stages:
+        print(results_table(config, paths), end="")
+        outputs["results table"] = paths.table
+    for name, path in outputs.items():
+        if path.exists():
+            print(f"  {name:<40} {path}")
+    return outputs
+
+
+def main(argv: list[str] | None = None) -> None:
+    try:
+        config = draccus.parse(DemoConfig, args=argv)
+    except ValueError as error:
+        raise SystemExit(f"lerobot-gaussianwam-demo: {error}") from None
+    run_pipeline(config)
 
 
 if __name__ == "__main__":

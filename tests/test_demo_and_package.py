@@ -3,13 +3,18 @@ import subprocess
 import sys
 from pathlib import Path
 
-from lerobot_gaussianwam.demo import DemoConfig, run_demo
+import json
+import re
+
+import pytest
+
+from lerobot_gaussianwam.demo import DemoConfig, run_pipeline, run_teacher_figure
 from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
 
 
 def test_demo_writes_the_teacher_figure(tmp_path, capsys):
     config = DemoConfig(output_dir=tmp_path, image_size=112, teacher=TeacherConfig(optim=FitOptimConfig(steps=5)))
-    path = run_demo(config)
+    path = run_teacher_figure(config)
     assert path == tmp_path / "teacher.png"
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not list(tmp_path.glob("*.tmp*"))
@@ -28,6 +33,33 @@ def test_lerobot_discovers_the_installed_plugin_distribution():
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).parent)
 
 
+def test_the_demo_runs_record_precompute_train_export_and_evaluate_at_a_small_size(tmp_path, capsys):
+    config = DemoConfig(
+        output_dir=tmp_path / "demo", image_size=112, teacher=TeacherConfig(optim=FitOptimConfig(steps=5)),
+        episodes=2, episode_length=6, camera_size=64, fit_steps=5, train_steps=2, batch_size=2, eval_episode_length=3,
+    )
+    outputs = run_pipeline(config)
+    out = capsys.readouterr().out
+    for number, stage in enumerate(["teacher", "record", "precompute", "train", "export", "evaluate"], start=1):
+        assert f"=== [{number}/6] {stage} ===" in out
+    assert "lerobot-train --policy.type=gaussianwam_fastwam --policy.preset=tiny" in out
+    assert outputs["teacher figure"].read_bytes()[:4] == b"\x89PNG"
+    assert list(outputs["Gaussian cache and its quality pictures"].glob("frame_*.png"))
+    assert json.loads((outputs["trained checkpoint"] / "config.json").read_text())["type"] == "gaussianwam_fastwam"
+    assert json.loads((outputs["exported plain FastWAM"] / "config.json").read_text())["type"] == "fastwam"
+    table = outputs["results table"].read_text()
+    assert table.startswith("| Method | LIBERO | Camera | Robot |")
+    row = r"\| FastWAM \+ GaussianWAM \(tiny, demo\) \| [01]\.\d\d \| [01]\.\d\d \| (-- \| ){6}[01]\.\d\d \|"
+    assert re.search(row, table), table
+    for path in outputs.values():
+        assert str(path) in out
+
+
+def test_demo_refuses_unknown_stages():
+    with pytest.raises(ValueError, match=r"unknown demo stages \['deploy'\]; choose from \['teacher', 'record'"):
+        DemoConfig(stages=["deploy"])
+
+
 def test_demo_cli_flags_parse():
     import draccus
 
@@ -39,5 +71,5 @@ def test_shipped_demo_config_is_the_defaults():
     import draccus
 
     root = Path(__file__).resolve().parents[1]
-    config = draccus.parse(DemoConfig, config_path=str(root / "configs" / "teacher_demo.yaml"), args=[])
+    config = draccus.parse(DemoConfig, config_path=str(root / "configs" / "demo.yaml"), args=[])
     assert config == DemoConfig()

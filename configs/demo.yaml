@@ -1,7 +1,19 @@
-# The demo's configuration with every teacher hyper-parameter spelled out
-# (these are the defaults): lerobot-gaussianwam-demo --config_path=configs/teacher_demo.yaml
+# The demo's configuration with every setting spelled out (these are the defaults):
+#   lerobot-gaussianwam-demo --config_path=configs/demo.yaml
 output_dir: outputs/demo
 seed: 0
+stages: [teacher, record, precompute, train, export, evaluate]
+# the LIBERO part: scripted libero_object episodes, the pass, the tiny gaussianwam_fastwam, lerobot-eval
+episodes: 4
+episode_length: 40
+camera_size: 128
+fit_steps: 50
+train_steps: 40
+batch_size: 4
+eval_episode_length: 64
+perturbation: camera
+level: 3
+# the tabletop teacher figure
 image_size: 224
 teacher:
   grid_size: 14          # paper
