@@ -156,3 +156,23 @@ def test_plain_cosmos_policy_trains_with_lerobot_train_with_its_augmentation(dat
     assert "loss_action:" in log and "loss_sem:" not in log
     config = json.loads((tmp_path / "run" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
     assert config["type"] == "cosmos_policy" and config["image_augmentation"] is True
+
+
+def test_the_datasets_instructions_are_embedded_once_for_the_policy_to_read(dataset_root, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from safetensors.torch import load_file
+
+    from lerobot_gaussianwam.policies.cosmos_policy.components import TINY_DIT, tiny_text_encoder
+
+    output = tmp_path / "embeddings.safetensors"
+    result = run_cli([str(BIN / "lerobot-gaussianwam-cosmos-embed"), "--dataset.repo_id=local/libero",
+                      f"--dataset.root={dataset_root}", "--preset=tiny", f"--output={output}"], cwd=tmp_path)
+    assert f"wrote the embeddings of local/libero's instructions to {output}" in result.stdout
+    embeddings = load_file(output)
+    tasks = list(LeRobotDatasetMetadata("local/libero", root=dataset_root).tasks.index)
+    assert sorted(embeddings) == sorted(tasks)
+    torch.testing.assert_close(embeddings[tasks[0]], tiny_text_encoder(TINY_DIT["text_embed_dim"])([tasks[0]])[0])
+    missing = run_cli([str(BIN / "lerobot-gaussianwam-cosmos-embed"), "--dataset.repo_id=local/libero",
+                       f"--dataset.root={tmp_path / 'nowhere'}", "--preset=tiny", f"--output={output}"], cwd=tmp_path, check=False)
+    assert missing.returncode == 2
+    assert missing.stderr.strip().splitlines()[-1] == f"lerobot-gaussianwam-cosmos-embed: there is no dataset at {tmp_path / 'nowhere'}"
