@@ -29,6 +29,7 @@ from tqdm import tqdm
 
 from . import __version__
 from .cache import CacheError, CacheManifest, dataset_identity, save_manifest, shard_name, shard_tensors, write_shard
+from .config_errors import ConfigError
 from .distillation.config import DistillationConfig, configured_for_dataset
 from .files import atomic_write_bytes
 from .report.figures import save_teacher_figure
@@ -167,7 +168,11 @@ class QualityStats:
 def run_precompute(config: PrecomputeConfig) -> dict:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    dataset = LeRobotDataset(config.dataset.repo_id, root=config.dataset.root)
+    root = config.dataset.root
+    if root is not None and not (Path(root) / "meta" / "info.json").is_file():
+        # Checked here: LeRobotDataset would try the Hub for it, and leave an empty directory behind.
+        raise ValueError(f"there is no dataset at {root} (no meta/info.json): record one, or fix --dataset.root")
+    dataset = LeRobotDataset(config.dataset.repo_id, root=root)
     meta = dataset.meta
     _check_config(config, meta)
     layout = policy_layout(config.policy, meta)
@@ -327,7 +332,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         config = parse_cli(sys.argv[1:] if argv is None else argv)
         summary = run_precompute(config)
-    except ValueError as error:  # CacheError included
+    except (ValueError, ConfigError) as error:  # CacheError included
         print(f"lerobot-gaussianwam-precompute: {error}")
         raise SystemExit(2) from None
     print_summary(summary)

@@ -1,5 +1,6 @@
 import pytest
 
+from lerobot_gaussianwam.config_errors import ConfigError
 from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
 
 
@@ -20,5 +21,5 @@ def test_defaults_are_the_papers_values():
     ],
 )
 def test_bad_values_are_refused(kwargs, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ConfigError, match=message):
         TeacherConfig(**kwargs)

@@ -18,6 +18,7 @@ from lerobot_gaussianwam.policies.cosmos_policy.processor_cosmos_policy import (
     libero_released_proprio,
     value_targets,
 )
+from lerobot_gaussianwam.config_errors import ConfigError
 from lerobot_gaussianwam.policies.cosmos_policy.rectified_flow import (
     SigmaDistribution,
     karras_sigmas,
@@ -199,7 +200,7 @@ def test_the_config_defaults_are_the_originals_and_bad_values_are_refused():
     assert config.observation_delta_indices == [0, 16] and config.action_delta_indices == list(range(16))
     optimizer = config.get_optimizer_preset()
     assert (optimizer.lr, optimizer.betas, optimizer.weight_decay) == (1e-4, (0.9, 0.99), 0.1)
-    with pytest.raises(ValueError, match="unknown preset 'huge'"):
+    with pytest.raises(ConfigError, match="unknown preset 'huge'"):
         CosmosConfig(preset="huge")
     with pytest.raises(ValueError, match=r"\['observation.images.wrist'\] not among the inputs"):
         CosmosConfig(wrist_camera="observation.images.wrist", **features()).validate_features()

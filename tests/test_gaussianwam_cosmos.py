@@ -10,6 +10,7 @@ from lerobot_gaussianwam.distillation.policy import distillation_card_section
 from lerobot_gaussianwam.policies.cosmos_policy.configuration_cosmos_policy import CosmosConfig
 from lerobot_gaussianwam.policies.cosmos_policy.modeling_cosmos_policy import CosmosPolicy
 from lerobot_gaussianwam.policies.gaussianwam_cosmos.configuration_gaussianwam_cosmos import GaussianWamCosmosConfig
+from lerobot_gaussianwam.config_errors import ConfigError
 from lerobot_gaussianwam.policies.gaussianwam_cosmos.modeling_gaussianwam_cosmos import GaussianWamCosmosPolicy
 from test_cosmos_policy import features, training_batch
 
@@ -51,7 +52,7 @@ def test_the_layout_is_one_latent_frame_a_view_wrist_first_and_the_paper_default
 
 
 def test_augmentation_that_would_move_the_images_off_their_targets_is_refused():
-    with pytest.raises(ValueError, match="image_augmentation crops and rotates the images, away from their cached Gaussian targets"):
+    with pytest.raises(ConfigError, match="image_augmentation crops and rotates the images, away from their cached Gaussian targets"):
         tiny_config(image_augmentation=True)
     assert tiny_config(image_augmentation=True, lambda_g=0.0).image_augmentation  # plain Cosmos Policy may augment
 
@@ -122,7 +123,7 @@ def test_with_distillation_on_the_heads_are_the_only_addition():
 def test_the_distill_layer_picks_the_hooked_block():
     policy = GaussianWamCosmosPolicy(tiny_config(distill_layer=1))
     assert policy.distill_layer_module(policy.config.distill_layer_index) is policy.transformer.transformer_blocks[0]
-    with pytest.raises(ValueError, match=r"distill_layer must be in 1..2 \(the DiT blocks\), got 3"):
+    with pytest.raises(ConfigError, match=r"distill_layer must be in 1..2 \(the DiT blocks\), got 3"):
         tiny_config(distill_layer=3)
 
 

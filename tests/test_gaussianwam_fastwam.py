@@ -10,6 +10,7 @@ from lerobot_gaussianwam.distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
 from lerobot_gaussianwam.distillation.policy import distillation_card_section
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.modeling_gaussianwam_fastwam import GaussianWamFastWamPolicy
+from lerobot_gaussianwam.config_errors import ConfigError
 from lerobot_gaussianwam.policies.tiny_wan import tiny_wan_components
 
 BATCH = 2
@@ -70,7 +71,7 @@ def test_defaults_are_the_papers_and_the_type_is_registered():
     ],
 )
 def test_bad_config_values_are_refused(kwargs, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ConfigError, match=message):
         GaussianWamFastWamConfig(base_model_id=None, **kwargs)
 
 
@@ -243,7 +244,7 @@ def test_with_distillation_on_the_heads_are_the_only_addition():
 
 
 def test_an_image_size_that_does_not_split_into_tokens_is_refused_when_the_config_is_built():
-    with pytest.raises(ValueError, match="image size 200x448 does not split into 1 views of 32-px tokens"):
+    with pytest.raises(ConfigError, match="image size 200x448 does not split into 1 views of 32-px tokens"):
         tiny_config(image_size=(200, 448))
     # without distillation the policy is FastWAM, which takes the size as it is
     assert tiny_config(image_size=(200, 448), use_semantic_loss=False, use_depth_loss=False,
@@ -251,7 +252,7 @@ def test_an_image_size_that_does_not_split_into_tokens_is_refused_when_the_confi
     config = tiny_config(image_size=(224, 480))  # one camera of 15 tokens: fine
     two_cameras = {f"observation.images.{name}": {"dtype": "image", "shape": (240, 320, 3)} for name in ("front", "side")}
     two_cameras["observation.state"] = {"dtype": "float32", "shape": (8,)}
-    with pytest.raises(ValueError, match="image size 224x480 does not split into 2 views of 32-px tokens: the height "
+    with pytest.raises(ConfigError, match="image size 224x480 does not split into 2 views of 32-px tokens: the height "
                                          "must be a multiple of 32 and the width of 64"):
         config.set_dataset_feature_metadata(two_cameras)  # as make_policy does with the dataset's cameras
     three_cameras = {f"observation.images.{name}": {"dtype": "image", "shape": (240, 320, 3)}

@@ -23,6 +23,7 @@ from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
 from lerobot_gaussianwam.teacher.layout import TokenLayout
 from lerobot_gaussianwam.teacher.pipeline import GaussianTeacher
 from lerobot_gaussianwam.teacher.targets import targets_from_teacher_maps
+from lerobot_gaussianwam.config_errors import ConfigError
 from lerobot_gaussianwam.teachers.sim import SimChannels, sim_teacher_batch
 
 BIN = Path(sys.executable).parent
@@ -140,7 +141,7 @@ def test_bad_pass_options_are_refused(dataset_root, tmp_path):
     with pytest.raises(ValueError, match="policy type 'act' has no Gaussian token layout"):
         run_precompute(precompute_config(dataset_root, tmp_path / "c", policy=ACTConfig(device="cpu")))
     wide = GaussianWamFastWamConfig(preset="tiny", device="cpu", image_size=(224, 480))
-    with pytest.raises(ValueError, match="image size 224x480 does not split into 2 views of 32-px tokens"):
+    with pytest.raises(ConfigError, match="image size 224x480 does not split into 2 views of 32-px tokens"):
         run_precompute(precompute_config(dataset_root, tmp_path / "c", policy=wide))
     assert not (tmp_path / "c").exists()
     config = precompute_config(dataset_root, tmp_path / "c")
@@ -269,3 +270,27 @@ def test_precompute_with_vggt_geometry(dataset_root, cache_dir, tiny_vggt_dir, t
     assert 0.6 < valid.float().mean() < 0.8
     sim_depth = GaussianCache(cache_dir).lookup(torch.arange(10))["depth"]
     assert not torch.allclose(targets["depth"], sim_depth, atol=1e-2)
+
+
+def test_the_pass_says_there_is_no_dataset_at_a_wrong_root_and_creates_nothing(tmp_path):
+    result = subprocess.run(
+        [str(BIN / "lerobot-gaussianwam-precompute"), "--dataset.repo_id=local/none", f"--dataset.root={tmp_path / 'none'}",
+         "--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"],
+        capture_output=True, text=True, timeout=300, env={**os.environ, "HF_HUB_OFFLINE": "1"},
+    )
+    assert result.returncode == 2
+    assert result.stdout.strip().splitlines()[-1] == (
+        f"lerobot-gaussianwam-precompute: there is no dataset at {tmp_path / 'none'} (no meta/info.json): "
+        "record one, or fix --dataset.root"
+    )
+    assert not (tmp_path / "none").exists()
+
+
+def test_a_bad_policy_flag_of_the_pass_names_its_reason(tmp_path):
+    result = subprocess.run(
+        [str(BIN / "lerobot-gaussianwam-precompute"), "--dataset.repo_id=local/none", f"--dataset.root={tmp_path}",
+         "--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--policy.distill_layer=99"],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert result.returncode != 0
+    assert "distill_layer must be in 1..2 (the video-expert layers), got 99" in result.stdout + result.stderr

@@ -20,6 +20,7 @@ from pathlib import Path
 import draccus
 from safetensors.torch import load_file, save_file
 
+from ..config_errors import ConfigError
 from ..files import atomic_directory
 from .config import DistillationConfig
 from .policy import HEADS_ATTRIBUTE
@@ -99,7 +100,7 @@ def main(argv: list[str] | None = None) -> None:
     config = draccus.parse(ExportConfig, args=argv)
     try:
         path = export_plain_policy(config.policy.path, config.output_dir)
-    except ValueError as error:
+    except (ValueError, ConfigError) as error:
         print(f"lerobot-gaussianwam-export: {error}", file=sys.stderr)
         raise SystemExit(2) from None
     plain_type = json.loads((path / "config.json").read_text())["type"]

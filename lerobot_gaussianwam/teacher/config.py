@@ -10,6 +10,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
+from ..config_errors import reported_config_errors
+
 
 @dataclass
 class GeometryMaskConfig:
@@ -102,13 +104,14 @@ class TeacherConfig:
     compile: bool = False
 
     def __post_init__(self) -> None:
-        if self.grid_size < 1:
-            raise ValueError(f"grid_size must be >= 1, got {self.grid_size}")
-        if not 0.0 < self.init_opacity < 1.0:
-            raise ValueError(f"init_opacity must be in (0, 1), got {self.init_opacity}")
-        if not 0.0 <= self.tau_alpha < 1.0:
-            raise ValueError(f"tau_alpha must be in [0, 1), got {self.tau_alpha}")
-        if self.optim.steps < 0:
-            raise ValueError(f"optim.steps must be >= 0, got {self.optim.steps}")
-        if not math.isfinite(self.init_scale) or self.init_scale <= 0:
-            raise ValueError(f"init_scale must be positive, got {self.init_scale}")
+        with reported_config_errors():
+            if self.grid_size < 1:
+                raise ValueError(f"grid_size must be >= 1, got {self.grid_size}")
+            if not 0.0 < self.init_opacity < 1.0:
+                raise ValueError(f"init_opacity must be in (0, 1), got {self.init_opacity}")
+            if not 0.0 <= self.tau_alpha < 1.0:
+                raise ValueError(f"tau_alpha must be in [0, 1), got {self.tau_alpha}")
+            if self.optim.steps < 0:
+                raise ValueError(f"optim.steps must be >= 0, got {self.optim.steps}")
+            if not math.isfinite(self.init_scale) or self.init_scale <= 0:
+                raise ValueError(f"init_scale must be positive, got {self.init_scale}")

@@ -12,6 +12,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from torch.optim import Optimizer
 from torch.optim.lr_scheduler import LambdaLR
 
+from ...config_errors import reported_config_errors
 from .components import PREDICT2_2B_DIT, TINY_DIT, TINY_TEXT_TOKENS
 from .latent_layout import NUM_LATENT_FRAMES
 
@@ -127,24 +128,25 @@ class CosmosConfig(PreTrainedConfig):
     )
 
     def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.preset not in PRESETS:
-            raise ValueError(f"unknown preset {self.preset!r}; expected one of {list(PRESETS)}")
-        if self.proprio_format not in PROPRIO_FORMATS:
-            raise ValueError(f"unknown proprio_format {self.proprio_format!r}; expected one of {list(PROPRIO_FORMATS)}")
-        if self.dit_config is None:
-            self.dit_config = dict(TINY_DIT if self.preset == "tiny" else PREDICT2_2B_DIT)
-        if self.preset == "tiny":
-            self.text_max_tokens = TINY_TEXT_TOKENS
-        if self.image_size % 16:
-            raise ValueError(f"image_size must be a multiple of 16 (8x VAE, 2x2 patches), got {self.image_size}")
-        if not 0 < self.crop_area <= 1:
-            raise ValueError(f"crop_area must be in (0, 1], got {self.crop_area}")
-        if self.n_action_steps > self.chunk_size:
-            raise ValueError(f"n_action_steps ({self.n_action_steps}) cannot exceed chunk_size ({self.chunk_size})")
-        if self.num_inference_steps < 1:
-            raise ValueError(f"num_inference_steps must be >= 1, got {self.num_inference_steps}")
-        self.optimizer_betas = tuple(self.optimizer_betas)
+        with reported_config_errors():
+            super().__post_init__()
+            if self.preset not in PRESETS:
+                raise ValueError(f"unknown preset {self.preset!r}; expected one of {list(PRESETS)}")
+            if self.proprio_format not in PROPRIO_FORMATS:
+                raise ValueError(f"unknown proprio_format {self.proprio_format!r}; expected one of {list(PROPRIO_FORMATS)}")
+            if self.dit_config is None:
+                self.dit_config = dict(TINY_DIT if self.preset == "tiny" else PREDICT2_2B_DIT)
+            if self.preset == "tiny":
+                self.text_max_tokens = TINY_TEXT_TOKENS
+            if self.image_size % 16:
+                raise ValueError(f"image_size must be a multiple of 16 (8x VAE, 2x2 patches), got {self.image_size}")
+            if not 0 < self.crop_area <= 1:
+                raise ValueError(f"crop_area must be in (0, 1], got {self.crop_area}")
+            if self.n_action_steps > self.chunk_size:
+                raise ValueError(f"n_action_steps ({self.n_action_steps}) cannot exceed chunk_size ({self.chunk_size})")
+            if self.num_inference_steps < 1:
+                raise ValueError(f"num_inference_steps must be >= 1, got {self.num_inference_steps}")
+            self.optimizer_betas = tuple(self.optimizer_betas)
 
     @property
     def cameras(self) -> tuple[str, str]:

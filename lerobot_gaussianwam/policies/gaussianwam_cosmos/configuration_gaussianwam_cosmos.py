@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 from lerobot.configs import PreTrainedConfig
 
+from ...config_errors import reported_config_errors
 from ...distillation.config import DistillationConfig
 from ...teacher.layout import TokenLayout
 from ..cosmos_policy.configuration_cosmos_policy import CosmosConfig
@@ -43,12 +44,13 @@ class GaussianWamCosmosConfig(CosmosConfig, DistillationConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.image_augmentation and self.distillation_enabled:
-            raise ValueError(
-                "image_augmentation crops and rotates the images, away from their cached Gaussian targets: "
-                "keep it off while distillation is on (lambda_g=0 or every distillation loss off trains plain Cosmos Policy)"
-            )
-        self.check_distillation_settings()
+        with reported_config_errors():
+            if self.image_augmentation and self.distillation_enabled:
+                raise ValueError(
+                    "image_augmentation crops and rotates the images, away from their cached Gaussian targets: "
+                    "keep it off while distillation is on (lambda_g=0 or every distillation loss off trains plain Cosmos Policy)"
+                )
+            self.check_distillation_settings()
 
     @property
     def num_distill_layers(self) -> int:

@@ -14,6 +14,7 @@ from lerobot.policies.fastwam.configuration_fastwam import (
     default_video_dit_config,
 )
 
+from ...config_errors import reported_config_errors
 from ...distillation.config import DistillationConfig
 from ...lerobot_internals import take_fastwam_auto_base
 from ...teacher.layout import TokenLayout, tiled_layout
@@ -55,14 +56,15 @@ class GaussianWamFastWamConfig(FastWAMConfig, DistillationConfig):
     distill_site = "video-expert layer"
 
     def __post_init__(self) -> None:
-        if self.preset not in PRESETS:
-            raise ValueError(f"unknown preset {self.preset!r}; expected one of {list(PRESETS)}")
-        if self.preset == "tiny":
-            self._apply_tiny_preset()
-        super().__post_init__()
-        if self.distillation_enabled:
-            self.base_weights = take_fastwam_auto_base(self) or self.base_weights
-        self.check_distillation_settings()
+        with reported_config_errors():
+            if self.preset not in PRESETS:
+                raise ValueError(f"unknown preset {self.preset!r}; expected one of {list(PRESETS)}")
+            if self.preset == "tiny":
+                self._apply_tiny_preset()
+            super().__post_init__()
+            if self.distillation_enabled:
+                self.base_weights = take_fastwam_auto_base(self) or self.base_weights
+            self.check_distillation_settings()
 
     def _apply_tiny_preset(self) -> None:
         self.video_dit_config = {**default_video_dit_config(self.action_dim), **TINY_VIDEO_DIT}
@@ -73,8 +75,9 @@ class GaussianWamFastWamConfig(FastWAMConfig, DistillationConfig):
         self.context_len = TINY_TOKENIZER_LEN
 
     def set_dataset_feature_metadata(self, dataset_features: dict[str, Any]) -> None:
-        super().set_dataset_feature_metadata(dataset_features)
-        self.check_distillation_settings()  # the cameras changed: the image must still split into their tokens
+        with reported_config_errors():
+            super().set_dataset_feature_metadata(dataset_features)
+            self.check_distillation_settings()  # the cameras changed: the image must still split into their tokens
 
     @property
     def num_distill_layers(self) -> int:
