@@ -198,3 +198,25 @@ def test_backbone_matches_transformers_dinov2_with_registers():
         with torch.no_grad():
             expected = reference(pixel_values=images).last_hidden_state[:, 1 + config.num_register_tokens:]
             torch.testing.assert_close(backbone(images), expected, atol=2e-5, rtol=1e-4)
+
+
+def test_under_mixed_precision_both_heads_run_in_float32():
+    from lerobot_gaussianwam.teachers.vggt_model import VGGT, tiny_vggt_config
+
+    torch.manual_seed(0)
+    model = VGGT(tiny_vggt_config()).eval()
+    images = torch.rand(1, 2, 3, 28, 28, generator=torch.Generator().manual_seed(1))
+    captured = {}
+    model.aggregator.register_forward_hook(lambda _m, _i, output: captured.update(tokens=output))
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(images)
+    with torch.no_grad():
+        tokens = [t.float() for t in captured["tokens"]]
+        expected = model.camera_head(tokens)
+        depth, _ = model.depth_head(tokens, (28, 28), model.aggregator.patch_start)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            in_bf16 = model.camera_head(tokens)
+    assert out["pose_enc"].dtype == torch.float32
+    torch.testing.assert_close(out["pose_enc"], expected, rtol=0, atol=0)
+    torch.testing.assert_close(out["depth"], depth, rtol=0, atol=0)
+    assert (in_bf16.float() - expected).abs().max() > 1e-4  # what the camera head gives when autocast reaches it

@@ -429,9 +429,12 @@ class VGGT(nn.Module):
         if height % p or width % p:
             raise ValueError(f"image size {height}x{width} is not a multiple of the patch size {p}")
         layer_tokens = self.aggregator(images)
-        pose_enc = self.camera_head(layer_tokens)
-        with torch.autocast(images.device.type, enabled=False):  # the dense head runs in float32
-            depth, confidence = self.depth_head([t.float() for t in layer_tokens], (height, width), self.aggregator.patch_start)
+        # Both heads run in float32 under mixed precision, as VGGT's own code runs them: in bf16 the
+        # camera head's focal lengths move by up to ~1%.
+        with torch.autocast(images.device.type, enabled=False):
+            layer_tokens = [t.float() for t in layer_tokens]
+            pose_enc = self.camera_head(layer_tokens)
+            depth, confidence = self.depth_head(layer_tokens, (height, width), self.aggregator.patch_start)
         return {"pose_enc": pose_enc.float(), "depth": depth, "depth_conf": confidence}
 
 
