@@ -27,35 +27,12 @@ import time
 from pathlib import Path
 
 import torch
-from tqdm import tqdm
 
-from lerobot_gaussianwam.cache import CacheManifest, save_manifest, shard_tensors, write_shard
-from lerobot_gaussianwam.distillation.processor import GaussianTargetsStep
+from synthetic_cache import targets_step, write_synthetic_cache
+
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import fastwam_layout
-from lerobot_gaussianwam.teacher.layout import layout_dict
-from lerobot_gaussianwam.teacher.targets import TargetMaps
 
 CAMERAS = ["observation.images.front", "observation.images.side"]
-
-
-def write_synthetic_cache(root: Path, frames: int, shard_size: int) -> None:
-    layout = fastwam_layout(CAMERAS)
-    grid = layout.token_grid
-    manifest = CacheManifest(fingerprint={"dataset": {}, "synthetic": True}, shard_size=shard_size, num_frames=frames,
-                             layout=layout_dict(layout), feature_dim=64)
-    save_manifest(root, manifest)
-    g = torch.Generator().manual_seed(0)
-    for shard in tqdm(range(manifest.num_shards), desc="synthetic cache", unit="shard"):
-        start, stop = manifest.shard_range(shard)
-        n = stop - start
-        targets = TargetMaps(
-            semantic=torch.randn(n, *grid, 64, generator=g, dtype=torch.float16),
-            depth=torch.rand(n, *grid, generator=g),
-            alpha=torch.rand(n, *grid, generator=g),
-            valid=torch.rand(n, *grid, generator=g) > 0.3,
-        )
-        path = write_shard(root, shard, shard_tensors(torch.arange(start, stop), targets), manifest.digest)
-        evict_from_page_cache(path)
 
 
 def evict_from_page_cache(path: Path) -> None:
@@ -96,7 +73,7 @@ def lookup_seconds(cache_dir: Path, frames: int, batch_size: int, batches: int) 
     from lerobot.processor import TransitionKey
     from lerobot.processor.converters import create_transition
 
-    step = GaussianTargetsStep(cache_dir=str(cache_dir), layout=layout_dict(fastwam_layout(CAMERAS)), feature_dim=64)
+    step = targets_step(cache_dir, fastwam_layout(CAMERAS))
     g = torch.Generator().manual_seed(1)
     indices = [torch.randint(0, frames, (batch_size,), generator=g) for _ in range(batches)]
     passes = []
@@ -124,7 +101,7 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         cache_dir = Path(tmp) / "gaussian_cache"
-        write_synthetic_cache(cache_dir, args.frames, args.shard_size)
+        write_synthetic_cache(cache_dir, fastwam_layout(CAMERAS), args.frames, args.shard_size, on_shard=evict_from_page_cache)
         size = sum(p.stat().st_size for p in cache_dir.glob("shard-*.safetensors"))
         cold, warm = lookup_seconds(cache_dir, args.frames, args.batch_size, args.batches)
         load = dataset_batch_seconds(args.batch_size, args.dataset_batches, Path(tmp) / "tabletop")

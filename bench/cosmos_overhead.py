@@ -1,6 +1,7 @@
 """What GaussianWAM costs on top of Cosmos Policy, measured in one run on this machine.
 
-Training: the median step time (forward, backward, AdamW step) of
+Training: the median step time (for gaussianwam_cosmos the targets step's join
+from a cache on disk, then for both forward, backward, AdamW step) of
 gaussianwam_cosmos over cosmos_policy at the same tiny config and batch (both
 without image augmentation, as gaussianwam_cosmos trains). Inference: the median
 ``predict_action_chunk`` time of the exported policy over a plain cosmos_policy
@@ -15,6 +16,7 @@ noise hits both alike.
 from __future__ import annotations
 
 import argparse
+import shutil
 import statistics
 import tempfile
 import time
@@ -23,7 +25,8 @@ from pathlib import Path
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
-from lerobot_gaussianwam.distillation import TARGET_KEYS
+from synthetic_cache import join_targets, targets_step, write_synthetic_cache
+
 from lerobot_gaussianwam.distillation.export import export_plain_policy
 from lerobot_gaussianwam.policies.cosmos_policy.latent_layout import VALUE_KEY
 from lerobot_gaussianwam.policies.cosmos_policy.modeling_cosmos_policy import CosmosPolicy
@@ -32,6 +35,7 @@ from lerobot_gaussianwam.policies.gaussianwam_cosmos.modeling_gaussianwam_cosmos
 
 IMAGE = 224  # LIBERO's 256 would be resized to the model's 224 first
 TASK = "pick up the alphabet soup and place it in the basket"
+CACHE_FRAMES = 4096  # the batch's frames are looked up in a cache of random targets, as training does
 
 
 def training_batch(batch_size: int) -> dict:
@@ -43,10 +47,7 @@ def training_batch(batch_size: int) -> dict:
         "action": torch.rand(batch_size, 16, 7, generator=g) * 2 - 1,
         "task": [TASK] * batch_size,
         VALUE_KEY: torch.rand(batch_size, generator=g) * 2 - 1,
-        TARGET_KEYS["semantic"]: torch.randn(batch_size, 2, 14, 14, 64, generator=g),
-        TARGET_KEYS["depth"]: torch.rand(batch_size, 2, 14, 14, generator=g),
-        TARGET_KEYS["alpha"]: torch.rand(batch_size, 2, 14, 14, generator=g),
-        TARGET_KEYS["valid"]: torch.rand(batch_size, 2, 14, 14, generator=g) < 0.7,
+        "index": torch.randint(0, CACHE_FRAMES, (batch_size,), generator=g),  # its targets are joined by the step
     }
 
 
@@ -60,8 +61,11 @@ def observation() -> dict:
     }
 
 
-def train_step(policy, optimizer, batch) -> float:
+def train_step(policy, optimizer, batch, step=None) -> float:
+    """One step as lerobot-train takes it; with the targets step, its join is timed too."""
     start = time.perf_counter()
+    if step is not None:
+        batch = join_targets(step, batch)
     loss, _ = policy.forward(batch)
     loss.backward()
     optimizer.step()
@@ -99,12 +103,16 @@ def main() -> None:
     batch = training_batch(args.batch_size)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; tiny Cosmos Policy, batch {args.batch_size}")
 
+    cache_dir = Path(tempfile.mkdtemp()) / "gaussian_cache"
+    write_synthetic_cache(cache_dir, config.token_layout, CACHE_FRAMES, shard_size=256)
+    step = targets_step(cache_dir, config.token_layout)
     train = {"ours": [], "base": []}
-    for name, policy in (("ours", ours), ("base", base)):
-        train_step(policy, optimizers[name], batch)  # builds the frozen VAE and T5, as a run's first step does
+    train_step(ours, optimizers["ours"], batch, step)  # builds the frozen VAE and T5 and opens the cache, as a run's first step
+    train_step(base, optimizers["base"], batch)
     for _ in range(args.repeats):
-        train["ours"].append(train_step(ours, optimizers["ours"], batch))
+        train["ours"].append(train_step(ours, optimizers["ours"], batch, step))
         train["base"].append(train_step(base, optimizers["base"], batch))
+    shutil.rmtree(cache_dir.parent)
 
     with tempfile.TemporaryDirectory() as tmp:
         ours.save_pretrained(Path(tmp) / "trained")

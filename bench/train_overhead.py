@@ -1,7 +1,8 @@
 """What GaussianWAM costs on top of FastWAM, measured in one run on this machine.
 
-Training: the median step time (forward, backward, AdamW step) of
-gaussianwam_fastwam over fastwam at the same tiny config and batch. Inference:
+Training: the median step time (the targets step's join from a cache on disk,
+forward, backward, AdamW step) of gaussianwam_fastwam over fastwam (forward,
+backward, AdamW step) at the same tiny config and batch. Inference:
 the median ``predict_action_chunk`` time of the exported policy over a plain
 fastwam built directly with the same weights (the unexported plugin policy is
 printed too). Steps of the two are interleaved so that
@@ -13,6 +14,7 @@ machine noise hits both alike. The last two lines are the two ratios.
 from __future__ import annotations
 
 import argparse
+import shutil
 import statistics
 import tempfile
 import time
@@ -21,14 +23,17 @@ from pathlib import Path
 import torch
 from lerobot.policies.fastwam.modeling_fastwam import FastWAMPolicy
 
-from lerobot_gaussianwam.distillation import TARGET_KEYS
+from synthetic_cache import join_targets, targets_step, write_synthetic_cache
+
 from lerobot_gaussianwam.distillation.export import export_plain_policy
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.modeling_gaussianwam_fastwam import GaussianWamFastWamPolicy
 from lerobot_gaussianwam.policies.tiny_wan import tiny_wan_components
 
+CACHE_FRAMES = 4096  # the batch's frames are looked up in a cache of random targets, as training does
 
-def training_batch(batch_size: int) -> dict:
+
+def training_batch(batch_size: int) -> dict:  # as the dataset gives it: the targets are joined by the step
     g = torch.Generator().manual_seed(0)
     return {
         "observation.images.front": torch.rand(batch_size, 9, 3, 224, 224, generator=g),
@@ -36,10 +41,7 @@ def training_batch(batch_size: int) -> dict:
         "observation.state": torch.randn(batch_size, 8, generator=g),
         "action": torch.randn(batch_size, 32, 7, generator=g),
         "task": ["push the red box"] * batch_size,
-        TARGET_KEYS["semantic"]: torch.randn(batch_size, 1, 7, 14, 64, generator=g),
-        TARGET_KEYS["depth"]: torch.rand(batch_size, 1, 7, 14, generator=g),
-        TARGET_KEYS["alpha"]: torch.rand(batch_size, 1, 7, 14, generator=g),
-        TARGET_KEYS["valid"]: torch.rand(batch_size, 1, 7, 14, generator=g) < 0.7,
+        "index": torch.randint(0, CACHE_FRAMES, (batch_size,), generator=g),
     }
 
 
@@ -53,8 +55,11 @@ def observation() -> dict:
     }
 
 
-def train_step(policy, optimizer, batch) -> float:
+def train_step(policy, optimizer, batch, step=None) -> float:
+    """One step as lerobot-train takes it; with the targets step, its join is timed too."""
     start = time.perf_counter()
+    if step is not None:
+        batch = join_targets(step, batch)
     loss, _ = policy.forward(batch)
     loss.backward()
     optimizer.step()
@@ -90,12 +95,16 @@ def main() -> None:
     batch = training_batch(args.batch_size)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; tiny FastWAM, batch {args.batch_size}")
 
+    cache_dir = Path(tempfile.mkdtemp()) / "gaussian_cache"
+    write_synthetic_cache(cache_dir, config.token_layout, CACHE_FRAMES, shard_size=256)
+    step = targets_step(cache_dir, config.token_layout)
     train = {"ours": [], "base": []}
-    for name, policy in (("ours", ours), ("base", base)):
-        train_step(policy, optimizers[name], batch)  # warm-up
+    train_step(ours, optimizers["ours"], batch, step)  # warm-up (the first join also opens the cache)
+    train_step(base, optimizers["base"], batch)
     for _ in range(args.repeats):
-        train["ours"].append(train_step(ours, optimizers["ours"], batch))
+        train["ours"].append(train_step(ours, optimizers["ours"], batch, step))
         train["base"].append(train_step(base, optimizers["base"], batch))
+    shutil.rmtree(cache_dir.parent)
 
     with tempfile.TemporaryDirectory() as tmp:
         ours.save_pretrained(Path(tmp) / "trained")
