@@ -139,3 +139,11 @@ def test_a_new_policy_starts_from_a_cosmos_policy_checkpoint_and_a_trained_one_n
     (tmp_path / "base" / "model.safetensors").unlink()
     loaded = GaussianWamCosmosPolicy.from_pretrained(tmp_path / "trained")
     assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), ours.state_dict().values()))
+
+
+def test_with_mirrored_images_the_heads_read_the_token_grid_mirrored_back_onto_the_targets():
+    policy = GaussianWamCosmosPolicy(tiny_config(flip_images=True))
+    tokens = torch.arange(9 * 196, dtype=torch.float32)[None, :, None]
+    current = policy.current_observation_tokens(tokens)
+    assert current[0, 0, 0, 0, 0] == 392 + 13 and current[0, 0, 0, 13, 0] == 392  # row 0 of the wrist frame, reversed
+    assert current[0, 1, 5, 0, 0] == 588 + 5 * 14 + 13

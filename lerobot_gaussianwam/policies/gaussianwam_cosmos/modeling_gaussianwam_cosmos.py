@@ -39,3 +39,9 @@ class GaussianWamCosmosPolicy(GaussianDistillationPolicy, CosmosPolicy):
     def current_observation_start(self) -> int:
         rows, columns = self.config.token_grid
         return latent_layout.WRIST * rows * columns  # 392 at 224 px: frames 2 (wrist) and 3 (agentview)
+
+    def current_observation_tokens(self, tokens: Tensor) -> Tensor:  # [B, S, D] -> [B, 2, h, w, D]
+        """With ``flip_images`` the DiT sees each view mirrored; its token grid is mirrored back
+        so that the heads predict on the grid of the dataset's images, which the cached targets are on."""
+        grid = super().current_observation_tokens(tokens)
+        return grid.flip(3) if self.config.flip_images else grid
