@@ -12,7 +12,7 @@ from lerobot.policies.factory import get_policy_class
 
 import lerobot_gaussianwam  # noqa: F401  (registers the plugin's policy types)
 from lerobot_gaussianwam.evaluation.runner import BenchmarkConfig
-from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
+from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import tiny_fastwam_fields
 from lerobot_gaussianwam.policies.tiny_wan import tiny_wan_components
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -66,12 +66,7 @@ def test_the_fastwam_recipes_hold_the_papers_settings(name):
 @pytest.mark.parametrize("name", FASTWAM)
 def test_the_fastwam_recipes_build_their_policy_at_the_tiny_size(name):
     policy_config = parse_train(name, "--policy.device=cpu").policy
-    tiny = GaussianWamFastWamConfig(preset="tiny", device="cpu")
-    small = dict(
-        video_dit_config=tiny.video_dit_config, action_dit_config=tiny.action_dit_config, base_model_id=None,
-        pretrained_path=None, torch_dtype="float32", tokenizer_max_len=tiny.tokenizer_max_len, context_len=tiny.context_len,
-        **LIBERO_FEATURES,
-    )
+    small = {**tiny_fastwam_fields(policy_config.action_dim), "pretrained_path": None, **LIBERO_FEATURES}
     if policy_config.type == "gaussianwam_fastwam":
         small |= {"distill_layer": None, "base_weights": None}  # the tiny expert has 2 layers, not 30
     with tiny_wan_components():

@@ -32,6 +32,18 @@ def fastwam_layout(cameras: Sequence[str] = ("observation.images.image",), image
     return tiled_layout("fastwam", sorted(cameras), image_size, FASTWAM_TOKEN_STRIDE)
 
 
+def tiny_fastwam_fields(action_dim: int) -> dict[str, Any]:
+    """The FastWAMConfig fields the tiny preset sets (any FastWAM config with them is the tiny size)."""
+    return {
+        "video_dit_config": {**default_video_dit_config(action_dim), **TINY_VIDEO_DIT},
+        "action_dit_config": {**default_action_dit_config(action_dim), **TINY_ACTION_DIT},
+        "base_model_id": None,  # no fastwam_base weights for this size
+        "torch_dtype": "float32",
+        "tokenizer_max_len": TINY_TOKENIZER_LEN,
+        "context_len": TINY_TOKENIZER_LEN,
+    }
+
+
 @PreTrainedConfig.register_subclass("gaussianwam_fastwam")
 @dataclass
 class GaussianWamFastWamConfig(FastWAMConfig, DistillationConfig):
@@ -67,12 +79,8 @@ class GaussianWamFastWamConfig(FastWAMConfig, DistillationConfig):
             self.check_distillation_settings()
 
     def _apply_tiny_preset(self) -> None:
-        self.video_dit_config = {**default_video_dit_config(self.action_dim), **TINY_VIDEO_DIT}
-        self.action_dit_config = {**default_action_dit_config(self.action_dim), **TINY_ACTION_DIT}
-        self.base_model_id = None  # no fastwam_base weights for this size
-        self.torch_dtype = "float32"
-        self.tokenizer_max_len = TINY_TOKENIZER_LEN
-        self.context_len = TINY_TOKENIZER_LEN
+        for name, value in tiny_fastwam_fields(self.action_dim).items():
+            setattr(self, name, value)
 
     def set_dataset_feature_metadata(self, dataset_features: dict[str, Any]) -> None:
         with reported_config_errors():
