@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
-from torch import Tensor, nn
+from torch import Tensor
 
 from . import latent_layout as L
 from .components import (
@@ -55,11 +55,13 @@ class FrozenComponents:
             self.text = tiny_text_encoder(config.dit_config["text_embed_dim"])
         else:
             self.text = pretrained_text_encoder(config.text_encoder_id, config.text_max_tokens)
+        self.device: torch.device | None = None
 
     def to(self, device: torch.device) -> FrozenComponents:
-        self.vae.to(device)
-        if isinstance(self.text, nn.Module) and not isinstance(self.text, PrecomputedTextEmbeddings):
-            self.text.to(device)
+        if device != self.device:  # moved once per device, not at every use
+            self.vae.to(device)
+            self.text.to(device)  # precomputed embeddings hold no parameters: nothing moves
+            self.device = device
         return self
 
 
