@@ -6,7 +6,8 @@
 The targets are composed on the token layout of the policy they are for, in
 the order that policy tiles its cameras: ``--policy.type=...`` with the same
 ``--policy.*`` flags as training, or ``--policy.path=`` a checkpoint. Frames
-are processed shard by shard; each shard is fitted in the same batches on every run and written atomically, so a rerun skips finished shards and an
+are processed shard by shard; each shard is fitted in the same batches on every
+run and written atomically, so a rerun skips finished shards and an
 interrupted pass, rerun, gives the same cache as an uninterrupted one. With
 ``--num_shards=N --shard_index=i`` (or under ``accelerate launch``, one share
 per process) each process takes every N-th shard.
