@@ -16,16 +16,14 @@ noise hits both alike.
 from __future__ import annotations
 
 import argparse
-import shutil
-import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
-from synthetic_cache import join_targets, targets_step, write_synthetic_cache
+from overhead import interleaved_medians, train_step
+from synthetic_cache import synthetic_targets_step
 
 from lerobot_gaussianwam.distillation.export import export_plain_policy
 from lerobot_gaussianwam.policies.cosmos_policy.latent_layout import VALUE_KEY
@@ -61,24 +59,6 @@ def observation() -> dict:
     }
 
 
-def train_step(policy, optimizer, batch, step=None) -> float:
-    """One step as lerobot-train takes it; with the targets step, its join is timed too."""
-    start = time.perf_counter()
-    if step is not None:
-        batch = join_targets(step, batch)
-    loss, _ = policy.forward(batch)
-    loss.backward()
-    optimizer.step()
-    optimizer.zero_grad(set_to_none=True)
-    return time.perf_counter() - start
-
-
-def timed(fn) -> float:
-    start = time.perf_counter()
-    fn()
-    return time.perf_counter() - start
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch_size", type=int, default=2)
@@ -103,16 +83,12 @@ def main() -> None:
     batch = training_batch(args.batch_size)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; tiny Cosmos Policy, batch {args.batch_size}")
 
-    cache_dir = Path(tempfile.mkdtemp()) / "gaussian_cache"
-    write_synthetic_cache(cache_dir, config.token_layout, CACHE_FRAMES, shard_size=256)
-    step = targets_step(cache_dir, config.token_layout)
-    train = {"ours": [], "base": []}
-    train_step(ours, optimizers["ours"], batch, step)  # builds the frozen VAE and T5 and opens the cache, as a run's first step
-    train_step(base, optimizers["base"], batch)
-    for _ in range(args.repeats):
-        train["ours"].append(train_step(ours, optimizers["ours"], batch, step))
-        train["base"].append(train_step(base, optimizers["base"], batch))
-    shutil.rmtree(cache_dir.parent)
+    # The first steps build the frozen VAE and T5 and open the cache, as a run's first step does.
+    with synthetic_targets_step(config.token_layout, CACHE_FRAMES) as targets:
+        train = interleaved_medians({
+            "ours": lambda: train_step(ours, optimizers["ours"], batch, targets),
+            "base": lambda: train_step(base, optimizers["base"], batch),
+        }, args.repeats)
 
     with tempfile.TemporaryDirectory() as tmp:
         ours.save_pretrained(Path(tmp) / "trained")
@@ -120,12 +96,11 @@ def main() -> None:
     base.load_state_dict({k: v for k, v in ours.state_dict().items() if not k.startswith("distill_heads.")})
     obs = observation()
     equal = torch.equal(exported.predict_action_chunk(obs), base.predict_action_chunk(obs))
-    infer = {"exported": [], "plain": []}
-    for _ in range(args.repeats):
-        infer["exported"].append(timed(lambda: exported.predict_action_chunk(obs)))
-        infer["plain"].append(timed(lambda: base.predict_action_chunk(obs)))
-
-    medians = {k: statistics.median(v) for k, v in {**train, **infer}.items()}
+    infer = interleaved_medians({
+        "exported": lambda: exported.predict_action_chunk(obs),
+        "plain": lambda: base.predict_action_chunk(obs),
+    }, args.repeats, warm_up=False)  # the equality check above was both policies' first chunk
+    medians = {**train, **infer}
     print(f"median train step: gaussianwam_cosmos {medians['ours']:.3f} s, cosmos_policy {medians['base']:.3f} s")
     print(f"median predict_action_chunk: exported {medians['exported']:.3f} s, plain cosmos_policy {medians['plain']:.3f} s")
     print(f"actions of the export and the plain policy bitwise equal: {equal}")

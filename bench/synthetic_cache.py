@@ -3,7 +3,10 @@ and the targets step's join as a training preprocessor runs it."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import contextlib
+import shutil
+import tempfile
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import torch
@@ -48,3 +51,14 @@ def join_targets(step: GaussianTargetsStep, batch: dict) -> dict:
     observation = {k: v for k, v in batch.items() if k.startswith("observation.")}
     out = step(create_transition(observation=observation, complementary_data={"index": batch["index"]}))
     return {**batch, **out[TransitionKey.OBSERVATION]}
+
+
+@contextlib.contextmanager
+def synthetic_targets_step(layout: TokenLayout, frames: int = 4096, shard_size: int = 256) -> Iterator[GaussianTargetsStep]:
+    """A targets step over a synthetic cache of ``frames`` frames in a temporary directory (removed after)."""
+    root = Path(tempfile.mkdtemp())
+    try:
+        write_synthetic_cache(root / "gaussian_cache", layout, frames, shard_size)
+        yield targets_step(root / "gaussian_cache", layout)
+    finally:
+        shutil.rmtree(root)

@@ -14,16 +14,14 @@ machine noise hits both alike. The last two lines are the two ratios.
 from __future__ import annotations
 
 import argparse
-import shutil
-import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import torch
 from lerobot.policies.fastwam.modeling_fastwam import FastWAMPolicy
 
-from synthetic_cache import join_targets, targets_step, write_synthetic_cache
+from overhead import interleaved_medians, train_step
+from synthetic_cache import synthetic_targets_step
 
 from lerobot_gaussianwam.distillation.export import export_plain_policy
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
@@ -55,24 +53,6 @@ def observation() -> dict:
     }
 
 
-def train_step(policy, optimizer, batch, step=None) -> float:
-    """One step as lerobot-train takes it; with the targets step, its join is timed too."""
-    start = time.perf_counter()
-    if step is not None:
-        batch = join_targets(step, batch)
-    loss, _ = policy.forward(batch)
-    loss.backward()
-    optimizer.step()
-    optimizer.zero_grad(set_to_none=True)
-    return time.perf_counter() - start
-
-
-def timed(fn) -> float:
-    start = time.perf_counter()
-    fn()
-    return time.perf_counter() - start
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch_size", type=int, default=2)
@@ -95,16 +75,11 @@ def main() -> None:
     batch = training_batch(args.batch_size)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; tiny FastWAM, batch {args.batch_size}")
 
-    cache_dir = Path(tempfile.mkdtemp()) / "gaussian_cache"
-    write_synthetic_cache(cache_dir, config.token_layout, CACHE_FRAMES, shard_size=256)
-    step = targets_step(cache_dir, config.token_layout)
-    train = {"ours": [], "base": []}
-    train_step(ours, optimizers["ours"], batch, step)  # warm-up (the first join also opens the cache)
-    train_step(base, optimizers["base"], batch)
-    for _ in range(args.repeats):
-        train["ours"].append(train_step(ours, optimizers["ours"], batch, step))
-        train["base"].append(train_step(base, optimizers["base"], batch))
-    shutil.rmtree(cache_dir.parent)
+    with synthetic_targets_step(config.token_layout, CACHE_FRAMES) as targets:  # the first join also opens the cache
+        train = interleaved_medians({
+            "ours": lambda: train_step(ours, optimizers["ours"], batch, targets),
+            "base": lambda: train_step(base, optimizers["base"], batch),
+        }, args.repeats)
 
     with tempfile.TemporaryDirectory() as tmp:
         ours.save_pretrained(Path(tmp) / "trained")
@@ -113,15 +88,12 @@ def main() -> None:
             exported = FastWAMPolicy.from_pretrained(exported_dir)
     # `base` is a plain fastwam built directly, holding the same weights.
     obs = observation()
-    infer = {"exported": [], "plain": [], "plugin": []}
-    for policy in (exported, base, ours):
-        policy.predict_action_chunk(obs)  # warm-up
-    for _ in range(args.repeats):
-        infer["exported"].append(timed(lambda: exported.predict_action_chunk(obs)))
-        infer["plain"].append(timed(lambda: base.predict_action_chunk(obs)))
-        infer["plugin"].append(timed(lambda: ours.predict_action_chunk(obs)))
-
-    medians = {k: statistics.median(v) for k, v in {**train, **infer}.items()}
+    infer = interleaved_medians({
+        "exported": lambda: exported.predict_action_chunk(obs),
+        "plain": lambda: base.predict_action_chunk(obs),
+        "plugin": lambda: ours.predict_action_chunk(obs),
+    }, args.repeats)
+    medians = {**train, **infer}
     print(f"median train step: gaussianwam_fastwam {medians['ours']:.3f} s, fastwam {medians['base']:.3f} s")
     print(
         f"median predict_action_chunk: exported {medians['exported']:.3f} s, plain fastwam {medians['plain']:.3f} s, "
