@@ -36,6 +36,7 @@ from pathlib import Path
 import draccus
 import torch
 
+from .config_errors import ConfigError
 from .evaluation.results import EpisodeResult, markdown_table, success_table
 from .files import atomic_write_bytes
 from .policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import fastwam_layout
@@ -71,7 +72,7 @@ class DemoConfig:
     def __post_init__(self) -> None:
         unknown = [s for s in self.stages if s not in STAGES]
         if unknown:
-            raise ValueError(f"unknown demo stages {unknown}; choose from {list(STAGES)}")
+            raise ConfigError(f"unknown demo stages {unknown}; choose from {list(STAGES)}")
 
 
 def fit_statistics(result: TeacherResult) -> dict[str, float]:
@@ -226,7 +227,7 @@ def run_pipeline(config: DemoConfig) -> dict[str, Path]:
 def main(argv: list[str] | None = None) -> None:
     try:
         config = draccus.parse(DemoConfig, args=argv)
-    except ValueError as error:
+    except (ConfigError, draccus.utils.ParsingError) as error:  # a bad teacher flag comes wrapped by draccus
         raise SystemExit(f"lerobot-gaussianwam-demo: {error}") from None
     run_pipeline(config)
 

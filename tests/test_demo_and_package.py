@@ -8,6 +8,7 @@ import re
 
 import pytest
 
+from lerobot_gaussianwam.config_errors import ConfigError
 from lerobot_gaussianwam.demo import DemoConfig, run_pipeline, run_teacher_figure
 from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
 
@@ -56,8 +57,15 @@ def test_the_demo_runs_record_precompute_train_export_and_evaluate_at_a_small_si
 
 
 def test_demo_refuses_unknown_stages():
-    with pytest.raises(ValueError, match=r"unknown demo stages \['deploy'\]; choose from \['teacher', 'record'"):
+    with pytest.raises(ConfigError, match=r"unknown demo stages \['deploy'\]; choose from \['teacher', 'record'"):
         DemoConfig(stages=["deploy"])
+    run = subprocess.run([str(Path(sys.executable).parent / "lerobot-gaussianwam-demo"), "--stages=[deploy]"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 1
+    assert run.stderr.strip().splitlines()[-1] == (
+        "lerobot-gaussianwam-demo: unknown demo stages ['deploy']; choose from "
+        "['teacher', 'record', 'precompute', 'train', 'export', 'evaluate']"
+    )
 
 
 def test_demo_cli_flags_parse():
