@@ -1,19 +1,23 @@
 """The paper's results table from evaluation logs.
 
-    python eval/make_table.py --log "FastWAM=outputs/eval/fastwam/episodes.jsonl" \
-        --log "FastWAM + GaussianWAM=outputs/eval/gaussianwam/episodes.jsonl" --output_dir=outputs/eval/table
+    python eval/make_table.py --output_dir=outputs/eval/table \
+        --logs='{"FastWAM": outputs/eval/fastwam/episodes.jsonl, "FastWAM + GaussianWAM": outputs/eval/gaussianwam/episodes.jsonl}'
 
 writes table.md, table.json and bars.png (LIBERO, Camera, Robot, Lang., Light,
-BG, Noise, Layout, Overall), from the per-episode logs an evaluation run appends to,
-and sources.json: how many episodes of each column came from LIBERO-Plus's official
-tasks and how many from the procedural wrappers, over all the logs.
+BG, Noise, Layout, Overall), one row per method in the order given, from the
+per-episode logs an evaluation run appends to, and sources.json: how many episodes
+of each column came from LIBERO-Plus's official tasks and how many from the
+procedural wrappers, over all the logs.
 """
 
 from __future__ import annotations
 
-import argparse
+from dataclasses import dataclass, field
 from pathlib import Path
 
+import draccus
+
+from lerobot_gaussianwam.config_errors import ConfigError
 from lerobot_gaussianwam.evaluation.results import (
     ResultLog,
     dimension_sources,
@@ -23,22 +27,32 @@ from lerobot_gaussianwam.evaluation.results import (
 )
 
 
+@dataclass
+class MakeTableConfig:
+    logs: dict[str, str] = field(default_factory=dict)  # method (the row name) -> its episodes.jsonl
+    output_dir: Path = Path("outputs/eval/table")
+
+    def __post_init__(self) -> None:
+        if not self.logs:
+            raise ConfigError("--logs names no log: pass --logs='{METHOD: path/to/episodes.jsonl, ...}'")
+        missing = [path for path in self.logs.values() if not Path(path).is_file()]
+        if missing:
+            raise ConfigError(f"no episode log at {missing}")
+
+
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--log", action="append", required=True, help="METHOD=path/to/episodes.jsonl (repeatable)")
-    parser.add_argument("--output_dir", type=Path, required=True)
-    args = parser.parse_args(argv)
+    try:
+        config = draccus.parse(MakeTableConfig, args=argv)
+    except (ConfigError, draccus.utils.ParsingError) as error:
+        raise SystemExit(f"make_table: {error}") from None
     rows, everything = {}, []
-    for item in args.log:
-        method, sep, path = item.partition("=")
-        if not sep:
-            parser.error(f"--log takes METHOD=PATH, got {item!r}")
+    for method, path in config.logs.items():
         results = ResultLog(path).read()
         rows[method] = success_table(results)
         everything += results
-    write_tables(args.output_dir, rows, sources=dimension_sources(everything))
+    write_tables(config.output_dir, rows, sources=dimension_sources(everything))
     print(markdown_table(rows), end="")
-    print(f"wrote {args.output_dir}/table.md, table.json, sources.json, bars.png")
+    print(f"wrote {config.output_dir}/table.md, table.json, sources.json, bars.png")
 
 
 if __name__ == "__main__":

@@ -56,7 +56,11 @@ def test_runner_logs_each_episode_survives_a_crash_and_resumes(checkpoint, tmp_p
     assert seeds == [1000, 1001, 1000, 1001]  # episode k of every cell runs with seed + k
     assert {r.key for r in log.read()} >= {("libero_object", "noise", 2, 0, 0), ("libero_object", "noise", 2, 0, 1)}
     table = json.loads((tmp_path / "run" / "table.json").read_text())["tiny"]
-    assert table["LIBERO"] == 0.0 and table["Noise"] == 0.0 and table["Camera"] is None  # untrained: no success
+    logged = log.read()
+    for column, dimension in (("LIBERO", "clean"), ("Noise", "noise")):  # the table is the logged episodes' rate
+        episodes = [r.success for r in logged if r.dimension == dimension]
+        assert len(episodes) == 2 and table[column] == 100 * sum(episodes) / 2
+    assert table["Camera"] is None  # no camera episode was run
     assert "| tiny |" in (tmp_path / "run" / "table.md").read_text()
     assert (tmp_path / "run" / "bars.png").stat().st_size > 0
     assert json.loads((tmp_path / "run" / "sources.json").read_text()) == {

@@ -69,8 +69,19 @@ def test_make_table_cli_writes_markdown_json_and_plot(tmp_path):
     for i, success in enumerate([True, True, False]):
         log.append(result("robot", 1, success, episode=i))
     out = tmp_path / "table"
-    run = subprocess.run([sys.executable, str(ROOT / "eval" / "make_table.py"), f"--log=GaussianWAM={log.path}",
+    other = ResultLog(tmp_path / "b.jsonl")
+    other.append(result("robot", 1, False))
+    run = subprocess.run([sys.executable, str(ROOT / "eval" / "make_table.py"),
+                          f'--logs={{"FastWAM + GaussianWAM": {log.path}, FastWAM: {other.path}}}',
                           f"--output_dir={out}"], capture_output=True, text=True, check=True)
-    assert "| GaussianWAM | -- | -- | 66.67 |" in run.stdout
+    assert "| FastWAM + GaussianWAM | -- | -- | 66.67 |" in run.stdout
+    assert run.stdout.index("| FastWAM + GaussianWAM |") < run.stdout.index("| FastWAM | -- | -- | 0.00 |")
     assert "- procedural wrappers: Robot" in (out / "table.md").read_text()
     assert (out / "table.json").is_file() and (out / "bars.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_make_table_names_a_log_that_is_not_there(tmp_path):
+    run = subprocess.run([sys.executable, str(ROOT / "eval" / "make_table.py"), f"--logs={{A: {tmp_path / 'none.jsonl'}}}"],
+                         capture_output=True, text=True)
+    assert run.returncode == 1
+    assert f"make_table: no episode log at ['{tmp_path / 'none.jsonl'}']" in run.stderr

@@ -151,8 +151,8 @@ def test_bad_pass_options_are_refused(dataset_root, tmp_path):
     config.teacher.geometry = "vggt"  # with the default absolute confidence threshold of 0.5
     with pytest.raises(ValueError, match="keeps every VGGT cell"):
         run_precompute(config)
+    run_precompute(precompute_config(dataset_root, tmp_path / "c"))
     with pytest.raises(CacheError, match="holds a cache made differently"):
-        run_precompute(precompute_config(dataset_root, tmp_path / "c"))
         run_precompute(precompute_config(dataset_root, tmp_path / "c", steps=6))
 
 

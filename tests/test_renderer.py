@@ -196,7 +196,7 @@ def test_renderer_checks_shapes():
     with pytest.raises(ValueError, match=r"quats must be \[1, 5, 4\]"):
         render_gaussians(torch.zeros(1, 5, 3), torch.zeros(1, 5, 3), torch.ones(1, 5, 3), torch.ones(1, 5), torch.zeros(1, 5, 2),
                          torch.zeros(1, 1, 3, 4), torch.zeros(1, 1, 3, 3), 4, 4)
-    with pytest.raises(ValueError, match="Ks must be"):
+    with pytest.raises(ValueError, match=r"intrinsics must be \[1, 2, 3, 3\], got \[1, 1, 3, 3\]"):
         render_gaussians(torch.zeros(1, 5, 3), torch.zeros(1, 5, 4), torch.ones(1, 5, 3), torch.ones(1, 5), torch.zeros(1, 5, 2),
                          torch.zeros(1, 2, 3, 4), torch.zeros(1, 1, 3, 3), 4, 4)
 

@@ -183,9 +183,14 @@ class LiberoPerturbation(gym.Wrapper):
             inner._perturbation_scratch = tempfile.TemporaryDirectory(prefix="libero_scene_")
         path = Path(inner._perturbation_scratch.name) / name
         atomic_write_bytes(path, text.encode())
-        # LIBERO places every object at build time with np.random; seeded, the build repeats.
+        # LIBERO places every object at build time with numpy's global generator (no API takes
+        # one): seeded from this episode's draw, the build repeats; the caller's state comes back.
+        outside = np.random.get_state()
         np.random.seed(int(self.rng.integers(2**31)))
-        self._rebuild(str(path), added)
+        try:
+            self._rebuild(str(path), added)
+        finally:
+            np.random.set_state(outside)
 
     def _rebuild(self, bddl_file: str, added: list[Distractor]) -> None:
         inner, clean = self.libero, self.clean_scene

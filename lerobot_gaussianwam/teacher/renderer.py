@@ -61,7 +61,7 @@ def _check_inputs(means, quats, scales, opacities, features, viewmats, intrinsic
     if viewmats.ndim != 4 or viewmats.shape[0] != batch or viewmats.shape[-2:] not in ((3, 4), (4, 4)):
         raise ValueError(f"viewmats must be [{batch}, V, 3, 4] or [{batch}, V, 4, 4], got {list(viewmats.shape)}")
     if intrinsics.shape != (*viewmats.shape[:2], 3, 3):
-        raise ValueError(f"Ks must be [{batch}, {viewmats.shape[1]}, 3, 3], got {list(intrinsics.shape)}")
+        raise ValueError(f"intrinsics must be [{batch}, {viewmats.shape[1]}, 3, 3], got {list(intrinsics.shape)}")
     if mask is not None and tuple(mask.shape) != (batch, num):
         raise ValueError(f"mask must be [{batch}, {num}], got {list(mask.shape)}")
 
@@ -210,7 +210,7 @@ def render_gaussians(
     opacities: Tensor,  # [B, N]
     features: Tensor,  # [B, N, C]
     viewmats: Tensor,  # [B, V, 3, 4] or [B, V, 4, 4] camera-from-world (OpenCV)
-    Ks: Tensor,  # [B, V, 3, 3]
+    intrinsics: Tensor,  # [B, V, 3, 3] pixel-space K (gsplat's Ks), pixel centres at +0.5
     width: int,
     height: int,
     mask: Tensor | None = None,  # [B, N] bool; False entries are not rendered
@@ -226,10 +226,10 @@ def render_gaussians(
     (0 where nothing covers the pixel).
     """
     config = config or RenderConfig()
-    _check_inputs(means, quats, scales, opacities, features, viewmats, Ks, mask)
+    _check_inputs(means, quats, scales, opacities, features, viewmats, intrinsics, mask)
     splat = _compiled_sorted_splats() if compile else _sorted_splats
     coeffs, sorted_features, depth, visible = splat(
-        means, quats, scales, opacities, features, viewmats[..., :3, :], Ks, mask, width, height, config
+        means, quats, scales, opacities, features, viewmats[..., :3, :], intrinsics, mask, width, height, config
     )
     # Invisible Gaussians are last in every view: cut the tail no view of any sample needs.
     keep = max(int(visible.sum(-1).max()), 1)
