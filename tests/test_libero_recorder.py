@@ -157,3 +157,71 @@ def test_exploratory_actions_are_smooth_bounded_and_seeded():
     assert np.abs(np.diff(actions[:, :6], axis=0)).max() <= 2 * 0.3 * 2 * np.pi * 0.08
     assert set(actions[:20, 6]) == {-1.0} and set(actions[20:, 6]) == {1.0}  # the gripper closes halfway
     assert actions[:, 2].mean() < 0  # drifting down towards the objects
+
+
+def _frames(root: Path) -> list[dict]:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    dataset = LeRobotDataset("local/libero", root=root)
+    return [dataset[i] for i in range(dataset.num_frames)]
+
+
+@pytest.fixture(scope="module")
+def perturbed_recordings(tmp_path_factory) -> dict[str, Path]:
+    """Init state 1 (the fixture's second episode) recorded clean, under sensor noise and
+    under paraphrased instructions, in one process."""
+    from lerobot_gaussianwam.sim.libero_recorder import LiberoRecordConfig, RecordEnvArgs, record_libero_dataset
+
+    base = tmp_path_factory.mktemp("perturbed")
+    roots = {}
+    for name, kwargs in (("clean", {}), ("noise", {"perturbation": "noise", "level": 5, "sim_channels": False}),
+                         ("language", {"perturbation": "language", "level": 5, "sim_channels": False})):
+        roots[name] = base / name
+        record_libero_dataset(LiberoRecordConfig(
+            env=RecordEnvArgs(task="libero_object", task_ids=[0]), num_episodes=1, episode_length=6, image_size=64,
+            output_dir=roots[name], first_init_state=1, **kwargs))
+    return roots
+
+
+def test_first_init_state_starts_where_the_fixtures_second_episode_starts(recorded, perturbed_recordings):
+    second_episode = _frames(recorded)[6:]
+    again = _frames(perturbed_recordings["clean"])
+    for key in ("observation.state", "action", "observation.images.image2"):
+        torch.testing.assert_close(torch.stack([f[key] for f in again]), torch.stack([f[key] for f in second_episode]))
+
+
+def test_a_noise_recording_corrupts_the_agentview_only_and_keeps_the_scripted_actions(perturbed_recordings):
+    clean, noisy = _frames(perturbed_recordings["clean"]), _frames(perturbed_recordings["noise"])
+    for key in ("action", "observation.state", "observation.images.image2"):
+        torch.testing.assert_close(torch.stack([f[key] for f in noisy]), torch.stack([f[key] for f in clean]))
+    change = (noisy[0]["observation.images.image"] - clean[0]["observation.images.image"]).abs().mean()
+    assert change > 0.02
+    assert not (perturbed_recordings["noise"] / "sim_channels").exists()  # --sim_channels=false
+
+
+def test_a_language_recording_stores_the_paraphrase_in_an_unchanged_scene(perturbed_recordings):
+    clean, paraphrased = _frames(perturbed_recordings["clean"]), _frames(perturbed_recordings["language"])
+    assert clean[0]["task"] == "pick up the alphabet soup and place it in the basket"
+    assert paraphrased[0]["task"] != clean[0]["task"] and len(paraphrased[0]["task"]) > len(clean[0]["task"])
+    torch.testing.assert_close(paraphrased[0]["observation.images.image"], clean[0]["observation.images.image"])
+
+
+def test_the_channels_name_the_body_of_every_geom(recorded):
+    from lerobot_gaussianwam.teachers.sim import episode_geom_bodies
+
+    bodies = episode_geom_bodies(recorded, 0)
+    segmentation = SimChannels(recorded).batch([0], CAMERAS)["segmentation"]
+    assert int(segmentation.max()) < len(bodies)
+    assert any(b.startswith("robot0_") for b in bodies) and any(b.startswith("alphabet_soup") for b in bodies)
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"perturbation": "wind"}, r"--perturbation='wind' is not one of \['background', 'camera'"),
+    ({"perturbation": "camera", "level": 0}, r"--level must be in 1..5, got 0"),
+    ({"first_init_state": -1}, r"--first_init_state must be >= 0, got -1"),
+])
+def test_the_recorder_refuses_bad_perturbation_settings(kwargs, message):
+    from lerobot_gaussianwam.sim.libero_recorder import LiberoRecordConfig
+
+    with pytest.raises(ValueError, match=message):
+        LiberoRecordConfig(**kwargs)

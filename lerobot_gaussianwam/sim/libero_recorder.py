@@ -3,7 +3,8 @@
     lerobot-gaussianwam-record --env.task=libero_object --num_episodes=4 --episode_length=60 \\
         --output_dir=outputs/libero_object_sim
 
-Episode e starts task ``task_ids[e % n]`` from LIBERO's init state e. LIBERO's own
+Episode e starts task ``task_ids[e % n]`` from LIBERO's init state
+``first_init_state + e`` (so held-out episodes can start where training ones do not). LIBERO's own
 demonstrations are not reachable offline, so the actions come from one of two sources
 (``--controller``):
 - ``scripted`` (default): a waypoint controller on the simulator state that goes above
@@ -23,11 +24,19 @@ buffers, ``observation.state`` (eef position, axis-angle, gripper qpos: 8),
 segmentation, intrinsics and OpenCV extrinsics of the physical pinhole camera;
 because the stored images are the horizontal mirror of that camera's view,
 the channels carry ``image_flip = "horizontal"`` and the preprocessing pass
-mirrors its targets to the stored images.
+mirrors its targets to the stored images. The channels also name each geom's
+body (``geom_bodies``), for analyses by object.
+
+``--perturbation=<dimension> --level=<1..5>`` records under one of the LIBERO-Plus
+dimensions of ``--env.type=libero_perturbed`` (the same wrappers), from the same init
+states and with the same controller seeds as the clean recording: the scripted
+controller acts on the simulator state, so its actions stay the ground truth of a
+perturbed scene. ``--sim_channels=false`` skips the simulator channels (faster).
 """
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -59,10 +68,23 @@ class LiberoRecordConfig:
     image_size: int = 128
     seed: int = 0
     controller: str = "scripted"  # scripted | explore
+    first_init_state: int = 0  # episode e starts from LIBERO's init state first_init_state + e
+    perturbation: str | None = None  # a LIBERO-Plus dimension of --env.type=libero_perturbed
+    level: int = 3  # its severity, 1..5 (with --perturbation)
+    perturbation_seed: int = 0  # with the episode number, draws each episode's perturbation
+    sim_channels: bool = True  # record depth, segmentation and cameras beside the dataset
 
     def __post_init__(self) -> None:
+        from ..envs.perturbations import MAX_LEVEL, PERTURBATIONS
+
         if self.controller not in ("scripted", "explore"):
             raise ValueError(f"--controller must be scripted or explore, got {self.controller!r}")
+        if self.perturbation is not None and self.perturbation not in PERTURBATIONS:
+            raise ValueError(f"--perturbation={self.perturbation!r} is not one of {sorted(PERTURBATIONS)}")
+        if self.perturbation is not None and not 1 <= self.level <= MAX_LEVEL:
+            raise ValueError(f"--level must be in 1..{MAX_LEVEL}, got {self.level}")
+        if self.first_init_state < 0:
+            raise ValueError(f"--first_init_state must be >= 0, got {self.first_init_state}")
 
 
 def exploratory_actions(length: int, seed: int) -> np.ndarray:  # [length, 7] in [-1, 1]
@@ -141,9 +163,50 @@ def dataset_features(image_size: int) -> dict:
     return features
 
 
+def geom_bodies(model) -> list[str]:
+    """The body name of each geom id of a MuJoCo model (what segmentation ids refer to)."""
+    import mujoco
+
+    return [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, int(body)) or "" for body in model.geom_bodyid]
+
+
+def make_env(suite, task_id: int, config: LiberoRecordConfig):
+    """lerobot's LIBERO env for one task, in the perturbation wrapper when one is asked for."""
+    from lerobot.envs.libero import LiberoEnv
+
+    from ..envs.perturbations import perturb
+
+    size = config.image_size
+    env = LiberoEnv(suite, task_id, config.env.task, obs_type="pixels_agent_pos", observation_width=size,
+                    observation_height=size)
+    if config.perturbation is None:
+        return env
+    return perturb(env, config.perturbation, config.level, config.perturbation_seed)
+
+
+def record_episode(env, obs: dict, controller, dataset, task: str, config: LiberoRecordConfig) -> list:
+    """Step one episode with the controller, adding its frames; the rendered simulator
+    channels of each frame (empty with ``sim_channels`` off)."""
+    sim = env.unwrapped._env.env.sim
+    size = config.image_size
+    views = []
+    with CameraRenderer(sim.model._model, size, size) if config.sim_channels else contextlib.nullcontext() as renderer:
+        for t in range(config.episode_length):
+            action = controller(t, np.asarray(obs["robot_state"]["eef"]["pos"]))
+            if renderer is not None:
+                views.append(renderer.render(sim.data._data, list(CAMERAS)))
+            frame = {key: policy_image(obs["pixels"][RAW_KEYS[cam]]) for cam, key in CAMERAS.items()}
+            frame |= {"observation.state": policy_state(obs["robot_state"]), "action": action, "task": task}
+            dataset.add_frame(frame)
+            obs, _, terminated, _, _ = env.step(action)
+            if terminated:
+                break
+    return views
+
+
 def record_libero_dataset(config: LiberoRecordConfig):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.envs.libero import LiberoEnv, _get_suite
+    from lerobot.envs.libero import _get_suite
 
     from .. import envs  # noqa: F401  (LIBERO offline set-up)
 
@@ -156,38 +219,29 @@ def record_libero_dataset(config: LiberoRecordConfig):
         repo_id=config.repo_id, fps=20, root=config.output_dir, robot_type="panda", use_videos=False,
         features=dataset_features(config.image_size),
     )
-    size = config.image_size
     libero_envs = {}
     try:
         for episode in range(config.num_episodes):
             task_id = task_ids[episode % len(task_ids)]
             if task_id not in libero_envs:
-                libero_envs[task_id] = LiberoEnv(suite, task_id, config.env.task, obs_type="pixels_agent_pos",
-                                                 observation_width=size, observation_height=size)
+                libero_envs[task_id] = make_env(suite, task_id, config)
             env = libero_envs[task_id]
-            env.init_state_id = episode
-            obs, _ = env.reset(seed=config.seed + episode)
-            sim = env._env.env.sim
-            views = []
+            init_state = config.first_init_state + episode
+            env.unwrapped.init_state_id = init_state
+            obs, _ = env.reset(seed=config.seed + init_state)
+            libero = env.unwrapped._env.env  # after the reset: the layout dimension builds a new model
+            task = env.get_wrapper_attr("task_description")  # the language dimension's paraphrase
             if config.controller == "scripted":
-                controller = GraspScript(env._env.env, config.episode_length, config.seed + episode)
+                controller = GraspScript(libero, config.episode_length, config.seed + init_state)
             else:
-                explore = exploratory_actions(config.episode_length, config.seed + episode)
+                explore = exploratory_actions(config.episode_length, config.seed + init_state)
                 controller = lambda t, _: explore[t]  # noqa: E731
-            with CameraRenderer(sim.model._model, size, size) as renderer:
-                for t in range(config.episode_length):
-                    action = controller(t, np.asarray(obs["robot_state"]["eef"]["pos"]))
-                    views.append(renderer.render(sim.data._data, list(CAMERAS)))
-                    frame = {key: policy_image(obs["pixels"][RAW_KEYS[cam]]) for cam, key in CAMERAS.items()}
-                    frame |= {"observation.state": policy_state(obs["robot_state"]), "action": action,
-                              "task": env.task_description}
-                    dataset.add_frame(frame)
-                    obs, _, terminated, _, _ = env.step(action)
-                    if terminated:
-                        break
+            views = record_episode(env, obs, controller, dataset, task, config)
             dataset.save_episode()
-            first = dataset.meta.total_frames - len(views)
-            write_sim_episode(config.output_dir, episode, first, views, list(CAMERAS.values()), image_flip=IMAGE_FLIP)
+            if config.sim_channels:
+                first = dataset.meta.total_frames - len(views)
+                write_sim_episode(config.output_dir, episode, first, views, list(CAMERAS.values()),
+                                  image_flip=IMAGE_FLIP, geom_bodies=geom_bodies(libero.sim.model._model))
     finally:
         for env in libero_envs.values():
             env.close()

@@ -101,12 +101,14 @@ def write_sim_episode(
     views: list[CameraViews],
     camera_keys: list[str],
     image_flip: str = "none",
+    geom_bodies: list[str] | None = None,
 ) -> Path:
     """Store an episode's per-frame depth [T, V, H, W] (NaN where no geometry), geom
     segmentation (-1 there), intrinsics [T, V, 3, 3] and OpenCV camera-from-world
     extrinsics [T, V, 3, 4], for frames ``first_index ..`` (global indices).
     ``image_flip="horizontal"`` records that the dataset's images are the left-right
-    mirror of these cameras' views (LIBERO's policy images are)."""
+    mirror of these cameras' views (LIBERO's policy images are). ``geom_bodies`` names
+    the body of each geom id (what the segmentation holds), stored in the metadata."""
     from ..files import atomic_write_bytes
 
     tensors = {
@@ -121,9 +123,22 @@ def write_sim_episode(
     if image_flip not in IMAGE_FLIPS:
         raise ValueError(f"image_flip must be one of {IMAGE_FLIPS}, got {image_flip!r}")
     # One metadata entry: safetensors writes a metadata map in per-process hash order.
-    metadata = {"channels": json.dumps({"cameras": list(camera_keys), "image_flip": image_flip})}
+    info = {"cameras": list(camera_keys), "image_flip": image_flip}
+    if geom_bodies is not None:
+        info["geom_bodies"] = list(geom_bodies)
+    metadata = {"channels": json.dumps(info)}
     atomic_write_bytes(path, save(tensors, metadata=metadata))
     return path
+
+
+def episode_geom_bodies(dataset_root: str | Path, episode_index: int) -> list[str]:
+    """The body name of each geom id of one recorded episode's segmentation."""
+    path = Path(dataset_root) / SIM_CHANNELS_DIR / f"episode_{episode_index:06d}.safetensors"
+    with safe_open(path, "pt") as f:
+        info = json.loads(f.metadata()["channels"])
+    if "geom_bodies" not in info:
+        raise ValueError(f"{path} names no geom bodies (recorded before they were stored)")
+    return info["geom_bodies"]
 
 
 class SimChannels:
