@@ -39,7 +39,8 @@ from .teacher.layout import TokenLayout, layout_dict
 from .teacher.pipeline import GaussianTeacher, TeacherResult
 from .teacher.targets import TargetMaps
 from .teachers.clip import CLIP_MODEL_ID, ClipSemanticTeacher
-from .teachers.sim import SimChannels, camera_name, sim_teacher_batch
+from .sim_channels import SimChannels
+from .teachers.sim import camera_name, sim_teacher_batch
 from .teachers.vggt import VGGT_MODEL_ID, VGGTGeometryTeacher
 
 GEOMETRY_TEACHERS = ("sim", "vggt")

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from lerobot_gaussianwam.teacher.cameras import backproject_depth, project, world_to_camera
-from lerobot_gaussianwam.teachers.sim import SimChannels
+from lerobot_gaussianwam.sim_channels import SimChannels
 
 BIN = Path(sys.executable).parent
 CAMERAS = ["observation.images.image", "observation.images.image2"]
@@ -207,7 +207,7 @@ def test_a_language_recording_stores_the_paraphrase_in_an_unchanged_scene(pertur
 
 
 def test_the_channels_name_the_body_of_every_geom(recorded):
-    from lerobot_gaussianwam.teachers.sim import episode_geom_bodies
+    from lerobot_gaussianwam.sim_channels import episode_geom_bodies
 
     bodies = episode_geom_bodies(recorded, 0)
     segmentation = SimChannels(recorded).batch([0], CAMERAS)["segmentation"]

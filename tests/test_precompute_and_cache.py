@@ -24,7 +24,8 @@ from lerobot_gaussianwam.teacher.layout import TokenLayout
 from lerobot_gaussianwam.teacher.pipeline import GaussianTeacher
 from lerobot_gaussianwam.teacher.targets import targets_from_teacher_maps
 from lerobot_gaussianwam.config_errors import ConfigError
-from lerobot_gaussianwam.teachers.sim import SimChannels, sim_teacher_batch
+from lerobot_gaussianwam.sim_channels import SimChannels
+from lerobot_gaussianwam.teachers.sim import sim_teacher_batch
 
 BIN = Path(sys.executable).parent
 CAMERAS = ["observation.images.front", "observation.images.side"]

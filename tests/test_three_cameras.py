@@ -28,7 +28,7 @@ def record_three_camera_dataset(root: Path, episodes: int = 2, length: int = 6) 
 
     from lerobot_gaussianwam.sim.mujoco_cameras import CameraRenderer, mujoco
     from lerobot_gaussianwam.sim.tabletop import make_tabletop
-    from lerobot_gaussianwam.teachers.sim import write_sim_episode
+    from lerobot_gaussianwam.sim_channels import write_sim_episode
 
     keys = [f"observation.images.{name}" for name in CAMERAS]
     features = {key: {"dtype": "image", "shape": (240, 320, 3), "names": ["height", "width", "channels"]} for key in keys}

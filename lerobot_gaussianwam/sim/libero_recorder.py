@@ -44,7 +44,7 @@ import draccus
 import numpy as np
 import torch
 
-from ..teachers.sim import write_sim_episode
+from ..sim_channels import write_sim_episode
 from .mujoco_cameras import CameraRenderer
 
 CAMERAS = {"agentview": "observation.images.image", "robot0_eye_in_hand": "observation.images.image2"}

@@ -9,7 +9,7 @@ gripper pair, like a LIBERO arm's 8-D state. Both cameras are stored as
 FastWAM's token grid, are stored per frame as ``observation.gaussian.*``, and
 the teacher's own maps (the direct 2D baseline's targets) as ``observation.teacher2d.*``.
 The simulator's per-camera depth, segmentation and cameras are stored beside the
-dataset (``teachers.sim.write_sim_episode``), for the preprocessing pass's sim teacher.
+dataset (``sim_channels.write_sim_episode``), for the preprocessing pass's sim teacher.
 """
 
 from __future__ import annotations
@@ -27,7 +27,8 @@ from ..policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import fas
 from ..teacher.layout import TokenLayout
 from ..teacher.pipeline import GaussianTeacher
 from ..teacher.targets import TargetMaps
-from ..teachers.sim import sim_teacher_inputs, write_sim_episode
+from ..sim_channels import write_sim_episode
+from ..teachers.sim import sim_teacher_inputs
 from .mujoco_cameras import CameraRenderer, mujoco
 from .tabletop import CAMERAS, tabletop_xml
 
