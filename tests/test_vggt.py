@@ -89,9 +89,10 @@ def test_teacher_outputs_on_each_cameras_own_grid(tiny_dir):
     rotation = out["extrinsics"][..., :3]
     torch.testing.assert_close(rotation @ rotation.transpose(-1, -2), torch.eye(3).expand(2, 2, 3, 3), atol=1e-5, rtol=0)
     assert torch.allclose(torch.linalg.det(rotation), torch.ones(2, 2), atol=1e-5)
-    # VGGT puts the principal point at the centre; mapped back it is the camera image's centre
-    torch.testing.assert_close(out["intrinsics"][..., 0, 2], torch.full((2, 2), 64.0))
-    torch.testing.assert_close(out["intrinsics"][..., 1, 2], torch.full((2, 2), 48.0))
+    # VGGT's principal point is pixel (28, 21) of the 56 x 42 input, in integer pixel coordinates;
+    # pixel centres at +0.5 and scaled to 128 x 96, it is (28.5 * 128 / 56, 21.5 * 96 / 42)
+    torch.testing.assert_close(out["intrinsics"][..., 0, 2], torch.full((2, 2), 28.5 * 128 / 56))
+    torch.testing.assert_close(out["intrinsics"][..., 1, 2], torch.full((2, 2), 21.5 * 96 / 42))
     # deterministic, and the same from a second load of the same weights
     again = VGGTGeometryTeacher(str(tiny_dir))(images)
     for key in out:
@@ -103,8 +104,9 @@ def test_teacher_outputs_on_each_cameras_own_grid(tiny_dir):
 
 
 def test_intrinsics_follow_the_resize_and_crop(tiny_dir):
-    """A point projected with the preprocessed K lands, after undoing crop and resize,
-    where the camera's K projects it."""
+    """A point projected with the preprocessed K (VGGT's integer pixel coordinates) lands,
+    moved to pixel centres at +0.5 and after undoing crop and resize, where the camera's K
+    projects it."""
     teacher = VGGTGeometryTeacher(str(tiny_dir))
     images = torch.rand(1, 2, 3, 128, 64, generator=torch.Generator().manual_seed(2))  # tall: 112 rows, 28 cropped
     out = teacher(images)
@@ -115,8 +117,8 @@ def test_intrinsics_follow_the_resize_and_crop(tiny_dir):
     uv_pre = project(points, k_pre)
     uv_camera = project(points, out["intrinsics"])
     sx, sy = 56 / 64, 112 / 128
-    torch.testing.assert_close(uv_camera[..., 0], uv_pre[..., 0] / sx, atol=1e-3, rtol=1e-5)
-    torch.testing.assert_close(uv_camera[..., 1], (uv_pre[..., 1] + crop_top) / sy, atol=1e-3, rtol=1e-5)
+    torch.testing.assert_close(uv_camera[..., 0], (uv_pre[..., 0] + 0.5) / sx, atol=1e-3, rtol=1e-5)
+    torch.testing.assert_close(uv_camera[..., 1], (uv_pre[..., 1] + 0.5 + crop_top) / sy, atol=1e-3, rtol=1e-5)
     # rows cut by the crop have no geometry
     depth, confidence = out["depth"][0, 0], out["confidence"][0, 0]
     assert torch.isnan(depth[:30]).all() and torch.isnan(depth[-30:]).all() and (confidence[:30] == 0).all()

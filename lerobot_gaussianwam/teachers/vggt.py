@@ -195,10 +195,18 @@ def to_camera_intrinsics(
     resized: tuple[int, int, int],  # preprocess_size(...)
     image_size: tuple[int, int],  # (H, W) of the camera
 ) -> Tensor:  # [B, V, 3, 3] of the camera image
-    """Undo the crop (a shift of the principal point), then the resize (a scale)."""
+    """VGGT's K in the project's pixel convention, then the crop undone (a shift of the
+    principal point) and the resize (a scale).
+
+    VGGT puts pixel j at coordinate j (it unprojects at integer pixel coordinates, with
+    the principal point at W/2); the project's cameras put pixel j's centre at j + 0.5
+    (``teacher/cameras.py``), the convention in which a resize is a plain scale. So
+    the principal point moves by half a pixel first, once, here where VGGT's K enters.
+    """
     resized_height, resized_width, crop_top = resized
     height, width = image_size
     k = intrinsics.clone()
-    k[..., 1, 2] += crop_top
+    k[..., 0, 2] += 0.5
+    k[..., 1, 2] += 0.5 + crop_top
     scale = torch.tensor([width / resized_width, height / resized_height, 1.0], dtype=k.dtype)
     return k * scale[:, None]
