@@ -81,3 +81,11 @@ def test_shipped_demo_config_is_the_defaults():
     root = Path(__file__).resolve().parents[1]
     config = draccus.parse(DemoConfig, config_path=str(root / "configs" / "demo.yaml"), args=[])
     assert config == DemoConfig()
+
+
+def test_lerobots_preferred_video_decoder_loads_with_the_installed_ffmpeg():
+    """The set-up installs the FFmpeg libraries torchcodec loads, so lerobot decodes videos
+    with it instead of printing its loading traceback and falling back to pyav."""
+    from lerobot.utils.import_utils import get_safe_default_video_backend
+
+    assert get_safe_default_video_backend() == "torchcodec"
