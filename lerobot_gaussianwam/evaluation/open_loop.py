@@ -1,0 +1,72 @@
+"""Open-loop action error: a policy's action chunks on recorded frames against the
+actions that were recorded after them.
+
+With a dataset recorded by the scripted controller, which acts on the simulator
+state, the recorded actions stay the right ones when the scene is perturbed
+(``lerobot-gaussianwam-record --perturbation=...``): the error of a chunk on a
+perturbed recording against the same policy's error on the clean recording of the
+same episodes says how much the perturbation moves the policy's actions, without
+the compounding of a closed-loop rollout.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+OBSERVATION_PREFIX = "observation."
+
+
+def chunk_error(
+    predicted: Tensor,  # [T, A]
+    truth: Tensor,  # [T', A], T' <= T: the recorded actions left in the episode
+) -> float:
+    """Mean absolute error over the steps both have and every action dimension."""
+    if predicted.ndim != 2 or truth.ndim != 2 or predicted.shape[1] != truth.shape[1]:
+        raise ValueError(f"predicted [T, A] and truth [T', A] must share A, got {list(predicted.shape)} and {list(truth.shape)}")
+    steps = min(len(predicted), len(truth))
+    if steps == 0:
+        raise ValueError("no recorded action to compare the chunk with")
+    return float((predicted[:steps].float() - truth[:steps].float()).abs().mean())
+
+
+@dataclass(frozen=True)
+class ChunkError:
+    episode: int
+    frame: int  # frame_index inside the episode
+    error: float
+
+
+def episode_bounds(dataset) -> list[tuple[int, int]]:
+    """(first, stop) global frame indices of every episode of a LeRobotDataset."""
+    episodes = dataset.meta.episodes
+    return list(zip(episodes["dataset_from_index"], episodes["dataset_to_index"], strict=True))
+
+
+def observation_batch(item: dict) -> dict:
+    """One dataset frame as lerobot-eval hands an observation to the policy's preprocessor:
+    the observation keys with a batch dimension, and the task."""
+    batch = {key: value[None] for key, value in item.items() if key.startswith(OBSERVATION_PREFIX)}
+    batch["task"] = [item["task"]]
+    return batch
+
+
+@torch.no_grad()
+def open_loop_errors(policy, preprocessor, postprocessor, dataset, frame_stride: int = 8, seed: int = 0) -> list[ChunkError]:
+    """The chunk error at every ``frame_stride``-th frame of every episode of ``dataset``
+    (frames without their own image features are not read). The sampling noise is seeded
+    once per call, so two recordings of the same episodes meet the same noise."""
+    if frame_stride < 1:
+        raise ValueError(f"frame_stride must be >= 1, got {frame_stride}")
+    actions = torch.stack(list(dataset.hf_dataset["action"]))  # [frames, A]
+    torch.manual_seed(seed)
+    policy.eval()
+    errors = []
+    for episode, (first, stop) in enumerate(episode_bounds(dataset)):
+        for index in range(first, stop, frame_stride):
+            batch = preprocessor(observation_batch(dataset[index]))
+            chunk = postprocessor(policy.predict_action_chunk(batch))[0]  # [T, A]
+            errors.append(ChunkError(episode, index - first, chunk_error(chunk.cpu(), actions[index:stop])))
+    return errors

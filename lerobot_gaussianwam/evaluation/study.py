@@ -1,0 +1,471 @@
+"""The CPU study: what Gaussian distillation changes in a small FastWAM, measured.
+
+    python eval/cpu_study.py --output_dir=outputs/cpu_study --report=docs/cpu_study.md
+
+Every arm gets the same data, steps, seeds and model size; the settings are written
+(``settings.json``) before anything runs and quoted by the report. Stages, each
+resumable (a rerun skips what is finished, so the study can run in pieces):
+
+1. record: a libero_object training set and held-out episodes with the scripted
+   controller (simulator channels kept), and the held-out episodes again under each
+   perturbation dimension and level, from the same init states and controller seeds;
+2. precompute: the preprocessing pass with the simulator teacher on the training
+   and held-out sets, with the direct 2D maps (the direct_2d arm's targets, and the
+   depth probe's: the simulator's depth on the token grid);
+3. train: ``lerobot-train`` of every arm and seed;
+4. probe: a linear depth probe on frozen current-observation tokens (fitted on
+   training episodes, scored on held-out ones) at every probed layer, a k-NN test of
+   how the tokens separate the simulator's object classes, and t-SNE pictures;
+5. open_loop: each policy's action-chunk error on the held-out episodes, clean and
+   perturbed, against the recorded scripted actions;
+6. closed_loop: ``eval/run_benchmark.py``'s runner on a few tasks, clean and perturbed;
+7. report: the markdown report with its tables and figures.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from ..config_errors import ConfigError
+from ..envs.perturbations import MAX_LEVEL
+from ..files import atomic_write_bytes
+from .results import COLUMNS
+
+STAGES = ("record", "precompute", "train", "probe", "open_loop", "closed_loop", "report")
+PERTURBED = tuple(d for _, d in COLUMNS if d != "clean")
+REPO_ID = "local/cpu_study"
+POLICY = ["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"]
+# The flags that make each arm, on top of POLICY; every other setting is shared.
+ARMS = {
+    "fastwam": ["--policy.lambda_g=0"],
+    "gaussianwam": [],
+    "direct_2d": ["--policy.distill_mode=direct_2d"],
+    "no_semantic": ["--policy.use_semantic_loss=false"],
+    "no_depth": ["--policy.use_depth_loss=false"],
+    "no_alpha": ["--policy.use_alpha_loss=false"],
+}
+ARM_NAMES = {
+    "fastwam": "FastWAM",
+    "gaussianwam": "FastWAM + GaussianWAM",
+    "direct_2d": "Direct 2D (sim teacher maps)",
+    "no_semantic": "GaussianWAM w/o semantic",
+    "no_depth": "GaussianWAM w/o depth",
+    "no_alpha": "GaussianWAM w/o alpha",
+}
+
+
+@dataclass
+class StudyConfig:
+    output_dir: Path = Path("outputs/cpu_study")
+    report: Path = Path("docs/cpu_study.md")  # its figures go to a folder of the same name
+    stages: list[str] = field(default_factory=lambda: list(STAGES))
+    # data: libero_object with the scripted controller
+    suite: str = "libero_object"
+    task_ids: list[int] = field(default_factory=lambda: [0, 1, 2, 3])
+    train_episodes: int = 16  # init states 0 .. train_episodes-1, tasks in turn
+    heldout_episodes: int = 2  # init states heldout_first_init_state .., tasks in turn
+    heldout_first_init_state: int = 40
+    episode_length: int = 48
+    image_size: int = 128
+    dimensions: list[str] = field(default_factory=lambda: list(PERTURBED))
+    levels: list[int] = field(default_factory=lambda: [1, 3, 5])
+    fit_steps: int = 50  # of the Gaussian field in the preprocessing pass
+    # training: the tiny FastWAM preset, the paper's lambdas and FastWAM's optimiser
+    arms: list[str] = field(default_factory=lambda: ["fastwam", "gaussianwam", "direct_2d"])
+    seeds: list[int] = field(default_factory=lambda: [0, 1])
+    steps: int = 250
+    batch_size: int = 4
+    # analyses
+    probe_layers: list[int] = field(default_factory=lambda: [1, 2])  # 1-based; the tiny video expert has 2
+    probe_train_stride: int = 4  # every k-th training frame feeds the probe
+    probe_heldout_stride: int = 2  # every k-th held-out frame is scored
+    probe_ridge: float = 1e-2
+    tsne_tokens: int = 1500
+    open_loop_stride: int = 4
+    closed_loop_task_ids: list[int] = field(default_factory=lambda: [0])
+    closed_loop_dimensions: list[str] = field(default_factory=lambda: ["clean", *PERTURBED])
+    closed_loop_level: int = 3
+    closed_loop_episode_length: int = 96
+    closed_loop_seeds: list[int] = field(default_factory=lambda: [0])  # which training seeds' policies run
+
+    def __post_init__(self) -> None:
+        def refuse(unknown, what, choices):
+            if unknown:
+                raise ConfigError(f"unknown {what} {unknown}; choose from {list(choices)}")
+
+        refuse([s for s in self.stages if s not in STAGES], "stages", STAGES)
+        refuse([a for a in self.arms if a not in ARMS], "arms", ARMS)
+        refuse([d for d in self.dimensions if d not in PERTURBED], "dimensions", PERTURBED)
+        refuse([d for d in self.closed_loop_dimensions if d not in ("clean", *PERTURBED)], "closed-loop dimensions",
+               ("clean", *PERTURBED))
+        if any(not 1 <= level <= MAX_LEVEL for level in [*self.levels, self.closed_loop_level]):
+            raise ConfigError(f"perturbation levels are 1..{MAX_LEVEL}, got {self.levels} and {self.closed_loop_level}")
+        refuse([s for s in self.closed_loop_seeds if s not in self.seeds], "closed-loop seeds (not trained)", self.seeds)
+        if self.heldout_first_init_state < self.train_episodes:
+            raise ConfigError(f"held-out init states start at {self.heldout_first_init_state}, inside the "
+                              f"{self.train_episodes} training ones")
+
+    def settings(self) -> dict:
+        """What the results depend on (not where they go or which stages run now)."""
+        values = asdict(self)
+        for name in ("output_dir", "report", "stages"):
+            values.pop(name)
+        return values
+
+
+class Layout:
+    """Where everything of a study goes."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self.data = root / "data"
+        self.train_data = self.data / "train"
+        self.heldout = self.data / "heldout"
+        self.runs = root / "train"
+        self.results = root / "results"
+
+    def perturbed(self, dimension: str, level: int) -> Path:
+        return self.data / f"heldout_{dimension}_{level}"
+
+    def run(self, arm: str, seed: int) -> Path:
+        return self.runs / f"{arm}_seed{seed}"
+
+    def checkpoint(self, arm: str, seed: int) -> Path:
+        return self.run(arm, seed) / "checkpoints" / "last" / "pretrained_model"
+
+    def result(self, stage: str, name: str = "") -> Path:
+        return self.results / (f"{stage}_{name}.json" if name else f"{stage}.json")
+
+
+def write_json(path: Path, value) -> None:
+    atomic_write_bytes(path, (json.dumps(value, indent=1) + "\n").encode())
+
+
+def read_json(path: Path):
+    return json.loads(path.read_text())
+
+
+def _command(name: str) -> str:
+    return str(Path(sys.executable).parent / name)
+
+
+def run_command(command: list[str], log: Path) -> None:
+    """Run one command line offline, its output to ``log``; a failure shows the log's end."""
+    print("$ " + shlex.join(command), flush=True)
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "w") as out:
+        result = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT, env=env)
+    if result.returncode != 0:
+        tail = log.read_text()[-3000:]
+        raise RuntimeError(f"{Path(command[0]).name} failed (exit {result.returncode}); the end of {log}:\n{tail}")
+
+
+# ----------------------------------------------------------------------------- 1. record
+
+
+def record(config: StudyConfig, paths: Layout) -> dict:
+    from ..sim.libero_recorder import LiberoRecordConfig, RecordEnvArgs, record_libero_dataset
+
+    def one(target: Path, episodes: int, first_init_state: int, **kwargs) -> None:
+        if target.is_dir():
+            return  # recorded by an earlier run: datasets are renamed into place when complete
+        partial = target.with_name(target.name + ".partial")
+        shutil.rmtree(partial, ignore_errors=True)
+        print(f"recording {target.name}", flush=True)
+        record_libero_dataset(LiberoRecordConfig(
+            env=RecordEnvArgs(task=config.suite, task_ids=list(config.task_ids)), num_episodes=episodes,
+            episode_length=config.episode_length, output_dir=partial, repo_id=REPO_ID, image_size=config.image_size,
+            first_init_state=first_init_state, **kwargs))
+        partial.rename(target)
+
+    one(paths.train_data, config.train_episodes, 0)
+    one(paths.heldout, config.heldout_episodes, config.heldout_first_init_state)
+    for dimension in config.dimensions:
+        for level in config.levels:
+            one(paths.perturbed(dimension, level), config.heldout_episodes, config.heldout_first_init_state,
+                perturbation=dimension, level=level, sim_channels=False)
+    return {"datasets": 2 + len(config.dimensions) * len(config.levels)}
+
+
+# ----------------------------------------------------------------------------- 2. precompute
+
+
+def precompute(config: StudyConfig, paths: Layout) -> dict:
+    for name, root in (("train", paths.train_data), ("heldout", paths.heldout)):
+        if (root / "gaussian_cache" / "manifest.json").is_file():
+            continue
+        run_command([_command("lerobot-gaussianwam-precompute"), f"--dataset.repo_id={REPO_ID}", f"--dataset.root={root}",
+                     *POLICY, "--direct_2d=true", f"--teacher.fit.optim.steps={config.fit_steps}", "--batch_size=16",
+                     "--report_frames=2"], paths.root / "logs" / f"precompute_{name}.log")
+    return {}
+
+
+# ----------------------------------------------------------------------------- 3. train
+
+
+def train(config: StudyConfig, paths: Layout) -> dict:
+    losses = {}
+    for arm in config.arms:
+        for seed in config.seeds:
+            name = f"{arm}_seed{seed}"
+            log = paths.root / "logs" / f"train_{name}.log"
+            if not (paths.checkpoint(arm, seed) / "model.safetensors").is_file():
+                shutil.rmtree(paths.run(arm, seed), ignore_errors=True)  # an interrupted run starts again
+                run_command([_command("lerobot-train"), *POLICY, *ARMS[arm], f"--dataset.repo_id={REPO_ID}",
+                             f"--dataset.root={paths.train_data}", f"--steps={config.steps}",
+                             f"--batch_size={config.batch_size}", "--policy.device=cpu", "--policy.push_to_hub=false",
+                             f"--output_dir={paths.run(arm, seed)}", f"--log_freq={max(1, config.steps // 20)}",
+                             f"--save_freq={config.steps}", "--num_workers=0", "--wandb.enable=false",
+                             f"--seed={seed}"], log)
+            losses[name] = logged_losses(log.read_text())
+    return {"losses": losses}
+
+
+def logged_losses(text: str) -> list[float]:
+    """The training losses lerobot-train logged (``loss:0.123``), in order."""
+    return [float(v) for v in re.findall(r"\bloss:([0-9.eE+-]+)", text)]
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def load_policy(checkpoint: Path):
+    """A trained policy and its processors, as lerobot-eval loads them, without the training
+    targets step (the analyses read other datasets than the one the cache is of)."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies import make_pre_post_processors
+    from lerobot.policies.factory import get_policy_class
+
+    from ..distillation.processor import GaussianTargetsStep
+
+    policy_cfg = PreTrainedConfig.from_pretrained(checkpoint)
+    policy_cfg.pretrained_path = checkpoint
+    policy = get_policy_class(policy_cfg.type).from_pretrained(checkpoint).eval()
+    preprocessor, postprocessor = make_pre_post_processors(policy_cfg=policy_cfg, pretrained_path=str(checkpoint))
+    preprocessor.steps = [step for step in preprocessor.steps if not isinstance(step, GaussianTargetsStep)]
+    return policy, preprocessor, postprocessor
+
+
+def load_dataset(root: Path, policy_cfg=None):
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+
+    delta = None
+    if policy_cfg is not None:
+        delta = resolve_delta_timestamps(policy_cfg, LeRobotDatasetMetadata(REPO_ID, root=root))
+    return LeRobotDataset(REPO_ID, root=root, delta_timestamps=delta)
+
+
+# ----------------------------------------------------------------------------- 4. probe
+
+
+def body_class(body: str) -> str:
+    """The object class of a MuJoCo body of a LIBERO scene: the robot, the table, the
+    room, or the object's name without its instance number."""
+    if body.startswith(("robot0", "gripper0", "mount0")):
+        return "robot"
+    if "table" in body:
+        return "table"
+    if body in ("", "world") or any(word in body for word in ("floor", "wall")):
+        return "room"
+    return re.sub(r"(_\d+)?(_main)?$", "", body)
+
+
+def class_maps(root: Path, indices: list[int], cameras: list[str], vocabulary: list[str]) -> torch.Tensor:
+    """Per-pixel class ids [B, V, H, W] of frames ``indices`` from the simulator channels,
+    mirrored like the stored images, -1 where nothing is."""
+    from ..sim_channels import SimChannels, episode_geom_bodies
+
+    channels = SimChannels(root)
+    segmentation = channels.batch(indices, cameras)["segmentation"].long()  # [B, V, H, W] geom ids
+    episodes = load_dataset(root).hf_dataset["episode_index"]
+    out = torch.full_like(segmentation, -1)
+    lookup: dict[int, torch.Tensor] = {}
+    for row, index in enumerate(indices):
+        episode = int(episodes[index])
+        if episode not in lookup:
+            lookup[episode] = torch.tensor([vocabulary.index(body_class(b)) for b in episode_geom_bodies(root, episode)])
+        geoms = segmentation[row]
+        out[row] = torch.where(geoms >= 0, lookup[episode][geoms.clamp_min(0)], -1)
+    return out.flip(-1) if channels.image_flip == "horizontal" else out
+
+
+def class_vocabulary(roots: list[Path]) -> list[str]:
+    from ..sim_channels import SIM_CHANNELS_DIR, episode_geom_bodies
+
+    names = set()
+    for root in roots:
+        for path in sorted((root / SIM_CHANNELS_DIR).glob("episode_*.safetensors")):
+            names |= {body_class(b) for b in episode_geom_bodies(root, int(path.stem.split("_")[1]))}
+    return sorted(names)
+
+
+def token_features(policy, preprocessor, dataset, indices: list[int], layers: list[int], batch_size: int = 8) -> dict[int, torch.Tensor]:
+    """Current-observation tokens [N, frames, h, w, D] of the frames ``indices`` per layer (0-based)."""
+    from torch.utils.data import default_collate
+
+    from .probes import capture_observation_tokens
+
+    parts: dict[int, list[torch.Tensor]] = {layer: [] for layer in layers}
+    torch.manual_seed(0)
+    for first in range(0, len(indices), batch_size):
+        batch = preprocessor(default_collate([dataset[i] for i in indices[first : first + batch_size]]))
+        for layer, tokens in capture_observation_tokens(policy, batch, layers).items():
+            parts[layer].append(tokens)
+    return {layer: torch.cat(chunks) for layer, chunks in parts.items()}
+
+
+def probe_one(config: StudyConfig, paths: Layout, arm: str, seed: int, vocabulary: list[str]) -> dict:
+    from ..cache import GaussianCache
+    from .probes import balanced_subsample, depth_probe, knn_accuracy, token_classes
+
+    policy, preprocessor, _ = load_policy(paths.checkpoint(arm, seed))
+    layout = policy.config.token_layout
+    layers = [layer - 1 for layer in config.probe_layers]
+    sets = {}
+    for name, root, stride in (("train", paths.train_data, config.probe_train_stride), ("heldout", paths.heldout, config.probe_heldout_stride)):
+        dataset = load_dataset(root, policy.config)
+        indices = list(range(0, dataset.num_frames, stride))
+        tokens = token_features(policy, preprocessor, dataset, indices, layers)
+        direct = GaussianCache(root / "gaussian_cache").lookup(torch.tensor(indices), direct=True)
+        classes = token_classes(class_maps(root, indices, list(layout.cameras), vocabulary), layout, len(vocabulary))
+        sets[name] = (tokens, direct["depth"], direct["valid"] & (direct["depth"] > 0), classes)
+    result = {"layers": {}}
+    for layer in layers:
+        (train_tokens, train_depth, train_valid, train_classes) = sets["train"]
+        (test_tokens, test_depth, test_valid, test_classes) = sets["heldout"]
+        d = train_tokens[layer].shape[-1]
+        scores = depth_probe(train_tokens[layer][train_valid].reshape(-1, d), train_depth[train_valid],
+                             test_tokens[layer][test_valid].reshape(-1, d), test_depth[test_valid], config.probe_ridge)
+        has_train, has_test = train_classes >= 0, test_classes >= 0
+        scores["knn_class_accuracy"] = knn_accuracy(train_tokens[layer][has_train], train_classes[has_train],
+                                                    test_tokens[layer][has_test], test_classes[has_test])
+        scores["tokens"] = {"train": int(train_valid.sum()), "heldout": int(test_valid.sum())}
+        result["layers"][str(layer + 1)] = scores
+    # The held-out tokens of the last probed layer for the t-SNE picture: a fixed subsample.
+    last = layers[-1]
+    test_tokens, test_classes = sets["heldout"][0][last], sets["heldout"][3]
+    keep = test_classes >= 0
+    flat_tokens, flat_classes = test_tokens[keep], test_classes[keep]
+    chosen = balanced_subsample(flat_classes, config.tsne_tokens)
+    torch.save({"tokens": flat_tokens[chosen], "classes": flat_classes[chosen], "layer": last + 1},
+               paths.results / f"tokens_{arm}_seed{seed}.pt")
+    return result
+
+
+def probe(config: StudyConfig, paths: Layout) -> dict:
+    vocabulary = class_vocabulary([paths.train_data, paths.heldout])
+    results = {}
+    for arm in config.arms:
+        for seed in config.seeds:
+            path = paths.result("probe", f"{arm}_seed{seed}")
+            if not path.is_file():
+                print(f"probing {arm} seed {seed}", flush=True)
+                write_json(path, probe_one(config, paths, arm, seed, vocabulary))
+            results[f"{arm}_seed{seed}"] = read_json(path)
+    return {"vocabulary": vocabulary, "models": results}
+
+
+# ----------------------------------------------------------------------------- 5. open loop
+
+
+def conditions(config: StudyConfig) -> list[tuple[str, int]]:
+    return [("clean", 0), *((d, level) for d in config.dimensions for level in config.levels)]
+
+
+def open_loop(config: StudyConfig, paths: Layout) -> dict:
+    from .open_loop import open_loop_errors
+
+    results = {}
+    for arm in config.arms:
+        for seed in config.seeds:
+            path = paths.result("open_loop", f"{arm}_seed{seed}")
+            done = read_json(path) if path.is_file() else {}
+            todo = [(d, level) for d, level in conditions(config) if f"{d}_{level}" not in done]
+            if todo:
+                print(f"open loop: {arm} seed {seed}, {len(todo)} recordings", flush=True)
+                policy, preprocessor, postprocessor = load_policy(paths.checkpoint(arm, seed))
+                for dimension, level in todo:
+                    root = paths.heldout if dimension == "clean" else paths.perturbed(dimension, level)
+                    errors = open_loop_errors(policy, preprocessor, postprocessor, load_dataset(root),
+                                              config.open_loop_stride, seed=seed)
+                    done[f"{dimension}_{level}"] = [e.error for e in errors]
+                    write_json(path, done)  # after every recording: an interrupted run keeps them
+            results[f"{arm}_seed{seed}"] = done
+    return {"models": results}
+
+
+# ----------------------------------------------------------------------------- 6. closed loop
+
+
+def closed_loop(config: StudyConfig, paths: Layout) -> dict:
+    from .runner import BenchmarkConfig, run_benchmark
+
+    tables = {}
+    for arm in config.arms:
+        for seed in config.closed_loop_seeds:
+            name = f"{arm}_seed{seed}"
+            summary = run_benchmark(BenchmarkConfig(
+                policy_path=paths.checkpoint(arm, seed), suites=[config.suite], dimensions=config.closed_loop_dimensions,
+                levels=[config.closed_loop_level], task_ids=config.closed_loop_task_ids, n_episodes=1,
+                episode_length=config.closed_loop_episode_length, observation_size=config.image_size,
+                output_dir=paths.root / "closed_loop" / name, method=ARM_NAMES[arm]))
+            tables[name] = summary["table"]
+    return {"tables": tables}
+
+
+# ----------------------------------------------------------------------------- 7. report
+
+
+def run_study(config: StudyConfig) -> Path:
+    from .study_report import write_report
+
+    paths = Layout(Path(config.output_dir).resolve())
+    paths.results.mkdir(parents=True, exist_ok=True)
+    settings_path = paths.root / "settings.json"
+    if settings_path.is_file() and read_json(settings_path) != config.settings():
+        raise ConfigError(f"{paths.root} holds a study with other settings ({settings_path}); "
+                          "use another --output_dir or the same settings")
+    write_json(settings_path, config.settings())
+    stages = {"record": record, "precompute": precompute, "train": train, "probe": probe, "open_loop": open_loop,
+              "closed_loop": closed_loop}
+    for number, stage in enumerate(STAGES, start=1):
+        if stage not in config.stages:
+            continue
+        path = paths.result(stage)
+        print(f"\n=== [{number}/{len(STAGES)}] {stage} ===", flush=True)
+        if stage == "report":
+            report = write_report(config, paths)
+            print(f"wrote {report}")
+            continue
+        if path.is_file():
+            print(f"done in an earlier run ({path})")
+            continue
+        start = time.perf_counter()
+        result = stages[stage](config, paths)
+        write_json(path, {"seconds": time.perf_counter() - start, **result})
+    return Path(config.report)
+
+
+def main(argv: list[str] | None = None) -> None:
+    import draccus
+
+    logging.basicConfig(level=logging.WARNING)
+    try:
+        config = draccus.parse(StudyConfig, args=argv)
+        run_study(config)
+    except (ConfigError, draccus.utils.ParsingError) as error:
+        raise SystemExit(f"cpu_study: {error}") from None

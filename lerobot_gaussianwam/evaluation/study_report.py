@@ -1,0 +1,231 @@
+"""The CPU study's report: tables and figures from the stage results, as measured."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shlex
+import statistics
+from pathlib import Path
+
+import torch
+
+from ..files import atomic_write_bytes
+from ..report.figures import save_figure
+from .results import COLUMNS, markdown_table
+
+BASELINE = "fastwam"
+
+
+def spread(values: list[float], digits: int = 3) -> str:
+    """``mean ±h`` with h half the range over seeds (no ± for one seed)."""
+    if not values:
+        return "--"
+    mean = statistics.fmean(values)
+    if len(values) == 1:
+        return f"{mean:.{digits}f}"
+    return f"{mean:.{digits}f} ±{(max(values) - min(values)) / 2:.{digits}f}"
+
+
+def command_line(config) -> str:
+    """The command that runs this study again: the flags that differ from the defaults."""
+    defaults = type(config)()
+    flags = []
+    for f in dataclasses.fields(config):
+        value, default = getattr(config, f.name), getattr(defaults, f.name)
+        if value != default and f.name != "stages":
+            text = "[" + ",".join(map(str, value)) + "]" if isinstance(value, list) else str(value)
+            flags.append(shlex.quote(f"--{f.name}={text}"))
+    return " ".join(["python eval/cpu_study.py", *flags])
+
+
+def _read(path: Path):
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _by_arm(config, models: dict, value) -> dict[str, list[float]]:
+    """{arm: [value(result of seed) for each seed with a result]}."""
+    return {arm: [value(models[f"{arm}_seed{s}"]) for s in config.seeds if f"{arm}_seed{s}" in models]
+            for arm in config.arms}
+
+
+def probe_section(config, probe: dict) -> str:
+    from .study import ARM_NAMES
+
+    models = probe["models"]
+    header = ["Arm"]
+    for layer in config.probe_layers:
+        header += [f"layer {layer} depth R^2", f"layer {layer} AbsRel", f"layer {layer} k-NN class acc."]
+    rows = []
+    for arm in config.arms:
+        row = [ARM_NAMES[arm]]
+        for layer in config.probe_layers:
+            for key, digits in (("r2", 3), ("abs_rel", 3), ("knn_class_accuracy", 3)):
+                row.append(spread(_by_arm(config, models, lambda m: m["layers"][str(layer)][key])[arm], digits))
+        rows.append(row)
+    first = next(iter(models.values()))["layers"][str(config.probe_layers[-1])]["tokens"]
+    classes = ", ".join(probe["vocabulary"])
+    return (
+        "## Depth probe and object classes in the tokens\n\n"
+        "A linear (ridge) probe from the frozen current-observation tokens to the simulator's depth on the "
+        "token grid, fitted on training-episode tokens and scored on held-out episodes "
+        f"({first['train']} / {first['heldout']} valid tokens), and the accuracy of a 10-nearest-neighbour "
+        f"(cosine) vote for the token's object class, neighbours from the training tokens. Classes: {classes}. "
+        f"Layer {config.probe_layers[-1]} is the distilled (last) layer. Mean ±half-range over seeds "
+        f"{config.seeds}.\n\n" + _table(header, rows)
+    )
+
+
+def open_loop_section(config, open_loop: dict, figure: Path | None) -> str:
+    from .study import ARM_NAMES
+
+    models = open_loop["models"]
+    columns = [("Clean", ["clean_0"])] + [
+        (name, [f"{d}_{level}" for level in config.levels]) for name, d in COLUMNS if d in config.dimensions
+    ]
+    perturbed = [f"{d}_{level}" for d in config.dimensions for level in config.levels]
+
+    def mean_error(result: dict, keys: list[str]) -> float:
+        return statistics.fmean(e for key in keys for e in result[key])
+
+    header = ["Arm", *(name for name, _ in columns), "Perturbed (all)", "Perturbed / clean"]
+    rows = []
+    for arm in config.arms:
+        row = [ARM_NAMES[arm]]
+        for _, keys in columns:
+            row.append(spread(_by_arm(config, models, lambda m, keys=keys: mean_error(m, keys))[arm]))
+        row.append(spread(_by_arm(config, models, lambda m: mean_error(m, perturbed))[arm]))
+        row.append(spread(_by_arm(config, models, lambda m: mean_error(m, perturbed) / mean_error(m, ["clean_0"]))[arm], 2))
+        rows.append(row)
+    text = (
+        "## Open-loop action error under perturbation\n\n"
+        f"Mean absolute error of each policy's {config.episode_length}-step-episode action chunks (all chunk steps "
+        f"that the episode still has, all 7 action dimensions, actions in [-1, 1]) against the scripted controller's "
+        f"recorded actions, at every {config.open_loop_stride}th frame of the {config.heldout_episodes} held-out "
+        f"episodes; the perturbed columns average levels {config.levels}, each recorded from the same init states "
+        "and controller seeds. Lower is better. Mean ±half-range over seeds.\n\n" + _table(header, rows)
+    )
+    if figure is not None:
+        text += f"\n![open-loop error by level]({figure})\n"
+    return text
+
+
+def open_loop_figure(config, open_loop: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .study import ARM_NAMES
+
+    models = open_loop["models"]
+    dims = [d for _, d in COLUMNS if d in config.dimensions]
+    fig, axes = plt.subplots(1, len(dims), figsize=(2.2 * len(dims), 2.6), sharey=True, squeeze=False)
+    for ax, dimension in zip(axes[0], dims, strict=True):
+        for arm in config.arms:
+            levels = [0, *config.levels]
+            keys = ["clean_0", *(f"{dimension}_{level}" for level in config.levels)]
+            means = [statistics.fmean(statistics.fmean(models[f"{arm}_seed{s}"][k]) for s in config.seeds) for k in keys]
+            ax.plot(levels, means, marker="o", label=ARM_NAMES[arm])
+        ax.set_title(dimension)
+        ax.set_xlabel("level")
+    axes[0][0].set_ylabel("action chunk MAE")
+    axes[0][-1].legend(fontsize=6)
+    return save_figure(fig, path)
+
+
+def tsne_figure(config, results_dir: Path, vocabulary: list[str], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from sklearn.manifold import TSNE
+
+    from .study import ARM_NAMES
+
+    seed = config.seeds[0]
+    fig, axes = plt.subplots(1, len(config.arms), figsize=(3.4 * len(config.arms), 3.4), squeeze=False)
+    cmap = plt.get_cmap("tab20")
+    for ax, arm in zip(axes[0], config.arms, strict=True):
+        saved = torch.load(results_dir / f"tokens_{arm}_seed{seed}.pt")
+        points = TSNE(n_components=2, perplexity=30, init="pca", random_state=0).fit_transform(saved["tokens"].numpy())
+        for label in sorted(set(saved["classes"].tolist())):
+            chosen = (saved["classes"] == label).numpy()
+            ax.scatter(points[chosen, 0], points[chosen, 1], s=3, color=cmap(label % 20), label=vocabulary[label])
+        ax.set_title(f"{ARM_NAMES[arm]} (layer {saved['layer']})", fontsize=8)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    axes[0][-1].legend(fontsize=6, markerscale=3, loc="center left", bbox_to_anchor=(1, 0.5))
+    return save_figure(fig, path)
+
+
+def training_section(config, train: dict) -> str:
+    from .study import ARM_NAMES
+
+    def final(losses: list[float]) -> float:
+        return statistics.fmean(losses[-3:]) if losses else float("nan")
+
+    rows = [[ARM_NAMES[arm], spread([final(train["losses"][f"{arm}_seed{s}"]) for s in config.seeds
+                                     if f"{arm}_seed{s}" in train["losses"]])] for arm in config.arms]
+    return ("## Training\n\nlerobot-train's logged loss (FastWAM's loss plus lambda_g * L_G where distilled), "
+            "mean of the last three logs.\n\n" + _table(["Arm", "final training loss"], rows))
+
+
+def closed_loop_section(config, closed: dict) -> str:
+    from .study import ARM_NAMES
+
+    rows = {f"{ARM_NAMES[name.rsplit('_seed', 1)[0]]} (seed {name.rsplit('_seed', 1)[1]})": table
+            for name, table in closed["tables"].items()}
+    dims = ", ".join(config.closed_loop_dimensions)
+    return (
+        "## Closed loop\n\n"
+        f"Success rate (%) of `eval/run_benchmark.py`'s rollouts (lerobot-eval's `eval_policy`), {config.suite} tasks "
+        f"{config.closed_loop_task_ids}, one episode each, {config.closed_loop_episode_length} steps, dimensions {dims} "
+        f"at level {config.closed_loop_level}.\n\n" + markdown_table(rows)
+    )
+
+
+def write_report(config, paths) -> Path:
+    report = Path(config.report)
+    figures = report.with_suffix("")
+    figures.mkdir(parents=True, exist_ok=True)
+    relative = Path(figures.name)
+    stage = {name: _read(paths.result(name)) for name in ("record", "precompute", "train", "probe", "open_loop", "closed_loop")}
+    settings = json.dumps(config.settings(), indent=1)
+    parts = [
+        "# CPU study: what Gaussian distillation changes in a small FastWAM\n\n"
+        "Generated by the command below from its own runs; every number is as measured. The settings were "
+        "fixed before the run (`settings.json` of the output directory) and are the same for every arm.\n\n"
+        f"```\n{command_line(config)}\n```\n\n"
+        "Model: the tiny FastWAM preset (`--policy.preset=tiny`: video and action experts of 2 layers, hidden 32, "
+        "seeded small Wan VAE and text encoder), the one size that trains at about a second a step on 2 CPU cores. "
+        "Targets: the simulator teacher (exact depth and cameras, segmentation codes as semantics), fitted "
+        f"{config.fit_steps} steps. Arms differ only in their distillation flags (`ARMS` in "
+        "`lerobot_gaussianwam/evaluation/study.py`).\n\n"
+        f"<details><summary>settings.json</summary>\n\n```json\n{settings}\n```\n</details>\n"
+    ]
+    if stage["train"]:
+        parts.append(training_section(config, stage["train"]))
+    if stage["probe"]:
+        parts.append(probe_section(config, stage["probe"]))
+        tsne = tsne_figure(config, paths.results, stage["probe"]["vocabulary"], figures / "tsne.png")
+        parts.append(f"\n![t-SNE of held-out tokens]({relative / tsne.name})\n\n"
+                     f"t-SNE (perplexity 30, PCA init, seed 0) of {config.tsne_tokens} held-out tokens of the last "
+                     f"probed layer, seed {config.seeds[0]}'s policy of each arm, coloured by object class.\n")
+    if stage["open_loop"]:
+        figure = open_loop_figure(config, stage["open_loop"], figures / "open_loop.png")
+        parts.append(open_loop_section(config, stage["open_loop"], relative / figure.name))
+    if stage["closed_loop"]:
+        parts.append(closed_loop_section(config, stage["closed_loop"]))
+    timing = [[name, f"{value['seconds'] / 60:.1f}"] for name, value in stage.items() if value]
+    total = sum(value["seconds"] for value in stage.values() if value)
+    parts.append("## Wall time\n\nOn the 2-core CPU that ran it, minutes per stage (a resumed stage counts its "
+                 "last run only).\n\n" + _table(["stage", "minutes"], [*timing, ["total", f"{total / 60:.1f}"]]))
+    atomic_write_bytes(report, "\n".join(parts).encode())
+    return report

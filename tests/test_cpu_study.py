@@ -1,0 +1,74 @@
+"""eval/cpu_study.py end to end at a small size: every stage, the report, and a rerun
+that skips what is finished."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from cli import run_cli
+
+ROOT = Path(__file__).resolve().parents[1]
+STUDY = [sys.executable, str(ROOT / "eval" / "cpu_study.py")]
+
+SMALL = ["--task_ids=[0]", "--train_episodes=2", "--heldout_episodes=1", "--heldout_first_init_state=10",
+         "--episode_length=24", "--dimensions=[noise]", "--levels=[5]", "--arms=[fastwam,gaussianwam]", "--seeds=[0]",
+         "--steps=2", "--batch_size=2", "--tsne_tokens=60", "--probe_train_stride=2", "--open_loop_stride=8",
+         "--closed_loop_dimensions=[clean]", "--closed_loop_episode_length=4"]
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    root = tmp_path_factory.mktemp("study")
+    command = [*STUDY, f"--output_dir={root / 'out'}", f"--report={root / 'doc' / 'study.md'}", *SMALL]
+    run = run_cli(command, cwd=root, timeout=1500)
+    return root, command, run
+
+
+def test_every_stage_runs_and_the_report_holds_each_arms_measurements(study):
+    root, _, run = study
+    report = (root / "doc" / "study.md").read_text()
+    for section in ("## Training", "## Depth probe", "## Open-loop action error", "## Closed loop", "## Wall time"):
+        assert section in report
+    for arm in ("| FastWAM |", "| FastWAM + GaussianWAM |"):
+        assert report.count(arm) == 3  # training, probe and open-loop tables
+    assert (root / "doc" / "study" / "tsne.png").stat().st_size > 10_000
+    assert (root / "doc" / "study" / "open_loop.png").stat().st_size > 10_000
+    assert "python eval/cpu_study.py --task_ids='[0]'" in report  # the command that reruns it
+
+
+def test_the_measurements_are_finite_and_in_their_ranges(study):
+    root = study[0]
+    probe = json.loads((root / "out" / "results" / "probe.json").read_text())
+    assert "robot" in probe["vocabulary"] and "alphabet_soup" in probe["vocabulary"]
+    for model in ("fastwam_seed0", "gaussianwam_seed0"):
+        for layer in ("1", "2"):
+            scores = probe["models"][model]["layers"][layer]
+            assert scores["r2"] <= 1.0 and scores["abs_rel"] > 0 and 0 <= scores["knn_class_accuracy"] <= 1
+            assert scores["tokens"]["heldout"] > 0
+    errors = json.loads((root / "out" / "results" / "open_loop.json").read_text())["models"]
+    # one held-out episode of 24 frames at stride 8: chunks at frames 0, 8 and 16, clean and noisy
+    assert {k: len(v) for k, v in errors["gaussianwam_seed0"].items()} == {"clean_0": 3, "noise_5": 3}
+    assert all(0 < e < 2 for e in errors["fastwam_seed0"]["clean_0"])
+    train = json.loads((root / "out" / "results" / "train.json").read_text())
+    assert len(train["losses"]["gaussianwam_seed0"]) == 2  # logged at both steps
+
+
+def test_a_rerun_skips_every_finished_stage(study):
+    root, command, _ = study
+    run = run_cli(command, cwd=root, timeout=600)
+    assert run.stdout.count("done in an earlier run") == 6
+
+
+def test_a_rerun_with_other_settings_is_refused_before_anything_runs(study):
+    root, command, _ = study
+    run = run_cli([*command, "--steps=3"], cwd=root, check=False, timeout=300)
+    assert run.returncode == 1
+    assert f"{root / 'out'} holds a study with other settings" in run.stderr
+
+
+def test_unknown_arms_are_refused_with_the_choices():
+    run = run_cli([*STUDY, "--arms=[fastwam,bigger]"], cwd=ROOT, check=False, timeout=300)
+    assert run.returncode == 1
+    assert "cpu_study: unknown arms ['bigger']; choose from ['fastwam', 'gaussianwam', 'direct_2d'" in run.stderr

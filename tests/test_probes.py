@@ -1,0 +1,143 @@
+"""The study's measurements: token capture, the linear depth probe, the class vote, the
+token classes and the open-loop chunk error."""
+
+import pytest
+import torch
+
+from lerobot_gaussianwam.evaluation.open_loop import chunk_error, observation_batch
+from lerobot_gaussianwam.evaluation.probes import (
+    capture_observation_tokens,
+    depth_probe,
+    depth_scores,
+    balanced_subsample,
+    knn_accuracy,
+    token_classes,
+)
+from lerobot_gaussianwam.evaluation.study import body_class, logged_losses
+from lerobot_gaussianwam.teacher.layout import TokenLayout
+
+
+def test_a_linear_depth_is_recovered_exactly_and_scored_on_other_tokens():
+    g = torch.Generator().manual_seed(0)
+    weight = torch.randn(8, generator=g)
+    train, test = torch.randn(500, 8, generator=g), torch.randn(200, 8, generator=g)
+    depth = lambda x: 2.0 + 0.1 * (x @ weight)  # noqa: E731
+    scores = depth_probe(train, depth(train), test, depth(test), ridge=1e-8)
+    assert scores["r2"] == pytest.approx(1.0, abs=1e-6)
+    assert scores["abs_rel"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_tokens_unrelated_to_depth_score_no_better_than_the_mean():
+    g = torch.Generator().manual_seed(1)
+    train, test = torch.randn(2000, 4, generator=g), torch.randn(2000, 4, generator=g)
+    scores = depth_probe(train, torch.rand(2000, generator=g) + 1, test, torch.rand(2000, generator=g) + 1)
+    assert -0.02 < scores["r2"] < 0.005
+
+
+def test_depth_scores_are_r2_and_the_mean_relative_error():
+    depth = torch.tensor([1.0, 2.0, 3.0, 4.0])
+    scores = depth_scores(depth * 1.1, depth)
+    # residual sum (0.1^2)(1+4+9+16) = 0.3, total sum 5: R^2 = 1 - 0.06
+    assert scores["r2"] == pytest.approx(0.94)
+    assert scores["abs_rel"] == pytest.approx(0.1)
+
+
+def test_depth_scores_refuse_depths_that_are_not_positive():
+    with pytest.raises(ValueError, match="depth must be positive"):
+        depth_scores(torch.ones(3), torch.tensor([1.0, 0.0, 2.0]))
+
+
+def test_the_probe_refuses_features_and_targets_of_different_lengths():
+    with pytest.raises(ValueError, match=r"features must be \[N, D\] and targets \[N\], got \[5, 3\] and \[4\]"):
+        depth_probe(torch.ones(5, 3), torch.ones(4), torch.ones(2, 3), torch.ones(2))
+
+
+def test_the_class_vote_follows_the_nearest_training_tokens():
+    train = torch.tensor([[1.0, 0.0], [0.9, 0.1], [0.0, 1.0], [0.1, 0.9]])
+    labels = torch.tensor([0, 0, 1, 1])
+    test = torch.tensor([[1.0, 0.05], [0.05, 1.0], [0.95, 0.0]])
+    assert knn_accuracy(train, labels, test, torch.tensor([0, 1, 0]), k=2) == 1.0
+    assert knn_accuracy(train, labels, test, torch.tensor([0, 0, 0]), k=2) == pytest.approx(2 / 3)
+    # votes are 0, 1, 0: class 0 gets 1 of its 2 right, class 1 none of its 1 -> (1/2 + 0) / 2
+    assert knn_accuracy(train, labels, test, torch.tensor([0, 0, 1]), k=2) == pytest.approx(0.25)
+
+
+def test_a_balanced_subsample_gives_small_classes_all_they_have():
+    labels = torch.tensor([0] * 100 + [1] * 3 + [2] * 50)
+    chosen = balanced_subsample(labels, 30)
+    counts = torch.bincount(labels[chosen], minlength=3).tolist()
+    assert counts == [13, 3, 14] or counts == [14, 3, 13]
+    assert len(set(chosen.tolist())) == 30
+
+
+def test_token_classes_take_each_cells_majority_in_the_layouts_tiling():
+    layout = TokenLayout("two", frames=((1, 0),), view_tokens=(2, 2), cameras=("a", "b"))
+    class_map = torch.full((1, 2, 4, 4), -1)
+    class_map[0, 0, :, :2] = 3  # view 0: class 3 on its left half, nothing on the right
+    class_map[0, 1] = 1  # view 1: class 1, with a class-2 pixel in its top-left cell's minority
+    class_map[0, 1, 0, 0] = 2
+    tokens = token_classes(class_map, layout, num_classes=4)
+    # view 1 tiles first (frames=((1, 0),)), then view 0
+    assert tokens.tolist() == [[[[1, 1, 3, -1], [1, 1, 3, -1]]]]
+
+
+def test_token_classes_refuse_a_view_count_the_layout_does_not_have():
+    layout = TokenLayout("one", frames=((0,),), view_tokens=(2, 2))
+    with pytest.raises(ValueError, match=r"class_map must be \[B, 1, H, W\], got \[1, 2, 4, 4\]"):
+        token_classes(torch.zeros(1, 2, 4, 4, dtype=torch.long), layout, 2)
+
+
+def test_captured_tokens_are_the_layers_current_observation_and_do_not_depend_on_the_noise():
+    from test_gaussianwam_fastwam import tiny_config, training_batch
+
+    from lerobot_gaussianwam.policies.gaussianwam_fastwam.modeling_gaussianwam_fastwam import GaussianWamFastWamPolicy
+
+    torch.manual_seed(0)
+    policy = GaussianWamFastWamPolicy(tiny_config(lambda_g=0.0))  # probed like the undistilled arm
+    batch = training_batch()
+    seen = {}
+
+    def keep(_module, _inputs, output):
+        seen["video"] = output["video"]
+
+    handle = policy.model.mot.layers[1].register_forward_hook(keep)
+    torch.manual_seed(1)
+    first = capture_observation_tokens(policy, batch, [0, 1])
+    handle.remove()
+    torch.manual_seed(2)
+    again = capture_observation_tokens(policy, batch, [0, 1])
+    assert first[1].shape == (2, 1, 7, 14, 32)
+    assert torch.equal(first[1], seen["video"][:, :98].reshape(2, 1, 7, 14, 32))
+    assert torch.equal(first[0], again[0]) and torch.equal(first[1], again[1])
+
+
+def test_chunk_error_compares_the_steps_the_episode_still_has():
+    predicted = torch.zeros(4, 2)
+    truth = torch.tensor([[1.0, -1.0], [0.5, 0.5]])  # the episode ends two steps later
+    assert chunk_error(predicted, truth) == pytest.approx(0.75)
+
+
+def test_chunk_error_refuses_an_episode_with_no_actions_left():
+    with pytest.raises(ValueError, match="no recorded action to compare the chunk with"):
+        chunk_error(torch.zeros(4, 2), torch.zeros(0, 2))
+
+
+def test_a_dataset_frame_becomes_an_observation_batch_without_its_action():
+    item = {"observation.state": torch.ones(8), "observation.images.image": torch.zeros(3, 4, 4),
+            "action": torch.ones(7), "index": torch.tensor(5), "task": "pick"}
+    batch = observation_batch(item)
+    assert sorted(batch) == ["observation.images.image", "observation.state", "task"]
+    assert batch["observation.state"].shape == (1, 8) and batch["task"] == ["pick"]
+
+
+@pytest.mark.parametrize(("body", "expected"), [
+    ("alphabet_soup_1_main", "alphabet_soup"), ("basket_1", "basket"), ("robot0_link3", "robot"),
+    ("gripper0_leftfinger", "robot"), ("main_table", "table"), ("world", "room"), ("floor", "room"),
+])
+def test_bodies_group_into_object_classes(body, expected):
+    assert body_class(body) == expected
+
+
+def test_the_training_losses_are_read_from_lerobot_trains_log():
+    log = "INFO step:10 smpl:40 ep:1 epch:0.05 loss:2.462 grdn:1.2\nINFO step:20 loss:1.5e-1 grdn:0.9"
+    assert logged_losses(log) == [2.462, 0.15]
