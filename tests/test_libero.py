@@ -2,6 +2,7 @@
 determinism per seed, re-application after (hard) resets, and lerobot-eval on every dimension."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -35,6 +36,24 @@ def test_libero_points_at_the_installed_assets():
     assert assets is not None and (assets / "scenes").is_dir()
     assert Path(paths.get_assets_path()) == assets
     assert Path(paths.get_libero_path("bddl_files")).is_dir()
+
+
+def test_importing_the_plugin_sets_nothing_up_until_libero_is_imported(tmp_path):
+    """No file written and no variable set by the plugin's import (every lerobot-train
+    loads it); LIBERO's first import gets the offline config and the installed assets."""
+    code = (
+        "import os, sys, lerobot_gaussianwam\n"
+        "print(os.environ.get('LIBERO_CONFIG_PATH'), 'libero' in sys.modules, os.path.exists(os.environ['XDG_CACHE_HOME']))\n"
+        "import libero.libero as paths\n"
+        "print(os.environ['LIBERO_CONFIG_PATH'] == os.path.dirname(paths.config_file), paths.get_assets_path())\n"
+    )
+    env = {**os.environ, "HOME": str(tmp_path), "XDG_CACHE_HOME": str(tmp_path / "cache")}
+    env.pop("LIBERO_CONFIG_PATH", None)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env).stdout.split("\n")
+    assert out[0] == "None False False"
+    assert out[1] == f"True {installed_assets_dir()}"
+    written = list((tmp_path / "cache" / "lerobot_gaussianwam" / "libero").glob("*/config.yaml"))
+    assert len(written) == 1 and f"assets: {installed_assets_dir()}" in written[0].read_text()
 
 
 def make_libero(hard_reset: bool):
