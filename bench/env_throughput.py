@@ -18,7 +18,8 @@ import time
 import numpy as np
 
 import lerobot_gaussianwam  # noqa: F401  (LIBERO offline set-up)
-from lerobot_gaussianwam.envs.perturbations import OFFICIAL_DIMENSIONS, PERTURBATIONS, perturb
+from lerobot_gaussianwam.envs.official_tasks import OFFICIAL_DIMENSIONS
+from lerobot_gaussianwam.envs.perturbations import PERTURBATIONS, perturb
 
 
 def steps_per_second(env, steps: int, seed: int = 0) -> float:

@@ -11,7 +11,7 @@ import pytest
 
 from lerobot_gaussianwam.envs import libero_plus
 from lerobot_gaussianwam.envs.configs import LiberoPlusOfficialEnv
-from lerobot_gaussianwam.envs.perturbations import OFFICIAL_DIMENSIONS
+from lerobot_gaussianwam.envs.official_tasks import OFFICIAL_DIMENSIONS
 
 SUITE = "libero_object"
 BASE_TASK = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"  # official task 0 of every dimension derives from it

@@ -24,7 +24,8 @@ from functools import partial
 import gymnasium as gym
 from lerobot.envs.configs import EnvConfig, LiberoEnv
 
-from .perturbations import MAX_LEVEL, NOISE_KINDS, PERTURBATIONS, check_official_dimension, perturb
+from .official_tasks import check_official_dimension
+from .perturbations import MAX_LEVEL, NOISE_KINDS, PERTURBATIONS, perturb
 
 
 def _wrapped(factory, perturbation: str, level: int, seed: int, kwargs: dict):

@@ -24,7 +24,8 @@ from pathlib import Path
 import torch
 
 from ..envs.libero_setup import SUITES
-from ..envs.perturbations import MAX_LEVEL, OFFICIAL_DIMENSIONS
+from ..envs.official_tasks import OFFICIAL_DIMENSIONS
+from ..envs.perturbations import MAX_LEVEL
 from .results import DIMENSIONS, EpisodeResult, ResultLog, dimension_sources, success_table, write_tables
 
 PERTURBED = tuple(d for d in DIMENSIONS if d != "clean")

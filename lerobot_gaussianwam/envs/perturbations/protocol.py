@@ -1,0 +1,184 @@
+"""The reset protocol every perturbation wrapper shares, and the clean scene it restores.
+
+A wrapper's perturbation of an episode is drawn from ``(seed, episode number)`` and
+applied anew after every reset: LIBERO's hard reset rebuilds the MuJoCo model, and a
+soft reset keeps the previous episode's changes, so each wrapper first restores the
+clean values it saved, then applies the new ones. The wrappers run LIBERO's settle
+steps themselves (the inner env is reset with none), so that state perturbations are
+in place before the scene settles; at level 0 the simulator calls are the clean env's.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+from ...files import atomic_write_bytes
+from ..distractors import Distractor, JointLayout, carry_init_states, footprint_radii, with_distractors
+
+MAX_LEVEL = 5
+AGENTVIEW = "agentview"
+AGENTVIEW_KEY = "image"  # lerobot's name for the agentview image in observation["pixels"]
+NOISE_KINDS = ("motion_blur", "gaussian", "zoom", "fog", "glass_blur")
+
+
+def dummy_action() -> np.ndarray:
+    return np.array([0.0] * 6 + [-1.0])
+
+
+@dataclass
+class CleanScene:
+    """What a LIBERO env was built from, kept to carry states over and to build it again."""
+
+    bddl_file: str
+    init_states: np.ndarray | None  # [n, 1 + nq + nv]
+    joints: JointLayout
+    problem: dict  # the parsed BDDL file
+    radii: dict[str, float]  # footprint radius of each object and fixture, m
+
+    @classmethod
+    def of(cls, libero) -> CleanScene:
+        from libero.libero.envs.bddl_utils import robosuite_parse_problem
+
+        sim = libero._env.env.sim
+        return cls(libero._task_bddl_file, libero._init_states, JointLayout.of(sim.model._model),
+                   robosuite_parse_problem(libero._task_bddl_file), footprint_radii(sim.model._model, sim.data._data))
+
+
+class LiberoPerturbation(gym.Wrapper):
+    """Base wrapper: the reset protocol, the per-episode generator and the saved clean values."""
+
+    name = "none"
+
+    def __init__(self, env: gym.Env, level: int = 0, seed: int = 0) -> None:
+        super().__init__(env)
+        if not 0 <= int(level) <= MAX_LEVEL:
+            raise ValueError(f"perturbation level must be in 0..{MAX_LEVEL}, got {level}")
+        self.level = int(level)
+        self.seed = int(seed)
+        self.episode = 0
+        self.rng = np.random.default_rng([self.seed, 0])
+
+    @property
+    def severity(self) -> float:  # 0 .. 1
+        return self.level / MAX_LEVEL
+
+    @property
+    def libero(self):
+        return self.env.unwrapped  # lerobot's LiberoEnv
+
+    @property
+    def sim(self):
+        return self.libero._env.env.sim
+
+    # -- the reset protocol
+
+    def reset(self, *, seed=None, options=None):
+        self.rng = np.random.default_rng([self.seed, self.episode])
+        self.episode += 1
+        self._build_scene(self.added_objects() if self.level > 0 else [])
+        settle_steps = self.libero.num_steps_wait
+        self.libero.num_steps_wait = 0
+        try:
+            obs, info = self.env.reset(seed=seed, options=options)
+        finally:
+            self.libero.num_steps_wait = settle_steps
+        self._restore_model()
+        self.sim.forward()
+        if self.level > 0:
+            self.apply(self.sim)
+            self.sim.forward()
+        raw = None
+        for _ in range(settle_steps):
+            raw, _, _, _ = self.libero._env.step(dummy_action())
+        if raw is None:
+            raw = self.libero._env.env._get_observations(force_update=True)
+        return self.observation(self.libero._format_raw_obs(raw)), info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self.observation(obs), reward, terminated, truncated, info
+
+    # -- what a dimension changes
+
+    def added_objects(self) -> list[Distractor]:
+        """Objects to add to the scene's BDDL file for this episode; level > 0 only."""
+        return []
+
+    def apply(self, sim) -> None:
+        """Change the simulator (model or state) for this episode; level > 0 only."""
+
+    def observation(self, obs: dict) -> dict:
+        return obs
+
+    # The clean values live on the inner env, beside the model they belong to, so that any
+    # wrapper around the same env (or a later one) can restore what another one changed.
+
+    def set_model(self, field: str, index: int, value) -> None:
+        """model.<field>[index] = value, remembering the clean value for the next reset."""
+        array = getattr(self.sim.model, field)
+        self.libero._perturbation_clean_values.setdefault((field, index), np.array(array[index], copy=True))
+        array[index] = value
+
+    # An added object needs a new model, built from an edited BDDL file; the clean file, its
+    # init states and joint layout also live on the inner env, so that the next episode
+    # without additions (of any wrapper) is built from the clean file again.
+
+    @property
+    def clean_scene(self) -> CleanScene:
+        inner = self.libero
+        if getattr(inner, "_perturbation_clean_scene", None) is None:
+            inner._ensure_env()
+            inner._perturbation_clean_scene = CleanScene.of(inner)
+        return inner._perturbation_clean_scene
+
+    def _build_scene(self, added: list[Distractor]) -> None:
+        inner, clean = self.libero, self.clean_scene
+        if not added:
+            if inner._task_bddl_file != clean.bddl_file:
+                self._rebuild(clean.bddl_file, added)
+            return
+        text = with_distractors(Path(clean.bddl_file).read_text(), added)
+        name = f"{Path(clean.bddl_file).stem}_{hashlib.sha256(text.encode()).hexdigest()[:12]}.bddl"
+        if getattr(inner, "_perturbation_scratch", None) is None:  # edited files live as long as the env
+            inner._perturbation_scratch = tempfile.TemporaryDirectory(prefix="libero_scene_")
+        path = Path(inner._perturbation_scratch.name) / name
+        atomic_write_bytes(path, text.encode())
+        # LIBERO places every object at build time with numpy's global generator (no API takes
+        # one): seeded from this episode's draw, the build repeats; the caller's state comes back.
+        outside = np.random.get_state()
+        np.random.seed(int(self.rng.integers(2**31)))
+        try:
+            self._rebuild(str(path), added)
+        finally:
+            np.random.set_state(outside)
+
+    def _rebuild(self, bddl_file: str, added: list[Distractor]) -> None:
+        inner, clean = self.libero, self.clean_scene
+        inner.close()
+        inner._task_bddl_file = bddl_file
+        inner._ensure_env()
+        inner._init_states = clean.init_states
+        if added and clean.init_states is not None:
+            sim = inner._env.env.sim
+            inner._init_states = carry_init_states(clean.init_states, clean.joints, JointLayout.of(sim.model._model),
+                                                   sim.get_state().flatten())
+        if not inner.hard_reset:
+            # LIBERO's first soft reset after a build settles differently from the later ones
+            # (which a freshly made env's user sees from its second episode on): spend it here.
+            init_state_id = inner.init_state_id
+            inner.reset()
+            inner.init_state_id = init_state_id
+
+    def _restore_model(self) -> None:
+        model, inner = self.sim.model, self.libero
+        if getattr(inner, "_perturbation_model", None) is not model:  # a hard reset built a fresh, clean model
+            inner._perturbation_model, inner._perturbation_clean_values = model, {}
+            return
+        for (field, index), value in inner._perturbation_clean_values.items():
+            getattr(model, field)[index] = value
