@@ -21,6 +21,7 @@ import logging
 
 import draccus
 
+from lerobot_gaussianwam.config_errors import ConfigError
 from lerobot_gaussianwam.envs.libero_setup import LiberoPlusUnavailable
 from lerobot_gaussianwam.evaluation.results import markdown_table
 from lerobot_gaussianwam.evaluation.runner import BenchmarkConfig, run_benchmark
@@ -31,7 +32,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         config = draccus.parse(BenchmarkConfig, args=argv)
         summary = run_benchmark(config)
-    except (ValueError, LiberoPlusUnavailable, draccus.utils.ParsingError) as error:
+    except (ValueError, ConfigError, LiberoPlusUnavailable, draccus.utils.ParsingError) as error:
         print(f"run_benchmark: {error.__cause__ or error}")
         raise SystemExit(2) from None
     print(markdown_table({config.method: summary["table"]}), end="")

@@ -217,3 +217,11 @@ def test_lerobot_eval_runs_every_dimension(tmp_path, monkeypatch):
         eval_main()
         info = json.loads((tmp_path / name / "eval_info.json").read_text())
         assert info["overall"]["n_episodes"] == 1, name
+
+
+def test_lerobot_eval_names_a_bad_perturbation_flag():
+    run = subprocess.run([str(BIN / "lerobot-eval"), "--policy.path=unused", "--env.type=libero_perturbed",
+                          "--env.perturbation=wind"], capture_output=True, text=True, timeout=300)
+    assert run.returncode != 0
+    assert ("ConfigError: --env.perturbation='wind' is not one of ['background', 'camera', 'language', 'layout', "
+            "'light', 'noise', 'robot']") in run.stdout + run.stderr

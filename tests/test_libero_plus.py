@@ -11,6 +11,7 @@ import pytest
 
 from lerobot_gaussianwam.envs import libero_plus
 from lerobot_gaussianwam.envs.configs import LiberoPlusOfficialEnv
+from lerobot_gaussianwam.config_errors import ConfigError
 from lerobot_gaussianwam.envs.official_tasks import OFFICIAL_DIMENSIONS
 
 SUITE = "libero_object"
@@ -169,11 +170,11 @@ def test_hf_libero_is_unchanged_after_liberoplus_runs(clean, official):
 
 
 def test_bad_official_settings_are_refused():
-    with pytest.raises(ValueError, match="need its own assets.*libero_perturbed --env.perturbation=light"):
+    with pytest.raises(ConfigError, match="need its own assets.*libero_perturbed --env.perturbation=light"):
         LiberoPlusOfficialEnv(perturbation="light")
-    with pytest.raises(ValueError, match="is not one of"):
+    with pytest.raises(ConfigError, match=r"--env.perturbation='weather' is not one of \['camera', 'robot', 'language', 'noise', 'layout'\]"):
         LiberoPlusOfficialEnv(perturbation="weather")
-    with pytest.raises(ValueError, match="takes one suite"):
+    with pytest.raises(ConfigError, match="takes one suite"):
         LiberoPlusOfficialEnv(task="libero_object,libero_goal")
     with pytest.raises(ValueError, match=r"0\.\.194 \(195 official layout tasks in libero_object\)"):
         LiberoPlusOfficialEnv(task=SUITE, perturbation="layout", task_ids=[195]).create_envs(n_envs=1)

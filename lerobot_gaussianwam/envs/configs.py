@@ -24,6 +24,7 @@ from functools import partial
 import gymnasium as gym
 from lerobot.envs.configs import EnvConfig, LiberoEnv
 
+from ..config_errors import reported_config_errors
 from .official_tasks import check_official_dimension
 from .perturbations import MAX_LEVEL, NOISE_KINDS, PERTURBATIONS, perturb
 
@@ -43,7 +44,11 @@ class LiberoPerturbedEnv(LiberoEnv):
     noise_kind: str | None = None  # noise only: one of NOISE_KINDS; default: drawn per episode
 
     def __post_init__(self):
-        super().__post_init__()
+        with reported_config_errors():  # the reason reaches the command line, not draccus's "Couldn't instantiate"
+            super().__post_init__()
+            self._check_perturbation()
+
+    def _check_perturbation(self) -> None:
         if self.perturbation not in PERTURBATIONS:
             raise ValueError(f"--env.perturbation={self.perturbation!r} is not one of {sorted(PERTURBATIONS)}")
         if not 0 <= self.level <= MAX_LEVEL:
@@ -79,10 +84,11 @@ class LiberoPlusOfficialEnv(LiberoEnv):
     # task_ids: indices among the suite's official tasks of this dimension (default: all)
 
     def __post_init__(self):
-        super().__post_init__()
-        check_official_dimension(self.perturbation)
-        if "," in self.task:
-            raise ValueError(f"--env.type=libero_plus_official takes one suite, got --env.task={self.task!r}")
+        with reported_config_errors():
+            super().__post_init__()
+            check_official_dimension(self.perturbation)
+            if "," in self.task:
+                raise ValueError(f"--env.type=libero_plus_official takes one suite, got --env.task={self.task!r}")
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False):
         from .libero_plus import create_libero_plus_envs
