@@ -38,6 +38,9 @@ from .teacher.config import TeacherConfig
 from .teacher.layout import TokenLayout, layout_dict
 from .teacher.pipeline import GaussianTeacher, TeacherResult
 from .teacher.targets import TargetMaps
+from .teachers import clip as clip_teacher
+from .teachers import sim as sim_teacher
+from .teachers import vggt as vggt_teacher
 from .teachers.clip import CLIP_MODEL_ID, ClipSemanticTeacher
 from .sim_channels import SimChannels
 from .teachers.sim import camera_name, sim_teacher_batch
@@ -45,6 +48,14 @@ from .teachers.vggt import VGGT_MODEL_ID, VGGTGeometryTeacher
 
 GEOMETRY_TEACHERS = ("sim", "vggt")
 SEMANTIC_TEACHERS = ("sim", "clip")
+# The frame each teacher's maps are in (its module's MAP_FRAME): "images", the dataset's stored
+# images, or "cameras", the simulator's cameras, which the stored images mirror when the channels say so.
+MAP_FRAMES = {"sim": sim_teacher.MAP_FRAME, "vggt": vggt_teacher.MAP_FRAME, "clip": clip_teacher.MAP_FRAME}
+
+
+def mirrored_between(frame: str, other: str, images_mirror_cameras: bool) -> bool:
+    """Whether maps in ``frame`` must be mirrored to be in ``other``."""
+    return images_mirror_cameras and frame != other
 GEOMETRY_KEYS = ("depth", "confidence", "intrinsics", "extrinsics")
 
 @dataclass
@@ -216,8 +227,12 @@ def run_precompute(config: PrecomputeConfig) -> dict:
     frames_todo = sum(manifest.shard_range(k)[1] - manifest.shard_range(k)[0] for k in todo)
     uses_sim = "sim" in (config.teacher.geometry, config.teacher.semantic)
     channels = SimChannels(meta.root) if uses_sim and todo else None
-    # The stored images are the mirror of the simulator's cameras (LIBERO's policy images are).
-    mirrored_images = channels is not None and channels.image_flip == "horizontal"
+    # The fit runs in the geometry teacher's frame: the features come into it, and its targets go
+    # to the stored images' frame, the policy's, once each.
+    images_mirror_cameras = channels is not None and channels.image_flip == "horizontal"
+    fit_frame = MAP_FRAMES[config.teacher.geometry]
+    mirror_features = mirrored_between(MAP_FRAMES[config.teacher.semantic], fit_frame, images_mirror_cameras)
+    mirror_targets = mirrored_between(fit_frame, "images", images_mirror_cameras)
     with tqdm(total=frames_todo, unit="frame", desc="gaussian targets", dynamic_ncols=True) as bar:
         for k in todo:
             first, stop = manifest.shard_range(k)
@@ -237,13 +252,11 @@ def run_precompute(config: PrecomputeConfig) -> dict:
                         inputs |= vggt(images)
                     if clip is not None:
                         inputs["features"] = clip(images)
-                if mirrored_images and (clip is not None) != (vggt is not None):
-                    # One teacher saw the stored images, the other the simulator's cameras: bring the
-                    # features into the geometry's layout.
+                if mirror_features:
                     inputs["features"] = inputs["features"].flip(-1)
                 result = teacher(**{key: inputs[key].to(config.device) for key in (*GEOMETRY_KEYS, "features")})
                 stats.add(result)
-                gaussian, direct = result.token_targets(layout, mirror=mirrored_images and vggt is None)
+                gaussian, direct = result.token_targets(layout, mirror=mirror_targets)
                 gaussian_parts.append(gaussian)
                 if config.direct_2d:
                     direct_parts.append(direct)
@@ -268,7 +281,7 @@ def run_precompute(config: PrecomputeConfig) -> dict:
         "quality": stats.summary(),
     }
     if todo:
-        _write_report(output, summary, pictures, cameras, mirror_images=mirrored_images and vggt is None)
+        _write_report(output, summary, pictures, cameras, mirror_images=mirror_targets)
     return summary
 
 

@@ -295,3 +295,18 @@ def test_a_bad_policy_flag_of_the_pass_names_its_reason(tmp_path):
     )
     assert result.returncode != 0
     assert "distill_layer must be in 1..2 (the video-expert layers), got 99" in result.stdout + result.stderr
+
+
+@pytest.mark.parametrize(("geometry", "semantic", "mirror_features", "mirror_targets"), [
+    ("sim", "sim", False, True),  # both in the cameras' frame: only the targets go to the images'
+    ("sim", "clip", True, True),  # CLIP saw the stored images: its features come into the cameras' frame
+    ("vggt", "sim", True, False),  # the fit is in the images' frame: the sim codes come into it
+    ("vggt", "clip", False, False),
+])
+def test_on_a_mirrored_dataset_each_map_is_mirrored_once(geometry, semantic, mirror_features, mirror_targets):
+    from lerobot_gaussianwam.precompute import MAP_FRAMES, mirrored_between
+
+    fit_frame = MAP_FRAMES[geometry]
+    assert mirrored_between(MAP_FRAMES[semantic], fit_frame, images_mirror_cameras=True) is mirror_features
+    assert mirrored_between(fit_frame, "images", images_mirror_cameras=True) is mirror_targets
+    assert mirrored_between(MAP_FRAMES[semantic], "images", images_mirror_cameras=False) is False

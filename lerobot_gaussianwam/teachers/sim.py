@@ -17,6 +17,10 @@ from torch import Tensor
 if TYPE_CHECKING:
     from ..sim.mujoco_cameras import CameraViews
 
+# Its maps are the simulator's physical cameras' views, which a dataset's stored images may
+# mirror (the channels' ``image_flip``: LIBERO's policy images are the cameras' mirror).
+MAP_FRAME = "cameras"
+
 
 def camera_name(camera_key: str) -> str:
     """`observation.images.front` -> `front`."""
