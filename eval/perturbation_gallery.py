@@ -33,9 +33,11 @@ def main() -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from lerobot.envs.libero import LiberoEnv, _get_suite
+    from lerobot.envs.libero import LiberoEnv
 
-    env = LiberoEnv(_get_suite(args.suite), args.task_id, args.suite, obs_type="pixels_agent_pos",
+    from lerobot_gaussianwam.lerobot_internals import libero_suite
+
+    env = LiberoEnv(libero_suite(args.suite), args.task_id, args.suite, obs_type="pixels_agent_pos",
                     observation_width=args.size, observation_height=args.size, hard_reset=False)
     env.reset(seed=args.seed)  # the first soft reset settles differently from later ones
     panels = []

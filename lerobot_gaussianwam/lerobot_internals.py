@@ -39,3 +39,89 @@ def take_fastwam_auto_base(config) -> str | None:
     config.pretrained_path = None
     config._auto_pretrained_path = False
     return base
+
+
+# ----------------------------------------------------------------------------- lerobot's LIBERO env
+# lerobot's LiberoEnv (lerobot.envs.libero) is the env every LIBERO path here runs, but it
+# exposes no handle on the simulator and no way to rebuild its scene; the perturbation
+# wrappers, the recorder and the runner reach these parts of it.
+
+
+def libero_suite(name: str):
+    """LIBERO's benchmark suite ``name`` (``.tasks``, BDDL files, init states).
+
+    ``lerobot.envs.libero._get_suite``: lerobot's public entry, ``create_libero_envs``,
+    builds vector envs of every task of a suite; one task's LiberoEnv (the recorder, the
+    runner's task list, the gallery) needs the suite object, which only this returns.
+    """
+    from lerobot.envs.libero import _get_suite
+
+    return _get_suite(name)
+
+
+def libero_task_env(env):
+    """The robosuite task env inside lerobot's LiberoEnv (``sim``, ``robots``, ``obj_body_id``,
+    ``obj_of_interest``): ``LiberoEnv._env`` is LIBERO's OffScreenRenderEnv, whose ``env``
+    it is. The perturbations change its model, the recorder renders it and reads its objects."""
+    return env._env.env
+
+
+def libero_render_env(env):
+    """LIBERO's OffScreenRenderEnv inside lerobot's LiberoEnv (``LiberoEnv._env``): the
+    perturbation wrappers step it directly for LIBERO's settle steps, which lerobot's
+    reset would run before their changes are in place."""
+    return env._env
+
+
+def format_libero_observation(env, raw: dict) -> dict:
+    """lerobot's observation from LIBERO's raw one (``LiberoEnv._format_raw_obs``): after
+    running the settle steps themselves, the wrappers hand back what lerobot's reset would."""
+    return env._format_raw_obs(raw)
+
+
+def build_libero_env(env) -> None:
+    """Build the LIBERO env now (``LiberoEnv._ensure_env``; lerobot builds it at the first
+    reset): the wrappers read the clean model before any episode."""
+    env._ensure_env()
+
+
+def libero_scene_file(env) -> str:
+    """The BDDL file lerobot's LiberoEnv builds its scene from (``LiberoEnv._task_bddl_file``)."""
+    return env._task_bddl_file
+
+
+def set_libero_scene_file(env, bddl_file: str) -> None:
+    """Make the next build use ``bddl_file``: the layout dimension adds objects by building
+    from an edited copy; lerobot has no way to choose the file of an existing env."""
+    env._task_bddl_file = bddl_file
+
+
+def libero_init_states(env):  # [n, 1 + nq + nv] or None
+    """The init states lerobot's LiberoEnv resets to (``LiberoEnv._init_states``)."""
+    return env._init_states
+
+
+def set_libero_init_states(env, init_states) -> None:
+    """Replace them: a scene with added objects needs them carried over joint by joint."""
+    env._init_states = init_states
+
+
+def quat_to_axis_angle(quat):  # [B, 4] (x, y, z, w) -> [B, 3]
+    """The axis-angle of the 8-D LIBERO state exactly as lerobot's ``LiberoProcessorStep``
+    computes it (its ``_quat2axisangle``; lerobot has no public function for it)."""
+    from lerobot.processor.env_processor import LiberoProcessorStep
+
+    return LiberoProcessorStep()._quat2axisangle(quat)
+
+
+# What the functions above reach, for a test that fails with one clear message when a new
+# lerobot moves them: (module, object, attribute) of classes and modules, and the
+# attributes a built LiberoEnv instance must have.
+LEROBOT_PRIVATE_NAMES = (
+    ("lerobot.envs.libero", None, "_get_suite"),
+    ("lerobot.envs.libero", "LiberoEnv", "_format_raw_obs"),
+    ("lerobot.envs.libero", "LiberoEnv", "_ensure_env"),
+    ("lerobot.processor.env_processor", "LiberoProcessorStep", "_quat2axisangle"),
+    ("lerobot.policies.fastwam.modeling_fastwam", "FastWAMPolicy", "_build_core_model"),
+)
+LIBERO_ENV_PRIVATE_ATTRIBUTES = ("_env", "_task_bddl_file", "_init_states")

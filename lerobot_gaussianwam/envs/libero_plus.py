@@ -213,7 +213,12 @@ def instruction(task) -> str:
 class LiberoPlusEnv(LiberoEnv):
     """lerobot's LiberoEnv on a LIBERO-Plus task: same spaces, observations, settle
     steps and success check, with liberoplus's simulator and init states, and the
-    instruction of ``instruction``."""
+    instruction of ``instruction``.
+
+    No public constructor of LiberoEnv takes another simulator, so this subclass sets the
+    parent's private ``_init_states`` and ``_task_bddl_file`` and overrides its private
+    ``_ensure_env`` (the names ``lerobot_internals.LEROBOT_PRIVATE_NAMES`` lists and tests).
+    """
 
     def __init__(self, task_suite, task_id: int, task_suite_name: str, *, init_states: bool = True,
                  hard_reset: bool = True, **kwargs) -> None:

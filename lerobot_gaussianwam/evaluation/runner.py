@@ -125,9 +125,9 @@ def task_ids(config: BenchmarkConfig, suite: str, dimension: str, level: int | N
         return list(range(len(official_task_ids(suite, dimension))))
     if config.task_ids is not None:
         return list(config.task_ids)
-    from lerobot.envs.libero import _get_suite
+    from ..lerobot_internals import libero_suite
 
-    return list(range(len(_get_suite(suite).tasks)))
+    return list(range(len(libero_suite(suite).tasks)))
 
 
 def position_episode(env, episode: int) -> None:

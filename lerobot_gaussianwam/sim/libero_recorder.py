@@ -44,6 +44,8 @@ import draccus
 import numpy as np
 import torch
 
+from ..envs.robosuite_internals import mujoco_data, mujoco_model
+from ..lerobot_internals import libero_suite, libero_task_env, quat_to_axis_angle
 from ..sim_channels import write_sim_episode
 from .mujoco_cameras import CameraRenderer
 
@@ -141,10 +143,8 @@ class GraspScript:
 
 def policy_state(robot_state: dict) -> np.ndarray:
     """The 8-D observation.state that lerobot's LiberoProcessorStep builds."""
-    from lerobot.processor.env_processor import LiberoProcessorStep
-
     quat = torch.as_tensor(np.asarray(robot_state["eef"]["quat"]), dtype=torch.float32)[None]
-    axis_angle = LiberoProcessorStep()._quat2axisangle(quat)[0].numpy()
+    axis_angle = quat_to_axis_angle(quat)[0].numpy()
     return np.concatenate([robot_state["eef"]["pos"], axis_angle, robot_state["gripper"]["qpos"]]).astype(np.float32)
 
 
@@ -187,14 +187,14 @@ def make_env(suite, task_id: int, config: LiberoRecordConfig):
 def record_episode(env, obs: dict, controller, dataset, task: str, config: LiberoRecordConfig) -> list:
     """Step one episode with the controller, adding its frames; the rendered simulator
     channels of each frame (empty with ``sim_channels`` off)."""
-    sim = env.unwrapped._env.env.sim
+    sim = libero_task_env(env.unwrapped).sim
     size = config.image_size
     views = []
-    with CameraRenderer(sim.model._model, size, size) if config.sim_channels else contextlib.nullcontext() as renderer:
+    with CameraRenderer(mujoco_model(sim), size, size) if config.sim_channels else contextlib.nullcontext() as renderer:
         for t in range(config.episode_length):
             action = controller(t, np.asarray(obs["robot_state"]["eef"]["pos"]))
             if renderer is not None:
-                views.append(renderer.render(sim.data._data, list(CAMERAS)))
+                views.append(renderer.render(mujoco_data(sim), list(CAMERAS)))
             frame = {key: policy_image(obs["pixels"][RAW_KEYS[cam]]) for cam, key in CAMERAS.items()}
             frame |= {"observation.state": policy_state(obs["robot_state"]), "action": action, "task": task}
             dataset.add_frame(frame)
@@ -206,11 +206,9 @@ def record_episode(env, obs: dict, controller, dataset, task: str, config: Liber
 
 def record_libero_dataset(config: LiberoRecordConfig):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.envs.libero import _get_suite
-
     from .. import envs  # noqa: F401  (LIBERO offline set-up)
 
-    suite = _get_suite(config.env.task)
+    suite = libero_suite(config.env.task)
     task_ids = config.env.task_ids or [0]
     unknown = [t for t in task_ids if not 0 <= t < len(suite.tasks)]
     if unknown:
@@ -229,7 +227,7 @@ def record_libero_dataset(config: LiberoRecordConfig):
             init_state = config.first_init_state + episode
             env.unwrapped.init_state_id = init_state
             obs, _ = env.reset(seed=config.seed + init_state)
-            libero = env.unwrapped._env.env  # after the reset: the layout dimension builds a new model
+            libero = libero_task_env(env.unwrapped)  # after the reset: the layout dimension builds a new model
             task = env.get_wrapper_attr("task_description")  # the language dimension's paraphrase
             if config.controller == "scripted":
                 controller = GraspScript(libero, config.episode_length, config.seed + init_state)
@@ -241,7 +239,7 @@ def record_libero_dataset(config: LiberoRecordConfig):
             if config.sim_channels:
                 first = dataset.meta.total_frames - len(views)
                 write_sim_episode(config.output_dir, episode, first, views, list(CAMERAS.values()),
-                                  image_flip=IMAGE_FLIP, geom_bodies=geom_bodies(libero.sim.model._model))
+                                  image_flip=IMAGE_FLIP, geom_bodies=geom_bodies(mujoco_model(libero.sim)))
     finally:
         for env in libero_envs.values():
             env.close()

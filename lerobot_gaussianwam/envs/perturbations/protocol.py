@@ -19,6 +19,17 @@ import gymnasium as gym
 import numpy as np
 
 from ...files import atomic_write_bytes
+from ...lerobot_internals import (
+    build_libero_env,
+    format_libero_observation,
+    libero_init_states,
+    libero_render_env,
+    libero_scene_file,
+    libero_task_env,
+    set_libero_init_states,
+    set_libero_scene_file,
+)
+from ..robosuite_internals import fresh_observations, mujoco_data, mujoco_model
 from ..distractors import Distractor, JointLayout, carry_init_states, footprint_radii, with_distractors
 
 MAX_LEVEL = 5
@@ -45,9 +56,9 @@ class CleanScene:
     def of(cls, libero) -> CleanScene:
         from libero.libero.envs.bddl_utils import robosuite_parse_problem
 
-        sim = libero._env.env.sim
-        return cls(libero._task_bddl_file, libero._init_states, JointLayout.of(sim.model._model),
-                   robosuite_parse_problem(libero._task_bddl_file), footprint_radii(sim.model._model, sim.data._data))
+        sim, bddl_file = libero_task_env(libero).sim, libero_scene_file(libero)
+        return cls(bddl_file, libero_init_states(libero), JointLayout.of(mujoco_model(sim)),
+                   robosuite_parse_problem(bddl_file), footprint_radii(mujoco_model(sim), mujoco_data(sim)))
 
 
 class LiberoPerturbation(gym.Wrapper):
@@ -74,7 +85,7 @@ class LiberoPerturbation(gym.Wrapper):
 
     @property
     def sim(self):
-        return self.libero._env.env.sim
+        return libero_task_env(self.libero).sim
 
     # -- the reset protocol
 
@@ -95,10 +106,10 @@ class LiberoPerturbation(gym.Wrapper):
             self.sim.forward()
         raw = None
         for _ in range(settle_steps):
-            raw, _, _, _ = self.libero._env.step(dummy_action())
+            raw, _, _, _ = libero_render_env(self.libero).step(dummy_action())
         if raw is None:
-            raw = self.libero._env.env._get_observations(force_update=True)
-        return self.observation(self.libero._format_raw_obs(raw)), info
+            raw = fresh_observations(libero_task_env(self.libero))
+        return self.observation(format_libero_observation(self.libero, raw)), info
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
@@ -133,14 +144,14 @@ class LiberoPerturbation(gym.Wrapper):
     def clean_scene(self) -> CleanScene:
         inner = self.libero
         if getattr(inner, "_perturbation_clean_scene", None) is None:
-            inner._ensure_env()
+            build_libero_env(inner)
             inner._perturbation_clean_scene = CleanScene.of(inner)
         return inner._perturbation_clean_scene
 
     def _build_scene(self, added: list[Distractor]) -> None:
         inner, clean = self.libero, self.clean_scene
         if not added:
-            if inner._task_bddl_file != clean.bddl_file:
+            if libero_scene_file(inner) != clean.bddl_file:
                 self._rebuild(clean.bddl_file, added)
             return
         text = with_distractors(Path(clean.bddl_file).read_text(), added)
@@ -161,13 +172,13 @@ class LiberoPerturbation(gym.Wrapper):
     def _rebuild(self, bddl_file: str, added: list[Distractor]) -> None:
         inner, clean = self.libero, self.clean_scene
         inner.close()
-        inner._task_bddl_file = bddl_file
-        inner._ensure_env()
-        inner._init_states = clean.init_states
+        set_libero_scene_file(inner, bddl_file)
+        build_libero_env(inner)
+        set_libero_init_states(inner, clean.init_states)
         if added and clean.init_states is not None:
-            sim = inner._env.env.sim
-            inner._init_states = carry_init_states(clean.init_states, clean.joints, JointLayout.of(sim.model._model),
-                                                   sim.get_state().flatten())
+            sim = libero_task_env(inner).sim
+            set_libero_init_states(inner, carry_init_states(clean.init_states, clean.joints, JointLayout.of(mujoco_model(sim)),
+                                                            sim.get_state().flatten()))
         if not inner.hard_reset:
             # LIBERO's first soft reset after a build settles differently from the later ones
             # (which a freshly made env's user sees from its second episode on): spend it here.

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ...lerobot_internals import libero_render_env
 from .protocol import LiberoPerturbation
 
 class RobotInitPerturbation(LiberoPerturbation):
@@ -23,6 +24,6 @@ class RobotInitPerturbation(LiberoPerturbation):
                 data.qvel[int(model.jnt_dofadr[j])] = 0.0
         sim.forward()
         # The controller must hold the pose it now finds, not pull back to its old goal.
-        for robot in self.libero._env.robots:
+        for robot in libero_render_env(self.libero).robots:
             robot.controller.update(force=True)
             robot.controller.reset_goal()

@@ -1,0 +1,38 @@
+"""The private names of the pinned lerobot and robosuite the package reaches (through
+lerobot_internals.py and envs/robosuite_internals.py) are all there: when a new version
+moves one, this fails naming it."""
+
+import importlib
+
+import lerobot_gaussianwam  # noqa: F401  (LIBERO offline set-up)
+from lerobot_gaussianwam.lerobot_internals import LEROBOT_PRIVATE_NAMES, LIBERO_ENV_PRIVATE_ATTRIBUTES, libero_suite
+
+
+def test_the_private_names_of_lerobot_this_package_reaches_exist():
+    missing = []
+    for module_name, owner, attribute in LEROBOT_PRIVATE_NAMES:
+        module = importlib.import_module(module_name)
+        holder = module if owner is None else getattr(module, owner, None)
+        if holder is None or not hasattr(holder, attribute):
+            missing.append(f"{module_name}.{owner + '.' if owner else ''}{attribute}")
+    assert not missing, f"lerobot no longer has {missing}: mend lerobot_gaussianwam/lerobot_internals.py"
+
+
+def test_a_libero_env_has_the_attributes_the_wrappers_reach_and_robosuite_its_raw_mujoco():
+    import mujoco
+    from lerobot.envs.libero import LiberoEnv
+
+    from lerobot_gaussianwam.envs.robosuite_internals import fresh_observations, mujoco_data, mujoco_model
+    from lerobot_gaussianwam.lerobot_internals import build_libero_env, libero_task_env
+
+    env = LiberoEnv(libero_suite("libero_object"), 0, "libero_object", obs_type="pixels_agent_pos",
+                    observation_width=32, observation_height=32)
+    try:
+        missing = [a for a in LIBERO_ENV_PRIVATE_ATTRIBUTES if not hasattr(env, a)]
+        assert not missing, f"lerobot's LiberoEnv no longer has {missing}: mend lerobot_gaussianwam/lerobot_internals.py"
+        build_libero_env(env)
+        sim = libero_task_env(env).sim
+        assert isinstance(mujoco_model(sim), mujoco.MjModel) and isinstance(mujoco_data(sim), mujoco.MjData)
+        assert "robot0_eef_pos" in fresh_observations(libero_task_env(env))
+    finally:
+        env.close()
