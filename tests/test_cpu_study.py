@@ -29,8 +29,10 @@ def study(tmp_path_factory):
 def test_every_stage_runs_and_the_report_holds_each_arms_measurements(study):
     root, _, run = study
     report = (root / "doc" / "study.md").read_text()
-    for section in ("## Training", "## Depth probe", "## Open-loop action error", "## Closed loop", "## Wall time"):
+    for section in ("## Training", "## Depth probe", "## Open-loop action error", "## Closed loop", "## Reading",
+                    "## Wall time"):
         assert section in report
+    assert "- FastWAM + GaussianWAM - FastWAM, layer 2 depth-probe R^2: " in report  # paired by seed
     for arm in ("| FastWAM |", "| FastWAM + GaussianWAM |"):
         assert report.count(arm) == 3  # training, probe and open-loop tables
     assert (root / "doc" / "study" / "tsne.png").stat().st_size > 10_000

@@ -191,6 +191,86 @@ def closed_loop_section(config, closed: dict) -> str:
     )
 
 
+VISUAL_DIMENSIONS = ("camera", "light", "background", "noise")  # change the images only, not the state
+
+
+def _paired(config, models: dict, arm: str, value) -> list[float]:
+    """value(arm) - value(baseline) per seed that both have (same data, same seeds)."""
+    return [value(models[f"{arm}_seed{s}"]) - value(models[f"{BASELINE}_seed{s}"]) for s in config.seeds
+            if f"{arm}_seed{s}" in models and f"{BASELINE}_seed{s}" in models]
+
+
+def _half_range(values: list[float]) -> float:
+    return (max(values) - min(values)) / 2 if len(values) > 1 else float("nan")
+
+
+def _final_terms(log: Path) -> dict[str, float]:
+    """The distillation terms lerobot-train logged last (loss_sem, loss_depth, loss_alpha)."""
+    import re
+
+    text = log.read_text() if log.is_file() else ""
+    return {name: float(values[-1]) for name in ("loss_sem", "loss_depth", "loss_alpha")
+            if (values := re.findall(rf"\b{name}:([0-9.eE+-]+)", text))}
+
+
+def reading_section(config, stage: dict, logs: Path) -> str:
+    """The differences to the undistilled arm, next to the spread between its own seeds:
+    what the numbers above say, computed, with nothing chosen by hand."""
+    from .study import ARM_NAMES
+
+    if BASELINE not in config.arms:
+        return ""
+    lines = []
+    last = str(config.probe_layers[-1])
+    if stage["probe"]:
+        models = stage["probe"]["models"]
+        for key, name in (("r2", "depth-probe R^2"), ("knn_class_accuracy", "k-NN class accuracy")):
+            spread_base = _half_range(_by_arm(config, models, lambda m, key=key: m["layers"][last][key])[BASELINE])
+            for arm in config.arms:
+                if arm != BASELINE:
+                    deltas = _paired(config, models, arm, lambda m, key=key: m["layers"][last][key])
+                    if deltas:
+                        lines.append(f"- {ARM_NAMES[arm]} - FastWAM, layer {last} {name}: "
+                                     f"{', '.join(f'{d:+.3f}' for d in deltas)} (seeds {config.seeds}); FastWAM's own "
+                                     f"seeds differ by ±{spread_base:.3f}.")
+    if stage["open_loop"]:
+        models = stage["open_loop"]["models"]
+        visual = [d for d in VISUAL_DIMENSIONS if d in config.dimensions]
+
+        def shift(result: dict) -> float:  # the largest relative change of the error under an image-only dimension
+            clean = statistics.fmean(result["clean_0"])
+            return max(abs(statistics.fmean(result[f"{d}_{level}"]) - clean) / clean for d in visual for level in config.levels)
+
+        if visual:
+            worst = max(shift(m) for m in models.values())
+            line = (f"- Under the image-only dimensions ({', '.join(visual)}) no policy's open-loop error moves by "
+                    f"more than {100 * worst:.2f}% of its clean error at any level")
+            if worst < 0.01:
+                line += ": the policies hardly act on what they see, so these columns cannot separate the arms"
+            lines.append(line + ".")
+    if stage["train"]:
+        seed = config.seeds[0]
+        terms = {arm: _final_terms(logs / f"train_{arm}_seed{seed}.log") for arm in config.arms if arm != BASELINE}
+        for arm, values in terms.items():
+            losses = stage["train"]["losses"].get(f"{arm}_seed{seed}", [])
+            if values and losses:
+                weighted = (config_lambda("lambda_sem") * values.get("loss_sem", 0.0) + config_lambda("lambda_depth")
+                            * values.get("loss_depth", 0.0) + config_lambda("lambda_alpha") * values.get("loss_alpha", 0.0))
+                listed = ", ".join(f"{k} {v:.3f}" for k, v in values.items())
+                lines.append(f"- {ARM_NAMES[arm]}, seed {seed}, last logged distillation terms: {listed}; weighted by "
+                             f"the paper's lambdas they add {weighted:.4f} to a logged training loss of {losses[-1]:.3f}.")
+    if not lines:
+        return ""
+    return "## Reading\n\nComputed from the tables above:\n\n" + "\n".join(lines) + "\n"
+
+
+def config_lambda(name: str) -> float:
+    """The paper's default weight (the study trains at the defaults)."""
+    from ..distillation.config import DistillationConfig
+
+    return float(getattr(DistillationConfig, name))
+
+
 def write_report(config, paths) -> Path:
     report = Path(config.report)
     figures = report.with_suffix("")
@@ -223,6 +303,7 @@ def write_report(config, paths) -> Path:
         parts.append(open_loop_section(config, stage["open_loop"], relative / figure.name))
     if stage["closed_loop"]:
         parts.append(closed_loop_section(config, stage["closed_loop"]))
+    parts.append(reading_section(config, stage, paths.root / "logs"))
     timing = [[name, f"{value['seconds'] / 60:.1f}"] for name, value in stage.items() if value]
     total = sum(value["seconds"] for value in stage.values() if value)
     parts.append("## Wall time\n\nOn the 2-core CPU that ran it, minutes per stage (a resumed stage counts its "
