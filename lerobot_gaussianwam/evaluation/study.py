@@ -95,7 +95,8 @@ class StudyConfig:
     tsne_tokens: int = 1500
     open_loop_stride: int = 4
     closed_loop_task_ids: list[int] = field(default_factory=lambda: [0])
-    closed_loop_dimensions: list[str] = field(default_factory=lambda: ["clean", *PERTURBED])
+    # each cell costs about two minutes here (env build and teardown around a 12-s rollout)
+    closed_loop_dimensions: list[str] = field(default_factory=lambda: ["clean", "camera"])
     closed_loop_level: int = 3
     closed_loop_episode_length: int = 96
     closed_loop_seeds: list[int] = field(default_factory=lambda: [0])  # which training seeds' policies run
