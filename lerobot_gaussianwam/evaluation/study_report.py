@@ -105,10 +105,10 @@ def open_loop_section(config, open_loop: dict, figure: Path | None) -> str:
         rows.append(row)
     text = (
         "## Open-loop action error under perturbation\n\n"
-        f"Mean absolute error of each policy's {config.episode_length}-step-episode action chunks (all chunk steps "
-        f"that the episode still has, all 7 action dimensions, actions in [-1, 1]) against the scripted controller's "
-        f"recorded actions, at every {config.open_loop_stride}th frame of the {config.heldout_episodes} held-out "
-        f"episodes; the perturbed columns average levels {config.levels}, each recorded from the same init states "
+        "Mean absolute error of each policy's action chunk (every step of it that the episode still has, all 7 "
+        "action dimensions, actions in [-1, 1]) against the scripted controller's recorded actions, at every "
+        f"{config.open_loop_stride}th frame of the {config.heldout_episodes} held-out {config.episode_length}-step "
+        "episodes; the perturbed columns average levels {config.levels}, each recorded from the same init states "
         "and controller seeds. Lower is better. Mean ±half-range over seeds.\n\n" + _table(header, rows)
     )
     if figure is not None:
@@ -157,7 +157,8 @@ def tsne_figure(config, results_dir: Path, vocabulary: list[str], path: Path) ->
         points = TSNE(n_components=2, perplexity=30, init="pca", random_state=0).fit_transform(saved["tokens"].numpy())
         for label in sorted(set(saved["classes"].tolist())):
             chosen = (saved["classes"] == label).numpy()
-            ax.scatter(points[chosen, 0], points[chosen, 1], s=3, color=cmap(label % 20), label=vocabulary[label])
+            colour = cmap((2 * label) % 20 + (label // 10) % 2)  # tab20's ten dark colours, then its light ones
+            ax.scatter(points[chosen, 0], points[chosen, 1], s=3, color=colour, label=vocabulary[label])
         ax.set_title(f"{ARM_NAMES[arm]} (layer {saved['layer']})", fontsize=8)
         ax.set_xticks([])
         ax.set_yticks([])
