@@ -95,7 +95,7 @@ class StudyConfig:
     tsne_tokens: int = 1500
     open_loop_stride: int = 4
     closed_loop_task_ids: list[int] = field(default_factory=lambda: [0])
-    # each cell costs about two minutes here (env build and teardown around a 12-s rollout)
+    # two cells by default, for the study's ~90-minute budget; the other dimensions are flags away
     closed_loop_dimensions: list[str] = field(default_factory=lambda: ["clean", "camera"])
     closed_loop_level: int = 3
     closed_loop_episode_length: int = 96
