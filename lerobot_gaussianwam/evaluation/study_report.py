@@ -285,7 +285,7 @@ def write_report(config, paths) -> Path:
         "fixed before the run (`settings.json` of the output directory) and are the same for every arm.\n\n"
         f"```\n{command_line(config)}\n```\n\n"
         "Model: the tiny FastWAM preset (`--policy.preset=tiny`: video and action experts of 2 layers, hidden 32, "
-        "seeded small Wan VAE and text encoder), the one size that trains at about a second a step on 2 CPU cores. "
+        "seeded small Wan VAE and text encoder), the one size that trains at about 1.4 s a step at batch 4 on 2 CPU cores. "
         "Targets: the simulator teacher (exact depth and cameras, segmentation codes as semantics), fitted "
         f"{config.fit_steps} steps. Arms differ only in their distillation flags (`ARMS` in "
         "`lerobot_gaussianwam/evaluation/study.py`).\n\n"
