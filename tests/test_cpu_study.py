@@ -37,7 +37,8 @@ def test_every_stage_runs_and_the_report_holds_each_arms_measurements(study):
         assert report.count(arm) == 3  # training, probe and open-loop tables
     assert (root / "doc" / "study" / "tsne.png").stat().st_size > 10_000
     assert (root / "doc" / "study" / "open_loop.png").stat().st_size > 10_000
-    assert "python eval/cpu_study.py --task_ids='[0]'" in report  # the command that reruns it
+    assert f"python eval/cpu_study.py --output_dir={root / 'out'} --report={root / 'doc' / 'study.md'} '--task_ids=[0]' " \
+        "--train_episodes=2" in report  # the command that reruns it
 
 
 def test_the_measurements_are_finite_and_in_their_ranges(study):
