@@ -25,10 +25,8 @@ runs a subset (e.g. ``--stages=[teacher]`` for the teacher figure alone).
 from __future__ import annotations
 
 import json
-import os
 import shlex
 import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +34,7 @@ from pathlib import Path
 import draccus
 import torch
 
+from .commands import installed_command, offline_environment
 from .config_errors import ConfigError
 from .evaluation.results import EpisodeResult, markdown_table, success_table
 from .files import atomic_write_bytes
@@ -136,30 +135,26 @@ class Paths:
         self.table = root / "table.md"
 
 
-def _command(name: str) -> str:
-    return str(Path(sys.executable).parent / name)
-
-
 def stage_commands(config: DemoConfig, paths: Paths) -> dict[str, list[list[str]]]:
     """Each stage's command lines, as a user would type them."""
     policy = ["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"]
     env = [f"--env.task={SUITE}", "--env.task_ids=[0]", f"--env.episode_length={config.eval_episode_length}",
            f"--env.observation_height={config.camera_size}", f"--env.observation_width={config.camera_size}"]
-    evaluate = [_command("lerobot-eval"), f"--policy.path={paths.checkpoint}", "--policy.device=cpu", *env,
+    evaluate = [installed_command("lerobot-eval"), f"--policy.path={paths.checkpoint}", "--policy.device=cpu", *env,
                 "--eval.n_episodes=1", "--eval.batch_size=1", f"--seed={config.seed}"]
     return {
-        "record": [[_command("lerobot-gaussianwam-record"), f"--env.task={SUITE}", "--env.task_ids=[0]",
+        "record": [[installed_command("lerobot-gaussianwam-record"), f"--env.task={SUITE}", "--env.task_ids=[0]",
                     f"--num_episodes={config.episodes}", f"--episode_length={config.episode_length}",
                     f"--image_size={config.camera_size}", f"--repo_id={REPO_ID}", f"--seed={config.seed}",
                     f"--output_dir={paths.dataset}"]],
-        "precompute": [[_command("lerobot-gaussianwam-precompute"), f"--dataset.repo_id={REPO_ID}",
+        "precompute": [[installed_command("lerobot-gaussianwam-precompute"), f"--dataset.repo_id={REPO_ID}",
                         f"--dataset.root={paths.dataset}", *policy, f"--teacher.fit.optim.steps={config.fit_steps}",
                         "--batch_size=8"]],
-        "train": [[_command("lerobot-train"), *policy, f"--dataset.repo_id={REPO_ID}", f"--dataset.root={paths.dataset}",
+        "train": [[installed_command("lerobot-train"), *policy, f"--dataset.repo_id={REPO_ID}", f"--dataset.root={paths.dataset}",
                    f"--steps={config.train_steps}", f"--batch_size={config.batch_size}", "--policy.device=cpu",
                    "--policy.push_to_hub=false", f"--output_dir={paths.train}", f"--log_freq={max(1, config.train_steps // 10)}",
                    f"--save_freq={config.train_steps}", "--num_workers=0", "--wandb.enable=false", f"--seed={config.seed}"]],
-        "export": [[_command("lerobot-gaussianwam-export"), f"--policy.path={paths.checkpoint}", f"--output_dir={paths.export}"]],
+        "export": [[installed_command("lerobot-gaussianwam-export"), f"--policy.path={paths.checkpoint}", f"--output_dir={paths.export}"]],
         "evaluate": [
             [*evaluate, "--env.type=libero", f"--output_dir={paths.eval / 'clean'}"],
             [*evaluate, "--env.type=libero_perturbed", f"--env.perturbation={config.perturbation}",
@@ -168,10 +163,10 @@ def stage_commands(config: DemoConfig, paths: Paths) -> dict[str, list[list[str]
     }
 
 
-def run_stage_command(command: list[str], cwd: Path) -> None:
+def run_stageinstalled_command(command: list[str], cwd: Path) -> None:
     """Run one command line with its output shown as it comes; a failure stops the demo."""
     print("$ " + shlex.join(command), flush=True)
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}  # the demo needs nothing from the Hub
+    env = offline_environment()
     result = subprocess.run(command, cwd=cwd, env=env)
     if result.returncode != 0:
         raise SystemExit(f"lerobot-gaussianwam-demo: {Path(command[0]).name} failed (exit {result.returncode})")
@@ -202,7 +197,7 @@ def run_pipeline(config: DemoConfig) -> dict[str, Path]:
             run_teacher_figure(config)
         else:
             for command in commands[stage]:
-                run_stage_command(command, cwd=paths.root)
+                run_stageinstalled_command(command, cwd=paths.root)
         seconds[stage] = time.perf_counter() - start
     outputs = {
         "teacher figure": paths.root / "teacher.png",

@@ -26,18 +26,17 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
 import shlex
 import shutil
 import subprocess
-import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
 
+from ..commands import installed_command, offline_environment
 from ..config_errors import ConfigError
 from ..envs.perturbations import MAX_LEVEL
 from ..files import atomic_write_bytes
@@ -158,14 +157,10 @@ def read_json(path: Path):
     return json.loads(path.read_text())
 
 
-def _command(name: str) -> str:
-    return str(Path(sys.executable).parent / name)
-
-
-def run_command(command: list[str], log: Path) -> None:
+def runinstalled_command(command: list[str], log: Path) -> None:
     """Run one command line offline, its output to ``log``; a failure shows the log's end."""
     print("$ " + shlex.join(command), flush=True)
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    env = offline_environment()
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "w") as out:
         result = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT, env=env)
@@ -208,7 +203,7 @@ def precompute(config: StudyConfig, paths: Layout) -> dict:
     for name, root in (("train", paths.train_data), ("heldout", paths.heldout)):
         if (root / "gaussian_cache" / "manifest.json").is_file():
             continue
-        run_command([_command("lerobot-gaussianwam-precompute"), f"--dataset.repo_id={REPO_ID}", f"--dataset.root={root}",
+        runinstalled_command([installed_command("lerobot-gaussianwam-precompute"), f"--dataset.repo_id={REPO_ID}", f"--dataset.root={root}",
                      *POLICY, "--direct_2d=true", f"--teacher.fit.optim.steps={config.fit_steps}", "--batch_size=16",
                      "--report_frames=2"], paths.root / "logs" / f"precompute_{name}.log")
     return {}
@@ -225,7 +220,7 @@ def train(config: StudyConfig, paths: Layout) -> dict:
             log = paths.root / "logs" / f"train_{name}.log"
             if not (paths.checkpoint(arm, seed) / "model.safetensors").is_file():
                 shutil.rmtree(paths.run(arm, seed), ignore_errors=True)  # an interrupted run starts again
-                run_command([_command("lerobot-train"), *POLICY, *ARMS[arm], f"--dataset.repo_id={REPO_ID}",
+                runinstalled_command([installed_command("lerobot-train"), *POLICY, *ARMS[arm], f"--dataset.repo_id={REPO_ID}",
                              f"--dataset.root={paths.train_data}", f"--steps={config.steps}",
                              f"--batch_size={config.batch_size}", "--policy.device=cpu", "--policy.push_to_hub=false",
                              f"--output_dir={paths.run(arm, seed)}", f"--log_freq={max(1, config.steps // 20)}",
