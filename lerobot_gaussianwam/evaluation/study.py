@@ -324,21 +324,41 @@ def token_features(policy, preprocessor, dataset, indices: list[int], layers: li
     return {layer: torch.cat(chunks) for layer, chunks in parts.items()}
 
 
-def probe_one(config: StudyConfig, paths: Layout, arm: str, seed: int, vocabulary: list[str]) -> dict:
-    from ..cache import GaussianCache
-    from .probes import balanced_subsample, depth_probe, knn_accuracy, token_classes
+def probe_sets(config: StudyConfig, paths: Layout) -> dict[str, tuple[Path, int]]:
+    """The probe's two sets: (dataset root, frame stride) of the training and held-out frames."""
+    return {"train": (paths.train_data, config.probe_train_stride), "heldout": (paths.heldout, config.probe_heldout_stride)}
 
-    policy, preprocessor, _ = load_policy(paths.checkpoint(arm, seed))
-    layout = policy.config.token_layout
-    layers = [layer - 1 for layer in config.probe_layers]
-    sets = {}
-    for name, root, stride in (("train", paths.train_data, config.probe_train_stride), ("heldout", paths.heldout, config.probe_heldout_stride)):
-        dataset = load_dataset(root, policy.config)
-        indices = list(range(0, dataset.num_frames, stride))
-        tokens = token_features(policy, preprocessor, dataset, indices, layers)
+
+def probe_targets(config: StudyConfig, paths: Layout, layout, vocabulary: list[str]) -> dict[str, tuple]:
+    """What the probe scores tokens against, per set: the frame indices, the simulator's depth on
+    the token grid and where it is valid (the direct 2D maps of the set's cache), and each token's
+    object class. The same for every model, so computed once."""
+    from ..cache import GaussianCache
+    from .probes import token_classes
+
+    targets = {}
+    for name, (root, stride) in probe_sets(config, paths).items():
+        indices = list(range(0, load_dataset(root).num_frames, stride))
         direct = GaussianCache(root / "gaussian_cache").lookup(torch.tensor(indices), direct=True)
         classes = token_classes(class_maps(root, indices, list(layout.cameras), vocabulary), layout, len(vocabulary))
-        sets[name] = (tokens, direct["depth"], direct["valid"] & (direct["depth"] > 0), classes)
+        targets[name] = (indices, direct["depth"], direct["valid"] & (direct["depth"] > 0), classes)
+    return targets
+
+
+def probe_one(config: StudyConfig, paths: Layout, arm: str, seed: int, vocabulary: list[str], shared: dict) -> dict:
+    """One model's probe scores. ``shared`` keeps what every model's probe reads the same
+    (the targets, the datasets with the policy's frame offsets) across calls."""
+    from .probes import balanced_subsample, depth_probe, knn_accuracy
+
+    policy, preprocessor, _ = load_policy(paths.checkpoint(arm, seed))
+    if "targets" not in shared:
+        shared["targets"] = probe_targets(config, paths, policy.config.token_layout, vocabulary)
+        shared["datasets"] = {name: load_dataset(root, policy.config) for name, (root, _) in probe_sets(config, paths).items()}
+    layers = [layer - 1 for layer in config.probe_layers]
+    sets = {}
+    for name, (indices, depth, valid, classes) in shared["targets"].items():
+        tokens = token_features(policy, preprocessor, shared["datasets"][name], indices, layers)
+        sets[name] = (tokens, depth, valid, classes)
     result = {"layers": {}}
     for layer in layers:
         (train_tokens, train_depth, train_valid, train_classes) = sets["train"]
@@ -364,13 +384,13 @@ def probe_one(config: StudyConfig, paths: Layout, arm: str, seed: int, vocabular
 
 def probe(config: StudyConfig, paths: Layout) -> dict:
     vocabulary = class_vocabulary([paths.train_data, paths.heldout])
-    results = {}
+    results, shared = {}, {}
     for arm in config.arms:
         for seed in config.seeds:
             path = paths.result("probe", f"{arm}_seed{seed}")
             if not path.is_file():
                 print(f"probing {arm} seed {seed}", flush=True)
-                write_json(path, probe_one(config, paths, arm, seed, vocabulary))
+                write_json(path, probe_one(config, paths, arm, seed, vocabulary, shared))
             results[f"{arm}_seed{seed}"] = read_json(path)
     return {"vocabulary": vocabulary, "models": results}
 
@@ -385,7 +405,7 @@ def conditions(config: StudyConfig) -> list[tuple[str, int]]:
 def open_loop(config: StudyConfig, paths: Layout) -> dict:
     from .open_loop import open_loop_errors
 
-    results = {}
+    results, datasets = {}, {}  # each recording loaded once for every model
     for arm in config.arms:
         for seed in config.seeds:
             path = paths.result("open_loop", f"{arm}_seed{seed}")
@@ -396,7 +416,9 @@ def open_loop(config: StudyConfig, paths: Layout) -> dict:
                 policy, preprocessor, postprocessor = load_policy(paths.checkpoint(arm, seed))
                 for dimension, level in todo:
                     root = paths.heldout if dimension == "clean" else paths.perturbed(dimension, level)
-                    errors = open_loop_errors(policy, preprocessor, postprocessor, load_dataset(root),
+                    if root not in datasets:
+                        datasets[root] = load_dataset(root)
+                    errors = open_loop_errors(policy, preprocessor, postprocessor, datasets[root],
                                               config.open_loop_stride, seed=seed)
                     done[f"{dimension}_{level}"] = [e.error for e in errors]
                     write_json(path, done)  # after every recording: an interrupted run keeps them
