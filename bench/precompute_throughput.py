@@ -16,7 +16,7 @@ from pathlib import Path
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
 from lerobot_gaussianwam.precompute import DatasetArgs, PrecomputeConfig, TeacherArgs, print_summary, run_precompute
 from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
-from lerobot_gaussianwam.teacher.config import TeacherConfig
+from lerobot_gaussianwam.gaussian_field.config import TeacherConfig
 
 
 def main() -> None:

@@ -16,8 +16,8 @@ from tqdm import tqdm
 
 from lerobot_gaussianwam.cache import CacheManifest, save_manifest, shard_tensors, write_shard
 from lerobot_gaussianwam.distillation.processor import GaussianTargetsStep
-from lerobot_gaussianwam.teacher.layout import TokenLayout, layout_dict
-from lerobot_gaussianwam.teacher.targets import TargetMaps
+from lerobot_gaussianwam.gaussian_field.layout import TokenLayout, layout_dict
+from lerobot_gaussianwam.gaussian_field.targets import TargetMaps
 
 
 def write_synthetic_cache(

@@ -16,8 +16,8 @@ import torch
 
 from lerobot_gaussianwam.sim.mujoco_cameras import CameraRenderer
 from lerobot_gaussianwam.sim.tabletop import CAMERAS, make_tabletop
-from lerobot_gaussianwam.teacher.config import TeacherConfig
-from lerobot_gaussianwam.teacher.pipeline import GaussianTeacher
+from lerobot_gaussianwam.gaussian_field.config import TeacherConfig
+from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
 from lerobot_gaussianwam.teachers.sim import sim_teacher_inputs
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import draccus
 
 from lerobot_gaussianwam.config_errors import ConfigError
-from lerobot_gaussianwam.evaluation.results import (
+from lerobot_gaussianwam.benchmark.results import (
     ResultLog,
     dimension_sources,
     markdown_table,

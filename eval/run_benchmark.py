@@ -23,8 +23,8 @@ import draccus
 
 from lerobot_gaussianwam.config_errors import ConfigError
 from lerobot_gaussianwam.envs.libero_setup import LiberoPlusUnavailable
-from lerobot_gaussianwam.evaluation.results import markdown_table
-from lerobot_gaussianwam.evaluation.runner import BenchmarkConfig, run_benchmark
+from lerobot_gaussianwam.benchmark.results import markdown_table
+from lerobot_gaussianwam.benchmark.runner import BenchmarkConfig, run_benchmark
 
 
 def main(argv: list[str] | None = None) -> None:

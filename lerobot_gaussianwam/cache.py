@@ -48,8 +48,8 @@ from safetensors.torch import save
 from torch import Tensor
 
 from .files import atomic_write_bytes
-from .teacher.layout import TokenLayout, layout_dict, layout_from_dict
-from .teacher.targets import TargetMaps
+from .gaussian_field.layout import TokenLayout, layout_dict, layout_from_dict
+from .gaussian_field.targets import TargetMaps
 
 MANIFEST = "manifest.json"
 # 2: one record per frame; direct 2D maps optional (manifest.direct_2d); the layout records its camera order.

@@ -36,14 +36,14 @@ import torch
 
 from .commands import installed_command, offline_environment
 from .config_errors import ConfigError
-from .evaluation.results import EpisodeResult, markdown_table, success_table
+from .benchmark.results import EpisodeResult, markdown_table, success_table
 from .files import atomic_write_bytes
 from .policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import fastwam_layout
 from .report.figures import save_teacher_figure
 from .sim.mujoco_cameras import CameraRenderer
 from .sim.tabletop import CAMERAS, make_tabletop
-from .teacher.config import TeacherConfig
-from .teacher.pipeline import GaussianTeacher, TeacherResult
+from .gaussian_field.config import TeacherConfig
+from .gaussian_field.pipeline import GaussianTeacher, TeacherResult
 from .teachers.sim import sim_teacher_inputs
 
 STAGES = ("teacher", "record", "precompute", "train", "export", "evaluate")

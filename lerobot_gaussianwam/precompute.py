@@ -34,10 +34,10 @@ from .config_errors import ConfigError
 from .distillation.config import DistillationConfig, configured_for_dataset
 from .files import atomic_write_bytes
 from .report.figures import save_teacher_figure
-from .teacher.config import TeacherConfig
-from .teacher.layout import TokenLayout, layout_dict
-from .teacher.pipeline import GaussianTeacher, TeacherResult
-from .teacher.targets import TargetMaps
+from .gaussian_field.config import TeacherConfig
+from .gaussian_field.layout import TokenLayout, layout_dict
+from .gaussian_field.pipeline import GaussianTeacher, TeacherResult
+from .gaussian_field.targets import TargetMaps
 from .teachers import clip as clip_teacher
 from .teachers import sim as sim_teacher
 from .teachers import vggt as vggt_teacher

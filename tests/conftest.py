@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from lerobot_gaussianwam.teacher.config import TeacherConfig
+from lerobot_gaussianwam.gaussian_field.config import TeacherConfig
 
 
 def look_at_extrinsics(position, target, up=(0.0, 0.0, 1.0)) -> torch.Tensor:  # [3, 4] OpenCV camera-from-world

@@ -5,8 +5,8 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_gaussianwam.evaluation.results import ResultLog
-from lerobot_gaussianwam.evaluation.runner import BenchmarkConfig, PolicyRunner, run_benchmark
+from lerobot_gaussianwam.benchmark.results import ResultLog
+from lerobot_gaussianwam.benchmark.runner import BenchmarkConfig, PolicyRunner, run_benchmark
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from conftest import look_at_extrinsics, pinhole
-from lerobot_gaussianwam.teacher.cameras import (
+from lerobot_gaussianwam.gaussian_field.cameras import (
     backproject_depth,
     camera_centers,
     check_cameras,
@@ -13,7 +13,7 @@ from lerobot_gaussianwam.teacher.cameras import (
     resize_to_grid,
     world_to_camera,
 )
-from lerobot_gaussianwam.teacher.config import GeometryMaskConfig
+from lerobot_gaussianwam.gaussian_field.config import GeometryMaskConfig
 
 
 def test_backproject_then_project_returns_cell_centres():

@@ -1,7 +1,7 @@
 import pytest
 
 from lerobot_gaussianwam.config_errors import ConfigError
-from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
+from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, TeacherConfig
 
 
 def test_defaults_are_the_papers_values():

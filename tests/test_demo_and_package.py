@@ -10,7 +10,7 @@ import pytest
 
 from lerobot_gaussianwam.config_errors import ConfigError
 from lerobot_gaussianwam.demo import DemoConfig, run_pipeline, run_teacher_figure
-from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
+from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, TeacherConfig
 
 
 def test_demo_writes_the_teacher_figure(tmp_path, capsys):

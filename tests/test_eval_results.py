@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_gaussianwam.evaluation.results import (
+from lerobot_gaussianwam.benchmark.results import (
     EpisodeResult,
     ResultLog,
     dimension_sources,

@@ -1,8 +1,8 @@
 import pytest
 import torch
 
-from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
-from lerobot_gaussianwam.teacher.pipeline import GaussianTeacher
+from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, TeacherConfig
+from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
 from lerobot_gaussianwam.teachers.sim import sim_teacher_inputs
 
 

@@ -2,8 +2,8 @@ import pytest
 import torch
 
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import fastwam_layout
-from lerobot_gaussianwam.teacher.layout import TokenLayout, layout_dict
-from lerobot_gaussianwam.teacher.targets import TargetMaps
+from lerobot_gaussianwam.gaussian_field.layout import TokenLayout, layout_dict
+from lerobot_gaussianwam.gaussian_field.targets import TargetMaps
 
 TWO_CAMERAS = ["observation.images.front", "observation.images.side"]
 
@@ -77,7 +77,7 @@ def test_layout_errors():
 
 
 def test_direct_teacher_maps_are_valid_on_geometry_only():
-    from lerobot_gaussianwam.teacher.targets import targets_from_teacher_maps
+    from lerobot_gaussianwam.gaussian_field.targets import targets_from_teacher_maps
 
     features = torch.randn(1, 2, 14, 14, 8)
     depth = torch.rand(1, 2, 14, 14) + 0.5

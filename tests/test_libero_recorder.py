@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_gaussianwam.teacher.cameras import backproject_depth, project, world_to_camera
+from lerobot_gaussianwam.gaussian_field.cameras import backproject_depth, project, world_to_camera
 from lerobot_gaussianwam.sim_channels import SimChannels
 
 BIN = Path(sys.executable).parent
@@ -86,9 +86,9 @@ def test_the_pass_runs_on_the_recorded_dataset(recorded, tmp_path):
         fastwam_layout,
     )
     from lerobot_gaussianwam.precompute import DatasetArgs, PrecomputeConfig, TeacherArgs, run_precompute
-    from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
-    from lerobot_gaussianwam.teacher.pipeline import GaussianTeacher
-    from lerobot_gaussianwam.teacher.targets import targets_from_teacher_maps
+    from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, TeacherConfig
+    from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
+    from lerobot_gaussianwam.gaussian_field.targets import targets_from_teacher_maps
     from lerobot_gaussianwam.teachers.sim import sim_teacher_batch
 
     config = PrecomputeConfig(

@@ -19,10 +19,10 @@ from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_
 )
 from lerobot_gaussianwam.precompute import PrecomputeConfig, TeacherArgs, DatasetArgs, run_precompute
 from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
-from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
-from lerobot_gaussianwam.teacher.layout import TokenLayout
-from lerobot_gaussianwam.teacher.pipeline import GaussianTeacher
-from lerobot_gaussianwam.teacher.targets import targets_from_teacher_maps
+from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, TeacherConfig
+from lerobot_gaussianwam.gaussian_field.layout import TokenLayout
+from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
+from lerobot_gaussianwam.gaussian_field.targets import targets_from_teacher_maps
 from lerobot_gaussianwam.config_errors import ConfigError
 from lerobot_gaussianwam.sim_channels import SimChannels
 from lerobot_gaussianwam.teachers.sim import sim_teacher_batch
@@ -253,7 +253,7 @@ def test_precompute_with_clip_semantics_records_its_projection(dataset_root, cac
 
 
 def test_precompute_with_vggt_geometry(dataset_root, cache_dir, tiny_vggt_dir, tmp_path):
-    from lerobot_gaussianwam.teacher.config import GeometryMaskConfig
+    from lerobot_gaussianwam.gaussian_field.config import GeometryMaskConfig
 
     config = precompute_config(dataset_root, tmp_path / "vggt_cache")
     config.teacher.geometry = "vggt"

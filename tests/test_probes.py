@@ -4,8 +4,8 @@ token classes and the open-loop chunk error."""
 import pytest
 import torch
 
-from lerobot_gaussianwam.evaluation.open_loop import chunk_error, observation_batch
-from lerobot_gaussianwam.evaluation.probes import (
+from lerobot_gaussianwam.study.open_loop import chunk_error, observation_batch
+from lerobot_gaussianwam.study.probes import (
     capture_observation_tokens,
     depth_probe,
     depth_scores,
@@ -13,8 +13,8 @@ from lerobot_gaussianwam.evaluation.probes import (
     knn_accuracy,
     token_classes,
 )
-from lerobot_gaussianwam.evaluation.study import body_class, logged_losses
-from lerobot_gaussianwam.teacher.layout import TokenLayout
+from lerobot_gaussianwam.study.stages import body_class, logged_losses
+from lerobot_gaussianwam.gaussian_field.layout import TokenLayout
 
 
 def test_a_linear_depth_is_recovered_exactly_and_scored_on_other_tokens():

@@ -11,7 +11,7 @@ from lerobot.configs.train import TrainPipelineConfig
 from lerobot.policies.factory import get_policy_class
 
 import lerobot_gaussianwam  # noqa: F401  (registers the plugin's policy types)
-from lerobot_gaussianwam.evaluation.runner import BenchmarkConfig
+from lerobot_gaussianwam.benchmark.runner import BenchmarkConfig
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import tiny_fastwam_fields
 from lerobot_gaussianwam.policies.tiny_wan import tiny_wan_components
 

@@ -4,10 +4,10 @@ import pytest
 import torch
 
 from conftest import look_at_extrinsics, pinhole
-from lerobot_gaussianwam.teacher.compositing import composite, composite_reference
-from lerobot_gaussianwam.teacher.config import RenderConfig, TeacherConfig
-from lerobot_gaussianwam.teacher.gaussians import init_gaussian_field, quat_to_rotmat, rotmat_to_quat
-from lerobot_gaussianwam.teacher.renderer import render_gaussians
+from lerobot_gaussianwam.gaussian_field.compositing import composite, composite_reference
+from lerobot_gaussianwam.gaussian_field.config import RenderConfig, TeacherConfig
+from lerobot_gaussianwam.gaussian_field.gaussians import init_gaussian_field, quat_to_rotmat, rotmat_to_quat
+from lerobot_gaussianwam.gaussian_field.renderer import render_gaussians
 
 
 def render(field, extrinsics, intrinsics, grid=14, config=None):
@@ -203,7 +203,7 @@ def test_renderer_checks_shapes():
 
 def test_culling_far_gaussians_matches_the_dense_renderer(tabletop_views):
     from lerobot_gaussianwam.teachers.sim import sim_teacher_inputs
-    from lerobot_gaussianwam.teacher.pipeline import GaussianTeacher
+    from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
 
     config = TeacherConfig()
     obs = GaussianTeacher(config).prepare(**sim_teacher_inputs(tabletop_views))

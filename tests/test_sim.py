@@ -4,7 +4,7 @@ import torch
 
 from lerobot_gaussianwam.sim.mujoco_cameras import CameraRenderer, camera_id
 from lerobot_gaussianwam.sim.tabletop import CAMERAS, make_tabletop
-from lerobot_gaussianwam.teacher.cameras import backproject_depth, project, world_to_camera
+from lerobot_gaussianwam.gaussian_field.cameras import backproject_depth, project, world_to_camera
 from lerobot_gaussianwam.teachers.sim import segmentation_codes, sim_teacher_inputs
 
 
@@ -71,7 +71,7 @@ def test_scene_seed_moves_objects():
 
 
 def test_pooled_codes_equal_pooling_the_full_code_map():
-    from lerobot_gaussianwam.teacher.cameras import resize_features_to_grid
+    from lerobot_gaussianwam.gaussian_field.cameras import resize_features_to_grid
     from lerobot_gaussianwam.teachers.sim import pooled_segmentation_codes
 
     ids = torch.randint(-1, 5, (2, 2, 56, 56))

@@ -20,8 +20,8 @@ from lerobot_gaussianwam.distillation.processor import GaussianTargetsStep, inse
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
 from lerobot_gaussianwam.precompute import DatasetArgs, PrecomputeConfig, TeacherArgs, run_precompute
 from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
-from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
-from lerobot_gaussianwam.teacher.targets import TargetMaps
+from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, TeacherConfig
+from lerobot_gaussianwam.gaussian_field.targets import TargetMaps
 
 REPO_ID = "local/tabletop"
 

@@ -12,7 +12,7 @@ from cli import BIN, lerobot_train, run_cli
 from lerobot_gaussianwam.distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
 from lerobot_gaussianwam.distillation.export import export_plain_policy
 from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
-from lerobot_gaussianwam.teacher.config import FitOptimConfig, TeacherConfig
+from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, TeacherConfig
 
 
 @pytest.fixture(scope="module")

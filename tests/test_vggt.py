@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from lerobot_gaussianwam.teacher.cameras import project
+from lerobot_gaussianwam.gaussian_field.cameras import project
 from lerobot_gaussianwam.teachers.vggt import (
     VGGTGeometryTeacher,
     VGGTLoadError,
@@ -126,8 +126,8 @@ def test_intrinsics_follow_the_resize_and_crop(tiny_dir):
 
 
 def test_teacher_drives_the_gaussian_teacher(tiny_dir, config):
-    from lerobot_gaussianwam.teacher.config import GeometryMaskConfig
-    from lerobot_gaussianwam.teacher.pipeline import GaussianTeacher
+    from lerobot_gaussianwam.gaussian_field.config import GeometryMaskConfig
+    from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
 
     geometry = VGGTGeometryTeacher(str(tiny_dir))(torch.rand(1, 2, 3, 112, 112, generator=torch.Generator().manual_seed(3)))
     config.geometry = GeometryMaskConfig(mode="quantile", quantile=0.2)

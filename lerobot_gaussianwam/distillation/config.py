@@ -20,7 +20,7 @@ from abc import abstractmethod
 from dataclasses import dataclass
 from typing import ClassVar
 
-from ..teacher.layout import TokenLayout
+from ..gaussian_field.layout import TokenLayout
 from .losses import DistillationWeights
 from .targets import check_distill_mode, target_keys
 

@@ -30,7 +30,7 @@ from lerobot.processor import DeviceProcessorStep, ProcessorStep, ProcessorStepR
 
 from ..cache import CacheError, GaussianCache, dataset_identity
 from ..lerobot_internals import runtime_dataset_meta
-from ..teacher.layout import layout_dict
+from ..gaussian_field.layout import layout_dict
 from .config import DistillationConfig
 from .targets import check_distill_mode, target_keys
 

@@ -22,11 +22,11 @@ import numpy as np
 import torch
 
 from ..distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
-from ..teacher.config import TeacherConfig
+from ..gaussian_field.config import TeacherConfig
 from ..policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import fastwam_layout
-from ..teacher.layout import TokenLayout
-from ..teacher.pipeline import GaussianTeacher
-from ..teacher.targets import TargetMaps
+from ..gaussian_field.layout import TokenLayout
+from ..gaussian_field.pipeline import GaussianTeacher
+from ..gaussian_field.targets import TargetMaps
 from ..sim_channels import write_sim_episode
 from ..teachers.sim import sim_teacher_inputs
 from .mujoco_cameras import CameraRenderer, mujoco

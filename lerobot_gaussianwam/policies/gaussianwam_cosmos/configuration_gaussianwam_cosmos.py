@@ -10,7 +10,7 @@ from lerobot.configs import PreTrainedConfig
 
 from ...config_errors import reported_config_errors
 from ...distillation.config import DistillationConfig
-from ...teacher.layout import TokenLayout
+from ...gaussian_field.layout import TokenLayout
 from ..cosmos_policy.configuration_cosmos_policy import CosmosConfig
 
 

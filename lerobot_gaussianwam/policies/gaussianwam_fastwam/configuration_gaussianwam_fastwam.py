@@ -17,7 +17,7 @@ from lerobot.policies.fastwam.configuration_fastwam import (
 from ...config_errors import reported_config_errors
 from ...distillation.config import DistillationConfig
 from ...lerobot_internals import take_fastwam_auto_base
-from ...teacher.layout import TokenLayout, tiled_layout
+from ...gaussian_field.layout import TokenLayout, tiled_layout
 from ..tiny_wan import TINY_ACTION_DIT, TINY_TOKENIZER_LEN, TINY_VIDEO_DIT
 
 PRESETS = ("full", "tiny")

@@ -12,7 +12,7 @@ import torch
 
 from ..files import atomic_write_bytes
 from ..report.figures import save_figure
-from .results import COLUMNS, markdown_table
+from ..benchmark.results import COLUMNS, markdown_table
 
 BASELINE = "fastwam"
 
@@ -56,7 +56,7 @@ def _by_arm(config, models: dict, value) -> dict[str, list[float]]:
 
 
 def probe_section(config, probe: dict) -> str:
-    from .study import ARM_NAMES
+    from .stages import ARM_NAMES
 
     models = probe["models"]
     header = ["Arm"]
@@ -83,7 +83,7 @@ def probe_section(config, probe: dict) -> str:
 
 
 def open_loop_section(config, open_loop: dict, figure: Path | None) -> str:
-    from .study import ARM_NAMES
+    from .stages import ARM_NAMES
 
     models = open_loop["models"]
     columns = [("Clean", ["clean_0"])] + [
@@ -122,7 +122,7 @@ def open_loop_figure(config, open_loop: dict, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .study import ARM_NAMES
+    from .stages import ARM_NAMES
 
     models = open_loop["models"]
     dims = [d for _, d in COLUMNS if d in config.dimensions]
@@ -147,7 +147,7 @@ def tsne_figure(config, results_dir: Path, vocabulary: list[str], path: Path) ->
     import matplotlib.pyplot as plt
     from sklearn.manifold import TSNE
 
-    from .study import ARM_NAMES
+    from .stages import ARM_NAMES
 
     seed = config.seeds[0]
     fig, axes = plt.subplots(1, len(config.arms), figsize=(3.4 * len(config.arms), 3.4), squeeze=False)
@@ -167,7 +167,7 @@ def tsne_figure(config, results_dir: Path, vocabulary: list[str], path: Path) ->
 
 
 def training_section(config, train: dict) -> str:
-    from .study import ARM_NAMES
+    from .stages import ARM_NAMES
 
     def final(losses: list[float]) -> float:
         return statistics.fmean(losses[-3:]) if losses else float("nan")
@@ -179,7 +179,7 @@ def training_section(config, train: dict) -> str:
 
 
 def closed_loop_section(config, closed: dict) -> str:
-    from .study import ARM_NAMES
+    from .stages import ARM_NAMES
 
     rows = {f"{ARM_NAMES[name.rsplit('_seed', 1)[0]]} (seed {name.rsplit('_seed', 1)[1]})": table
             for name, table in closed["tables"].items()}
@@ -217,7 +217,7 @@ def _final_terms(log: Path) -> dict[str, float]:
 def reading_section(config, stage: dict, logs: Path) -> str:
     """The differences to the undistilled arm, next to the spread between its own seeds:
     what the numbers above say, computed, with nothing chosen by hand."""
-    from .study import ARM_NAMES
+    from .stages import ARM_NAMES
 
     if BASELINE not in config.arms:
         return ""
@@ -288,7 +288,7 @@ def write_report(config, paths) -> Path:
         "seeded small Wan VAE and text encoder), the one size that trains at about 1.4 s a step at batch 4 on 2 CPU cores. "
         "Targets: the simulator teacher (exact depth and cameras, segmentation codes as semantics), fitted "
         f"{config.fit_steps} steps. Arms differ only in their distillation flags (`ARMS` in "
-        "`lerobot_gaussianwam/evaluation/study.py`).\n\n"
+        "`lerobot_gaussianwam/study/stages.py`).\n\n"
         f"<details><summary>settings.json</summary>\n\n```json\n{settings}\n```\n</details>\n"
     ]
     if stage["train"]:

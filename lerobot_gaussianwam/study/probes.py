@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..teacher.layout import TokenLayout
+from ..gaussian_field.layout import TokenLayout
 
 
 @torch.no_grad()

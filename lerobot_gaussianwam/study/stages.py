@@ -40,7 +40,7 @@ from ..commands import installed_command, offline_environment
 from ..config_errors import ConfigError
 from ..envs.perturbations import MAX_LEVEL
 from ..files import atomic_write_bytes
-from .results import COLUMNS
+from ..benchmark.results import COLUMNS
 
 STAGES = ("record", "precompute", "train", "probe", "open_loop", "closed_loop", "report")
 PERTURBED = tuple(d for _, d in COLUMNS if d != "clean")
@@ -430,7 +430,7 @@ def open_loop(config: StudyConfig, paths: Layout) -> dict:
 
 
 def closed_loop(config: StudyConfig, paths: Layout) -> dict:
-    from .runner import BenchmarkConfig, run_benchmark
+    from ..benchmark.runner import BenchmarkConfig, run_benchmark
 
     tables = {}
     for arm in config.arms:
@@ -449,7 +449,7 @@ def closed_loop(config: StudyConfig, paths: Layout) -> dict:
 
 
 def run_study(config: StudyConfig) -> Path:
-    from .study_report import write_report
+    from .report import write_report
 
     paths = Layout(Path(config.output_dir).resolve())
     paths.results.mkdir(parents=True, exist_ok=True)

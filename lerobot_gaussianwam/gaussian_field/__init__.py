@@ -1,0 +1,1 @@
+"""The Gaussian field: cameras, initialisation, the soft-splatting renderer, fitting, target maps and token layouts."""
