@@ -21,12 +21,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import partial
 
-import gymnasium as gym
 from lerobot.envs.configs import EnvConfig, LiberoEnv
 
 from ..config_errors import reported_config_errors
 from .official_tasks import check_official_dimension
 from .perturbations import MAX_LEVEL, NOISE_KINDS, PERTURBATIONS, perturb
+from .vector import vector_env
 
 
 def _wrapped(factory, perturbation: str, level: int, seed: int, kwargs: dict):
@@ -63,10 +63,7 @@ class LiberoPerturbedEnv(LiberoEnv):
 
         def vectorise(factories):
             wrapped = [partial(_wrapped, f, self.perturbation, self.level, self.perturbation_seed, kwargs) for f in factories]
-            if use_async_envs:
-                return gym.vector.AsyncVectorEnv(wrapped, context="forkserver",
-                                                 autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
-            return gym.vector.SyncVectorEnv(wrapped, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
+            return vector_env(wrapped, use_async_envs)
 
         return create_libero_envs(
             task=self.task, n_envs=n_envs, camera_name=self.camera_name, init_states=self.init_states,
