@@ -141,3 +141,18 @@ def test_bodies_group_into_object_classes(body, expected):
 def test_the_training_losses_are_read_from_lerobot_trains_log():
     log = "INFO step:10 smpl:40 ep:1 epch:0.05 loss:2.462 grdn:1.2\nINFO step:20 loss:1.5e-1 grdn:0.9"
     assert logged_losses(log) == [2.462, 0.15]
+
+
+@pytest.mark.parametrize(("flags", "expected"), [
+    ({}, {"loss_sem": 0.01, "loss_depth": 0.01, "loss_alpha": 0.005}),
+    ({"lambda_g": 2.0, "use_depth_loss": False}, {"loss_sem": 0.02, "loss_depth": 0.0, "loss_alpha": 0.01}),
+    ({"distill_mode": "direct_2d"}, {"loss_sem": 0.01, "loss_depth": 0.01, "loss_alpha": 0.0}),
+])
+def test_the_report_weighs_each_term_as_the_trained_policy_did(tmp_path, flags, expected):
+    from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import (
+        GaussianWamFastWamConfig,
+    )
+    from lerobot_gaussianwam.study.report import term_weights
+
+    GaussianWamFastWamConfig(preset="tiny", device="cpu", **flags).save_pretrained(tmp_path)
+    assert term_weights(tmp_path / "config.json") == pytest.approx(expected)

@@ -214,7 +214,7 @@ def _final_terms(log: Path) -> dict[str, float]:
             if (values := re.findall(rf"\b{name}:([0-9.eE+-]+)", text))}
 
 
-def reading_section(config, stage: dict, logs: Path) -> str:
+def reading_section(config, stage: dict, paths) -> str:
     """The differences to the undistilled arm, next to the spread between its own seeds:
     what the numbers above say, computed, with nothing chosen by hand."""
     from .stages import ARM_NAMES
@@ -251,25 +251,30 @@ def reading_section(config, stage: dict, logs: Path) -> str:
             lines.append(line + ".")
     if stage["train"]:
         seed = config.seeds[0]
-        terms = {arm: _final_terms(logs / f"train_{arm}_seed{seed}.log") for arm in config.arms if arm != BASELINE}
+        terms = {arm: _final_terms(paths.root / "logs" / f"train_{arm}_seed{seed}.log") for arm in config.arms
+                 if arm != BASELINE}
         for arm, values in terms.items():
             losses = stage["train"]["losses"].get(f"{arm}_seed{seed}", [])
             if values and losses:
-                weighted = (config_lambda("lambda_sem") * values.get("loss_sem", 0.0) + config_lambda("lambda_depth")
-                            * values.get("loss_depth", 0.0) + config_lambda("lambda_alpha") * values.get("loss_alpha", 0.0))
+                weights = term_weights(paths.checkpoint(arm, seed) / "config.json")
+                weighted = sum(weights[name] * value for name, value in values.items() if name in weights)
                 listed = ", ".join(f"{k} {v:.3f}" for k, v in values.items())
-                lines.append(f"- {ARM_NAMES[arm]}, seed {seed}, last logged distillation terms: {listed}; weighted by "
-                             f"the paper's lambdas they add {weighted:.4f} to a logged training loss of {losses[-1]:.3f}.")
+                lines.append(f"- {ARM_NAMES[arm]}, seed {seed}, last logged distillation terms: {listed}; weighted as "
+                             f"this policy trained them they add {weighted:.4f} to a logged training loss of "
+                             f"{losses[-1]:.3f}.")
     if not lines:
         return ""
     return "## Reading\n\nComputed from the tables above:\n\n" + "\n".join(lines) + "\n"
 
 
-def config_lambda(name: str) -> float:
-    """The paper's default weight (the study trains at the defaults)."""
-    from ..distillation.config import DistillationConfig
-
-    return float(getattr(DistillationConfig, name))
+def term_weights(policy_config: Path) -> dict[str, float]:
+    """The weight of each logged distillation term in the training loss, lambda_g * lambda_x,
+    from a trained policy's own ``config.json`` (0 for a switched-off term)."""
+    values = json.loads(policy_config.read_text())
+    alpha_on = values["use_alpha_loss"] and values["distill_mode"] == "gaussian"  # direct 2D has no coverage target
+    return {"loss_sem": values["lambda_g"] * values["lambda_sem"] * values["use_semantic_loss"],
+            "loss_depth": values["lambda_g"] * values["lambda_depth"] * values["use_depth_loss"],
+            "loss_alpha": values["lambda_g"] * values["lambda_alpha"] * alpha_on}
 
 
 def write_report(config, paths) -> Path:
@@ -304,7 +309,7 @@ def write_report(config, paths) -> Path:
         parts.append(open_loop_section(config, stage["open_loop"], relative / figure.name))
     if stage["closed_loop"]:
         parts.append(closed_loop_section(config, stage["closed_loop"]))
-    parts.append(reading_section(config, stage, paths.root / "logs"))
+    parts.append(reading_section(config, stage, paths))
     timing = [[name, f"{value['seconds'] / 60:.1f}"] for name, value in stage.items() if value]
     total = sum(value["seconds"] for value in stage.values() if value)
     parts.append("## Wall time\n\nOn the 2-core CPU that ran it, minutes per stage (a resumed stage counts its "
