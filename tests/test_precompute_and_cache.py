@@ -238,8 +238,27 @@ def test_clip_teacher_gives_projected_patch_features(tiny_clip):
         teacher(images[0])
 
 
-def test_precompute_with_clip_semantics_records_its_projection(dataset_root, cache_dir, tiny_clip, tmp_path):
-    config = precompute_config(dataset_root, tmp_path / "clip_cache")
+def first_frame_images(dataset_root: Path) -> torch.Tensor:  # [1, V, 3, H, W]
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    frame = LeRobotDataset("local/tabletop", root=dataset_root)[0]
+    return torch.stack([frame[camera] for camera in CAMERAS])[None]
+
+
+def teachers_own_targets(dataset_root: Path, config: PrecomputeConfig, **teacher_maps) -> dict[str, torch.Tensor]:
+    """Frame 0's teacher maps (the simulator's, replaced by ``teacher_maps``) on the token
+    layout: what the pass's direct-2D targets of that frame must be."""
+    inputs = sim_teacher_batch(SimChannels(dataset_root).batch([0], CAMERAS), 64, grid_size=14) | teacher_maps
+    obs = GaussianTeacher(config.teacher.fit).prepare(**{key: inputs[key] for key in
+                                                         ("depth", "confidence", "intrinsics", "extrinsics", "features")})
+    maps = fastwam_layout(CAMERAS).compose(targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid))
+    return {"semantic": maps.semantic.float(), "depth": maps.depth.float(), "valid": maps.valid}
+
+
+def test_precompute_with_clip_semantics_records_its_projection(dataset_root, tiny_clip, tmp_path):
+    from lerobot_gaussianwam.teachers.clip import ClipSemanticTeacher
+
+    config = precompute_config(dataset_root, tmp_path / "clip_cache", direct_2d=True)
     config.teacher.semantic = "clip"
     config.teacher.clip_model = str(tiny_clip)
     run_precompute(config)
@@ -247,15 +266,22 @@ def test_precompute_with_clip_semantics_records_its_projection(dataset_root, cac
     fingerprint = cache.manifest.fingerprint
     assert fingerprint["teachers"]["semantic"] == "clip" and fingerprint["projection_hash"]
     assert (tmp_path / "clip_cache" / "projection.safetensors").is_file()
-    clip_targets = cache.lookup(torch.tensor([0]))["semantic"]
-    sim_targets = GaussianCache(cache_dir).lookup(torch.tensor([0]))["semantic"]
-    assert not torch.allclose(clip_targets, sim_targets, atol=1e-2)
+    # the semantic targets are CLIP's projected features (and the fitted field renders them)
+    clip_features = ClipSemanticTeacher(str(tiny_clip))(first_frame_images(dataset_root))
+    expected = teachers_own_targets(dataset_root, config, features=clip_features)
+    direct = cache.lookup(torch.tensor([0]), direct=True)
+    torch.testing.assert_close(direct["semantic"], expected["semantic"], atol=2e-3, rtol=0)  # stored as float16
+    gaussian = cache.lookup(torch.tensor([0]))
+    cosine = torch.nn.functional.cosine_similarity(gaussian["semantic"], direct["semantic"], dim=-1)[gaussian["valid"]]
+    assert cosine.mean() > 0.9
 
 
-def test_precompute_with_vggt_geometry(dataset_root, cache_dir, tiny_vggt_dir, tmp_path):
+def test_precompute_with_vggt_geometry(dataset_root, tiny_vggt_dir, tmp_path):
     from lerobot_gaussianwam.gaussian_field.config import GeometryMaskConfig
 
-    config = precompute_config(dataset_root, tmp_path / "vggt_cache")
+    from lerobot_gaussianwam.teachers.vggt import VGGTGeometryTeacher
+
+    config = precompute_config(dataset_root, tmp_path / "vggt_cache", direct_2d=True)
     config.teacher.geometry = "vggt"
     config.teacher.vggt_model = str(tiny_vggt_dir)
     config.teacher.fit.geometry = GeometryMaskConfig(mode="quantile", quantile=0.25)
@@ -269,8 +295,15 @@ def test_precompute_with_vggt_geometry(dataset_root, cache_dir, tiny_vggt_dir, t
     valid = targets["valid"]
     # the quarter least confident cells of every view are dropped, the rest is covered
     assert 0.6 < valid.float().mean() < 0.8
-    sim_depth = GaussianCache(cache_dir).lookup(torch.arange(10))["depth"]
-    assert not torch.allclose(targets["depth"], sim_depth, atol=1e-2)
+    # the depth targets are VGGT's depth, rendered back by the field fitted to it
+    geometry = VGGTGeometryTeacher(str(tiny_vggt_dir))(first_frame_images(dataset_root))
+    expected = teachers_own_targets(dataset_root, config, **geometry)
+    direct = cache.lookup(torch.tensor([0]), direct=True)
+    assert torch.equal(direct["valid"], expected["valid"])
+    torch.testing.assert_close(direct["depth"], expected["depth"], atol=1e-4, rtol=1e-4)
+    first = valid[0]
+    relative = (targets["depth"][0] - direct["depth"][0]).abs() / direct["depth"][0]
+    assert relative[first].median() < 0.05
 
 
 def test_the_pass_says_there_is_no_dataset_at_a_wrong_root_and_creates_nothing(tmp_path):

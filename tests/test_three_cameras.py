@@ -74,9 +74,27 @@ def test_the_pass_composes_three_views_side_by_side_in_sorted_camera_order(datas
     for view in range(3):
         valid = targets["valid"][..., 7 * view : 7 * (view + 1)]
         assert 0.3 < valid.float().mean() < 1.0, view  # each camera sees the table, and floor beyond it
-    # the three views are three different cameras
-    depth = targets["depth"][0, 0]
-    assert not torch.allclose(depth[:, :7], depth[:, 7:14]) and not torch.allclose(depth[:, 7:14], depth[:, 14:])
+    # each block of tokens holds its own camera's depth: the simulator's map of that camera,
+    # composed in sorted order, which the fitted field renders back
+    from lerobot_gaussianwam.gaussian_field.layout import layout_from_dict
+    from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
+    from lerobot_gaussianwam.gaussian_field.targets import targets_from_teacher_maps
+    from lerobot_gaussianwam.sim_channels import SimChannels
+    from lerobot_gaussianwam.teachers.sim import sim_teacher_batch
+
+    layout = layout_from_dict(cache.manifest.layout)
+    inputs = sim_teacher_batch(SimChannels(dataset_root).batch([0], list(layout.cameras)), 64, grid_size=14)
+    obs = GaussianTeacher().prepare(**inputs)
+    expected = layout.compose(targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid)).depth[0, 0]
+    cached, valid = targets["depth"][0, 0], targets["valid"][0, 0]
+
+    def error(view: int, camera: int) -> float:  # median relative error of a view's tokens against a camera's
+        ours, theirs = (slice(7 * k, 7 * (k + 1)) for k in (view, camera))
+        return ((cached[:, ours] - expected[:, theirs]).abs() / expected[:, theirs])[valid[:, ours]].median().item()
+
+    errors = [[error(view, camera) for camera in range(3)] for view in range(3)]
+    for view in range(3):
+        assert errors[view][view] < 0.1 and errors[view][view] == min(errors[view]), errors
 
 
 @pytest.fixture(scope="module")

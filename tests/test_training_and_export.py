@@ -44,8 +44,11 @@ def test_recorded_dataset_has_cameras_state_actions_and_targets(dataset_root):
     # Both target sets are valid on the same geometry, the Gaussian one only where covered.
     assert (frame[TARGET_KEYS["valid"]] <= frame[DIRECT_TARGET_KEYS["valid"]] + 1e-6).all()
     assert 0.3 < frame[TARGET_KEYS["valid"]].mean() < 1.0
-    # The pushed box moves: the state changes along each episode.
-    assert not torch.allclose(dataset[0]["observation.state"], dataset[5]["observation.state"])
+    # The pusher moves the box along the push (the action's x, y) in each episode.
+    for first, last in ((0, 5), (6, 11)):
+        moved = dataset[last]["observation.state"][:2] - dataset[first]["observation.state"][:2]
+        assert moved.norm() > 0.05
+        assert torch.nn.functional.cosine_similarity(moved, dataset[first]["action"][:2], dim=0) > 0.7
 
 
 def test_lerobot_train_logs_the_distillation_losses_and_saves_a_checkpoint(trained):
