@@ -57,9 +57,11 @@ def test_importing_the_plugin_sets_nothing_up_until_libero_is_imported(tmp_path)
 
 
 def make_libero(hard_reset: bool):
-    from lerobot.envs.libero import LiberoEnv, _get_suite
+    from lerobot.envs.libero import LiberoEnv
 
-    return LiberoEnv(_get_suite("libero_object"), 0, "libero_object", obs_type="pixels_agent_pos",
+    from lerobot_gaussianwam.lerobot_internals import libero_suite
+
+    return LiberoEnv(libero_suite("libero_object"), 0, "libero_object", obs_type="pixels_agent_pos",
                      observation_width=96, observation_height=96, hard_reset=hard_reset)
 
 
@@ -116,27 +118,31 @@ def test_each_perturbation_changes_the_scene_deterministically_and_after_every_r
 def test_layout_adds_distractor_objects_that_stand_clear_of_the_scene(libero_env, clean):
     import mujoco
 
-    scene = libero_env._env.env
+    from lerobot_gaussianwam.envs.robosuite_internals import mujoco_model
+    from lerobot_gaussianwam.lerobot_internals import libero_render_env, libero_task_env
+
+    scene = libero_task_env(libero_env)
     clean_objects = set(scene.objects_dict)
     wrapper = perturb(libero_env, "layout", level=5, seed=4)
     reset_at(wrapper)
-    scene, sim = libero_env._env.env, libero_env._env.env.sim
+    scene = libero_task_env(libero_env)
+    sim = scene.sim
     added = sorted(set(scene.objects_dict) - clean_objects)
     assert len(added) == 3 and set(scene.objects_dict) >= clean_objects  # (5 + 1) // 2 of them
     categories = {name.rsplit("_", 1)[0] for name in added}
     assert not categories & {name.rsplit("_", 1)[0] for name in clean_objects}
 
     def position(name):
-        return sim.data.xpos[mujoco.mj_name2id(sim.model._model, mujoco.mjtObj.mjOBJ_BODY, f"{name}_main")]
+        return sim.data.xpos[mujoco.mj_name2id(mujoco_model(sim), mujoco.mjtObj.mjOBJ_BODY, f"{name}_main")]
 
     heights = [position(name)[2] for name in clean_objects]
     for name in added:  # settled on the floor, on a spot of its own
         assert abs(position(name)[2] - np.median(heights)) < 0.08, name
         assert min(np.linalg.norm(position(name)[:2] - position(other)[:2]) for other in clean_objects) > 0.06, name
-    assert not libero_env._env.check_success()
+    assert not libero_render_env(libero_env).check_success()
     wrapper.level = 0  # the next episode is built from the clean task file again
     obs = reset_at(wrapper)
-    assert set(libero_env._env.env.objects_dict) == clean_objects and not differs(obs, clean, "image")
+    assert set(libero_task_env(libero_env).objects_dict) == clean_objects and not differs(obs, clean, "image")
 
 
 def test_perturbations_grow_with_the_level(libero_env, clean):

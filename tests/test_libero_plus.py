@@ -13,6 +13,7 @@ from lerobot_gaussianwam.envs import libero_plus
 from lerobot_gaussianwam.envs.configs import LiberoPlusOfficialEnv
 from lerobot_gaussianwam.config_errors import ConfigError
 from lerobot_gaussianwam.envs.official_tasks import OFFICIAL_DIMENSIONS
+from lerobot_gaussianwam.lerobot_internals import libero_init_states
 
 SUITE = "libero_object"
 BASE_TASK = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"  # official task 0 of every dimension derives from it
@@ -29,7 +30,7 @@ def first_observation(env_cfg, seed: int = 0) -> tuple[dict, object]:
             "joints": observation["robot_state"]["joints"]["pos"][0].copy(),
             "instruction": vector.envs[0].task_description,
             "task": vector.envs[0].task,
-            "init_states": vector.envs[0]._init_states,
+            "init_states": libero_init_states(vector.envs[0]),
         }, vector.envs[0]
     finally:
         vector.close()
@@ -39,9 +40,9 @@ def first_observation(env_cfg, seed: int = 0) -> tuple[dict, object]:
 def clean():
     """lerobot's clean LIBERO env (hf-libero) on the base task, at init state 0."""
     from lerobot.envs.configs import LiberoEnv
-    from lerobot.envs.libero import _get_suite
+    from lerobot_gaussianwam.lerobot_internals import libero_suite
 
-    task_id = [task.name for task in _get_suite(SUITE).tasks].index(BASE_TASK)
+    task_id = [task.name for task in libero_suite(SUITE).tasks].index(BASE_TASK)
     return first_observation(LiberoEnv(task=SUITE, task_ids=[task_id], **SIZE))[0]
 
 
@@ -132,10 +133,10 @@ def test_each_official_task_changes_its_dimension_only(clean, official, dimensio
 
 
 def test_clean_instructions_are_lerobots_for_every_libero_task():
-    from lerobot.envs.libero import _get_suite
+    from lerobot_gaussianwam.lerobot_internals import libero_suite
 
     for name in libero_plus.SUITES:
-        for task in _get_suite(name).tasks:
+        for task in libero_suite(name).tasks:
             assert libero_plus.libero_instruction(task.name) == task.language, task.name
 
 
@@ -162,9 +163,9 @@ def test_official_noise_is_deterministic_per_seed():
 
 def test_hf_libero_is_unchanged_after_liberoplus_runs(clean, official):
     from lerobot.envs.configs import LiberoEnv
-    from lerobot.envs.libero import _get_suite
+    from lerobot_gaussianwam.lerobot_internals import libero_suite
 
-    task_id = [task.name for task in _get_suite(SUITE).tasks].index(BASE_TASK)
+    task_id = [task.name for task in libero_suite(SUITE).tasks].index(BASE_TASK)
     again = first_observation(LiberoEnv(task=SUITE, task_ids=[task_id], **SIZE))[0]
     assert np.array_equal(again["agentview"], clean["agentview"])
 

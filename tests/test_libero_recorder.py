@@ -113,15 +113,17 @@ def test_the_pass_runs_on_the_recorded_dataset(recorded, tmp_path):
 
 def test_scripted_controller_reaches_the_object_and_closes_on_it():
     import lerobot_gaussianwam  # noqa: F401
-    from lerobot.envs.libero import LiberoEnv, _get_suite
+    from lerobot.envs.libero import LiberoEnv
+
+    from lerobot_gaussianwam.lerobot_internals import libero_suite, libero_task_env
 
     from lerobot_gaussianwam.sim.libero_recorder import GraspScript
 
-    env = LiberoEnv(_get_suite("libero_object"), 0, "libero_object", obs_type="pixels_agent_pos",
+    env = LiberoEnv(libero_suite("libero_object"), 0, "libero_object", obs_type="pixels_agent_pos",
                     observation_width=32, observation_height=32, hard_reset=False)
     try:
         obs, _ = env.reset(seed=0)
-        problem = env._env.env
+        problem = libero_task_env(env)
         script = GraspScript(problem, length=60, seed=0)
         start = np.linalg.norm(obs["robot_state"]["eef"]["pos"][:2] - problem.sim.data.body_xpos[script.grasp_body][:2])
         grippers = []
