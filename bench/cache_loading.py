@@ -9,8 +9,9 @@ timed batch: the first pass over the batches reads every row from disk, as a fir
 epoch does; a second pass over the same batches finds the rows in the page cache, as
 later epochs do (LIBERO's cache fits in memory). The denominator is LeRobotDataset's own loading of a batch of the same
 size as lerobot-train loads it for FastWAM (9 observation steps of 2 cameras, 32
-actions), from a small recorded tabletop dataset (PNG frames; LIBERO's video
-datasets decode slower, so the ratio is an upper bound for them). The last lines
+actions), from a small recorded tabletop dataset, stored once as PNG frames and once
+as MP4 (as the Hub's LIBERO datasets are), the MP4 decoded by torchcodec (lerobot's
+default) and by pyav (its fallback when torchcodec finds no FFmpeg libraries). The last lines
 are the median lookup per batch, from disk and from the page cache, and the ratio of
 the first to the dataset's loading (goals: <= 2 ms, <= 0.05).
 
@@ -44,16 +45,15 @@ def evict_from_page_cache(path: Path) -> None:
         os.close(fd)
 
 
-def dataset_batch_seconds(batch_size: int, batches: int, root: Path) -> list[float]:
+def dataset_batch_seconds(batch_size: int, batches: int, root: Path, video_backend: str | None = None) -> list[float]:
+    """Seconds per batch of LeRobotDataset loading as lerobot-train loads it for FastWAM, from
+    a recorded tabletop dataset at ``root`` (PNG frames, or MP4 decoded by ``video_backend``)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
-
-    record_tabletop_dataset(root, num_episodes=2, episode_length=48)
     fps = 10
     steps = [i / fps for i in range(0, 33, 4)]
     delta = {camera: steps for camera in CAMERAS} | {"observation.state": steps, "action": [i / fps for i in range(32)]}
-    dataset = LeRobotDataset("local/tabletop", root=root, delta_timestamps=delta)
+    dataset = LeRobotDataset("local/tabletop", root=root, delta_timestamps=delta, video_backend=video_backend)
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=True, num_workers=0,
                                          generator=torch.Generator().manual_seed(0))
     seconds, batch_iter = [], iter(loader)
@@ -104,15 +104,26 @@ def main() -> None:
         write_synthetic_cache(cache_dir, fastwam_layout(CAMERAS), args.frames, args.shard_size, on_shard=evict_from_page_cache)
         size = sum(p.stat().st_size for p in cache_dir.glob("shard-*.safetensors"))
         cold, warm = lookup_seconds(cache_dir, args.frames, args.batch_size, args.batches)
-        load = dataset_batch_seconds(args.batch_size, args.dataset_batches, Path(tmp) / "tabletop")
-    load_s, cold_s, warm_s = statistics.median(load), statistics.median(cold), statistics.median(warm)
+        from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
+
+        images, videos = Path(tmp) / "tabletop_png", Path(tmp) / "tabletop_mp4"
+        record_tabletop_dataset(images, num_episodes=2, episode_length=48)
+        record_tabletop_dataset(videos, num_episodes=2, episode_length=48, videos=True)
+        load = {name: statistics.median(dataset_batch_seconds(args.batch_size, args.dataset_batches, root, backend))
+                for name, root, backend in (("PNG frames", images, None), ("MP4, torchcodec", videos, "torchcodec"),
+                                            ("MP4, pyav", videos, "pyav"))}
+    load_s, cold_s, warm_s = load["PNG frames"], statistics.median(cold), statistics.median(warm)
     print(f"cache: {args.frames} frames in {-(-args.frames // args.shard_size)} shards, {size / 1e9:.2f} GB, started cold")
     print(f"targets step, {args.batches} random batches of {args.batch_size} from disk: first {cold[0] * 1e3:.2f} ms, "
           f"90th percentile {sorted(cold)[int(0.9 * len(cold))] * 1e3:.2f} ms, max {max(cold) * 1e3:.2f} ms")
-    print(f"LeRobotDataset, {args.dataset_batches} batches of {args.batch_size}: median {load_s * 1e3:.1f} ms")
+    for name, seconds in load.items():
+        print(f"LeRobotDataset, {args.dataset_batches} batches of {args.batch_size}, {name}: median {seconds * 1e3:.1f} ms")
+    print(f"video decoding, torchcodec / pyav (pyav is lerobot's fallback when torchcodec's FFmpeg libraries "
+          f"are missing): {load['MP4, torchcodec'] / load['MP4, pyav']:.2f}")
     print(f"median targets lookup per batch, from disk: {cold_s * 1e3:.3f} ms")
     print(f"median targets lookup per batch, from the page cache: {warm_s * 1e3:.3f} ms")
-    print(f"target loading (from disk) / dataset loading: {cold_s / load_s:.4f}")
+    print(f"target loading (from disk) / dataset loading: {cold_s / load_s:.4f} (PNG), "
+          f"{cold_s / load['MP4, torchcodec']:.4f} (MP4, torchcodec)")
 
 
 if __name__ == "__main__":

@@ -89,3 +89,22 @@ def test_lerobots_preferred_video_decoder_loads_with_the_installed_ffmpeg():
     from lerobot.utils.import_utils import get_safe_default_video_backend
 
     assert get_safe_default_video_backend() == "torchcodec"
+
+
+def test_a_video_dataset_decodes_alike_with_torchcodec_and_pyav_close_to_its_frames(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
+
+    record_tabletop_dataset(tmp_path / "png", num_episodes=1, episode_length=4, image_size=64)
+    record_tabletop_dataset(tmp_path / "mp4", num_episodes=1, episode_length=4, image_size=64, videos=True)
+    assert sorted(p.name for p in (tmp_path / "mp4" / "videos").iterdir()) == [
+        "observation.images.front", "observation.images.side"]
+    frames = LeRobotDataset("local/tabletop", root=tmp_path / "png")[2]
+    decoded = {backend: LeRobotDataset("local/tabletop", root=tmp_path / "mp4", video_backend=backend)[2]
+               for backend in ("torchcodec", "pyav")}
+    for camera in ("observation.images.front", "observation.images.side"):
+        torchcodec, pyav = decoded["torchcodec"][camera], decoded["pyav"][camera]
+        assert torchcodec.shape == pyav.shape == frames[camera].shape == (3, 64, 64)
+        assert (torchcodec - pyav).abs().max() <= 2 / 255  # one stream, two decoders
+        assert (torchcodec - frames[camera]).abs().mean() < 0.03  # lossy AV1 of the same render

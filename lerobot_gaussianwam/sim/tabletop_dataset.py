@@ -61,11 +61,12 @@ def _box_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:  # [8]
     return np.concatenate([data.xpos[box], axis_angle, np.zeros(2)]).astype(np.float32)
 
 
-def dataset_features(image_size: int, layout: TokenLayout, feature_dim: int, with_targets: bool = False) -> dict:
+def dataset_features(image_size: int, layout: TokenLayout, feature_dim: int, with_targets: bool = False,
+                     videos: bool = False) -> dict:
     frames, height, width = layout.token_grid
     grid = (frames, height, width)
     features = {
-        f"observation.images.{name}": {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
+        f"observation.images.{name}": {"dtype": "video" if videos else "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
         for name in CAMERAS
     }
     features["observation.state"] = {"dtype": "float32", "shape": (8,), "names": None}
@@ -89,17 +90,19 @@ def record_tabletop_dataset(
     image_size: int = 224,
     teacher_config: TeacherConfig | None = None,
     with_targets: bool = False,
+    videos: bool = False,
 ):
     """Render, fit the teacher on every frame (unless ``with_targets`` is off: then
-    the targets come from the preprocessing pass), and write the dataset at ``root``."""
+    the targets come from the preprocessing pass), and write the dataset at ``root``;
+    the cameras as PNG frames, or with ``videos`` as MP4 files like the Hub's LIBERO."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     teacher = GaussianTeacher(teacher_config or TeacherConfig())
     # The views in sorted camera order, as FastWAM tiles them (CAMERAS is sorted).
     layout = fastwam_layout(camera_keys(), image_size=(image_size, image_size * len(CAMERAS)))
     dataset = LeRobotDataset.create(
-        repo_id=repo_id, fps=FPS, root=root, robot_type="tabletop_pusher", use_videos=False,
-        features=dataset_features(image_size, layout, teacher.config.feature_dim, with_targets),
+        repo_id=repo_id, fps=FPS, root=root, robot_type="tabletop_pusher", use_videos=videos,
+        features=dataset_features(image_size, layout, teacher.config.feature_dim, with_targets, videos),
     )
     for episode in range(num_episodes):
         model, data = _mocap_scene(seed=episode)
