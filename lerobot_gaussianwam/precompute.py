@@ -9,8 +9,9 @@ the order that policy tiles its cameras: ``--policy.type=...`` with the same
 are processed shard by shard; each shard is fitted in the same batches on every
 run and written atomically, so a rerun skips finished shards and an
 interrupted pass, rerun, gives the same cache as an uninterrupted one. With
-``--num_shards=N --shard_index=i`` (or under ``accelerate launch``, one share
-per process) each process takes every N-th shard.
+``torchrun --nproc_per_node=N`` (or ``accelerate launch`` on GPUs) each of the N
+processes takes every N-th shard and rank 0 reports on the whole pass; without a
+launcher, ``--num_shards=N --shard_index=i`` split it by hand (see sharding.py).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from .config_errors import ConfigError
 from .distillation.config import DistillationConfig, configured_for_dataset
 from .files import atomic_write_bytes
 from .report.figures import save_teacher_figure
+from .sharding import gather_on_first, process_share
 from .gaussian_field.config import TeacherConfig
 from .gaussian_field.layout import TokenLayout, layout_dict
 from .gaussian_field.pipeline import GaussianTeacher, TeacherResult
@@ -135,16 +137,6 @@ def _fingerprint(config: PrecomputeConfig, meta, layout: TokenLayout, clip: Clip
     }
 
 
-def _process_share() -> tuple[int, int] | None:
-    """(number of processes, this one's index) under ``accelerate launch``."""
-    try:
-        from accelerate import PartialState
-    except ImportError:
-        return None
-    state = PartialState()
-    return (state.num_processes, state.process_index) if state.num_processes > 1 else None
-
-
 @dataclass
 class QualityStats:
     frames: int = 0
@@ -163,6 +155,13 @@ class QualityStats:
         depth_error, cosine = result.valid_cell_errors()
         self.depth_error.append(depth_error)
         self.cosine.append(cosine)
+
+    @classmethod
+    def merged(cls, parts: list[QualityStats]) -> QualityStats:
+        """The statistics of all ``parts`` (one per process) as if one process had computed them."""
+        return cls(frames=sum(p.frames for p in parts), valid=sum(p.valid for p in parts),
+                   coverage=sum(p.coverage for p in parts), depth_error=[e for p in parts for e in p.depth_error],
+                   cosine=[c for p in parts for c in p.cosine])
 
     def summary(self) -> dict:
         errors = torch.cat(self.depth_error) if self.depth_error else torch.zeros(0)
@@ -213,26 +212,65 @@ def run_precompute(config: PrecomputeConfig) -> dict:
     if clip is not None and not (output / "projection.safetensors").exists():
         atomic_write_bytes(output / "projection.safetensors", save({"projection": clip.projection}))
 
-    num_shards, shard_index = _process_share() or (config.num_shards, config.shard_index)
-    mine = [k for k in range(manifest.num_shards) if k % num_shards == shard_index]
-    for k in mine:  # leftovers of an interrupted write of one of this process's shards
-        for stale in output.glob(f".{shard_name(k)}.*.tmp"):
-            stale.unlink()
-    todo = [k for k in mine if not (output / shard_name(k)).is_file()]
+    with process_share(config.num_shards, config.shard_index) as share:
+        mine = share.shards(manifest.num_shards)
+        for k in mine:  # leftovers of an interrupted write of one of this process's shards
+            for stale in output.glob(f".{shard_name(k)}.*.tmp"):
+                stale.unlink()
+        todo = [k for k in mine if not (output / shard_name(k)).is_file()]
+        start_time = time.perf_counter()
+        stats, pictures = _compute_shards(config, dataset, manifest, layout, output, todo, clip)
+        # the reporting process waits here for the others: the time is the whole pass's
+        gathered = gather_on_first(share, (stats, len(todo), len(mine)))
+        seconds = time.perf_counter() - start_time
+    if not share.reports:
+        return {"cache": str(output), "process": f"{share.index + 1} of {share.count}", "shards": mine,
+                "shards_written": len(todo)}
+    stats = QualityStats.merged([part[0] for part in gathered])
+    written, taken = sum(part[1] for part in gathered), sum(part[2] for part in gathered)
+    summary = {
+        "cache": str(output),
+        "frames": meta.total_frames,
+        "shards_total": manifest.num_shards,
+        "shards_written": written,
+        "shards_skipped": taken - written,
+        "processes": share.count,
+        "seconds": seconds,
+        "frames_per_second": stats.frames / seconds if stats.frames and seconds > 0 else None,
+        "direct_2d": config.direct_2d,
+        **_sizes(output, manifest),
+        "quality": stats.summary(),
+    }
+    if written:
+        _write_report(output, summary, pictures, cameras, mirror_images=mirroring(config, meta.root)[1])
+    return summary
+
+
+def mirroring(config: PrecomputeConfig, root: Path) -> tuple[bool, bool]:
+    """(features, targets): whether the semantic teacher's maps flip into the frame the fit
+    runs in (the geometry teacher's), and whether the fit's targets flip into the stored
+    images' frame, the policy's."""
+    images_mirror_cameras = uses_sim(config) and SimChannels(root).image_flip == "horizontal"
+    fit_frame = MAP_FRAMES[config.teacher.geometry]
+    return (mirrored_between(MAP_FRAMES[config.teacher.semantic], fit_frame, images_mirror_cameras),
+            mirrored_between(fit_frame, "images", images_mirror_cameras))
+
+
+def uses_sim(config: PrecomputeConfig) -> bool:
+    return "sim" in (config.teacher.geometry, config.teacher.semantic)
+
+
+def _compute_shards(config: PrecomputeConfig, dataset, manifest: CacheManifest, layout: TokenLayout, output: Path,
+                    todo: list[int], clip: ClipSemanticTeacher | None) -> tuple[QualityStats, list]:
+    """Fit and write the shards ``todo``: their quality statistics and the first frames' pictures."""
+    meta, cameras = dataset.meta, list(layout.cameras)
     vggt = VGGTGeometryTeacher(config.teacher.vggt_model, config.device) if config.teacher.geometry == "vggt" and todo else None
     teacher = GaussianTeacher(config.teacher.fit)
     stats = QualityStats()
     pictures: list[tuple[int, dict, TeacherResult]] = []
-    start_time = time.perf_counter()
     frames_todo = sum(manifest.shard_range(k)[1] - manifest.shard_range(k)[0] for k in todo)
-    uses_sim = "sim" in (config.teacher.geometry, config.teacher.semantic)
-    channels = SimChannels(meta.root) if uses_sim and todo else None
-    # The fit runs in the geometry teacher's frame: the features come into it, and its targets go
-    # to the stored images' frame, the policy's, once each.
-    images_mirror_cameras = channels is not None and channels.image_flip == "horizontal"
-    fit_frame = MAP_FRAMES[config.teacher.geometry]
-    mirror_features = mirrored_between(MAP_FRAMES[config.teacher.semantic], fit_frame, images_mirror_cameras)
-    mirror_targets = mirrored_between(fit_frame, "images", images_mirror_cameras)
+    channels = SimChannels(meta.root) if uses_sim(config) and todo else None
+    mirror_features, mirror_targets = mirroring(config, meta.root)  # converted once each, here
     with tqdm(total=frames_todo, unit="frame", desc="gaussian targets", dynamic_ncols=True) as bar:
         for k in todo:
             first, stop = manifest.shard_range(k)
@@ -266,23 +304,7 @@ def run_precompute(config: PrecomputeConfig) -> dict:
             direct = _cat(direct_parts) if config.direct_2d else None
             tensors = shard_tensors(torch.arange(first, stop), _cat(gaussian_parts), direct)
             write_shard(output, k, {n: t.cpu() for n, t in tensors.items()}, manifest.digest)
-    seconds = time.perf_counter() - start_time
-
-    summary = {
-        "cache": str(output),
-        "frames": meta.total_frames,
-        "shards_total": manifest.num_shards,
-        "shards_written": len(todo),
-        "shards_skipped": len(mine) - len(todo),
-        "seconds": seconds,
-        "frames_per_second": stats.frames / seconds if stats.frames and seconds > 0 else None,
-        "direct_2d": config.direct_2d,
-        **_sizes(output, manifest),
-        "quality": stats.summary(),
-    }
-    if todo:
-        _write_report(output, summary, pictures, cameras, mirror_images=mirror_targets)
-    return summary
+    return stats, pictures
 
 
 def _cat(parts: list[TargetMaps]) -> TargetMaps:
@@ -312,12 +334,18 @@ def _write_report(output: Path, summary: dict, pictures, cameras: list[str], mir
 
 
 def print_summary(summary: dict) -> None:
+    if "quality" not in summary:  # a process that is not the distributed world's rank 0
+        shards = ", ".join(map(str, summary["shards"])) or "none"
+        print(f"process {summary['process']}: shards {shards} ({summary['shards_written']} written); "
+              "rank 0 reports on the whole pass")
+        return
     q = summary["quality"]
     fps = summary["frames_per_second"]
     lines = [
         f"Gaussian cache     {summary['cache']}",
         f"frames             {summary['frames']} in {summary['shards_total']} shards "
-        f"({summary['shards_written']} written, {summary['shards_skipped']} already done)",
+        f"({summary['shards_written']} written, {summary['shards_skipped']} already done"
+        + (f", by {summary['processes']} processes)" if summary["processes"] > 1 else ")"),
         f"throughput         {fps:.2f} frames/s over {summary['seconds']:.1f} s" if fps else "throughput         nothing to do",
         f"size per frame     {summary['bytes_per_frame_gaussian'] / 1024:.1f} KB of Gaussian targets, "
         f"{summary['bytes_per_frame_on_disk'] / 1024:.1f} KB on disk"

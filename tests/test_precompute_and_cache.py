@@ -188,6 +188,26 @@ def test_shared_passes_split_the_shards_and_give_the_same_cache(dataset_root, ca
     assert _cache_bytes(output) == _cache_bytes(cache_dir)
 
 
+def test_two_processes_under_torchrun_split_the_shards_and_give_the_same_cache(dataset_root, cache_dir, tmp_path):
+    from cli import run_cli
+
+    output = tmp_path / "torchrun"
+    run = run_cli([str(BIN / "torchrun"), "--standalone", "--nproc_per_node=2", "--no-python",
+                   *_precompute_command(dataset_root, output)], cwd=tmp_path)
+    assert "process 2 of 2: shards 1 (1 written); rank 0 reports on the whole pass" in run.stdout
+    assert "10 in 3 shards (3 written, 0 already done, by 2 processes)" in run.stdout
+    assert _cache_bytes(output) == _cache_bytes(cache_dir)
+    quality = json.loads((output / "report" / "quality.json").read_text())
+    assert quality["processes"] == 2 and quality["quality"]["frames"] == 10  # rank 0 reports every frame
+
+
+def test_hand_split_shards_are_refused_under_a_launcher(dataset_root, tmp_path, monkeypatch):
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    with pytest.raises(ConfigError, match=r"--num_shards/--shard_index split the pass by hand, but a launcher "
+                                          r"started 2 processes, which split it already: pass neither"):
+        run_precompute(precompute_config(dataset_root, tmp_path / "cache", num_shards=2, shard_index=1))
+
+
 def test_lerobot_train_reads_the_targets_from_the_cache(dataset_root, cache_dir, tmp_path):
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
     result = subprocess.run(
