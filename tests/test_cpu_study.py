@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from cli import run_cli
+from lerobot_gaussianwam.study.stages import Layout, log_stage_time, stage_times
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDY = [sys.executable, str(ROOT / "eval" / "cpu_study.py")]
@@ -32,6 +33,7 @@ def test_every_stage_runs_and_the_report_holds_each_arms_measurements(study):
     for section in ("## Training", "## Depth probe", "## Open-loop action error", "## Closed loop", "## Reading",
                     "## Wall time"):
         assert section in report
+    assert "| closed_loop | " in report.split("## Wall time")[1]
     assert "- FastWAM + GaussianWAM - FastWAM, layer 2 depth-probe R^2: " in report  # paired by seed
     for arm in ("| FastWAM |", "| FastWAM + GaussianWAM |"):
         assert report.count(arm) == 3  # training, probe and open-loop tables
@@ -62,6 +64,16 @@ def test_a_rerun_skips_every_finished_stage(study):
     root, command, _ = study
     run = run_cli(command, cwd=root, timeout=600)
     assert run.stdout.count("done in an earlier run") == 6
+    logged = [json.loads(line)["stage"] for line in (root / "out" / "logs" / "stage_times.jsonl").read_text().splitlines()]
+    assert logged == ["record", "precompute", "train", "probe", "open_loop", "closed_loop"]  # the rerun logged nothing
+
+
+def test_the_wall_time_sums_every_run_of_a_stage(tmp_path):
+    paths = Layout(tmp_path)
+    log_stage_time(paths, "train", 60.0)
+    log_stage_time(paths, "probe", 5.0)
+    log_stage_time(paths, "train", 30.5)  # resumed: the runs that were missing
+    assert stage_times(paths) == {"train": 90.5, "probe": 5.0}
 
 
 def test_a_rerun_with_other_settings_is_refused_before_anything_runs(study):

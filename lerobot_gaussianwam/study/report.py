@@ -278,6 +278,8 @@ def term_weights(policy_config: Path) -> dict[str, float]:
 
 
 def write_report(config, paths) -> Path:
+    from .stages import STAGES, stage_times
+
     report = Path(config.report)
     figures = report.with_suffix("")
     figures.mkdir(parents=True, exist_ok=True)
@@ -310,9 +312,11 @@ def write_report(config, paths) -> Path:
     if stage["closed_loop"]:
         parts.append(closed_loop_section(config, stage["closed_loop"]))
     parts.append(reading_section(config, stage, paths))
-    timing = [[name, f"{value['seconds'] / 60:.1f}"] for name, value in stage.items() if value]
-    total = sum(value["seconds"] for value in stage.values() if value)
-    parts.append("## Wall time\n\nOn the 2-core CPU that ran it, minutes per stage (a resumed stage counts its "
-                 "last run only).\n\n" + _table(["stage", "minutes"], [*timing, ["total", f"{total / 60:.1f}"]]))
+    seconds = stage_times(paths)
+    timing = [[name, f"{seconds[name] / 60:.1f}"] for name in STAGES if name in seconds]
+    total = sum(seconds.values())
+    parts.append("## Wall time\n\nOn the 2-core CPU that ran it, minutes per stage, summed over every run of the "
+                 "stage that did work (an interrupted or widened stage runs again on what is missing).\n\n"
+                 + _table(["stage", "minutes"], [*timing, ["total", f"{total / 60:.1f}"]]))
     atomic_write_bytes(report, "\n".join(parts).encode())
     return report

@@ -93,8 +93,9 @@ class StudyConfig:
     probe_ridge: float = 1e-2
     tsne_tokens: int = 1500
     open_loop_stride: int = 4
-    closed_loop_task_ids: list[int] = field(default_factory=lambda: [0])
-    # two cells by default, for the study's ~90-minute budget; the other dimensions are flags away
+    closed_loop_task_ids: list[int] = field(default_factory=lambda: [0, 1, 2])
+    # clean and one perturbation by default, for the study's ~90-minute budget (a cell costs ~20-30 s);
+    # the other dimensions are a flag away
     closed_loop_dimensions: list[str] = field(default_factory=lambda: ["clean", "camera"])
     closed_loop_level: int = 3
     closed_loop_episode_length: int = 96
@@ -448,6 +449,25 @@ def closed_loop(config: StudyConfig, paths: Layout) -> dict:
 # ----------------------------------------------------------------------------- 7. report
 
 
+def log_stage_time(paths: Layout, stage: str, seconds: float) -> None:
+    """Append one run of a stage to ``logs/stage_times.jsonl``: a stage resumed after an
+    interruption, or rerun after widening the study, counts every run that did work."""
+    log = paths.root / "logs" / "stage_times.jsonl"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("a") as file:  # one short line per write: a crash loses at most that line
+        file.write(json.dumps({"stage": stage, "seconds": round(seconds, 1)}) + "\n")
+
+
+def stage_times(paths: Layout) -> dict[str, float]:
+    """Seconds per stage, summed over the runs in ``logs/stage_times.jsonl``."""
+    log = paths.root / "logs" / "stage_times.jsonl"
+    totals: dict[str, float] = {}
+    for line in log.read_text().splitlines() if log.is_file() else []:
+        entry = json.loads(line)
+        totals[entry["stage"]] = totals.get(entry["stage"], 0.0) + entry["seconds"]
+    return totals
+
+
 def run_study(config: StudyConfig) -> Path:
     from .report import write_report
 
@@ -474,7 +494,9 @@ def run_study(config: StudyConfig) -> Path:
             continue
         start = time.perf_counter()
         result = stages[stage](config, paths)
-        write_json(path, {"seconds": time.perf_counter() - start, **result})
+        seconds = time.perf_counter() - start
+        log_stage_time(paths, stage, seconds)
+        write_json(path, {"seconds": seconds, **result})
     return Path(config.report)
 
 
