@@ -35,7 +35,7 @@ from .config_errors import ConfigError
 from .distillation.config import DistillationConfig, configured_for_dataset
 from .files import atomic_write_bytes
 from .report.figures import save_teacher_figure
-from .sharding import gather_on_first, process_share
+from .sharding import gather_on_first, process_device, process_share
 from .gaussian_field.config import TeacherConfig
 from .gaussian_field.layout import TokenLayout, layout_dict
 from .gaussian_field.pipeline import GaussianTeacher, TeacherResult
@@ -184,6 +184,7 @@ def run_precompute(config: PrecomputeConfig) -> dict:
     if root is not None and not (Path(root) / "meta" / "info.json").is_file():
         # Checked here: LeRobotDataset would try the Hub for it, and leave an empty directory behind.
         raise ValueError(f"there is no dataset at {root} (no meta/info.json): record one, or fix --dataset.root")
+    config = dataclasses.replace(config, device=process_device(config.device))
     dataset = LeRobotDataset(config.dataset.repo_id, root=root)
     meta = dataset.meta
     _check_config(config, meta)

@@ -53,6 +53,14 @@ def launched_world_size() -> int:
     return int(os.environ.get("WORLD_SIZE", "1"))
 
 
+def process_device(device: str) -> str:
+    """The device of this process: a bare ``cuda`` under a launcher is the process's own
+    GPU (``LOCAL_RANK``), so that N processes on one machine use N GPUs, not one."""
+    if device == "cuda" and launched_world_size() > 1:
+        return f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+    return device
+
+
 @contextmanager
 def process_share(num_shards: int = 1, shard_index: int = 0) -> Iterator[Share]:
     """This process's share: from the launcher's distributed world when there is one

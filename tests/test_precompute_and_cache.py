@@ -363,3 +363,17 @@ def test_on_a_mirrored_dataset_each_map_is_mirrored_once(geometry, semantic, mir
     assert mirrored_between(MAP_FRAMES[semantic], fit_frame, images_mirror_cameras=True) is mirror_features
     assert mirrored_between(fit_frame, "images", images_mirror_cameras=True) is mirror_targets
     assert mirrored_between(MAP_FRAMES[semantic], "images", images_mirror_cameras=False) is False
+
+
+@pytest.mark.parametrize(("device", "world", "local_rank", "expected"), [
+    ("cuda", "2", "1", "cuda:1"), ("cuda", "1", None, "cuda"), ("cuda:0", "2", "1", "cuda:0"), ("cpu", "2", "1", "cpu"),
+])
+def test_under_a_launcher_each_process_takes_its_own_gpu(monkeypatch, device, world, local_rank, expected):
+    from lerobot_gaussianwam.sharding import process_device
+
+    monkeypatch.setenv("WORLD_SIZE", world)
+    if local_rank is None:
+        monkeypatch.delenv("LOCAL_RANK", raising=False)
+    else:
+        monkeypatch.setenv("LOCAL_RANK", local_rank)
+    assert process_device(device) == expected
