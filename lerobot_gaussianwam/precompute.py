@@ -220,7 +220,10 @@ def run_precompute(config: PrecomputeConfig) -> dict:
                 stale.unlink()
         todo = [k for k in mine if not (output / shard_name(k)).is_file()]
         start_time = time.perf_counter()
-        stats, pictures = _compute_shards(config, dataset, manifest, layout, output, todo, clip)
+        channels = SimChannels(meta.root) if uses_sim(config) and todo else None
+        mirror_features, mirror_targets = mirroring(config, channels)  # converted once each, in the pass
+        stats, pictures = _compute_shards(config, dataset, manifest, layout, output, todo, clip, channels,
+                                          mirror_features, mirror_targets)
         # the reporting process waits here for the others: the time is the whole pass's
         gathered = gather_on_first(share, (stats, len(todo), len(mine)))
         seconds = time.perf_counter() - start_time
@@ -243,15 +246,15 @@ def run_precompute(config: PrecomputeConfig) -> dict:
         "quality": stats.summary(),
     }
     if written:
-        _write_report(output, summary, pictures, cameras, mirror_images=mirroring(config, meta.root)[1])
+        _write_report(output, summary, pictures, cameras, mirror_images=mirror_targets)
     return summary
 
 
-def mirroring(config: PrecomputeConfig, root: Path) -> tuple[bool, bool]:
+def mirroring(config: PrecomputeConfig, channels: SimChannels | None) -> tuple[bool, bool]:
     """(features, targets): whether the semantic teacher's maps flip into the frame the fit
     runs in (the geometry teacher's), and whether the fit's targets flip into the stored
     images' frame, the policy's."""
-    images_mirror_cameras = uses_sim(config) and SimChannels(root).image_flip == "horizontal"
+    images_mirror_cameras = channels is not None and channels.image_flip == "horizontal"
     fit_frame = MAP_FRAMES[config.teacher.geometry]
     return (mirrored_between(MAP_FRAMES[config.teacher.semantic], fit_frame, images_mirror_cameras),
             mirrored_between(fit_frame, "images", images_mirror_cameras))
@@ -262,16 +265,15 @@ def uses_sim(config: PrecomputeConfig) -> bool:
 
 
 def _compute_shards(config: PrecomputeConfig, dataset, manifest: CacheManifest, layout: TokenLayout, output: Path,
-                    todo: list[int], clip: ClipSemanticTeacher | None) -> tuple[QualityStats, list]:
+                    todo: list[int], clip: ClipSemanticTeacher | None, channels: SimChannels | None,
+                    mirror_features: bool, mirror_targets: bool) -> tuple[QualityStats, list]:
     """Fit and write the shards ``todo``: their quality statistics and the first frames' pictures."""
-    meta, cameras = dataset.meta, list(layout.cameras)
+    cameras = list(layout.cameras)
     vggt = VGGTGeometryTeacher(config.teacher.vggt_model, config.device) if config.teacher.geometry == "vggt" and todo else None
     teacher = GaussianTeacher(config.teacher.fit)
     stats = QualityStats()
     pictures: list[tuple[int, dict, TeacherResult]] = []
     frames_todo = sum(manifest.shard_range(k)[1] - manifest.shard_range(k)[0] for k in todo)
-    channels = SimChannels(meta.root) if uses_sim(config) and todo else None
-    mirror_features, mirror_targets = mirroring(config, meta.root)  # converted once each, here
     with tqdm(total=frames_todo, unit="frame", desc="gaussian targets", dynamic_ncols=True) as bar:
         for k in todo:
             first, stop = manifest.shard_range(k)
