@@ -47,6 +47,23 @@ class RenderConfig:
     # view entirely is left out of that view (it would add < 4e-6 to any pixel
     # at 5 sigma). 0 renders every Gaussian everywhere.
     cull_sigma: float = 5.0
+    # "sparse" composites only the Gaussian-pixel pairs whose footprint reaches the
+    # pixel, in a C++ CPU kernel built at first use; "dense" evaluates every pair as
+    # matmuls (the reference, and the path for GPUs); "auto" (project's choice) is
+    # sparse on the CPU, where it is the faster (bench/teacher_throughput.py), and
+    # dense elsewhere.
+    backend: Literal["auto", "dense", "sparse"] = "auto"
+    # The sparse backend skips pairs with log(alpha) at or below this: each weighs
+    # < 2e-9 at -20, so a pixel under 500 Gaussians loses < 1e-6 of coverage.
+    sparse_log_alpha_cut: float = -20.0
+
+    def __post_init__(self) -> None:
+        with reported_config_errors():
+            if self.backend not in ("auto", "dense", "sparse"):
+                raise ValueError(f"render.backend must be 'auto', 'dense' or 'sparse', got {self.backend!r}")
+            # Below -80 exp() leaves float32's normal range (the dense path's floor too).
+            if not -80.0 <= self.sparse_log_alpha_cut < 0.0:
+                raise ValueError(f"render.sparse_log_alpha_cut must be in [-80, 0), got {self.sparse_log_alpha_cut}")
 
 
 @dataclass

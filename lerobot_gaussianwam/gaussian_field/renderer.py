@@ -13,10 +13,14 @@ it at a temperature), its accumulated weight is the usual coverage
 ``1 - prod(1 - alpha)``, and it is what gsplat computes, so a CUDA backend can
 be swapped in and compared.
 
-Every Gaussian-pixel pair is evaluated (the teacher grid is tiny: 196 pixels
-a view), which lets the whole renderer be four dense tensor ops: the
+Two compositors share the projection and sorting (``RenderConfig.backend``):
+the dense one evaluates every Gaussian-pixel pair as four tensor ops (the
 Mahalanobis form of all pairs is one matmul against a quadratic pixel basis,
-and the composited maps are one matmul of the blend weights with the features.
+the composited maps one matmul of the blend weights with the features), runs
+on any device and is the reference; the sparse one (sparse_compositing) lists
+for each pixel the Gaussians whose footprint reaches it and composites only
+those, in a C++ CPU kernel: on the 14 x 14 teacher grid about a quarter of the
+pairs.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from torch import Tensor
 from .cameras import pixel_centers
 from .config import RenderConfig
 from .compositing import composite
+from .sparse_compositing import composite_sparse
 from .gaussians import quat_to_rotmat
 
 # log(alpha) of Gaussians that must not render: exp() of it is exactly 0 in float32.
@@ -149,22 +154,22 @@ def _quadratic_coefficients(
     return coeffs
 
 
-def _sorted_splats(
+def _sorted_projection(
     means: Tensor,  # [B, N, 3]
     quats: Tensor,  # [B, N, 4]
     scales: Tensor,  # [B, N, 3]
     opacities: Tensor,  # [B, N]
-    features: Tensor,  # [B, N, C]
     viewmats: Tensor,  # [B, V, 3, 4]
     intrinsics: Tensor,  # [B, V, 3, 3]
     mask: Tensor | None,  # [B, N]
     width: int,
     height: int,
     config: RenderConfig,
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Every Gaussian projected into every view and sorted front to back there:
-    quadratic coefficients [B, V, 6, N], features [B, V, N, C], depths [B, V, N]
-    and visibility [B, V, N], invisible Gaussians last."""
+    means2d relative to the image centre [B, V, N, 2], conics [B, V, N, 3],
+    log peak footprints [B, V, N], depths [B, V, N], visibility [B, V, N] and
+    the sort order [B, V, N] (index into N), invisible Gaussians last."""
     means2d, conics, depth, in_front = project_gaussians(means, quats, scales, viewmats, intrinsics, width, height, config)
     visible = in_front if mask is None else in_front & mask[:, None]
     if config.cull_sigma > 0:
@@ -178,8 +183,6 @@ def _sorted_splats(
     visible = visible.gather(-1, order)
     log_opacity = torch.log(opacities.clamp(min=1e-12) * config.alpha_max)
     log_opacity = log_opacity[:, None].expand_as(depth).gather(-1, order)
-    sorted_features = features[:, None].expand(-1, depth.shape[1], -1, -1)
-    sorted_features = sorted_features.gather(-2, order[..., None].expand(*order.shape, features.shape[-1]))
 
     # Invisible Gaussians also get a harmless footprint (~0 on every pixel), whatever
     # their (possibly huge or inf) projected coordinates.
@@ -187,12 +190,40 @@ def _sorted_splats(
     means2d = torch.where(visible[..., None], means2d - centre, torch.zeros_like(means2d))
     conics = torch.where(visible[..., None], conics, conics.new_tensor([1.0, 0.0, 1.0]))
     log_opacity = torch.where(visible, log_opacity, torch.full_like(log_opacity, _INVISIBLE_LOG_ALPHA))
+    return means2d, conics, log_opacity, depth, visible, order
+
+
+def _sorted_splats(
+    means: Tensor,  # [B, N, 3]
+    quats: Tensor,  # [B, N, 4]
+    scales: Tensor,  # [B, N, 3]
+    opacities: Tensor,  # [B, N]
+    features: Tensor,  # [B, N, C]
+    viewmats: Tensor,  # [B, V, 3, 4]
+    intrinsics: Tensor,  # [B, V, 3, 3]
+    mask: Tensor | None,  # [B, N]
+    width: int,
+    height: int,
+    config: RenderConfig,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The dense compositor's inputs: quadratic coefficients [B, V, 6, N], features
+    [B, V, N, C], depths [B, V, N] and visibility [B, V, N], sorted front to back."""
+    means2d, conics, log_opacity, depth, visible, order = _sorted_projection(
+        means, quats, scales, opacities, viewmats, intrinsics, mask, width, height, config
+    )
+    sorted_features = features[:, None].expand(-1, depth.shape[1], -1, -1)
+    sorted_features = sorted_features.gather(-2, order[..., None].expand(*order.shape, features.shape[-1]))
     return _quadratic_coefficients(means2d, conics, log_opacity), sorted_features, depth, visible
 
 
 @functools.cache
 def _compiled_sorted_splats():
     return torch.compile(_sorted_splats, dynamic=False)
+
+
+@functools.cache
+def _compiled_sorted_projection():
+    return torch.compile(_sorted_projection, dynamic=False)
 
 
 @functools.cache
@@ -223,25 +254,65 @@ def render_gaussians(
     z-depth contribute weights ``w_i = alpha_i(p) prod_{j<i} (1 - alpha_j(p))``
     with ``alpha_i(p) = alpha_max o_i exp(-0.5 d^T Sigma2d^-1 d)``.
     Coverage is ``A = sum_i w_i``; features and depth are ``sum_i w_i f_i / A``
-    (0 where nothing covers the pixel).
+    (0 where nothing covers the pixel). ``config.backend`` picks the compositor:
+    "sparse" skips pairs with ``log alpha_i(p) <= config.sparse_log_alpha_cut``
+    (CPU only), "dense" evaluates them all, "auto" is sparse on the CPU.
     """
     config = config or RenderConfig()
     _check_inputs(means, quats, scales, opacities, features, viewmats, intrinsics, mask)
-    splat = _compiled_sorted_splats() if compile else _sorted_splats
-    coeffs, sorted_features, depth, visible = splat(
-        means, quats, scales, opacities, features, viewmats[..., :3, :], intrinsics, mask, width, height, config
-    )
-    # Invisible Gaussians are last in every view: cut the tail no view of any sample needs.
-    keep = max(int(visible.sum(-1).max()), 1)
-    coeffs, sorted_features, depth, visible = coeffs[..., :keep], sorted_features[..., :keep, :], depth[..., :keep], visible[..., :keep]
-    basis = _pixel_basis(height, width, means.dtype, means.device)
-    accumulated_features, accumulated_depth, coverage = composite(basis, coeffs, sorted_features, depth, visible)
+    backend = config.backend
+    if backend == "auto":
+        backend = "sparse" if means.device.type == "cpu" else "dense"
+    if backend == "sparse":
+        accumulated_features, accumulated_depth, coverage = _composite_sparse(
+            means, quats, scales, opacities, features, viewmats[..., :3, :], intrinsics, mask, width, height, config, compile
+        )
+    else:
+        accumulated_features, accumulated_depth, coverage = _composite_dense(
+            means, quats, scales, opacities, features, viewmats[..., :3, :], intrinsics, mask, width, height, config, compile
+        )
     normalised = torch.cat([accumulated_features, accumulated_depth[..., None]], dim=-1)
     normalised = normalised / coverage.clamp(min=1e-12)[..., None]
-    batch, views = depth.shape[:2]
+    batch, views = means.shape[0], viewmats.shape[1]
     normalised = normalised.reshape(batch, views, height, width, -1)
     return RenderOutput(
         features=normalised[..., :-1],
         depth=normalised[..., -1],
         alpha=coverage.reshape(batch, views, height, width),
+    )
+
+
+def _composite_dense(
+    means, quats, scales, opacities, features, viewmats, intrinsics, mask, width, height, config, compile
+) -> tuple[Tensor, Tensor, Tensor]:  # sum w f [B, V, P, C], sum w z [B, V, P], coverage [B, V, P]
+    """Every Gaussian-pixel pair, as dense matmuls (compositing.composite)."""
+    splat = _compiled_sorted_splats() if compile else _sorted_splats
+    coeffs, sorted_features, depth, visible = splat(
+        means, quats, scales, opacities, features, viewmats, intrinsics, mask, width, height, config
+    )
+    # Invisible Gaussians are last in every view: cut the tail no view of any sample needs.
+    keep = max(int(visible.sum(-1).max()), 1)
+    coeffs, sorted_features, depth, visible = coeffs[..., :keep], sorted_features[..., :keep, :], depth[..., :keep], visible[..., :keep]
+    basis = _pixel_basis(height, width, means.dtype, means.device)
+    return composite(basis, coeffs, sorted_features, depth, visible)
+
+
+def _composite_sparse(
+    means, quats, scales, opacities, features, viewmats, intrinsics, mask, width, height, config, compile
+) -> tuple[Tensor, Tensor, Tensor]:  # sum w f [B, V, P, C], sum w z [B, V, P], coverage [B, V, P]
+    """Only the pairs whose footprint reaches the pixel (sparse_compositing)."""
+    if means.device.type != "cpu":
+        raise ValueError(
+            f"the sparse renderer runs on the CPU; tensors are on {means.device}: use backend='dense' there"
+        )
+    project = _compiled_sorted_projection() if compile else _sorted_projection
+    means2d, conics, log_opacity, depth, visible, order = project(
+        means, quats, scales, opacities, viewmats, intrinsics, mask, width, height, config
+    )
+    keep = max(int(visible.sum(-1).max()), 1)
+    means2d, conics, log_opacity, depth, order = (
+        means2d[..., :keep, :], conics[..., :keep, :], log_opacity[..., :keep], depth[..., :keep], order[..., :keep]
+    )
+    return composite_sparse(
+        means2d, conics, log_opacity, depth, features, order, width, height, config.sparse_log_alpha_cut
     )

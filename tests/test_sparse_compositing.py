@@ -1,0 +1,216 @@
+"""The footprint-sparse backend against the dense reference: values, gradients, fits."""
+
+import pytest
+import torch
+
+from lerobot_gaussianwam.config_errors import ConfigError
+from lerobot_gaussianwam.gaussian_field import sparse_compositing
+from lerobot_gaussianwam.gaussian_field.compositing import composite
+from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, RenderConfig, TeacherConfig
+from lerobot_gaussianwam.gaussian_field.gaussians import init_gaussian_field
+from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
+from lerobot_gaussianwam.gaussian_field.renderer import _pixel_basis, _quadratic_coefficients, render_gaussians
+from lerobot_gaussianwam.gaussian_field.sparse_compositing import composite_sparse
+from lerobot_gaussianwam.teachers.sim import sim_teacher_inputs
+
+WIDTH, HEIGHT = 7, 5
+
+
+def sorted_splats(dtype=torch.float64, batch=2, views=2, num=12, channels=3, seed=0):
+    """Random 2D Gaussians of every size, from a fraction of a pixel to the whole view,
+    in front-to-back order: means2d relative to the image centre, conics, log peaks."""
+    generator = torch.Generator().manual_seed(seed)
+
+    def rand(*shape):
+        return torch.rand(*shape, generator=generator, dtype=dtype)
+
+    means2d = (rand(batch, views, num, 2) - 0.5) * torch.tensor([WIDTH + 4.0, HEIGHT + 4.0], dtype=dtype)
+    sigma = 0.3 + 3.0 * rand(batch, views, num, 2)
+    angle = rand(batch, views, num) * 3.14
+    cos, sin = angle.cos(), angle.sin()
+    # conic = R diag(1 / sigma^2) R^T
+    pa, pb = 1 / sigma[..., 0] ** 2, 1 / sigma[..., 1] ** 2
+    conics = torch.stack([cos**2 * pa + sin**2 * pb, cos * sin * (pa - pb), sin**2 * pa + cos**2 * pb], -1)
+    log_opacity = torch.log(0.05 + 0.9 * rand(batch, views, num))
+    depth = rand(batch, views, num).cumsum(-1)
+    features = torch.randn(batch, num + 3, channels, generator=generator, dtype=dtype)  # 3 rows no view lists
+    order = torch.stack([torch.randperm(num + 3, generator=generator)[:num] for _ in range(batch * views)])
+    return means2d, conics, log_opacity, depth, features, order.reshape(batch, views, num)
+
+
+def dense_composite(means2d, conics, log_opacity, depth, features, order):
+    """The same splats through the dense compositor (every pair)."""
+    basis = _pixel_basis(HEIGHT, WIDTH, means2d.dtype, means2d.device)
+    coeffs = _quadratic_coefficients(means2d, conics, log_opacity)
+    sorted_features = features[:, None].expand(-1, order.shape[1], -1, -1)
+    sorted_features = sorted_features.gather(-2, order[..., None].expand(*order.shape, features.shape[-1]))
+    return composite(basis, coeffs, sorted_features, depth)
+
+
+def weighted_sum(outputs, seed=3):
+    generator = torch.Generator().manual_seed(seed)
+    return sum((o * torch.randn(o.shape, generator=generator, dtype=o.dtype)).sum() for o in outputs)
+
+
+# A cut of -60 keeps every pair that matters in float64: the two are the same function.
+# At the default -20 each dropped pair weighs < 2e-9: < 12 * 2e-9 * |feature| on a pixel.
+@pytest.mark.parametrize(
+    ("dtype", "cut", "atol", "grad_tol"),
+    [(torch.float64, -60.0, 1e-12, 1e-12), (torch.float64, -20.0, 1e-7, 1e-7), (torch.float32, -20.0, 1e-5, 1e-5)],
+)
+def test_sparse_composite_equals_the_dense_one_in_values_and_gradients(dtype, cut, atol, grad_tol):
+    splats = sorted_splats(dtype)
+    sparse_inputs = [t.clone().requires_grad_() if t.is_floating_point() else t for t in splats]
+    dense_inputs = [t.clone().requires_grad_() if t.is_floating_point() else t for t in splats]
+    sparse = composite_sparse(*sparse_inputs, WIDTH, HEIGHT, log_alpha_cut=cut)
+    dense = dense_composite(*dense_inputs)
+    for name, s, d in zip(("features", "depth", "coverage"), sparse, dense):
+        torch.testing.assert_close(s, d, atol=atol, rtol=0, msg=name)
+    assert dense[2].max() > 0.9 and dense[2].min() < 0.1  # covered and nearly bare pixels both present
+    floating = [i for i, t in enumerate(splats) if t.is_floating_point()]
+    sparse_grads = torch.autograd.grad(weighted_sum(sparse), [sparse_inputs[i] for i in floating])
+    dense_grads = torch.autograd.grad(weighted_sum(dense), [dense_inputs[i] for i in floating])
+    for index, s, d in zip(floating, sparse_grads, dense_grads):
+        torch.testing.assert_close(s, d, atol=grad_tol * d.abs().max().item(), rtol=0, msg=str(index))
+
+
+def test_sparse_composite_skips_only_the_pairs_below_the_cut():
+    splats = sorted_splats(torch.float64)
+    loose = composite_sparse(*splats, WIDTH, HEIGHT, log_alpha_cut=-2.0)
+    every_pair = dense_composite(*splats)
+    # A cut at -2 drops footprints up to e^-2 = 0.135: the coverage visibly falls, by at most
+    # what the dropped pairs would have added.
+    dropped = every_pair[2] - loose[2]
+    assert dropped.min() >= -1e-12 and dropped.max() > 0.05
+
+
+def test_sparse_composite_gradcheck():
+    # A cut far below any footprint in play, so that no pair crosses it under the finite differences.
+    splats = sorted_splats(torch.float64, batch=1, views=2, num=6, channels=2, seed=1)
+    inputs = tuple(t.clone().requires_grad_() if t.is_floating_point() else t for t in splats)
+    assert torch.autograd.gradcheck(lambda *x: composite_sparse(*x, WIDTH, HEIGHT, log_alpha_cut=-60.0), inputs)
+
+
+def test_nan_reaches_the_output_as_in_the_dense_compositor():
+    means2d, conics, log_opacity, depth, features, order = sorted_splats(torch.float64)
+    log_opacity[0, 1, 4] = float("nan")
+    sparse = composite_sparse(means2d, conics, log_opacity, depth, features, order, WIDTH, HEIGHT)
+    dense = dense_composite(means2d, conics, log_opacity, depth, features, order)
+    assert sparse[2][0, 1].isnan().all() and dense[2][0, 1].isnan().all()
+    assert not sparse[2][0, 0].isnan().any() and not sparse[2][1].isnan().any()
+
+
+def test_composite_sparse_checks_its_inputs():
+    means2d, conics, log_opacity, depth, features, order = sorted_splats(torch.float64)
+    with pytest.raises(ValueError, match=r"order must be \[2, 2, 12\], got \[2, 2, 11\]"):
+        composite_sparse(means2d, conics, log_opacity, depth, features, order[..., :11], WIDTH, HEIGHT)
+
+
+def render(field, obs, backend, **render_settings):
+    return render_gaussians(
+        field.means, field.quats, field.scales, field.opacities, field.features, obs.extrinsics, obs.intrinsics,
+        obs.grid_size, obs.grid_size, mask=field.mask, config=RenderConfig(backend=backend, **render_settings),
+    )
+
+
+@pytest.fixture(scope="module")
+def tabletop_field(tabletop_views):
+    config = TeacherConfig()
+    obs = GaussianTeacher(config).prepare(**sim_teacher_inputs(tabletop_views))
+    field, _ = init_gaussian_field(obs.depth, obs.geo_valid, obs.intrinsics, obs.extrinsics, obs.features, config)
+    return field, obs
+
+
+def assert_renders_alike(sparse, dense):
+    torch.testing.assert_close(sparse.alpha, dense.alpha, atol=1e-5, rtol=0)
+    # Normalised maps are ratios to the coverage: compared where something covers the pixel
+    # (T_valid's threshold), and as accumulated sums (times coverage) everywhere.
+    covered = dense.alpha > 1e-4
+    for name in ("features", "depth"):
+        s, d = getattr(sparse, name), getattr(dense, name)
+        if name == "features":
+            s, d, weight = s, d, dense.alpha[..., None]
+        else:
+            weight = dense.alpha
+        torch.testing.assert_close(s * weight, d * weight, atol=1e-5, rtol=0, msg=name)
+        assert torch.allclose(s[covered], d[covered], atol=1e-3, rtol=0), name
+    torch.testing.assert_close(sparse.depth[dense.alpha > 0.5], dense.depth[dense.alpha > 0.5], atol=1e-5, rtol=0)
+
+
+def test_sparse_backend_renders_the_tabletop_as_the_dense_one(tabletop_field):
+    field, obs = tabletop_field
+    assert_renders_alike(render(field, obs, "sparse"), render(field, obs, "dense"))
+
+
+def test_a_gaussian_grown_over_the_whole_view_renders_alike(tabletop_field):
+    field, obs = tabletop_field
+    grown = type(field)(**{name: getattr(field, name).clone() for name in vars(field)})
+    camera_centre = -obs.extrinsics[0, 0, :3, :3].T @ obs.extrinsics[0, 0, :3, 3]
+    nearest = (grown.means[0] - camera_centre).norm(dim=-1).masked_fill(~grown.mask[0], torch.inf).argmin()
+    grown.scales[0, nearest] *= 80.0
+    grown.opacities[0, nearest] = 0.5
+    dense = render(grown, obs, "dense")
+    assert dense.alpha[0, 0].min() > 0.4  # it covers every pixel of the view
+    assert_renders_alike(render(grown, obs, "sparse"), dense)
+
+
+def test_sparse_backend_gradients_match_the_dense_ones(tabletop_field):
+    field, obs = tabletop_field
+    grads = {}
+    for backend in ("dense", "sparse"):
+        params = {name: getattr(field, name).double().clone().requires_grad_() for name in ("means", "quats", "scales", "opacities")}
+        out = render_gaussians(
+            **params, features=field.features.double(), viewmats=obs.extrinsics.double(), intrinsics=obs.intrinsics.double(),
+            width=obs.grid_size, height=obs.grid_size, mask=field.mask, config=RenderConfig(backend=backend),
+        )
+        # Normalised maps on well-covered pixels: where the coverage is ~1e-4, the dropped
+        # ~1e-7 is a 1e-3 change of the ratio, which the gradient of a ratio shows.
+        covered = (out.alpha > 0.5).detach()
+        loss = ((out.features * obs.features.double()).sum(-1) * covered).sum() + (out.depth * covered).sum() + out.alpha.sum()
+        grads[backend] = torch.autograd.grad(loss, list(params.values()))
+    for name, s, d in zip(("means", "quats", "scales", "opacities"), grads["sparse"], grads["dense"]):
+        torch.testing.assert_close(s, d, atol=1e-6 * d.abs().max().item(), rtol=0, msg=name)
+
+
+def test_sparse_and_dense_teachers_fit_alike(tabletop_views):
+    inputs = sim_teacher_inputs(tabletop_views)
+    results = {}
+    for backend in ("dense", "sparse"):
+        config = TeacherConfig(optim=FitOptimConfig(steps=10), render=RenderConfig(backend=backend))
+        results[backend] = GaussianTeacher(config)(**inputs)
+    sparse, dense = results["sparse"], results["dense"]
+    assert torch.equal(sparse.targets.valid, dense.targets.valid)
+    torch.testing.assert_close(sparse.targets.depth, dense.targets.depth, atol=1e-4, rtol=0)
+    torch.testing.assert_close(sparse.targets.alpha, dense.targets.alpha, atol=1e-4, rtol=0)
+    cosine = torch.nn.functional.cosine_similarity(sparse.targets.semantic, dense.targets.semantic, dim=-1)
+    assert cosine[dense.targets.valid].min() > 0.99999
+    torch.testing.assert_close(sparse.history.loss, dense.history.loss, atol=1e-6, rtol=1e-5)
+
+
+def test_render_settings_are_checked():
+    with pytest.raises(ConfigError, match="render.backend must be 'auto', 'dense' or 'sparse', got 'splat'"):
+        RenderConfig(backend="splat")
+
+
+def test_log_alpha_cut_is_checked():
+    with pytest.raises(ConfigError, match=r"render.sparse_log_alpha_cut must be in \[-80, 0\), got -100.0"):
+        RenderConfig(sparse_log_alpha_cut=-100.0)
+
+
+def test_sparse_backend_refuses_tensors_off_the_cpu(tabletop_field):
+    field, obs = tabletop_field
+    on_meta = type(field)(**{name: getattr(field, name).to("meta") for name in vars(field)})
+    meta_obs = type(obs)(**{name: getattr(obs, name).to("meta") for name in vars(obs)})
+    with pytest.raises(ValueError, match="the sparse renderer runs on the CPU; tensors are on meta"):
+        render(on_meta, meta_obs, "sparse")
+
+
+def test_a_kernel_that_does_not_build_names_the_dense_backend(monkeypatch):
+    from torch.utils import cpp_extension
+
+    def no_compiler(**kwargs):
+        raise OSError("c++: command not found")
+
+    monkeypatch.setattr(cpp_extension, "load", no_compiler)
+    with pytest.raises(RuntimeError, match=r"did not build: c\+\+: command not found.*--teacher.render.backend=dense"):
+        sparse_compositing._kernels.__wrapped__()
