@@ -118,3 +118,21 @@ def test_compiled_teacher_gives_the_eager_results(tabletop_inputs):
     for name in ("semantic", "depth", "alpha"):
         torch.testing.assert_close(getattr(compiled.targets, name), getattr(eager.targets, name), atol=1e-4, rtol=0)
     torch.testing.assert_close(compiled.history.loss, eager.history.loss, atol=1e-5, rtol=1e-4)
+
+
+def test_fit_cosine_equals_torch_cosine_similarity_in_values_and_gradients():
+    from lerobot_gaussianwam.gaussian_field.fitting import _CosineSimilarity
+
+    generator = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 3, 4, 8, generator=generator, dtype=torch.float64)
+    target = torch.randn(2, 3, 4, 8, generator=generator, dtype=torch.float64)
+    x[0, 0, 0] = 0.0  # an uncovered cell renders the zero vector
+    target[1, 0, 0] = 1e-12  # and a near-zero target, where eps clamps
+    ours, theirs = x.clone().requires_grad_(), x.clone().requires_grad_()
+    cosine = _CosineSimilarity.apply(ours, target, 1e-8)
+    reference = torch.nn.functional.cosine_similarity(theirs, target, dim=-1, eps=1e-8)
+    torch.testing.assert_close(cosine, reference, atol=1e-12, rtol=0)
+    weights = torch.randn(cosine.shape, generator=generator, dtype=torch.float64)
+    (grad,) = torch.autograd.grad((cosine * weights).sum(), ours)
+    (reference_grad,) = torch.autograd.grad((reference * weights).sum(), theirs)
+    torch.testing.assert_close(grad, reference_grad, atol=1e-12, rtol=1e-12)  # ~1e8 at the zero vector

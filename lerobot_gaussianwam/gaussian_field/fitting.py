@@ -13,7 +13,6 @@ import functools
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from .config import TeacherConfig
@@ -56,6 +55,30 @@ def render_field(field: GaussianField, obs: GridObservation, config: TeacherConf
     )
 
 
+class _CosineSimilarity(torch.autograd.Function):
+    """F.cosine_similarity(x, target, dim=-1, eps) with target a constant and a
+    hand-derived backward: autograd's takes ~2.5x the time of this on the fit's
+    [B, V, G, G, 64] maps, a fifth of a fitting step on the CPU."""
+
+    @staticmethod
+    def forward(ctx, x, target, eps):
+        # torch's definition: x . target / (max(|x|, eps) max(|target|, eps))
+        x_norm2 = torch.einsum("...c,...c->...", x, x)
+        inverse = torch.rsqrt(x_norm2.clamp(min=eps * eps))
+        inverse = inverse * torch.rsqrt(torch.einsum("...c,...c->...", target, target).clamp(min=eps * eps))
+        cosine = torch.einsum("...c,...c->...", x, target) * inverse
+        # d cos / dx = target * inverse - cos * x / |x|^2 (no second term where eps clamps |x|)
+        x_coefficient = torch.where(x_norm2 > eps * eps, cosine / x_norm2, torch.zeros_like(cosine))
+        ctx.save_for_backward(x, target, inverse, x_coefficient)
+        return cosine
+
+    @staticmethod
+    def backward(ctx, grad_cosine):
+        x, target, inverse, x_coefficient = ctx.saved_tensors
+        grad_x = torch.addcmul(target * (grad_cosine * inverse)[..., None], x, (grad_cosine * x_coefficient)[..., None], value=-1)
+        return grad_x, None, None
+
+
 def fit_losses(
     rendered: RenderOutput,
     obs: GridObservation,
@@ -69,7 +92,7 @@ def fit_losses(
     - cov: 1 - coverage on M_geo cells plus coverage elsewhere (each a mean).
     """
     valid = obs.geo_valid
-    cosine = F.cosine_similarity(rendered.features, obs.features, dim=-1, eps=1e-8)
+    cosine = _CosineSimilarity.apply(rendered.features, obs.features, 1e-8)
     safe_depth = torch.where(valid, obs.depth, torch.zeros_like(obs.depth))
     depth_error = (rendered.depth - safe_depth).abs() / depth_scale[:, None, None, None]
     return {

@@ -17,10 +17,10 @@ Two compositors share the projection and sorting (``RenderConfig.backend``):
 the dense one evaluates every Gaussian-pixel pair as four tensor ops (the
 Mahalanobis form of all pairs is one matmul against a quadratic pixel basis,
 the composited maps one matmul of the blend weights with the features), runs
-on any device and is the reference; the sparse one (sparse_compositing) lists
+on any device and is the reference; the sparse one (cpu_splatting) lists
 for each pixel the Gaussians whose footprint reaches it and composites only
-those, in a C++ CPU kernel: on the 14 x 14 teacher grid about a quarter of the
-pairs.
+those, in C++ CPU kernels (with the projection): on the 14 x 14 teacher grid
+about a quarter of the pairs.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from torch import Tensor
 from .cameras import pixel_centers
 from .config import RenderConfig
 from .compositing import composite
-from .sparse_compositing import composite_sparse
+from .cpu_splatting import composite_sparse, project_gaussians_cpu
 from .gaussians import quat_to_rotmat
 
 # log(alpha) of Gaussians that must not render: exp() of it is exactly 0 in float32.
@@ -154,23 +154,21 @@ def _quadratic_coefficients(
     return coeffs
 
 
-def _sorted_projection(
-    means: Tensor,  # [B, N, 3]
-    quats: Tensor,  # [B, N, 4]
-    scales: Tensor,  # [B, N, 3]
+def _sorted_splats(
+    means2d: Tensor,  # [B, V, N, 2]
+    conics: Tensor,  # [B, V, N, 3]
+    depth: Tensor,  # [B, V, N]
+    in_front: Tensor,  # [B, V, N]
     opacities: Tensor,  # [B, N]
-    viewmats: Tensor,  # [B, V, 3, 4]
-    intrinsics: Tensor,  # [B, V, 3, 3]
+    features: Tensor,  # [B, N, C]
     mask: Tensor | None,  # [B, N]
     width: int,
     height: int,
     config: RenderConfig,
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Every Gaussian projected into every view and sorted front to back there:
-    means2d relative to the image centre [B, V, N, 2], conics [B, V, N, 3],
-    log peak footprints [B, V, N], depths [B, V, N], visibility [B, V, N] and
-    the sort order [B, V, N] (index into N), invisible Gaussians last."""
-    means2d, conics, depth, in_front = project_gaussians(means, quats, scales, viewmats, intrinsics, width, height, config)
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The dense compositor's inputs, every projected Gaussian sorted front to back in
+    every view: quadratic coefficients [B, V, 6, N], features [B, V, N, C], depths
+    [B, V, N] and visibility [B, V, N], invisible Gaussians last."""
     visible = in_front if mask is None else in_front & mask[:, None]
     if config.cull_sigma > 0:
         visible = visible & _footprint_meets_image(means2d, conics, width, height, config.cull_sigma)
@@ -183,6 +181,8 @@ def _sorted_projection(
     visible = visible.gather(-1, order)
     log_opacity = torch.log(opacities.clamp(min=1e-12) * config.alpha_max)
     log_opacity = log_opacity[:, None].expand_as(depth).gather(-1, order)
+    sorted_features = features[:, None].expand(-1, depth.shape[1], -1, -1)
+    sorted_features = sorted_features.gather(-2, order[..., None].expand(*order.shape, features.shape[-1]))
 
     # Invisible Gaussians also get a harmless footprint (~0 on every pixel), whatever
     # their (possibly huge or inf) projected coordinates.
@@ -190,29 +190,6 @@ def _sorted_projection(
     means2d = torch.where(visible[..., None], means2d - centre, torch.zeros_like(means2d))
     conics = torch.where(visible[..., None], conics, conics.new_tensor([1.0, 0.0, 1.0]))
     log_opacity = torch.where(visible, log_opacity, torch.full_like(log_opacity, _INVISIBLE_LOG_ALPHA))
-    return means2d, conics, log_opacity, depth, visible, order
-
-
-def _sorted_splats(
-    means: Tensor,  # [B, N, 3]
-    quats: Tensor,  # [B, N, 4]
-    scales: Tensor,  # [B, N, 3]
-    opacities: Tensor,  # [B, N]
-    features: Tensor,  # [B, N, C]
-    viewmats: Tensor,  # [B, V, 3, 4]
-    intrinsics: Tensor,  # [B, V, 3, 3]
-    mask: Tensor | None,  # [B, N]
-    width: int,
-    height: int,
-    config: RenderConfig,
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """The dense compositor's inputs: quadratic coefficients [B, V, 6, N], features
-    [B, V, N, C], depths [B, V, N] and visibility [B, V, N], sorted front to back."""
-    means2d, conics, log_opacity, depth, visible, order = _sorted_projection(
-        means, quats, scales, opacities, viewmats, intrinsics, mask, width, height, config
-    )
-    sorted_features = features[:, None].expand(-1, depth.shape[1], -1, -1)
-    sorted_features = sorted_features.gather(-2, order[..., None].expand(*order.shape, features.shape[-1]))
     return _quadratic_coefficients(means2d, conics, log_opacity), sorted_features, depth, visible
 
 
@@ -222,8 +199,23 @@ def _compiled_sorted_splats():
 
 
 @functools.cache
-def _compiled_sorted_projection():
-    return torch.compile(_sorted_projection, dynamic=False)
+def _compiled_projection():
+    return torch.compile(project_gaussians, dynamic=False)
+
+
+def _project(
+    means, quats, scales, viewmats, intrinsics, width, height, config, compile
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # means2d, conics, depth, in front
+    """The EWA projection, by the CPU kernel (cpu_splatting) where it applies: on CPU
+    tensors, with constant cameras (the fit's), not under torch.compile. Both
+    backends project alike, so they differ only in what they composite."""
+    if means.device.type == "cpu" and not (viewmats.requires_grad or intrinsics.requires_grad or compile):
+        means2d, conics, depth = project_gaussians_cpu(
+            means, quats, scales, viewmats, intrinsics, width, height, config.near_plane, config.eps2d
+        )
+        return means2d, conics, depth, depth.detach() > config.near_plane
+    project = _compiled_projection() if compile else project_gaussians
+    return project(means, quats, scales, viewmats, intrinsics, width, height, config)
 
 
 @functools.cache
@@ -246,7 +238,7 @@ def render_gaussians(
     height: int,
     mask: Tensor | None = None,  # [B, N] bool; False entries are not rendered
     config: RenderConfig | None = None,
-    compile: bool = False,  # torch.compile the projection (same results)
+    compile: bool = False,  # dense backend: torch.compile the projection and sorting (same results)
 ) -> RenderOutput:
     """Render features, expected depth and coverage of every view of every sample.
 
@@ -271,14 +263,13 @@ def render_gaussians(
         accumulated_features, accumulated_depth, coverage = _composite_dense(
             means, quats, scales, opacities, features, viewmats[..., :3, :], intrinsics, mask, width, height, config, compile
         )
-    normalised = torch.cat([accumulated_features, accumulated_depth[..., None]], dim=-1)
-    normalised = normalised / coverage.clamp(min=1e-12)[..., None]
     batch, views = means.shape[0], viewmats.shape[1]
-    normalised = normalised.reshape(batch, views, height, width, -1)
+    grid = (batch, views, height, width)
+    inverse_coverage = 1.0 / coverage.clamp(min=1e-12)
     return RenderOutput(
-        features=normalised[..., :-1],
-        depth=normalised[..., -1],
-        alpha=coverage.reshape(batch, views, height, width),
+        features=(accumulated_features * inverse_coverage[..., None]).reshape(*grid, -1),
+        depth=(accumulated_depth * inverse_coverage).reshape(grid),
+        alpha=coverage.reshape(grid),
     )
 
 
@@ -286,10 +277,9 @@ def _composite_dense(
     means, quats, scales, opacities, features, viewmats, intrinsics, mask, width, height, config, compile
 ) -> tuple[Tensor, Tensor, Tensor]:  # sum w f [B, V, P, C], sum w z [B, V, P], coverage [B, V, P]
     """Every Gaussian-pixel pair, as dense matmuls (compositing.composite)."""
+    projected = _project(means, quats, scales, viewmats, intrinsics, width, height, config, compile)
     splat = _compiled_sorted_splats() if compile else _sorted_splats
-    coeffs, sorted_features, depth, visible = splat(
-        means, quats, scales, opacities, features, viewmats, intrinsics, mask, width, height, config
-    )
+    coeffs, sorted_features, depth, visible = splat(*projected, opacities, features, mask, width, height, config)
     # Invisible Gaussians are last in every view: cut the tail no view of any sample needs.
     keep = max(int(visible.sum(-1).max()), 1)
     coeffs, sorted_features, depth, visible = coeffs[..., :keep], sorted_features[..., :keep, :], depth[..., :keep], visible[..., :keep]
@@ -300,19 +290,19 @@ def _composite_dense(
 def _composite_sparse(
     means, quats, scales, opacities, features, viewmats, intrinsics, mask, width, height, config, compile
 ) -> tuple[Tensor, Tensor, Tensor]:  # sum w f [B, V, P, C], sum w z [B, V, P], coverage [B, V, P]
-    """Only the pairs whose footprint reaches the pixel (sparse_compositing)."""
+    """Only the pairs whose footprint reaches the pixel, composited by the CPU kernel
+    (cpu_splatting) in each view's front-to-back order."""
     if means.device.type != "cpu":
         raise ValueError(
             f"the sparse renderer runs on the CPU; tensors are on {means.device}: use backend='dense' there"
         )
-    project = _compiled_sorted_projection() if compile else _sorted_projection
-    means2d, conics, log_opacity, depth, visible, order = project(
-        means, quats, scales, opacities, viewmats, intrinsics, mask, width, height, config
-    )
-    keep = max(int(visible.sum(-1).max()), 1)
-    means2d, conics, log_opacity, depth, order = (
-        means2d[..., :keep, :], conics[..., :keep, :], log_opacity[..., :keep], depth[..., :keep], order[..., :keep]
-    )
+    means2d, conics, depth, in_front = _project(means, quats, scales, viewmats, intrinsics, width, height, config, False)
+    visible = in_front if mask is None else in_front & mask[:, None]
+    if config.cull_sigma > 0:
+        visible = visible & _footprint_meets_image(means2d, conics, width, height, config.cull_sigma)
+    # Stable, as in the dense path: equal depths composite in the order of the Gaussians.
+    order = torch.where(visible, depth.detach(), torch.inf).argsort(dim=-1, stable=True)
+    log_opacity = torch.log(opacities.clamp(min=1e-12) * config.alpha_max)
     return composite_sparse(
-        means2d, conics, log_opacity, depth, features, order, width, height, config.sparse_log_alpha_cut
+        means2d, conics, log_opacity, depth, features, order, visible.sum(-1), width, height, config.sparse_log_alpha_cut
     )
