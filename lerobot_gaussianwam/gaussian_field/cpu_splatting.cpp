@@ -67,9 +67,9 @@ struct PixelLists {
 // Per-thread scratch of one pixel's list.
 template <typename scalar_t>
 struct PixelScratch {
-  std::vector<scalar_t> alpha, dx, dy;
+  std::vector<scalar_t> alpha, odds, dx, dy;  // odds = alpha / (1 - alpha)
   void reserve(int64_t n) {
-    alpha.resize(n), dx.resize(n), dy.resize(n);
+    alpha.resize(n), odds.resize(n), dx.resize(n), dy.resize(n);
   }
 };
 
@@ -147,10 +147,11 @@ void build_lists(const View<scalar_t>& view, int64_t width, int64_t height, doub
   }
 }
 
-// alpha of each listed pair of pixel (u, v), 0 at or below the cut (NaN stays NaN), and its offsets.
+// alpha of each listed pair of pixel (u, v), 0 at or below the cut (NaN stays NaN), its offsets
+// and (for the backward) its odds.
 template <typename scalar_t>
 void pixel_alphas(const View<scalar_t>& view, const int32_t* entries, int64_t count, scalar_t u, scalar_t v, double cut,
-                  PixelScratch<scalar_t>& scratch) {
+                  PixelScratch<scalar_t>& scratch, bool with_odds) {
   scalar_t* alpha = scratch.alpha.data();
   scalar_t* dxs = scratch.dx.data();
   scalar_t* dys = scratch.dy.data();
@@ -165,6 +166,10 @@ void pixel_alphas(const View<scalar_t>& view, const int32_t* entries, int64_t co
   for (int64_t j = 0; j < count; ++j) {
     const scalar_t l = alpha[j], e = exp_nonpositive(l);
     alpha[j] = l > threshold ? e : (l <= threshold ? scalar_t(0) : l);
+  }
+  if (with_odds) {
+    scalar_t* odds = scratch.odds.data();
+    for (int64_t j = 0; j < count; ++j) odds[j] = alpha[j] / (scalar_t(1) - alpha[j]);
   }
 }
 
@@ -183,6 +188,19 @@ inline scalar_t dot(const scalar_t* x, const scalar_t* y, int64_t size) {
   return sum;
 }
 
+template <typename scalar_t>
+inline double dot_double(const scalar_t* x, const scalar_t* y, int64_t size) {
+  constexpr int64_t kLanes = 8;
+  double partial[kLanes] = {};
+  int64_t c = 0;
+  for (; c + kLanes <= size; c += kLanes)
+    for (int64_t k = 0; k < kLanes; ++k) partial[k] += double(x[c + k]) * double(y[c + k]);
+  for (; c < size; ++c) partial[0] += double(x[c]) * double(y[c]);
+  double sum = 0;
+  for (int64_t k = 0; k < kLanes; ++k) sum += partial[k];
+  return sum;
+}
+
 template <typename scalar_t, int64_t kChannels>
 void composite_view(const View<scalar_t>& view, const scalar_t* feats, int64_t channels, int64_t width, int64_t height,
                     double cut, const PixelLists& lists, PixelScratch<scalar_t>& scratch, scalar_t* out) {
@@ -193,7 +211,7 @@ void composite_view(const View<scalar_t>& view, const scalar_t* feats, int64_t c
     const int64_t count = lists.offsets[p + 1] - lists.offsets[p];
     const scalar_t u = scalar_t(p % width) + scalar_t(0.5);
     const scalar_t v = scalar_t(p / width) + scalar_t(0.5);
-    pixel_alphas(view, entries, count, u, v, cut, scratch);
+    pixel_alphas(view, entries, count, u, v, cut, scratch, false);
     scalar_t* acc = accumulated.data();
     std::fill(acc, acc + num_channels, scalar_t(0));
     scalar_t transmittance = 1, acc_depth = 0, coverage = 0;
@@ -224,11 +242,10 @@ void composite_view_backward(const View<scalar_t>& view, const scalar_t* feats, 
     const int64_t count = offsets[p + 1] - offsets[p];
     const scalar_t u = scalar_t(p % width) + scalar_t(0.5);
     const scalar_t v = scalar_t(p / width) + scalar_t(0.5);
-    pixel_alphas(view, entries, count, u, v, cut, scratch);
+    pixel_alphas(view, entries, count, u, v, cut, scratch, true);
     const scalar_t* g = grad + p * stride;
     const scalar_t* o = out + p * stride;
-    double total = 0;  // sum over the pixel's pairs of g_k w_k = grad_out . out
-    for (int64_t c = 0; c < stride; ++c) total += double(g[c]) * double(o[c]);
+    const double total = dot_double(g, o, stride);  // sum over the pixel's pairs of g_k w_k = grad_out . out
     double prefix = 0;
     scalar_t transmittance = 1;
     for (int64_t j = 0; j < count; ++j) {
@@ -239,7 +256,7 @@ void composite_view_backward(const View<scalar_t>& view, const scalar_t* feats, 
       const scalar_t value_grad = dot(g, f, num_channels);
       const double gw = double(value_grad + g[num_channels] * view.depth[i] + g[num_channels + 1]) * double(w);
       prefix += gw;
-      const double dl = gw - double(alpha) / (1.0 - double(alpha)) * (total - prefix);
+      const double dl = gw - double(scratch.odds[j]) * (total - prefix);
       const double dx = scratch.dx[j], dy = scratch.dy[j];
       const scalar_t* q = view.conics + 3 * i;
       double* gi = grads + 7 * i;
