@@ -364,27 +364,36 @@ std::vector<at::Tensor> project_forward(const at::Tensor& means_in, const at::Te
   auto conics = at::empty({batch, views, n, 3}, means.options());
   auto depth = at::empty({batch, views, n}, means.options());
   AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "project_forward", [&] {
+    const scalar_t *means_data = means.data_ptr<scalar_t>(), *quats_data = quats.data_ptr<scalar_t>();
+    const scalar_t *scales_data = scales.data_ptr<scalar_t>(), *viewmats_data = viewmats.data_ptr<scalar_t>();
+    const scalar_t* intrinsics_data = intrinsics.data_ptr<scalar_t>();
+    scalar_t *means2d_data = means2d.data_ptr<scalar_t>(), *conics_data = conics.data_ptr<scalar_t>();
+    scalar_t* depth_data = depth.data_ptr<scalar_t>();
     at::parallel_for(0, batch, 1, [&](int64_t first, int64_t last) {
       Projected proj;
+      std::vector<double> rotations(9 * n);
       for (int64_t b = first; b < last; ++b) {
+        for (int64_t i = 0; i < n; ++i) {
+          double q[4];
+          for (int k = 0; k < 4; ++k) q[k] = quats_data[4 * (b * n + i) + k];
+          const double norm = std::max(std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]), 1e-12);
+          quat_rotation(q, norm, &rotations[9 * i]);
+        }
         for (int64_t v = 0; v < views; ++v) {
           const int64_t view = b * views + v;
-          const Camera cam = camera_of(viewmats.data_ptr<scalar_t>() + view * 12, intrinsics.data_ptr<scalar_t>() + view * 9);
+          const Camera cam = camera_of(viewmats_data + view * 12, intrinsics_data + view * 9);
           for (int64_t i = 0; i < n; ++i) {
             const int64_t g = b * n + i;
-            double mean[3], q[4], scale[3], rot_q[9];
-            for (int k = 0; k < 3; ++k) mean[k] = means.data_ptr<scalar_t>()[3 * g + k], scale[k] = scales.data_ptr<scalar_t>()[3 * g + k];
-            for (int k = 0; k < 4; ++k) q[k] = quats.data_ptr<scalar_t>()[4 * g + k];
-            const double norm = std::max(std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]), 1e-12);
-            quat_rotation(q, norm, rot_q);
-            project_one(cam, mean, rot_q, scale, width, height, near_plane, eps2d, proj);
+            double mean[3], scale[3];
+            for (int k = 0; k < 3; ++k) mean[k] = means_data[3 * g + k], scale[k] = scales_data[3 * g + k];
+            project_one(cam, mean, &rotations[9 * i], scale, width, height, near_plane, eps2d, proj);
             const int64_t out = view * n + i;
-            scalar_t* m2 = means2d.data_ptr<scalar_t>() + 2 * out;
+            scalar_t* m2 = means2d_data + 2 * out;
             m2[0] = cam.fx * proj.x_over_z + cam.cx, m2[1] = cam.fy * proj.y_over_z + cam.cy;
-            scalar_t* conic = conics.data_ptr<scalar_t>() + 3 * out;
+            scalar_t* conic = conics_data + 3 * out;
             const double inv_det = 1.0 / proj.det;
             conic[0] = proj.syy * inv_det, conic[1] = -proj.sxy * inv_det, conic[2] = proj.sxx * inv_det;
-            depth.data_ptr<scalar_t>()[out] = proj.cam[2];
+            depth_data[out] = proj.cam[2];
           }
         }
       }
@@ -411,18 +420,24 @@ std::vector<at::Tensor> project_backward(const at::Tensor& grad_means2d_in, cons
               "the projection's gradients must be [B, V, N, 2], [B, V, N, 3] and [B, V, N]");
   auto grad_means = at::empty_like(means), grad_quats = at::empty_like(quats), grad_scales = at::empty_like(scales);
   AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "project_backward", [&] {
+    const scalar_t *means_data = means.data_ptr<scalar_t>(), *quats_data = quats.data_ptr<scalar_t>();
+    const scalar_t *scales_data = scales.data_ptr<scalar_t>(), *viewmats_data = viewmats.data_ptr<scalar_t>();
+    const scalar_t* intrinsics_data = intrinsics.data_ptr<scalar_t>();
+    const scalar_t *grad_means2d_data = grad_means2d.data_ptr<scalar_t>(), *grad_conics_data = grad_conics.data_ptr<scalar_t>();
+    const scalar_t* grad_depth_data = grad_depth.data_ptr<scalar_t>();
+    scalar_t *grad_means_data = grad_means.data_ptr<scalar_t>(), *grad_quats_data = grad_quats.data_ptr<scalar_t>();
+    scalar_t* grad_scales_data = grad_scales.data_ptr<scalar_t>();
     at::parallel_for(0, batch, 1, [&](int64_t first, int64_t last) {
       Projected proj;
       std::vector<Camera> cams(views);
       for (int64_t b = first; b < last; ++b) {
         for (int64_t v = 0; v < views; ++v)
-          cams[v] = camera_of(viewmats.data_ptr<scalar_t>() + (b * views + v) * 12,
-                              intrinsics.data_ptr<scalar_t>() + (b * views + v) * 9);
+          cams[v] = camera_of(viewmats_data + (b * views + v) * 12, intrinsics_data + (b * views + v) * 9);
         for (int64_t i = 0; i < n; ++i) {
           const int64_t g = b * n + i;
           double mean[3], q[4], scale[3], rot_q[9];
-          for (int k = 0; k < 3; ++k) mean[k] = means.data_ptr<scalar_t>()[3 * g + k], scale[k] = scales.data_ptr<scalar_t>()[3 * g + k];
-          for (int k = 0; k < 4; ++k) q[k] = quats.data_ptr<scalar_t>()[4 * g + k];
+          for (int k = 0; k < 3; ++k) mean[k] = means_data[3 * g + k], scale[k] = scales_data[3 * g + k];
+          for (int k = 0; k < 4; ++k) q[k] = quats_data[4 * g + k];
           const double norm = std::max(std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]), 1e-12);
           quat_rotation(q, norm, rot_q);
           double g_mean[3] = {0, 0, 0}, g_scale[3] = {0, 0, 0}, g_rot[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
@@ -430,8 +445,8 @@ std::vector<at::Tensor> project_backward(const at::Tensor& grad_means2d_in, cons
             const Camera& cam = cams[v];
             project_one(cam, mean, rot_q, scale, width, height, near_plane, eps2d, proj);
             const int64_t out = (b * views + v) * n + i;
-            const scalar_t* gm = grad_means2d.data_ptr<scalar_t>() + 2 * out;
-            const scalar_t* gc = grad_conics.data_ptr<scalar_t>() + 3 * out;
+            const scalar_t* gm = grad_means2d_data + 2 * out;
+            const scalar_t* gc = grad_conics_data + 3 * out;
             // conic = (syy, -sxy, sxx) / det, det = sxx syy - sxy^2
             const double inv_det = 1.0 / proj.det;
             const double k = (-double(gc[0]) * proj.syy + double(gc[1]) * proj.sxy - double(gc[2]) * proj.sxx) * inv_det * inv_det;
@@ -456,7 +471,7 @@ std::vector<at::Tensor> project_backward(const at::Tensor& grad_means2d_in, cons
             g_cam[0] = g_x_over_z / proj.z;
             g_cam[1] = g_y_over_z / proj.z;
             g_z -= (g_x_over_z * proj.cam[0] + g_y_over_z * proj.cam[1]) / (proj.z * proj.z);
-            g_cam[2] = grad_depth.data_ptr<scalar_t>()[out] + (proj.z_above_near ? g_z : 0.0);
+            g_cam[2] = grad_depth_data[out] + (proj.z_above_near ? g_z : 0.0);
             // p = R mean + t; axes = R Rq S
             const double* r = cam.rotation;
             for (int j = 0; j < 3; ++j) {
@@ -479,11 +494,11 @@ std::vector<at::Tensor> project_backward(const at::Tensor& grad_means2d_in, cons
           const double unit[4] = {w, x, y, z};
           const double along = unit[0] * g_unit[0] + unit[1] * g_unit[1] + unit[2] * g_unit[2] + unit[3] * g_unit[3];
           const bool normalised = norm > 1e-12;  // below F.normalize's eps the quaternion is only divided by 1e-12
-          scalar_t* gq = grad_quats.data_ptr<scalar_t>() + 4 * g;
+          scalar_t* gq = grad_quats_data + 4 * g;
           for (int c = 0; c < 4; ++c) gq[c] = (g_unit[c] - (normalised ? unit[c] * along : 0.0)) / norm;
           for (int c = 0; c < 3; ++c) {
-            grad_means.data_ptr<scalar_t>()[3 * g + c] = g_mean[c];
-            grad_scales.data_ptr<scalar_t>()[3 * g + c] = g_scale[c];
+            grad_means_data[3 * g + c] = g_mean[c];
+            grad_scales_data[3 * g + c] = g_scale[c];
           }
         }
       }

@@ -79,11 +79,38 @@ class _CosineSimilarity(torch.autograd.Function):
         return grad_x, None, None
 
 
-def fit_losses(
-    rendered: RenderOutput,
-    obs: GridObservation,
-    depth_scale: Tensor,  # [B] mean valid depth of each sample
-) -> dict[str, Tensor]:  # each [B]
+@dataclass
+class FitTargets:
+    """What L_fit compares the render with, prepared once per fit (the same every step)."""
+
+    features: Tensor  # [B, V, G, G, C] teacher features F_sem
+    depth: Tensor  # [B, V, G, G] teacher depth on M_geo, 0 elsewhere
+    valid_weight: Tensor  # [B, V, G, G] 1 / (M_geo cells of the sample) on M_geo, 0 elsewhere
+    invalid_weight: Tensor  # [B, V, G, G] the same for the other cells
+    depth_scale: Tensor  # [B] mean M_geo depth of each sample
+
+    @classmethod
+    def of(cls, obs: GridObservation) -> FitTargets:
+        valid = obs.geo_valid
+        return cls(
+            features=obs.features,
+            depth=torch.where(valid, obs.depth, torch.zeros_like(obs.depth)),
+            valid_weight=_mean_weights(valid),
+            invalid_weight=_mean_weights(~valid),
+            depth_scale=_masked_mean(torch.where(valid, obs.depth, 0.0), valid).clamp(min=1e-6),
+        )
+
+
+def _mean_weights(mask: Tensor) -> Tensor:  # [B, ...] bool -> [B, ...], each sample's mask / its count
+    weights = mask.float()
+    return weights / weights.flatten(1).sum(-1).clamp(min=1.0).view(-1, *[1] * (mask.ndim - 1))
+
+
+def _weighted_sum(values: Tensor, weights: Tensor) -> Tensor:  # [B, ...] -> [B]
+    return (values * weights).flatten(1).sum(-1)
+
+
+def fit_losses(rendered: RenderOutput, targets: FitTargets) -> dict[str, Tensor]:  # each [B]
     """The data terms of L_fit, one value per sample.
 
     - sem: cosine distance between rendered and teacher features on M_geo cells;
@@ -91,14 +118,13 @@ def fit_losses(
       the sample's mean depth (scale-free, as VGGT depth is up to scale);
     - cov: 1 - coverage on M_geo cells plus coverage elsewhere (each a mean).
     """
-    valid = obs.geo_valid
-    cosine = _CosineSimilarity.apply(rendered.features, obs.features, 1e-8)
-    safe_depth = torch.where(valid, obs.depth, torch.zeros_like(obs.depth))
-    depth_error = (rendered.depth - safe_depth).abs() / depth_scale[:, None, None, None]
+    cosine = _CosineSimilarity.apply(rendered.features, targets.features, 1e-8)
+    depth_error = (rendered.depth - targets.depth).abs()
     return {
-        "sem": _masked_mean(1.0 - cosine, valid),
-        "depth": _masked_mean(depth_error, valid),
-        "cov": _masked_mean(1.0 - rendered.alpha, valid) + _masked_mean(rendered.alpha, ~valid),
+        "sem": _weighted_sum(1.0 - cosine, targets.valid_weight),
+        "depth": _weighted_sum(depth_error, targets.valid_weight) / targets.depth_scale,
+        "cov": _weighted_sum(1.0 - rendered.alpha, targets.valid_weight)
+        + _weighted_sum(rendered.alpha, targets.invalid_weight),
     }
 
 
@@ -120,6 +146,8 @@ class _FieldParameters(torch.nn.Module):
         self.log_scales = torch.nn.Parameter(field.scales.detach().log())
         self.opacity_logits = torch.nn.Parameter(torch.logit(field.opacities.detach()))
         self.feature_offset = torch.nn.Parameter(torch.zeros_like(field.features)) if optimize_features else None
+        self.mask_weight = _mean_weights(field.mask)  # [B, N]: means over each sample's real Gaussians
+        self.initial_log_scales = field.scales.detach().log()
 
     def field(self) -> GaussianField:
         features = self.initial.features
@@ -135,13 +163,13 @@ class _FieldParameters(torch.nn.Module):
         )
 
     def regularisers(self) -> dict[str, Tensor]:  # each [B], means over each sample's real Gaussians
-        mask = self.initial.mask
+        weight = self.mask_weight
         terms = {
-            "scale": _masked_mean((self.log_scales - self.initial.scales.log()).square().mean(-1), mask),
-            "drift": _masked_mean(self.center_offset.square().sum(-1), mask),
+            "scale": _weighted_sum((self.log_scales - self.initial_log_scales).square().mean(-1), weight),
+            "drift": _weighted_sum(self.center_offset.square().sum(-1), weight),
         }
         if self.feature_offset is not None:
-            terms["feature"] = _masked_mean(self.feature_offset.square().mean(-1), mask)
+            terms["feature"] = _weighted_sum(self.feature_offset.square().mean(-1), weight)
         return terms
 
     def optimizer(self, config: TeacherConfig) -> torch.optim.Adam:
@@ -176,7 +204,7 @@ def fit_gaussian_field(
     """Optimise centres, rotations, scales and opacities (and features when
     ``config.optim.optimize_features``) of every sample's field for
     ``config.optim.steps`` Adam steps on L_fit over all views jointly."""
-    depth_scale = _masked_mean(torch.where(obs.geo_valid, obs.depth, 0.0), obs.geo_valid).clamp(min=1e-6)
+    targets = FitTargets.of(obs)
     params = _FieldParameters(field, footprint, config.optim.optimize_features)
     optimizer = params.optimizer(config)
     history: dict[str, list[Tensor]] = {}
@@ -184,7 +212,7 @@ def fit_gaussian_field(
 
     def evaluate() -> Tensor:
         rendered = render_field(params.field(), obs, config)
-        terms = {**losses(rendered, obs, depth_scale), **params.regularisers()}
+        terms = {**losses(rendered, targets), **params.regularisers()}
         total = _total(terms, config)
         for name, value in {"total": total, **terms}.items():
             history.setdefault(name, []).append(value.detach())
