@@ -21,10 +21,10 @@ from lerobot_gaussianwam.teachers.sim import sim_teacher_inputs
 WIDTH, HEIGHT = 7, 5
 
 
-def random_splats(dtype=torch.float64, batch=2, views=2, num=12, channels=3, undrawn=2, seed=0):
+def random_splats(dtype=torch.float64, batch=2, views=2, num=12, channels=3, ties=True, seed=0):
     """Random 2D Gaussians of every size, from a fraction of a pixel to the whole view:
-    means2d in pixels, conics, per-sample log peaks, depths, features, each view's
-    front-to-back order and how many of it are drawn (the last ``undrawn`` are not)."""
+    means2d in pixels, conics, per-sample log peaks, depths (with ``ties``, two pairs
+    equal), features and what each view draws (some are not drawn)."""
     generator = torch.Generator().manual_seed(seed)
 
     def rand(*shape):
@@ -39,14 +39,18 @@ def random_splats(dtype=torch.float64, batch=2, views=2, num=12, channels=3, und
     conics = torch.stack([cos**2 * pa + sin**2 * pb, cos * sin * (pa - pb), sin**2 * pa + cos**2 * pb], -1)
     log_opacity = torch.log(0.05 + 0.9 * rand(batch, num))
     depth = 1.0 + rand(batch, views, num)
+    if ties:  # equal depths composite by index
+        depth[..., 3] = depth[..., 1]
+        depth[..., num - 1] = depth[..., 2]
     features = torch.randn(batch, num, channels, generator=generator, dtype=dtype)
-    order = depth.argsort(dim=-1)
-    count = torch.full((batch, views), num - undrawn, dtype=torch.long)
-    return means2d, conics, log_opacity, depth, features, order, count
+    visible = rand(batch, views, num) > 0.15
+    visible[..., :2] = torch.tensor([True, False])
+    return means2d, conics, log_opacity, depth, features, visible
 
 
-def dense_composite(means2d, conics, log_opacity, depth, features, order, count):
-    """The same splats through the dense compositor (every pair)."""
+def dense_composite(means2d, conics, log_opacity, depth, features, visible):
+    """The same splats through the dense compositor (every pair), sorted as the renderer sorts."""
+    order = torch.where(visible, depth, torch.inf).argsort(dim=-1, stable=True)
     basis = _pixel_basis(HEIGHT, WIDTH, means2d.dtype, means2d.device)
     centred = means2d - means2d.new_tensor([WIDTH / 2, HEIGHT / 2])
     sorted_means = centred.gather(-2, order[..., None].expand(*order.shape, 2))
@@ -55,8 +59,7 @@ def dense_composite(means2d, conics, log_opacity, depth, features, order, count)
     coeffs = _quadratic_coefficients(sorted_means, sorted_conics, sorted_log_opacity)
     sorted_features = features[:, None].expand(-1, order.shape[1], -1, -1)
     sorted_features = sorted_features.gather(-2, order[..., None].expand(*order.shape, features.shape[-1]))
-    drawn = torch.arange(order.shape[-1]) < count[..., None]
-    return composite(basis, coeffs, sorted_features, depth.gather(-1, order), drawn)
+    return composite(basis, coeffs, sorted_features, depth.gather(-1, order), visible.gather(-1, order))
 
 
 def weighted_sum(outputs, seed=3):
@@ -78,7 +81,7 @@ def test_sparse_composite_equals_the_dense_one_in_values_and_gradients(dtype, cu
     dense = dense_composite(*dense_inputs)
     for name, s, d in zip(("features", "depth", "coverage"), sparse, dense):
         torch.testing.assert_close(s, d, atol=atol, rtol=0, msg=name)
-    assert dense[2].max() > 0.9 and dense[2].min() < 0.1  # covered and nearly bare pixels both present
+    assert dense[2].max() > 0.9 and dense[2].min() < 0.2  # covered and thinly covered pixels both present
     floating = [i for i, t in enumerate(splats) if t.is_floating_point()]
     sparse_grads = torch.autograd.grad(weighted_sum(sparse), [sparse_inputs[i] for i in floating])
     dense_grads = torch.autograd.grad(weighted_sum(dense), [dense_inputs[i] for i in floating])
@@ -97,31 +100,32 @@ def test_sparse_composite_skips_only_the_pairs_below_the_cut():
 
 
 def test_sparse_composite_gradcheck():
-    # A cut far below any footprint in play, so that no pair crosses it under the finite differences.
-    splats = random_splats(torch.float64, batch=1, views=2, num=6, channels=2, seed=1)
+    # A cut far below any footprint in play and no equal depths, so that no pair crosses the
+    # cut and no two swap places under the finite differences.
+    splats = random_splats(torch.float64, batch=1, views=2, num=6, channels=2, ties=False, seed=1)
     inputs = tuple(t.clone().requires_grad_() if t.is_floating_point() else t for t in splats)
     assert torch.autograd.gradcheck(lambda *x: composite_sparse(*x, WIDTH, HEIGHT, log_alpha_cut=-60.0), inputs)
 
 
 def test_nan_reaches_the_output_as_in_the_dense_compositor():
-    means2d, conics, log_opacity, depth, features, order, count = random_splats(torch.float64)
-    conics[0, 1, order[0, 1, 4]] = float("nan")
-    sparse = composite_sparse(means2d, conics, log_opacity, depth, features, order, count, WIDTH, HEIGHT)
-    dense = dense_composite(means2d, conics, log_opacity, depth, features, order, count)
+    means2d, conics, log_opacity, depth, features, visible = random_splats(torch.float64)
+    conics[0, 1, 0] = float("nan")
+    sparse = composite_sparse(means2d, conics, log_opacity, depth, features, visible, WIDTH, HEIGHT)
+    dense = dense_composite(means2d, conics, log_opacity, depth, features, visible)
     assert sparse[2][0, 1].isnan().all() and dense[2][0, 1].isnan().all()
     assert not sparse[2][0, 0].isnan().any() and not sparse[2][1].isnan().any()
 
 
 def test_composite_sparse_checks_its_inputs():
-    means2d, conics, log_opacity, depth, features, order, count = random_splats(torch.float64)
-    with pytest.raises(ValueError, match=r"order must be \[2, 2, 12\], got \[2, 2, 11\]"):
-        composite_sparse(means2d, conics, log_opacity, depth, features, order[..., :11], count, WIDTH, HEIGHT)
+    means2d, conics, log_opacity, depth, features, visible = random_splats(torch.float64)
+    with pytest.raises(ValueError, match=r"visible must be bool \[2, 2, 12\], got torch.int64 \[2, 2, 12\]"):
+        composite_sparse(means2d, conics, log_opacity, depth, features, visible.long(), WIDTH, HEIGHT)
 
 
-def test_composite_sparse_refuses_an_order_outside_the_gaussians():
-    means2d, conics, log_opacity, depth, features, order, count = random_splats(torch.float64)
-    with pytest.raises(RuntimeError, match=r"order holds 12, outside \[0, 12\)"):
-        composite_sparse(means2d, conics, log_opacity, depth, features, order + 1, count, WIDTH, HEIGHT)
+def test_composite_sparse_names_a_wrong_shape():
+    means2d, conics, log_opacity, depth, features, visible = random_splats(torch.float64)
+    with pytest.raises(RuntimeError, match=r"log_opacity must be \[B, N\], got \[2, 11\]"):
+        composite_sparse(means2d, conics, log_opacity[:, :11], depth, features, visible, WIDTH, HEIGHT)
 
 
 def render(field, obs, backend, **render_settings):

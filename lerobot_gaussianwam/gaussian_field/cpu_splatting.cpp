@@ -28,8 +28,8 @@
 //
 // Compositing tensors (contiguous): means2d [B, V, N, 2] pixel coordinates,
 // conics [B, V, N, 3], depth [B, V, N], log_opacity [B, N], features [B, N, C],
-// all in the samples' own order; order [B, V, N] int64, each view's Gaussians
-// front to back, of which the first count [B, V] are drawn. Samples run in
+// all in the samples' own order; visible [B, V, N] bool, what each view draws
+// (front to back by depth, ties by index, sorted here). Samples run in
 // parallel (torch's intra-op threads); a sample's views run in one thread, so
 // the per-sample gradients need no atomics.
 
@@ -54,7 +54,7 @@ struct View {
   const scalar_t* conics;       // [N, 3]
   const scalar_t* log_opacity;  // [N] (the sample's)
   const scalar_t* depth;        // [N]
-  const int64_t* order;         // [count] front to back
+  const int64_t* order;         // [count] the drawn Gaussians, front to back (forward only)
   int64_t count;
 };
 
@@ -511,8 +511,7 @@ std::vector<at::Tensor> project_backward(const at::Tensor& grad_means2d_in, cons
 // Compositing
 
 void check_composite_inputs(const at::Tensor& means2d, const at::Tensor& conics, const at::Tensor& log_opacity,
-                            const at::Tensor& depth, const at::Tensor& features, const at::Tensor& order,
-                            const at::Tensor& count) {
+                            const at::Tensor& depth, const at::Tensor& features) {
   TORCH_CHECK(means2d.dim() == 4 && means2d.size(3) == 2, "means2d must be [B, V, N, 2], got ", means2d.sizes());
   const auto b = means2d.size(0), v = means2d.size(1), n = means2d.size(2);
   TORCH_CHECK(conics.sizes() == at::IntArrayRef({b, v, n, 3}), "conics must be [B, V, N, 3], got ", conics.sizes());
@@ -520,10 +519,6 @@ void check_composite_inputs(const at::Tensor& means2d, const at::Tensor& conics,
   TORCH_CHECK(log_opacity.sizes() == at::IntArrayRef({b, n}), "log_opacity must be [B, N], got ", log_opacity.sizes());
   TORCH_CHECK(features.dim() == 3 && features.size(0) == b && features.size(1) == n, "features must be [B, N, C], got ",
               features.sizes());
-  TORCH_CHECK(order.sizes() == at::IntArrayRef({b, v, n}) && order.scalar_type() == at::kLong,
-              "order must be int64 [B, V, N], got ", order.scalar_type(), " ", order.sizes());
-  TORCH_CHECK(count.sizes() == at::IntArrayRef({b, v}) && count.scalar_type() == at::kLong,
-              "count must be int64 [B, V], got ", count.scalar_type(), " ", count.sizes());
   for (const auto* t : {&means2d, &conics, &log_opacity, &depth, &features}) {
     TORCH_CHECK(t->device().is_cpu(), "the sparse compositor runs on the CPU");
     TORCH_CHECK(t->scalar_type() == means2d.scalar_type(), "all inputs must share one dtype");
@@ -532,18 +527,23 @@ void check_composite_inputs(const at::Tensor& means2d, const at::Tensor& conics,
 
 template <typename scalar_t>
 View<scalar_t> view_of(const at::Tensor& means2d, const at::Tensor& conics, const at::Tensor& log_opacity,
-                       const at::Tensor& depth, const at::Tensor& order, const at::Tensor& count, int64_t b, int64_t v) {
+                       const at::Tensor& depth, int64_t b, int64_t v, const std::vector<int64_t>* order) {
   const int64_t n = means2d.size(2), view = b * means2d.size(1) + v;
-  const int64_t drawn = std::min(std::max(count.data_ptr<int64_t>()[view], int64_t(0)), n);
   return {means2d.data_ptr<scalar_t>() + view * n * 2, conics.data_ptr<scalar_t>() + view * n * 3,
           log_opacity.data_ptr<scalar_t>() + b * n, depth.data_ptr<scalar_t>() + view * n,
-          order.data_ptr<int64_t>() + view * n, drawn};
+          order == nullptr ? nullptr : order->data(), order == nullptr ? 0 : static_cast<int64_t>(order->size())};
 }
 
-void check_order(const at::Tensor& order, int64_t n) {
-  const int64_t* index = order.data_ptr<int64_t>();
-  for (int64_t k = 0; k < order.numel(); ++k)
-    TORCH_CHECK(index[k] >= 0 && index[k] < n, "order holds ", index[k], ", outside [0, ", n, ")");
+// The visible Gaussians of one view front to back: by depth, ties by index (as a stable
+// argsort of the depths, the dense path's order).
+template <typename scalar_t>
+void front_to_back(const scalar_t* depth, const bool* visible, int64_t n, std::vector<int64_t>& order) {
+  order.clear();
+  for (int64_t i = 0; i < n; ++i)
+    if (visible[i]) order.push_back(i);
+  std::sort(order.begin(), order.end(), [depth](int64_t a, int64_t b) {
+    return depth[a] < depth[b] || (!(depth[b] < depth[a]) && a < b);
+  });
 }
 
 // Returns out [B, V, P, C + 2] and the pixel lists, for the backward: offsets [B, V, P + 1]
@@ -551,15 +551,15 @@ void check_order(const at::Tensor& order, int64_t n) {
 // and entries [sum of list lengths] int32.
 std::vector<at::Tensor> composite_forward(const at::Tensor& means2d_in, const at::Tensor& conics_in,
                                           const at::Tensor& log_opacity_in, const at::Tensor& depth_in,
-                                          const at::Tensor& features_in, const at::Tensor& order_in,
-                                          const at::Tensor& count_in, int64_t width, int64_t height, double log_alpha_cut) {
-  check_composite_inputs(means2d_in, conics_in, log_opacity_in, depth_in, features_in, order_in, count_in);
+                                          const at::Tensor& features_in, const at::Tensor& visible_in, int64_t width,
+                                          int64_t height, double log_alpha_cut) {
+  check_composite_inputs(means2d_in, conics_in, log_opacity_in, depth_in, features_in);
+  TORCH_CHECK(visible_in.sizes() == depth_in.sizes() && visible_in.scalar_type() == at::kBool,
+              "visible must be bool [B, V, N], got ", visible_in.scalar_type(), " ", visible_in.sizes());
   const auto means2d = means2d_in.contiguous(), conics = conics_in.contiguous(), log_opacity = log_opacity_in.contiguous();
-  const auto depth = depth_in.contiguous(), features = features_in.contiguous(), order = order_in.contiguous();
-  const auto count = count_in.contiguous();
+  const auto depth = depth_in.contiguous(), features = features_in.contiguous(), visible = visible_in.contiguous();
   const int64_t batch = means2d.size(0), views = means2d.size(1), n = means2d.size(2), channels = features.size(2);
   const int64_t pixels = width * height, stride = channels + 2;
-  check_order(order, n);
   auto out = at::empty({batch, views, pixels, stride}, means2d.options());
   auto offsets = at::empty({batch, views, pixels + 1}, at::kInt);
   std::vector<std::vector<int32_t>> entries(batch * views);
@@ -568,11 +568,13 @@ std::vector<at::Tensor> composite_forward(const at::Tensor& means2d_in, const at
       PixelLists lists;
       PixelScratch<scalar_t> scratch;
       scratch.reserve(n);
+      std::vector<int64_t> order;
       for (int64_t b = first; b < last; ++b) {
         const scalar_t* feats = features.data_ptr<scalar_t>() + b * n * channels;
         for (int64_t v = 0; v < views; ++v) {
           const int64_t index = b * views + v;
-          const auto view = view_of<scalar_t>(means2d, conics, log_opacity, depth, order, count, b, v);
+          front_to_back(depth.data_ptr<scalar_t>() + index * n, visible.data_ptr<bool>() + index * n, n, order);
+          const auto view = view_of<scalar_t>(means2d, conics, log_opacity, depth, b, v, &order);
           scalar_t* view_out = out.data_ptr<scalar_t>() + index * pixels * stride;
           build_lists(view, width, height, log_alpha_cut, lists);
           if (channels == 64)
@@ -602,13 +604,11 @@ std::vector<at::Tensor> composite_backward(const at::Tensor& grad_out_in, const 
                                            const at::Tensor& offsets, const at::Tensor& first_entry,
                                            const at::Tensor& entries, const at::Tensor& means2d_in,
                                            const at::Tensor& conics_in, const at::Tensor& log_opacity_in,
-                                           const at::Tensor& depth_in, const at::Tensor& features_in,
-                                           const at::Tensor& order_in, const at::Tensor& count_in, int64_t width,
+                                           const at::Tensor& depth_in, const at::Tensor& features_in, int64_t width,
                                            int64_t height, double log_alpha_cut, bool features_grad) {
-  check_composite_inputs(means2d_in, conics_in, log_opacity_in, depth_in, features_in, order_in, count_in);
+  check_composite_inputs(means2d_in, conics_in, log_opacity_in, depth_in, features_in);
   const auto means2d = means2d_in.contiguous(), conics = conics_in.contiguous(), log_opacity = log_opacity_in.contiguous();
-  const auto depth = depth_in.contiguous(), features = features_in.contiguous(), order = order_in.contiguous();
-  const auto count = count_in.contiguous();
+  const auto depth = depth_in.contiguous(), features = features_in.contiguous();
   const auto grad_out = grad_out_in.contiguous(), out = out_in.contiguous();
   const int64_t batch = means2d.size(0), views = means2d.size(1), n = means2d.size(2), channels = features.size(2);
   const int64_t pixels = width * height, stride = channels + 2;
@@ -632,7 +632,7 @@ std::vector<at::Tensor> composite_backward(const at::Tensor& grad_out_in, const 
         grad_lo.assign(n, 0.0);
         for (int64_t v = 0; v < views; ++v) {
           const int64_t index = b * views + v;
-          const auto view = view_of<scalar_t>(means2d, conics, log_opacity, depth, order, count, b, v);
+          const auto view = view_of<scalar_t>(means2d, conics, log_opacity, depth, b, v, nullptr);
           const scalar_t* view_out = out.data_ptr<scalar_t>() + index * pixels * stride;
           const scalar_t* view_grad = grad_out.data_ptr<scalar_t>() + index * pixels * stride;
           const int32_t* view_offsets = offsets.data_ptr<int32_t>() + index * (pixels + 1);
@@ -672,10 +672,10 @@ TORCH_LIBRARY(gaussianwam_splat, m) {
         "Tensor scales, Tensor viewmats, Tensor intrinsics, int width, int height, float near_plane, float eps2d) "
         "-> Tensor[]");
   m.def("composite_forward(Tensor means2d, Tensor conics, Tensor log_opacity, Tensor depth, Tensor features, "
-        "Tensor order, Tensor count, int width, int height, float log_alpha_cut) -> Tensor[]");
+        "Tensor visible, int width, int height, float log_alpha_cut) -> Tensor[]");
   m.def("composite_backward(Tensor grad_out, Tensor out, Tensor offsets, Tensor first_entry, Tensor entries, "
-        "Tensor means2d, Tensor conics, Tensor log_opacity, Tensor depth, Tensor features, Tensor order, "
-        "Tensor count, int width, int height, float log_alpha_cut, bool features_grad) -> Tensor[]");
+        "Tensor means2d, Tensor conics, Tensor log_opacity, Tensor depth, Tensor features, int width, int height, "
+        "float log_alpha_cut, bool features_grad) -> Tensor[]");
 }
 
 TORCH_LIBRARY_IMPL(gaussianwam_splat, CPU, m) {

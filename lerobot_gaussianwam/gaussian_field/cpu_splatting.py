@@ -113,10 +113,10 @@ def project_gaussians_cpu(
 
 class _SparseComposite(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, means2d, conics, log_opacity, depth, features, order, count, width, height, log_alpha_cut):
+    def forward(ctx, means2d, conics, log_opacity, depth, features, visible, width, height, log_alpha_cut):
         settings = (width, height, log_alpha_cut)
-        out, *lists = _kernels().composite_forward(means2d, conics, log_opacity, depth, features, order, count, *settings)
-        ctx.save_for_backward(out, *lists, means2d, conics, log_opacity, depth, features, order, count)
+        out, *lists = _kernels().composite_forward(means2d, conics, log_opacity, depth, features, visible, *settings)
+        ctx.save_for_backward(out, *lists, means2d, conics, log_opacity, depth, features)
         ctx.settings = settings
         return out
 
@@ -126,36 +126,32 @@ class _SparseComposite(torch.autograd.Function):
         grads = _kernels().composite_backward(grad_out, *ctx.saved_tensors, *ctx.settings, features_grad)
         grad_means2d, grad_conics, grad_log_opacity, grad_depth, grad_features = grads
         return (grad_means2d, grad_conics, grad_log_opacity, grad_depth,
-                grad_features if features_grad else None, None, None, None, None, None)
+                grad_features if features_grad else None, None, None, None, None)
 
 
 def composite_sparse(
     means2d: Tensor,  # [B, V, N, 2] pixel coordinates (centres at x + 0.5)
     conics: Tensor,  # [B, V, N, 3] (a, b, c) of the inverse 2D covariance
     log_opacity: Tensor,  # [B, N] log of each footprint's peak
-    depth: Tensor,  # [B, V, N]
+    depth: Tensor,  # [B, V, N] z-depth, the compositing order
     features: Tensor,  # [B, N, C]
-    order: Tensor,  # [B, V, N] int64: each view's Gaussians front to back
-    count: Tensor,  # [B, V] int64: how many of them, from the front, the view draws
+    visible: Tensor,  # [B, V, N] bool: what each view draws
     width: int,
     height: int,
     log_alpha_cut: float = -20.0,
 ) -> tuple[Tensor, Tensor, Tensor]:  # sum w f [B, V, P, C], sum w z [B, V, P], coverage [B, V, P]
-    """Composite the first ``count`` Gaussians of each view's ``order`` front to back on
-    its ``height x width`` pixels (row-major P), evaluating only the pairs with
-    ``log alpha > log_alpha_cut``. Differentiable in means2d, conics, log_opacity,
-    depth and features; float32 or float64, CPU."""
+    """Composite each view's visible Gaussians front to back (by depth, ties by index, as
+    a stable sort) on its ``height x width`` pixels (row-major P), evaluating only the
+    pairs with ``log alpha > log_alpha_cut``. Differentiable in means2d, conics,
+    log_opacity, depth (through the values it deposits; the order is a constant) and
+    features; float32 or float64, CPU."""
     batch, views, num = means2d.shape[:3]
     if means2d.shape != (batch, views, num, 2):
         raise ValueError(f"means2d must be [B, V, N, 2], got {list(means2d.shape)}")
-    if order.shape != (batch, views, num):
-        raise ValueError(f"order must be [{batch}, {views}, {num}], got {list(order.shape)}")
-    if count.shape != (batch, views):
-        raise ValueError(f"count must be [{batch}, {views}], got {list(count.shape)}")
+    if visible.shape != (batch, views, num) or visible.dtype != torch.bool:
+        raise ValueError(f"visible must be bool [{batch}, {views}, {num}], got {visible.dtype} {list(visible.shape)}")
     if means2d.device.type != "cpu":
         raise ValueError(f"the sparse compositor runs on the CPU, got tensors on {means2d.device}")
-    out = _SparseComposite.apply(
-        means2d, conics, log_opacity, depth, features, order, count, width, height, float(log_alpha_cut)
-    )
+    out = _SparseComposite.apply(means2d, conics, log_opacity, depth, features, visible, width, height, float(log_alpha_cut))
     channels = features.shape[-1]
     return out[..., :channels], out[..., channels], out[..., channels + 1]

@@ -300,9 +300,8 @@ def _composite_sparse(
     visible = in_front if mask is None else in_front & mask[:, None]
     if config.cull_sigma > 0:
         visible = visible & _footprint_meets_image(means2d, conics, width, height, config.cull_sigma)
-    # Stable, as in the dense path: equal depths composite in the order of the Gaussians.
-    order = torch.where(visible, depth.detach(), torch.inf).argsort(dim=-1, stable=True)
     log_opacity = torch.log(opacities.clamp(min=1e-12) * config.alpha_max)
+    # The kernel sorts each view as the dense path does: by depth, equal depths by index.
     return composite_sparse(
-        means2d, conics, log_opacity, depth, features, order, visible.sum(-1), width, height, config.sparse_log_alpha_cut
+        means2d, conics, log_opacity, depth, features, visible, width, height, config.sparse_log_alpha_cut
     )
