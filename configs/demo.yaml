@@ -33,6 +33,8 @@ teacher:
     near_plane: 0.01
     alpha_max: 0.999
     cull_sigma: 5.0
+    backend: auto        # sparse on the CPU, dense elsewhere; or dense, sparse
+    sparse_log_alpha_cut: -20.0
   loss:
     lambda_sem: 1.0
     lambda_depth: 1.0

@@ -71,7 +71,8 @@ def _kernels():
     except (RuntimeError, OSError) as error:
         raise RuntimeError(
             f"the sparse renderer's C++ kernels ({_SOURCE.name}) did not build: {error}. They need a C++ compiler "
-            "and ninja; without them render with the dense backend (--teacher.fit.render.backend=dense)"
+            "and ninja; without them render with the dense backend (render.backend=dense: "
+            "--teacher.fit.render.backend=dense in the pass, --teacher.render.backend=dense in the demo)"
         ) from error
     return torch.ops.gaussianwam_splat
 
