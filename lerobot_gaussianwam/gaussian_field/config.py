@@ -115,9 +115,10 @@ class TeacherConfig:
     render: RenderConfig = field(default_factory=RenderConfig)
     loss: FitLossConfig = field(default_factory=FitLossConfig)
     optim: FitOptimConfig = field(default_factory=FitOptimConfig)
-    # torch.compile the projection and the fitting loss: the same results, about
-    # 1.3x the throughput on a 2-core CPU once compiled (~1 min, per batch shape),
-    # since their many small ops cost more in dispatch than in arithmetic.
+    # torch.compile the fitting loss and, on the dense backend, the PyTorch projection
+    # and sorting: the same results. It paid (~1.3x) when everything was tensor ops; on
+    # the 2-core CPU with the CPU kernels it is no faster than eager
+    # (bench/teacher_throughput.py --compile).
     compile: bool = False
 
     def __post_init__(self) -> None:
