@@ -89,6 +89,25 @@ def test_sparse_composite_equals_the_dense_one_in_values_and_gradients(dtype, cu
         torch.testing.assert_close(s, d, atol=grad_tol * d.abs().max().item(), rtol=0, msg=str(index))
 
 
+def test_normalised_sparse_composite_is_the_sums_over_the_coverage():
+    splats = list(random_splats(torch.float64))
+    splats[5] = splats[5].clone()
+    splats[5][1, 0] = False  # a view with nothing in it: coverage 0, maps 0
+    inputs = [[t.clone().requires_grad_() if t.is_floating_point() else t for t in splats] for _ in range(2)]
+    normalised = composite_sparse(*inputs[0], WIDTH, HEIGHT, normalise=True)
+    features, depth, coverage = composite_sparse(*inputs[1], WIDTH, HEIGHT)
+    divisor = coverage.clamp(min=1e-12)
+    expected = (features / divisor[..., None], depth / divisor, coverage)
+    for name, n, e in zip(("features", "depth", "coverage"), normalised, expected):
+        torch.testing.assert_close(n, e, atol=1e-12, rtol=1e-12, msg=name)
+    assert (coverage[1, 0] == 0).all() and (normalised[0][1, 0] == 0).all()
+    floating = [i for i, t in enumerate(splats) if t.is_floating_point()]
+    grads = torch.autograd.grad(weighted_sum(normalised), [inputs[0][i] for i in floating])
+    expected_grads = torch.autograd.grad(weighted_sum(expected), [inputs[1][i] for i in floating])
+    for index, g, e in zip(floating, grads, expected_grads):
+        torch.testing.assert_close(g, e, atol=1e-10 * e.abs().max().item(), rtol=0, msg=str(index))
+
+
 def test_sparse_composite_skips_only_the_pairs_below_the_cut():
     splats = random_splats(torch.float64)
     loose = composite_sparse(*splats, WIDTH, HEIGHT, log_alpha_cut=-2.0)

@@ -67,11 +67,16 @@ struct PixelLists {
 // Per-thread scratch of one pixel's list.
 template <typename scalar_t>
 struct PixelScratch {
-  std::vector<scalar_t> alpha, odds, dx, dy;  // odds = alpha / (1 - alpha)
-  void reserve(int64_t n) {
+  std::vector<scalar_t> alpha, odds, dx, dy;  // [n] of a pixel's pairs; odds = alpha / (1 - alpha)
+  std::vector<scalar_t> grad_sums, sums;      // [C + 2] a normalised pixel's gradient and output as sums
+  void reserve(int64_t n, int64_t stride) {
     alpha.resize(n), odds.resize(n), dx.resize(n), dy.resize(n);
+    grad_sums.resize(stride), sums.resize(stride);
   }
 };
+
+// Coverage below this does not divide the sums (as the dense path's clamp).
+constexpr double kMinCoverage = 1e-12;
 
 // exp(x) for x in [-87, 0], ~1 ulp: 2^k e^r with |r| <= ln2 / 2 and a degree-7 Taylor polynomial.
 // Written out (rather than std::exp) so that the loop over a pixel's list vectorises.
@@ -203,7 +208,7 @@ inline double dot_double(const scalar_t* x, const scalar_t* y, int64_t size) {
 
 template <typename scalar_t, int64_t kChannels>
 void composite_view(const View<scalar_t>& view, const scalar_t* feats, int64_t channels, int64_t width, int64_t height,
-                    double cut, const PixelLists& lists, PixelScratch<scalar_t>& scratch, scalar_t* out) {
+                    double cut, bool normalise, const PixelLists& lists, PixelScratch<scalar_t>& scratch, scalar_t* out) {
   const int64_t num_channels = kChannels == kAnyChannels ? channels : kChannels, stride = num_channels + 2;
   std::vector<scalar_t> accumulated(num_channels);
   for (int64_t p = 0; p < width * height; ++p) {
@@ -225,15 +230,16 @@ void composite_view(const View<scalar_t>& view, const scalar_t* feats, int64_t c
       coverage += w;
     }
     scalar_t* o = out + p * stride;
-    std::copy(acc, acc + num_channels, o);
-    o[num_channels] = acc_depth, o[num_channels + 1] = coverage;
+    const scalar_t divisor = normalise ? std::max(coverage, static_cast<scalar_t>(kMinCoverage)) : scalar_t(1);
+    for (int64_t c = 0; c < num_channels; ++c) o[c] = acc[c] / divisor;
+    o[num_channels] = acc_depth / divisor, o[num_channels + 1] = coverage;
   }
 }
 
 // grads: [N, 7] per sorted Gaussian: mx, my, a, b, c, log_opacity, depth.
 template <typename scalar_t, int64_t kChannels>
 void composite_view_backward(const View<scalar_t>& view, const scalar_t* feats, int64_t channels, int64_t width,
-                             int64_t height, double cut, const scalar_t* grad, const scalar_t* out,
+                             int64_t height, double cut, bool normalised, const scalar_t* grad, const scalar_t* out,
                              const int32_t* offsets, const int32_t* all_entries, PixelScratch<scalar_t>& scratch,
                              double* grads, scalar_t* grad_feats) {
   const int64_t num_channels = kChannels == kAnyChannels ? channels : kChannels, stride = num_channels + 2;
@@ -245,6 +251,20 @@ void composite_view_backward(const View<scalar_t>& view, const scalar_t* feats, 
     pixel_alphas(view, entries, count, u, v, cut, scratch, true);
     const scalar_t* g = grad + p * stride;
     const scalar_t* o = out + p * stride;
+    if (normalised) {  // back to the sums: n_k = s_k / max(A, eps), so dn_k/ds_k = 1 / max(A, eps), dn_k/dA = -n_k / A
+      const scalar_t coverage = o[num_channels + 1];
+      const scalar_t divisor = std::max(coverage, static_cast<scalar_t>(kMinCoverage));
+      scalar_t* gs = scratch.grad_sums.data();
+      scalar_t* sums = scratch.sums.data();
+      double along = 0;
+      for (int64_t c = 0; c <= num_channels; ++c) {
+        gs[c] = g[c] / divisor, sums[c] = o[c] * divisor;
+        along += double(g[c]) * double(o[c]);
+      }
+      gs[num_channels + 1] = g[num_channels + 1] - (coverage > kMinCoverage ? static_cast<scalar_t>(along / divisor) : scalar_t(0));
+      sums[num_channels + 1] = coverage;
+      g = gs, o = sums;
+    }
     const double total = dot_double(g, o, stride);  // sum over the pixel's pairs of g_k w_k = grad_out . out
     double prefix = 0;
     scalar_t transmittance = 1;
@@ -546,13 +566,14 @@ void front_to_back(const scalar_t* depth, const bool* visible, int64_t n, std::v
   });
 }
 
-// Returns out [B, V, P, C + 2] and the pixel lists, for the backward: offsets [B, V, P + 1]
+// Returns out [B, V, P, C + 2] (the sums, or with normalise the features and depth divided by
+// max(coverage, 1e-12), and the coverage) and the pixel lists, for the backward: offsets [B, V, P + 1]
 // int32 (within the view's entries), first [B, V] int64 (where the view's entries start)
 // and entries [sum of list lengths] int32.
 std::vector<at::Tensor> composite_forward(const at::Tensor& means2d_in, const at::Tensor& conics_in,
                                           const at::Tensor& log_opacity_in, const at::Tensor& depth_in,
                                           const at::Tensor& features_in, const at::Tensor& visible_in, int64_t width,
-                                          int64_t height, double log_alpha_cut) {
+                                          int64_t height, double log_alpha_cut, bool normalise) {
   check_composite_inputs(means2d_in, conics_in, log_opacity_in, depth_in, features_in);
   TORCH_CHECK(visible_in.sizes() == depth_in.sizes() && visible_in.scalar_type() == at::kBool,
               "visible must be bool [B, V, N], got ", visible_in.scalar_type(), " ", visible_in.sizes());
@@ -567,7 +588,7 @@ std::vector<at::Tensor> composite_forward(const at::Tensor& means2d_in, const at
     at::parallel_for(0, batch, 1, [&](int64_t first, int64_t last) {
       PixelLists lists;
       PixelScratch<scalar_t> scratch;
-      scratch.reserve(n);
+      scratch.reserve(n, stride);
       std::vector<int64_t> order;
       for (int64_t b = first; b < last; ++b) {
         const scalar_t* feats = features.data_ptr<scalar_t>() + b * n * channels;
@@ -578,9 +599,11 @@ std::vector<at::Tensor> composite_forward(const at::Tensor& means2d_in, const at
           scalar_t* view_out = out.data_ptr<scalar_t>() + index * pixels * stride;
           build_lists(view, width, height, log_alpha_cut, lists);
           if (channels == 64)
-            composite_view<scalar_t, 64>(view, feats, channels, width, height, log_alpha_cut, lists, scratch, view_out);
+            composite_view<scalar_t, 64>(view, feats, channels, width, height, log_alpha_cut, normalise, lists, scratch,
+                                         view_out);
           else
-            composite_view<scalar_t, kAnyChannels>(view, feats, channels, width, height, log_alpha_cut, lists, scratch, view_out);
+            composite_view<scalar_t, kAnyChannels>(view, feats, channels, width, height, log_alpha_cut, normalise, lists,
+                                                   scratch, view_out);
           std::copy(lists.offsets.begin(), lists.offsets.end(), offsets.data_ptr<int32_t>() + index * (pixels + 1));
           entries[index] = lists.entries;
         }
@@ -605,7 +628,7 @@ std::vector<at::Tensor> composite_backward(const at::Tensor& grad_out_in, const 
                                            const at::Tensor& entries, const at::Tensor& means2d_in,
                                            const at::Tensor& conics_in, const at::Tensor& log_opacity_in,
                                            const at::Tensor& depth_in, const at::Tensor& features_in, int64_t width,
-                                           int64_t height, double log_alpha_cut, bool features_grad) {
+                                           int64_t height, double log_alpha_cut, bool normalised, bool features_grad) {
   check_composite_inputs(means2d_in, conics_in, log_opacity_in, depth_in, features_in);
   const auto means2d = means2d_in.contiguous(), conics = conics_in.contiguous(), log_opacity = log_opacity_in.contiguous();
   const auto depth = depth_in.contiguous(), features = features_in.contiguous();
@@ -624,7 +647,7 @@ std::vector<at::Tensor> composite_backward(const at::Tensor& grad_out_in, const 
   AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "composite_backward", [&] {
     at::parallel_for(0, batch, 1, [&](int64_t first, int64_t last) {
       PixelScratch<scalar_t> scratch;
-      scratch.reserve(n);
+      scratch.reserve(n, stride);
       std::vector<double> grads, grad_lo;
       for (int64_t b = first; b < last; ++b) {
         const scalar_t* feats = features.data_ptr<scalar_t>() + b * n * channels;
@@ -639,12 +662,12 @@ std::vector<at::Tensor> composite_backward(const at::Tensor& grad_out_in, const 
           const int32_t* view_entries = entries.data_ptr<int32_t>() + first_entry.data_ptr<int64_t>()[index];
           grads.assign(7 * n, 0.0);
           if (channels == 64)
-            composite_view_backward<scalar_t, 64>(view, feats, channels, width, height, log_alpha_cut, view_grad, view_out,
-                                                  view_offsets, view_entries, scratch, grads.data(), grad_feats);
+            composite_view_backward<scalar_t, 64>(view, feats, channels, width, height, log_alpha_cut, normalised, view_grad,
+                                                  view_out, view_offsets, view_entries, scratch, grads.data(), grad_feats);
           else
-            composite_view_backward<scalar_t, kAnyChannels>(view, feats, channels, width, height, log_alpha_cut, view_grad,
-                                                            view_out, view_offsets, view_entries, scratch, grads.data(),
-                                                            grad_feats);
+            composite_view_backward<scalar_t, kAnyChannels>(view, feats, channels, width, height, log_alpha_cut, normalised,
+                                                            view_grad, view_out, view_offsets, view_entries, scratch,
+                                                            grads.data(), grad_feats);
           scalar_t* gm = grad_means2d.data_ptr<scalar_t>() + index * n * 2;
           scalar_t* gc = grad_conics.data_ptr<scalar_t>() + index * n * 3;
           scalar_t* gz = grad_depth.data_ptr<scalar_t>() + index * n;
@@ -672,10 +695,10 @@ TORCH_LIBRARY(gaussianwam_splat, m) {
         "Tensor scales, Tensor viewmats, Tensor intrinsics, int width, int height, float near_plane, float eps2d) "
         "-> Tensor[]");
   m.def("composite_forward(Tensor means2d, Tensor conics, Tensor log_opacity, Tensor depth, Tensor features, "
-        "Tensor visible, int width, int height, float log_alpha_cut) -> Tensor[]");
+        "Tensor visible, int width, int height, float log_alpha_cut, bool normalise) -> Tensor[]");
   m.def("composite_backward(Tensor grad_out, Tensor out, Tensor offsets, Tensor first_entry, Tensor entries, "
         "Tensor means2d, Tensor conics, Tensor log_opacity, Tensor depth, Tensor features, int width, int height, "
-        "float log_alpha_cut, bool features_grad) -> Tensor[]");
+        "float log_alpha_cut, bool normalised, bool features_grad) -> Tensor[]");
 }
 
 TORCH_LIBRARY_IMPL(gaussianwam_splat, CPU, m) {

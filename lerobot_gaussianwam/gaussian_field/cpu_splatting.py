@@ -114,8 +114,8 @@ def project_gaussians_cpu(
 
 class _SparseComposite(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, means2d, conics, log_opacity, depth, features, visible, width, height, log_alpha_cut):
-        settings = (width, height, log_alpha_cut)
+    def forward(ctx, means2d, conics, log_opacity, depth, features, visible, width, height, log_alpha_cut, normalise):
+        settings = (width, height, log_alpha_cut, normalise)
         out, *lists = _kernels().composite_forward(means2d, conics, log_opacity, depth, features, visible, *settings)
         ctx.save_for_backward(out, *lists, means2d, conics, log_opacity, depth, features)
         ctx.settings = settings
@@ -127,7 +127,7 @@ class _SparseComposite(torch.autograd.Function):
         grads = _kernels().composite_backward(grad_out, *ctx.saved_tensors, *ctx.settings, features_grad)
         grad_means2d, grad_conics, grad_log_opacity, grad_depth, grad_features = grads
         return (grad_means2d, grad_conics, grad_log_opacity, grad_depth,
-                grad_features if features_grad else None, None, None, None, None)
+                grad_features if features_grad else None, None, None, None, None, None)
 
 
 def composite_sparse(
@@ -140,12 +140,14 @@ def composite_sparse(
     width: int,
     height: int,
     log_alpha_cut: float = -20.0,
+    normalise: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor]:  # sum w f [B, V, P, C], sum w z [B, V, P], coverage [B, V, P]
     """Composite each view's visible Gaussians front to back (by depth, ties by index, as
     a stable sort) on its ``height x width`` pixels (row-major P), evaluating only the
-    pairs with ``log alpha > log_alpha_cut``. Differentiable in means2d, conics,
-    log_opacity, depth (through the values it deposits; the order is a constant) and
-    features; float32 or float64, CPU."""
+    pairs with ``log alpha > log_alpha_cut``. With ``normalise`` the features and depth
+    come divided by max(coverage, 1e-12), as the renderer returns them. Differentiable in
+    means2d, conics, log_opacity, depth (through the values it deposits; the order is a
+    constant) and features; float32 or float64, CPU."""
     batch, views, num = means2d.shape[:3]
     if means2d.shape != (batch, views, num, 2):
         raise ValueError(f"means2d must be [B, V, N, 2], got {list(means2d.shape)}")
@@ -153,6 +155,8 @@ def composite_sparse(
         raise ValueError(f"visible must be bool [{batch}, {views}, {num}], got {visible.dtype} {list(visible.shape)}")
     if means2d.device.type != "cpu":
         raise ValueError(f"the sparse compositor runs on the CPU, got tensors on {means2d.device}")
-    out = _SparseComposite.apply(means2d, conics, log_opacity, depth, features, visible, width, height, float(log_alpha_cut))
+    out = _SparseComposite.apply(
+        means2d, conics, log_opacity, depth, features, visible, width, height, float(log_alpha_cut), bool(normalise)
+    )
     channels = features.shape[-1]
     return out[..., :channels], out[..., channels], out[..., channels + 1]

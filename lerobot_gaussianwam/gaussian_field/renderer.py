@@ -255,28 +255,20 @@ def render_gaussians(
     backend = config.backend
     if backend == "auto":
         backend = "sparse" if means.device.type == "cpu" else "dense"
-    if backend == "sparse":
-        accumulated_features, accumulated_depth, coverage = _composite_sparse(
-            means, quats, scales, opacities, features, viewmats[..., :3, :], intrinsics, mask, width, height, config, compile
-        )
-    else:
-        accumulated_features, accumulated_depth, coverage = _composite_dense(
-            means, quats, scales, opacities, features, viewmats[..., :3, :], intrinsics, mask, width, height, config, compile
-        )
-    batch, views = means.shape[0], viewmats.shape[1]
-    grid = (batch, views, height, width)
-    inverse_coverage = 1.0 / coverage.clamp(min=1e-12)
+    compositor = _composite_sparse if backend == "sparse" else _composite_dense
+    rendered_features, rendered_depth, coverage = compositor(
+        means, quats, scales, opacities, features, viewmats[..., :3, :], intrinsics, mask, width, height, config, compile
+    )
+    grid = (means.shape[0], viewmats.shape[1], height, width)
     return RenderOutput(
-        features=(accumulated_features * inverse_coverage[..., None]).reshape(*grid, -1),
-        depth=(accumulated_depth * inverse_coverage).reshape(grid),
-        alpha=coverage.reshape(grid),
+        features=rendered_features.reshape(*grid, -1), depth=rendered_depth.reshape(grid), alpha=coverage.reshape(grid)
     )
 
 
 def _composite_dense(
     means, quats, scales, opacities, features, viewmats, intrinsics, mask, width, height, config, compile
-) -> tuple[Tensor, Tensor, Tensor]:  # sum w f [B, V, P, C], sum w z [B, V, P], coverage [B, V, P]
-    """Every Gaussian-pixel pair, as dense matmuls (compositing.composite)."""
+) -> tuple[Tensor, Tensor, Tensor]:  # features [B, V, P, C], depth [B, V, P], coverage [B, V, P]
+    """Every Gaussian-pixel pair, as dense matmuls (compositing.composite), normalised."""
     projected = _project(means, quats, scales, viewmats, intrinsics, width, height, config, compile)
     splat = _compiled_sorted_splats() if compile else _sorted_splats
     coeffs, sorted_features, depth, visible = splat(*projected, opacities, features, mask, width, height, config)
@@ -284,14 +276,16 @@ def _composite_dense(
     keep = max(int(visible.sum(-1).max()), 1)
     coeffs, sorted_features, depth, visible = coeffs[..., :keep], sorted_features[..., :keep, :], depth[..., :keep], visible[..., :keep]
     basis = _pixel_basis(height, width, means.dtype, means.device)
-    return composite(basis, coeffs, sorted_features, depth, visible)
+    accumulated_features, accumulated_depth, coverage = composite(basis, coeffs, sorted_features, depth, visible)
+    inverse_coverage = 1.0 / coverage.clamp(min=1e-12)
+    return accumulated_features * inverse_coverage[..., None], accumulated_depth * inverse_coverage, coverage
 
 
 def _composite_sparse(
     means, quats, scales, opacities, features, viewmats, intrinsics, mask, width, height, config, compile
-) -> tuple[Tensor, Tensor, Tensor]:  # sum w f [B, V, P, C], sum w z [B, V, P], coverage [B, V, P]
-    """Only the pairs whose footprint reaches the pixel, composited by the CPU kernel
-    (cpu_splatting) in each view's front-to-back order."""
+) -> tuple[Tensor, Tensor, Tensor]:  # features [B, V, P, C], depth [B, V, P], coverage [B, V, P]
+    """Only the pairs whose footprint reaches the pixel, composited and normalised by the
+    CPU kernel (cpu_splatting) in each view's front-to-back order."""
     if means.device.type != "cpu":
         raise ValueError(
             f"the sparse renderer runs on the CPU; tensors are on {means.device}: use backend='dense' there"
@@ -303,5 +297,5 @@ def _composite_sparse(
     log_opacity = torch.log(opacities.clamp(min=1e-12) * config.alpha_max)
     # The kernel sorts each view as the dense path does: by depth, equal depths by index.
     return composite_sparse(
-        means2d, conics, log_opacity, depth, features, visible, width, height, config.sparse_log_alpha_cut
+        means2d, conics, log_opacity, depth, features, visible, width, height, config.sparse_log_alpha_cut, normalise=True
     )
