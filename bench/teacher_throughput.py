@@ -51,7 +51,7 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=3, help="timed batches a backend (after one warm-up batch each)")
     parser.add_argument("--image_size", type=int, default=224)
     parser.add_argument("--steps", type=int, default=50)
-    parser.add_argument("--compile", action="store_true", help="also time both with torch.compile'd projection and loss")
+    parser.add_argument("--compile", action="store_true", help="also time both with --teacher.compile (the loss; dense: also the projection)")
     args = parser.parse_args()
 
     config = TeacherConfig()

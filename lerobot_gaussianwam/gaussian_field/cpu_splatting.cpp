@@ -178,30 +178,17 @@ void pixel_alphas(const View<scalar_t>& view, const int32_t* entries, int64_t co
   }
 }
 
-// Dot product in kLanes independent partial sums: a single running sum is a chain of
-// dependent adds the compiler may not reorder (no -ffast-math), so it would not vectorise.
-template <typename scalar_t>
-inline scalar_t dot(const scalar_t* x, const scalar_t* y, int64_t size) {
-  constexpr int64_t kLanes = 16;
-  scalar_t partial[kLanes] = {};
+// Dot product accumulated in acc_t over kLanes independent partial sums: a single running
+// sum is a chain of dependent adds the compiler may not reorder (no -ffast-math), so it
+// would not vectorise.
+template <typename acc_t, int64_t kLanes, typename scalar_t>
+inline acc_t lane_dot(const scalar_t* x, const scalar_t* y, int64_t size) {
+  acc_t partial[kLanes] = {};
   int64_t c = 0;
   for (; c + kLanes <= size; c += kLanes)
-    for (int64_t k = 0; k < kLanes; ++k) partial[k] += x[c + k] * y[c + k];
-  for (; c < size; ++c) partial[0] += x[c] * y[c];
-  scalar_t sum = 0;
-  for (int64_t k = 0; k < kLanes; ++k) sum += partial[k];
-  return sum;
-}
-
-template <typename scalar_t>
-inline double dot_double(const scalar_t* x, const scalar_t* y, int64_t size) {
-  constexpr int64_t kLanes = 8;
-  double partial[kLanes] = {};
-  int64_t c = 0;
-  for (; c + kLanes <= size; c += kLanes)
-    for (int64_t k = 0; k < kLanes; ++k) partial[k] += double(x[c + k]) * double(y[c + k]);
-  for (; c < size; ++c) partial[0] += double(x[c]) * double(y[c]);
-  double sum = 0;
+    for (int64_t k = 0; k < kLanes; ++k) partial[k] += acc_t(x[c + k]) * acc_t(y[c + k]);
+  for (; c < size; ++c) partial[0] += acc_t(x[c]) * acc_t(y[c]);
+  acc_t sum = 0;
   for (int64_t k = 0; k < kLanes; ++k) sum += partial[k];
   return sum;
 }
@@ -265,7 +252,7 @@ void composite_view_backward(const View<scalar_t>& view, const scalar_t* feats, 
       sums[num_channels + 1] = coverage;
       g = gs, o = sums;
     }
-    const double total = dot_double(g, o, stride);  // sum over the pixel's pairs of g_k w_k = grad_out . out
+    const double total = lane_dot<double, 8>(g, o, stride);  // sum over the pixel's pairs of g_k w_k = grad_out . out
     double prefix = 0;
     scalar_t transmittance = 1;
     for (int64_t j = 0; j < count; ++j) {
@@ -273,7 +260,7 @@ void composite_view_backward(const View<scalar_t>& view, const scalar_t* feats, 
       transmittance *= scalar_t(1) - alpha;
       const int64_t i = entries[j];
       const scalar_t* f = feats + i * num_channels;
-      const scalar_t value_grad = dot(g, f, num_channels);
+      const scalar_t value_grad = lane_dot<scalar_t, 16>(g, f, num_channels);
       const double gw = double(value_grad + g[num_channels] * view.depth[i] + g[num_channels + 1]) * double(w);
       prefix += gw;
       const double dl = gw - double(scratch.odds[j]) * (total - prefix);

@@ -154,6 +154,27 @@ def _quadratic_coefficients(
     return coeffs
 
 
+def _drawn(
+    means2d: Tensor,  # [B, V, N, 2]
+    conics: Tensor,  # [B, V, N, 3]
+    in_front: Tensor,  # [B, V, N]
+    mask: Tensor | None,  # [B, N]
+    width: int,
+    height: int,
+    config: RenderConfig,
+) -> Tensor:  # [B, V, N] bool
+    """What each view draws: real Gaussians in front of it whose culled footprint meets it."""
+    visible = in_front if mask is None else in_front & mask[:, None]
+    if config.cull_sigma > 0:
+        visible = visible & _footprint_meets_image(means2d, conics, width, height, config.cull_sigma)
+    return visible
+
+
+def _log_peak(opacities: Tensor, config: RenderConfig) -> Tensor:  # [B, N] -> [B, N]
+    """log of each footprint's peak, opacity times alpha_max."""
+    return torch.log(opacities.clamp(min=1e-12) * config.alpha_max)
+
+
 def _sorted_splats(
     means2d: Tensor,  # [B, V, N, 2]
     conics: Tensor,  # [B, V, N, 3]
@@ -169,9 +190,7 @@ def _sorted_splats(
     """The dense compositor's inputs, every projected Gaussian sorted front to back in
     every view: quadratic coefficients [B, V, 6, N], features [B, V, N, C], depths
     [B, V, N] and visibility [B, V, N], invisible Gaussians last."""
-    visible = in_front if mask is None else in_front & mask[:, None]
-    if config.cull_sigma > 0:
-        visible = visible & _footprint_meets_image(means2d, conics, width, height, config.cull_sigma)
+    visible = _drawn(means2d, conics, in_front, mask, width, height, config)
     # The sort is stable: equal depths are common (quantised depth buffers, level
     # cameras over a floor) and must composite in the same order whatever else is present.
     order = torch.where(visible, depth, torch.inf).argsort(dim=-1, stable=True)  # [B, V, N]
@@ -179,8 +198,7 @@ def _sorted_splats(
     conics = conics.gather(-2, order[..., None].expand(*order.shape, 3))
     depth = depth.gather(-1, order)
     visible = visible.gather(-1, order)
-    log_opacity = torch.log(opacities.clamp(min=1e-12) * config.alpha_max)
-    log_opacity = log_opacity[:, None].expand_as(depth).gather(-1, order)
+    log_opacity = _log_peak(opacities, config)[:, None].expand_as(depth).gather(-1, order)
     sorted_features = features[:, None].expand(-1, depth.shape[1], -1, -1)
     sorted_features = sorted_features.gather(-2, order[..., None].expand(*order.shape, features.shape[-1]))
 
@@ -291,10 +309,8 @@ def _composite_sparse(
             f"the sparse renderer runs on the CPU; tensors are on {means.device}: use backend='dense' there"
         )
     means2d, conics, depth, in_front = _project(means, quats, scales, viewmats, intrinsics, width, height, config, False)
-    visible = in_front if mask is None else in_front & mask[:, None]
-    if config.cull_sigma > 0:
-        visible = visible & _footprint_meets_image(means2d, conics, width, height, config.cull_sigma)
-    log_opacity = torch.log(opacities.clamp(min=1e-12) * config.alpha_max)
+    visible = _drawn(means2d, conics, in_front, mask, width, height, config)
+    log_opacity = _log_peak(opacities, config)
     # The kernel sorts each view as the dense path does: by depth, equal depths by index.
     return composite_sparse(
         means2d, conics, log_opacity, depth, features, visible, width, height, config.sparse_log_alpha_cut, normalise=True
