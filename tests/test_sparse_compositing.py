@@ -274,7 +274,7 @@ def test_cpu_projection_gradcheck(tabletop_field):
 
 
 def test_render_settings_are_checked():
-    with pytest.raises(ConfigError, match="render.backend must be 'auto', 'dense' or 'sparse', got 'splat'"):
+    with pytest.raises(ConfigError, match="render.backend must be 'auto', 'dense', 'sparse' or 'gsplat', got 'splat'"):
         RenderConfig(backend="splat")
 
 

@@ -51,16 +51,18 @@ class RenderConfig:
     # pixel, in a C++ CPU kernel built at first use; "dense" evaluates every pair as
     # matmuls (the reference, and the path for GPUs); "auto" (project's choice) is
     # sparse on the CPU, where it is the faster (bench/teacher_throughput.py), and
-    # dense elsewhere.
-    backend: Literal["auto", "dense", "sparse"] = "auto"
+    # dense elsewhere. "gsplat" rasterizes with gsplat's CUDA kernels (CUDA tensors,
+    # the optional gsplat package), which skip footprints below 1/255 and stop a pixel
+    # once its transmittance falls below 1e-4: close to dense, not equal.
+    backend: Literal["auto", "dense", "sparse", "gsplat"] = "auto"
     # The sparse backend skips pairs with log(alpha) at or below this: each weighs
     # < 2e-9 at -20, so a pixel under 500 Gaussians loses < 1e-6 of coverage.
     sparse_log_alpha_cut: float = -20.0
 
     def __post_init__(self) -> None:
         with reported_config_errors():
-            if self.backend not in ("auto", "dense", "sparse"):
-                raise ValueError(f"render.backend must be 'auto', 'dense' or 'sparse', got {self.backend!r}")
+            if self.backend not in ("auto", "dense", "sparse", "gsplat"):
+                raise ValueError(f"render.backend must be 'auto', 'dense', 'sparse' or 'gsplat', got {self.backend!r}")
             # Below -80 exp() leaves float32's normal range (the dense path's floor too).
             if not -80.0 <= self.sparse_log_alpha_cut < 0.0:
                 raise ValueError(f"render.sparse_log_alpha_cut must be in [-80, 0), got {self.sparse_log_alpha_cut}")

@@ -6,7 +6,8 @@
 // compositor are the reference these are tested against; the conventions are
 // theirs (and gsplat's): (w, x, y, z) quaternions, camera-from-world viewmats,
 // pixel centres at x + 0.5, an eps2d low-pass on the 2D covariance, the
-// Jacobian taken at x/z, y/z clamped to the image plus a 30% margin.
+// Jacobian taken at x/z, y/z clamped to the image plus 30% of the tangent of
+// half the field of view.
 //
 // Projection, per sample b, view v, Gaussian n: p = R mean + t, A = R Rq S,
 // z = max(p_z, near), J = [[fx/z, 0, -fx tx/z], [0, fy/z, -fy ty/z]],
@@ -325,7 +326,7 @@ inline void project_one(const Camera& cam, const double* mean, const double* rot
   out.z_above_near = out.cam[2] >= near_plane;  // torch's clamp passes the gradient at the bound
   out.z = std::max(out.cam[2], near_plane);
   out.x_over_z = out.cam[0] / out.z, out.y_over_z = out.cam[1] / out.z;
-  const double margin_x = 0.3 * width / cam.fx, margin_y = 0.3 * height / cam.fy;
+  const double margin_x = 0.15 * width / cam.fx, margin_y = 0.15 * height / cam.fy;
   const double lo_x = -cam.cx / cam.fx - margin_x, hi_x = (width - cam.cx) / cam.fx + margin_x;
   const double lo_y = -cam.cy / cam.fy - margin_y, hi_y = (height - cam.cy) / cam.fy + margin_y;
   out.tx_inside = out.x_over_z >= lo_x && out.x_over_z <= hi_x;

@@ -10,10 +10,10 @@ below ``alpha_max``.
 Compositing is front-to-back alpha blending rather than a soft z-buffer: it
 occludes exactly (a surface hides what is behind it instead of blending with
 it at a temperature), its accumulated weight is the usual coverage
-``1 - prod(1 - alpha)``, and it is what gsplat computes, so a CUDA backend can
-be swapped in and compared.
+``1 - prod(1 - alpha)``, and it is what gsplat computes, so gsplat's CUDA
+rasterizer is a third backend (``backend="gsplat"``, ``gsplat_arguments``).
 
-Two compositors share the projection and sorting (``RenderConfig.backend``):
+Two compositors of this module share the projection and sorting (``RenderConfig.backend``):
 the dense one evaluates every Gaussian-pixel pair as four tensor ops (the
 Mahalanobis form of all pairs is one matmul against a quadratic pixel basis,
 the composited maps one matmul of the blend weights with the features), runs
@@ -96,9 +96,9 @@ def project_gaussians(
     fx, fy = intrinsics[..., 0, 0, None], intrinsics[..., 1, 1, None]
     cx, cy = intrinsics[..., 0, 2, None], intrinsics[..., 1, 2, None]
     x_over_z, y_over_z = means_cam[..., 0] / z, means_cam[..., 1] / z
-    # As in gsplat, the Jacobian is evaluated with x/z, y/z clamped to the image
-    # plus a 30% margin, so Gaussians far outside the image keep a sane footprint.
-    margin_x, margin_y = 0.3 * width / fx, 0.3 * height / fy
+    # As in gsplat, the Jacobian is evaluated with x/z, y/z clamped to the image plus
+    # 30% of the half field of view's tangent, so Gaussians far outside it keep a sane footprint.
+    margin_x, margin_y = 0.15 * width / fx, 0.15 * height / fy
     tx = x_over_z.clamp(-cx / fx - margin_x, (width - cx) / fx + margin_x)
     ty = y_over_z.clamp(-cy / fy - margin_y, (height - cy) / fy + margin_y)
     # Rows of J @ rotated_axes with J = [[fx/z, 0, -fx tx/z], [0, fy/z, -fy ty/z]].
@@ -266,14 +266,15 @@ def render_gaussians(
     Coverage is ``A = sum_i w_i``; features and depth are ``sum_i w_i f_i / A``
     (0 where nothing covers the pixel). ``config.backend`` picks the compositor:
     "sparse" skips pairs with ``log alpha_i(p) <= config.sparse_log_alpha_cut``
-    (CPU only), "dense" evaluates them all, "auto" is sparse on the CPU.
+    (CPU only), "dense" evaluates them all, "auto" is sparse on the CPU, "gsplat"
+    hands the Gaussians to gsplat's CUDA rasterizer (which skips ``alpha_i(p) < 1/255``).
     """
     config = config or RenderConfig()
     _check_inputs(means, quats, scales, opacities, features, viewmats, intrinsics, mask)
     backend = config.backend
     if backend == "auto":
         backend = "sparse" if means.device.type == "cpu" else "dense"
-    compositor = _composite_sparse if backend == "sparse" else _composite_dense
+    compositor = {"sparse": _composite_sparse, "dense": _composite_dense, "gsplat": _composite_gsplat}[backend]
     rendered_features, rendered_depth, coverage = compositor(
         means, quats, scales, opacities, features, viewmats[..., :3, :], intrinsics, mask, width, height, config, compile
     )
@@ -315,3 +316,77 @@ def _composite_sparse(
     return composite_sparse(
         means2d, conics, log_opacity, depth, features, visible, width, height, config.sparse_log_alpha_cut, normalise=True
     )
+
+
+def gsplat_arguments(
+    means: Tensor,  # [B, N, 3] world
+    quats: Tensor,  # [B, N, 4] (w, x, y, z)
+    scales: Tensor,  # [B, N, 3]
+    opacities: Tensor,  # [B, N]
+    features: Tensor,  # [B, N, C]
+    viewmats: Tensor,  # [B, V, 3, 4] or [B, V, 4, 4] camera-from-world
+    intrinsics: Tensor,  # [B, V, 3, 3]
+    mask: Tensor | None,  # [B, N] bool
+    config: RenderConfig,
+) -> dict:
+    """Keyword arguments of ``gsplat.rasterization`` (all but width and height) that
+    render these Gaussians as this renderer does.
+
+    The conventions are already gsplat's; what maps: footprint peaks are
+    ``opacity * alpha_max`` (at most 0.999, so gsplat's clamp of alpha at 0.999 never
+    binds), Gaussians outside ``mask`` get peak 0 (gsplat culls peaks below 1/255),
+    view matrices are completed to 4 x 4, and the z-depth rides as a last channel
+    ("RGB+D": accumulated, normalised by the coverage afterwards as features are).
+    gsplat culls by its own footprint radius (3.33 sigma or the 1/255 level), not
+    ``cull_sigma``.
+    """
+    peaks = opacities * config.alpha_max
+    if mask is not None:
+        peaks = torch.where(mask, peaks, torch.zeros_like(peaks))
+    last_row = viewmats.new_tensor([0.0, 0.0, 0.0, 1.0]).expand(*viewmats.shape[:2], 1, 4)
+    return {
+        "means": means,
+        "quats": quats,
+        "scales": scales,
+        "opacities": peaks,
+        "colors": features,
+        "viewmats": torch.cat([viewmats[..., :3, :], last_row], dim=-2),
+        "Ks": intrinsics,
+        "near_plane": config.near_plane,
+        "eps2d": config.eps2d,
+        "render_mode": "RGB+D",
+        "rasterize_mode": "classic",
+        "packed": False,
+        # All channels (features and depth) in one rasterization instead of chunks of 32.
+        "channel_chunk": features.shape[-1] + 1,
+    }
+
+
+def _import_gsplat():
+    try:
+        import gsplat
+    except ImportError as error:
+        raise ImportError(
+            "render.backend='gsplat' needs the gsplat package (pip install 'lerobot_policy_gaussianwam[gsplat]'), "
+            f"which could not be imported: {error}"
+        ) from error
+    return gsplat
+
+
+def _composite_gsplat(
+    means, quats, scales, opacities, features, viewmats, intrinsics, mask, width, height, config, compile
+) -> tuple[Tensor, Tensor, Tensor]:  # features [B, V, P, C], depth [B, V, P], coverage [B, V, P]
+    """gsplat's CUDA projection and tile rasterizer, normalised by the coverage."""
+    gsplat = _import_gsplat()
+    if means.device.type != "cuda":
+        raise ValueError(
+            f"the gsplat renderer runs on CUDA; tensors are on {means.device}: use backend='sparse' or 'dense' there"
+        )
+    if means.dtype != torch.float32:
+        raise ValueError(f"the gsplat renderer renders float32 Gaussians, got {means.dtype}")
+    arguments = gsplat_arguments(means, quats, scales, opacities, features, viewmats, intrinsics, mask, config)
+    rendered, coverage, _ = gsplat.rasterization(width=width, height=height, **arguments)  # [B, V, H, W, C + 1], [.., 1]
+    coverage = coverage.flatten(2, 4)
+    rendered = rendered.flatten(2, 3)
+    inverse_coverage = 1.0 / coverage.clamp(min=1e-12)
+    return rendered[..., :-1] * inverse_coverage[..., None], rendered[..., -1] * inverse_coverage, coverage
