@@ -108,3 +108,31 @@ def test_a_video_dataset_decodes_alike_with_torchcodec_and_pyav_close_to_its_fra
         assert torchcodec.shape == pyav.shape == frames[camera].shape == (3, 64, 64)
         assert (torchcodec - pyav).abs().max() <= 2 / 255  # one stream, two decoders
         assert (torchcodec - frames[camera]).abs().mean() < 0.03  # lossy AV1 of the same render
+
+
+def test_the_teacher_bench_runs_where_lerobot_and_mujoco_are_absent(tmp_path, plane_two_views):
+    """GPU images hold PyTorch and little else: bench/cuda_check.sh runs the renderer's checks and
+    the teacher bench there through bench/core_only.py, on a batch saved with --save_inputs."""
+    import torch
+    from safetensors.torch import save_file
+
+    from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
+
+    depth, intrinsics, extrinsics = plane_two_views
+    features = torch.randn(1, 2, 64, 14, 14, generator=torch.Generator().manual_seed(0))
+    obs = GaussianTeacher().prepare(depth, torch.ones_like(depth), intrinsics, extrinsics, features)
+    saved = tmp_path / "batch.safetensors"
+    save_file({name: getattr(obs, name).contiguous() for name in vars(obs)}, saved)
+    without = (
+        "import runpy, sys; sys.modules.update(lerobot=None, mujoco=None); sys.argv = sys.argv[1:];"
+        "runpy.run_path(sys.argv[0], run_name='__main__')"
+    )
+    bench = ["bench/core_only.py", "bench/teacher_throughput.py", f"--inputs={saved}", "--batch_size=3", "--batches=1",
+             "--steps=2", "--backends=dense"]
+    result = subprocess.run([sys.executable, "-c", without, *bench], cwd=Path(__file__).parents[1],
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    assert f"1 distinct samples of {saved} repeated to a batch of 3" in result.stdout
+    assert "batch 3 samples x 2 views, grid 14, 64-D features, 2 steps" in result.stdout
+    assert re.search(r"eager dense: median [\d.]+ s a batch, best [\d.]+ over 1 batches, [\d.]+ samples/s, "
+                     r"final fit loss \d\.\d{4}", result.stdout), result.stdout

@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# The renderer's GPU checks and timings in one run, on a CUDA machine that has PyTorch (with
+# numpy, rich, jaxtyping, ninja, pytest, safetensors) but no network and none of lerobot,
+# MuJoCo or gsplat. Prepare on a machine with the project's venv, then carry .whl/ and
+# outputs/bench/ to the GPU machine and run this script from the repository root there:
+#
+#   python3 -m pip download --no-deps -d .whl gsplat==1.5.3
+#   .venv/bin/python bench/teacher_throughput.py --batches=0 --save_inputs=outputs/bench/tabletop16.safetensors
+#
+# gsplat compiles its CUDA kernels at first use (minutes, all of gsplat's sources): here for this
+# card's architecture alone, with every core. Prints the card, the gsplat backend's tests
+# (tests/test_gsplat_backend.py: gsplat against the sparse CPU renderer) and the teacher bench
+# on CUDA (dense and gsplat) at three batch sizes and on this machine's CPU (dense and sparse).
+set -euo pipefail
+inputs=outputs/bench/tabletop16.safetensors
+python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/gsplat-site .whl/gsplat-*.whl
+export PYTHONPATH=/tmp/gsplat-site PYTHONUNBUFFERED=1
+export TORCH_CUDA_ARCH_LIST="${TORCH_CUDA_ARCH_LIST:-$(python3 -c 'import torch; print("%d.%d" % torch.cuda.get_device_capability())')}"
+export MAX_JOBS="${MAX_JOBS:-$(nproc)}"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+start=$(date +%s)
+python3 -c "from gsplat.cuda._backend import _C; assert _C is not None, 'gsplat did not build'"
+echo "gsplat's CUDA build: $(( $(date +%s) - start )) s"
+python3 bench/core_only.py -m pytest -q -p no:cacheprovider tests/test_gsplat_backend.py
+for batch in 16 256 1024; do
+    python3 bench/core_only.py bench/teacher_throughput.py --device=cuda --inputs="$inputs" --batch_size="$batch"
+done
+python3 bench/core_only.py bench/teacher_throughput.py --device=cpu --inputs="$inputs" --batch_size=16
