@@ -7,7 +7,8 @@
 #   python3 -m pip download --no-deps -d .whl gsplat==1.5.3
 #   .venv/bin/python bench/teacher_throughput.py --batches=0 --save_inputs=outputs/bench/tabletop16.safetensors
 #
-# gsplat compiles its CUDA kernels at first use (minutes, all of gsplat's sources): here for this
+# gsplat compiles its CUDA kernels at first use (all its sources: gsplat 1.5.3 built for sm_90 with
+# CUDA 13.0 and torch 2.11 in 4.3 min on the 2-core development CPU, with no GPU): here for this
 # card's architecture alone, with every core. Prints the card, the gsplat backend's tests
 # (tests/test_gsplat_backend.py: gsplat against the sparse CPU renderer) and the teacher bench
 # on CUDA (dense and gsplat) at three batch sizes and on this machine's CPU (dense and sparse).

@@ -109,11 +109,13 @@ def test_gsplat_renders_as_the_sparse_renderer_cut_where_gsplat_cuts(plane_field
     rasterized = render(field, obs, "gsplat", device="cuda")
     coverage = rasterized.alpha.cpu()
     torch.testing.assert_close(coverage, sparse.alpha, atol=1.1e-3, rtol=0)
-    for name in ("features", "depth"):
-        weight = sparse.alpha[..., None] if name == "features" else sparse.alpha
-        scale = getattr(sparse, name).abs().max()
-        accumulated, expected = getattr(rasterized, name).cpu() * weight, getattr(sparse, name) * weight
-        torch.testing.assert_close(accumulated, expected, atol=1.1e-3 * scale.item(), rtol=0, msg=name)
+    for name in ("features", "depth"):  # accumulated: normalised maps times their own coverage
+        accumulated, expected = [
+            getattr(output, name).cpu() * (output.alpha.cpu()[..., None] if name == "features" else output.alpha.cpu())
+            for output in (rasterized, sparse)
+        ]
+        scale = getattr(sparse, name).abs().max().item()
+        torch.testing.assert_close(accumulated, expected, atol=1.1e-3 * scale, rtol=0, msg=name)
 
 
 @needs_cuda
