@@ -119,11 +119,15 @@ class _SparseComposite(torch.autograd.Function):
         out, *lists = _kernels().composite_forward(means2d, conics, log_opacity, depth, features, visible, *settings)
         ctx.save_for_backward(out, *lists, means2d, conics, log_opacity, depth, features)
         ctx.settings = settings
-        return out
+        channels = features.shape[-1]
+        # Three outputs rather than one sliced afterwards: autograd would then build the packed
+        # gradient from three zero-filled [B, V, P, C + 2] tensors and add them (~10% of a fit step).
+        return out[..., :channels], out[..., channels], out[..., channels + 1]
 
     @staticmethod
-    def backward(ctx, grad_out):
+    def backward(ctx, grad_features_out, grad_depth_out, grad_coverage_out):
         features_grad = ctx.needs_input_grad[4]
+        grad_out = torch.cat([grad_features_out, grad_depth_out[..., None], grad_coverage_out[..., None]], dim=-1)
         grads = _kernels().composite_backward(grad_out, *ctx.saved_tensors, *ctx.settings, features_grad)
         grad_means2d, grad_conics, grad_log_opacity, grad_depth, grad_features = grads
         return (grad_means2d, grad_conics, grad_log_opacity, grad_depth,
@@ -155,8 +159,6 @@ def composite_sparse(
         raise ValueError(f"visible must be bool [{batch}, {views}, {num}], got {visible.dtype} {list(visible.shape)}")
     if means2d.device.type != "cpu":
         raise ValueError(f"the sparse compositor runs on the CPU, got tensors on {means2d.device}")
-    out = _SparseComposite.apply(
+    return _SparseComposite.apply(
         means2d, conics, log_opacity, depth, features, visible, width, height, float(log_alpha_cut), bool(normalise)
     )
-    channels = features.shape[-1]
-    return out[..., :channels], out[..., channels], out[..., channels + 1]
