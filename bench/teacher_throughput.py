@@ -17,6 +17,7 @@ noise hits them alike.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
@@ -51,7 +52,7 @@ def saved_batch(path: Path, batch_size: int) -> GridObservation:
     if batch_size > count:
         print(f"{count} distinct samples of {path} repeated to a batch of {batch_size}")
     picks = torch.arange(batch_size) % count
-    return GridObservation(**{name: saved[name][picks] for name in ("depth", "geo_valid", "intrinsics", "extrinsics", "features")})
+    return GridObservation(**{field.name: saved[field.name][picks] for field in dataclasses.fields(GridObservation)})
 
 
 def on_device(obs: GridObservation, device: torch.device) -> GridObservation:
