@@ -22,8 +22,12 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 start=$(date +%s)
 python3 -c "from gsplat.cuda._backend import _C; assert _C is not None, 'gsplat did not build'"
 echo "gsplat's CUDA build: $(( $(date +%s) - start )) s"
-python3 bench/core_only.py -m pytest -q -p no:cacheprovider tests/test_gsplat_backend.py
+# A failing test must not cost the timings (the device time is spent either way): report it at the end.
+tests=0
+python3 bench/core_only.py -m pytest -q -p no:cacheprovider tests/test_gsplat_backend.py || tests=$?
 for batch in 16 256 1024; do
     python3 bench/core_only.py bench/teacher_throughput.py --device=cuda --inputs="$inputs" --batch_size="$batch"
 done
 python3 bench/core_only.py bench/teacher_throughput.py --device=cpu --inputs="$inputs" --batch_size=16
+echo "tests/test_gsplat_backend.py exit status: $tests"
+exit "$tests"
