@@ -44,6 +44,16 @@ def plane_two_views():
 
 
 @pytest.fixture
+def plane_observation(plane_two_views):
+    """The plane's two views on the teacher grid, every cell valid, with random 64-D features."""
+    from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
+
+    depth, intrinsics, extrinsics = plane_two_views
+    features = torch.randn(1, 2, 64, 14, 14, generator=torch.Generator().manual_seed(0))
+    return GaussianTeacher(TeacherConfig()).prepare(depth, torch.ones_like(depth), intrinsics, extrinsics, features)
+
+
+@pytest.fixture
 def config():
     return TeacherConfig()
 

@@ -110,19 +110,13 @@ def test_a_video_dataset_decodes_alike_with_torchcodec_and_pyav_close_to_its_fra
         assert (torchcodec - frames[camera]).abs().mean() < 0.03  # lossy AV1 of the same render
 
 
-def test_the_teacher_bench_runs_where_lerobot_and_mujoco_are_absent(tmp_path, plane_two_views):
+def test_the_teacher_bench_runs_where_lerobot_and_mujoco_are_absent(tmp_path, plane_observation):
     """GPU images hold PyTorch and little else: bench/cuda_check.sh runs the renderer's checks and
     the teacher bench there through bench/core_only.py, on a batch saved with --save_inputs."""
-    import torch
     from safetensors.torch import save_file
 
-    from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
-
-    depth, intrinsics, extrinsics = plane_two_views
-    features = torch.randn(1, 2, 64, 14, 14, generator=torch.Generator().manual_seed(0))
-    obs = GaussianTeacher().prepare(depth, torch.ones_like(depth), intrinsics, extrinsics, features)
     saved = tmp_path / "batch.safetensors"
-    save_file({name: getattr(obs, name).contiguous() for name in vars(obs)}, saved)
+    save_file({name: getattr(plane_observation, name).contiguous() for name in vars(plane_observation)}, saved)
     without = (
         "import runpy, sys; sys.modules.update(lerobot=None, mujoco=None); sys.argv = sys.argv[1:];"
         "runpy.run_path(sys.argv[0], run_name='__main__')"

@@ -17,22 +17,17 @@ from gsplat.cuda._torch_impl import _fully_fused_projection, _quat_scale_to_cova
 
 from lerobot_gaussianwam.gaussian_field.config import RenderConfig, TeacherConfig
 from lerobot_gaussianwam.gaussian_field.gaussians import init_gaussian_field
-from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
 from lerobot_gaussianwam.gaussian_field.renderer import gsplat_arguments, project_gaussians, render_gaussians
 
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="gsplat rasterizes on CUDA only")
 
 
 @pytest.fixture
-def plane_field(plane_two_views):
+def plane_field(plane_observation):
     """The initial field of two views of a plane, with random 64-D features; Gaussian 0 is
     moved far off every image (where the projection's clamps act) and Gaussian 1 masked out."""
-    depth, intrinsics, extrinsics = plane_two_views
-    generator = torch.Generator().manual_seed(0)
-    features = torch.randn(1, 2, 64, 14, 14, generator=generator)
-    teacher = GaussianTeacher(TeacherConfig())
-    obs = teacher.prepare(depth, torch.ones_like(depth), intrinsics, extrinsics, features)
-    field, _ = init_gaussian_field(obs.depth, obs.geo_valid, obs.intrinsics, obs.extrinsics, obs.features, teacher.config)
+    obs = plane_observation
+    field, _ = init_gaussian_field(obs.depth, obs.geo_valid, obs.intrinsics, obs.extrinsics, obs.features, TeacherConfig())
     field.means[0, 0] += torch.tensor([0.0, 2.0, 0.0])
     field.mask[0, 1] = False
     return field, obs

@@ -121,7 +121,7 @@ class _SparseComposite(torch.autograd.Function):
         ctx.settings = settings
         channels = features.shape[-1]
         # Three outputs rather than one sliced afterwards: autograd would then build the packed
-        # gradient from three zero-filled [B, V, P, C + 2] tensors and add them (~10% of a fit step).
+        # gradient from three zero-filled [B, V, P, C + 2] tensors and add them (6% of a fit).
         return out[..., :channels], out[..., channels], out[..., channels + 1]
 
     @staticmethod

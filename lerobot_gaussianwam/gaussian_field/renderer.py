@@ -295,7 +295,15 @@ def _composite_dense(
     keep = max(int(visible.sum(-1).max()), 1)
     coeffs, sorted_features, depth, visible = coeffs[..., :keep], sorted_features[..., :keep, :], depth[..., :keep], visible[..., :keep]
     basis = _pixel_basis(height, width, means.dtype, means.device)
-    accumulated_features, accumulated_depth, coverage = composite(basis, coeffs, sorted_features, depth, visible)
+    return _normalised(*composite(basis, coeffs, sorted_features, depth, visible))
+
+
+def _normalised(
+    accumulated_features: Tensor,  # [B, V, P, C] sum w f
+    accumulated_depth: Tensor,  # [B, V, P] sum w z
+    coverage: Tensor,  # [B, V, P] sum w
+) -> tuple[Tensor, Tensor, Tensor]:  # features [B, V, P, C], depth [B, V, P], coverage [B, V, P]
+    """Features and depth divided by the coverage (0 where nothing covers the pixel)."""
     inverse_coverage = 1.0 / coverage.clamp(min=1e-12)
     return accumulated_features * inverse_coverage[..., None], accumulated_depth * inverse_coverage, coverage
 
@@ -386,7 +394,5 @@ def _composite_gsplat(
         raise ValueError(f"the gsplat renderer renders float32 Gaussians, got {means.dtype}")
     arguments = gsplat_arguments(means, quats, scales, opacities, features, viewmats, intrinsics, mask, config)
     rendered, coverage, _ = gsplat.rasterization(width=width, height=height, **arguments)  # [B, V, H, W, C + 1], [.., 1]
-    coverage = coverage.flatten(2, 4)
     rendered = rendered.flatten(2, 3)
-    inverse_coverage = 1.0 / coverage.clamp(min=1e-12)
-    return rendered[..., :-1] * inverse_coverage[..., None], rendered[..., -1] * inverse_coverage, coverage
+    return _normalised(rendered[..., :-1], rendered[..., -1], coverage.flatten(2, 4))
