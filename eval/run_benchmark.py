@@ -10,9 +10,11 @@ picking among each suite's official tasks of a dimension (default: all); light a
 background stay procedural (their official tasks need assets that are not on PyPI).
 
 Appends every finished episode to <output_dir>/episodes.jsonl (a rerun skips what is
-logged) and writes table.md, table.json, bars.png and sources.json (which dimensions
-came from official tasks, which from the procedural wrappers) there. Several runs'
-logs combine with eval/make_table.py.
+logged; run.json there says whose episodes they are, and a rerun with another
+checkpoint or seed is refused) and writes table.md (naming the checkpoint),
+table.json, bars.png and sources.json (which dimensions came from official tasks,
+which from the procedural wrappers) there. Several runs' logs combine with
+eval/make_table.py.
 """
 
 from __future__ import annotations
@@ -21,20 +23,16 @@ import logging
 
 import draccus
 
-from lerobot_gaussianwam.config_errors import ConfigError
-from lerobot_gaussianwam.envs.libero_setup import LiberoPlusUnavailable
+from lerobot_gaussianwam.commands import reported_user_errors
 from lerobot_gaussianwam.benchmark.results import markdown_table
 from lerobot_gaussianwam.benchmark.runner import BenchmarkConfig, run_benchmark
 
 
 def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.INFO)
-    try:
+    with reported_user_errors("run_benchmark"):
         config = draccus.parse(BenchmarkConfig, args=argv)
         summary = run_benchmark(config)
-    except (ValueError, ConfigError, LiberoPlusUnavailable, draccus.utils.ParsingError) as error:
-        print(f"run_benchmark: {error.__cause__ or error}")
-        raise SystemExit(2) from None
     print(markdown_table({config.method: summary["table"]}), end="")
     print(f"{summary['episodes_run']} episodes run, {summary['episodes_logged']} logged in {config.output_dir}")
 

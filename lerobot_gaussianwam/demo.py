@@ -34,8 +34,8 @@ from pathlib import Path
 import draccus
 import torch
 
-from .commands import installed_command, offline_environment
-from .config_errors import ConfigError
+from .commands import installed_command, offline_environment, reported_user_errors
+from .config_errors import ConfigError, check_number, reported_config_errors
 from .benchmark.results import EpisodeResult, markdown_table, success_table
 from .files import atomic_write_bytes
 from .policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import fastwam_layout
@@ -72,6 +72,12 @@ class DemoConfig:
         unknown = [s for s in self.stages if s not in STAGES]
         if unknown:
             raise ConfigError(f"unknown demo stages {unknown}; choose from {list(STAGES)}")
+        with reported_config_errors():
+            for name in ("image_size", "episodes", "episode_length", "camera_size", "train_steps", "batch_size",
+                         "eval_episode_length"):
+                check_number(f"--{name}", getattr(self, name), low=1, integer=True)
+            check_number("--fit_steps", self.fit_steps, low=0, integer=True)
+            check_number("--seed", self.seed, low=0, integer=True)
 
 
 def fit_statistics(result: TeacherResult) -> dict[str, float]:
@@ -220,11 +226,9 @@ def run_pipeline(config: DemoConfig) -> dict[str, Path]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    try:
+    with reported_user_errors("lerobot-gaussianwam-demo"):
         config = draccus.parse(DemoConfig, args=argv)
-    except (ConfigError, draccus.utils.ParsingError) as error:  # a bad teacher flag comes wrapped by draccus
-        raise SystemExit(f"lerobot-gaussianwam-demo: {error}") from None
-    run_pipeline(config)
+        run_pipeline(config)
 
 
 if __name__ == "__main__":

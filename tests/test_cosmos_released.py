@@ -9,6 +9,7 @@ import pickle
 import pytest
 import torch
 
+from lerobot_gaussianwam.files import OutputRefused
 from lerobot_gaussianwam.policies.cosmos_policy.components import TINY_DIT, build_transformer
 from lerobot_gaussianwam.policies.cosmos_policy.released import (
     CONVERTED_EMBEDDINGS,
@@ -150,6 +151,11 @@ def test_a_converted_release_loads_with_lerobot_and_acts_from_lerobots_libero_ob
         pickle.dump({instruction: torch.randn(1, 32, 32).bfloat16()}, handle)
     output = convert_released_checkpoint(str(release), tmp_path / "converted", config=released_config(preset="tiny"))
     assert (output / CONVERTED_EMBEDDINGS).is_file() and json.loads((output / "config.json").read_text())["type"] == "cosmos_policy"
+    with pytest.raises(OutputRefused, match=rf"^--output_dir={release} already exists and is not written by this package "
+                                            "as a converted Cosmos Policy checkpoint"):
+        convert_released_checkpoint(str(release), release, config=released_config(preset="tiny"))
+    assert sorted(p.name for p in release.iterdir()) == [
+        "Cosmos-Policy-LIBERO-Predict2-2B.pt", "libero_dataset_statistics.json", "libero_t5_embeddings.pkl"]
 
     policy = get_policy_class("cosmos_policy").from_pretrained(output)
     preprocessor, postprocessor = make_pre_post_processors(policy.config, pretrained_path=str(output))
@@ -173,16 +179,13 @@ def test_a_converted_release_loads_with_lerobot_and_acts_from_lerobots_libero_ob
         policy.predict_action_chunk({**batch, "task": ["open the drawer"]})
 
 
-def test_the_convert_cli_names_the_missing_release_file(tmp_path):
-    import subprocess
-    import sys
-    from pathlib import Path
+def test_the_convert_cli_names_the_missing_release_file(tmp_path, capsys):
+    from lerobot_gaussianwam.policies.cosmos_policy.released import main
 
-    bin_dir = Path(sys.executable).parent
-    run = subprocess.run([str(bin_dir / "lerobot-gaussianwam-cosmos-convert"), f"--source={tmp_path}", f"--output_dir={tmp_path / 'out'}"],
-                         capture_output=True, text=True, timeout=300)
-    assert run.returncode == 2
-    assert run.stderr.strip().splitlines()[-1] == (
-        f"lerobot-gaussianwam-cosmos-convert: {tmp_path} has no file matching 'libero_dataset_statistics.json'"
+    with pytest.raises(SystemExit) as exit_info:
+        main([f"--source={tmp_path}", f"--output_dir={tmp_path / 'out'}"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err == (
+        f"lerobot-gaussianwam-cosmos-convert: {tmp_path} has no file matching 'libero_dataset_statistics.json'\n"
     )
     assert not (tmp_path / "out").exists()

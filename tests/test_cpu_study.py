@@ -79,11 +79,17 @@ def test_the_wall_time_sums_every_run_of_a_stage(tmp_path):
 def test_a_rerun_with_other_settings_is_refused_before_anything_runs(study):
     root, command, _ = study
     run = run_cli([*command, "--steps=3"], cwd=root, check=False, timeout=300)
-    assert run.returncode == 1
+    assert run.returncode == 2
     assert f"{root / 'out'} holds a study with other settings" in run.stderr
 
 
-def test_unknown_arms_are_refused_with_the_choices():
-    run = run_cli([*STUDY, "--arms=[fastwam,bigger]"], cwd=ROOT, check=False, timeout=300)
-    assert run.returncode == 1
-    assert "cpu_study: unknown arms ['bigger']; choose from ['fastwam', 'gaussianwam', 'direct_2d'" in run.stderr
+def test_unknown_arms_and_sizes_are_refused_with_the_choices(capsys):
+    from lerobot_gaussianwam.study.stages import main
+
+    for argv, message in ((["--arms=[fastwam,bigger]"], "unknown arms ['bigger']; choose from ['fastwam', 'gaussianwam', "
+                                                          "'direct_2d'"),
+                          (["--steps=0"], "--steps must be an integer >= 1, got 0")):
+        with pytest.raises(SystemExit) as exit_info:
+            main(argv)
+        assert exit_info.value.code == 2
+        assert capsys.readouterr().err.startswith(f"cpu_study: {message}")

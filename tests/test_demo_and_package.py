@@ -56,16 +56,30 @@ def test_the_demo_runs_record_precompute_train_export_and_evaluate_at_a_small_si
         assert str(path) in out
 
 
-def test_demo_refuses_unknown_stages():
+def test_demo_refuses_unknown_stages(capsys):
     with pytest.raises(ConfigError, match=r"unknown demo stages \['deploy'\]; choose from \['teacher', 'record'"):
         DemoConfig(stages=["deploy"])
-    run = subprocess.run([str(Path(sys.executable).parent / "lerobot-gaussianwam-demo"), "--stages=[deploy]"],
-                         capture_output=True, text=True, timeout=300)
-    assert run.returncode == 1
-    assert run.stderr.strip().splitlines()[-1] == (
+    with pytest.raises(ConfigError, match=r"^--train_steps must be an integer >= 1, got 0$"):
+        DemoConfig(train_steps=0)
+    from lerobot_gaussianwam.demo import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--stages=[deploy]"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err == (
         "lerobot-gaussianwam-demo: unknown demo stages ['deploy']; choose from "
-        "['teacher', 'record', 'precompute', 'train', 'export', 'evaluate']"
+        "['teacher', 'record', 'precompute', 'train', 'export', 'evaluate']\n"
     )
+
+
+def test_every_command_line_is_installed_and_runs_its_main():
+    scripts = {e.name: e for e in importlib.metadata.entry_points(group="console_scripts") if e.name.startswith("lerobot-gaussianwam")}
+    assert sorted(scripts) == ["lerobot-gaussianwam-cosmos-convert", "lerobot-gaussianwam-cosmos-embed",
+                               "lerobot-gaussianwam-demo", "lerobot-gaussianwam-export", "lerobot-gaussianwam-precompute",
+                               "lerobot-gaussianwam-record", "lerobot-gaussianwam-tabletop"]
+    for name, entry in scripts.items():
+        main = entry.load()
+        assert main.__name__ == "main" and (Path(sys.executable).parent / name).is_file(), name
 
 
 def test_demo_cli_flags_parse():

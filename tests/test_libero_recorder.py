@@ -1,6 +1,7 @@
 """lerobot-gaussianwam-record: a LeRobotDataset from LIBERO with simulator channels that the
 preprocessing pass reads."""
 
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -140,13 +141,18 @@ def test_scripted_controller_reaches_the_object_and_closes_on_it():
         env.close()
 
 
-def test_recorder_refuses_unknown_tasks_and_controllers(tmp_path):
+def test_recorder_refuses_unknown_tasks_and_controllers(tmp_path, capsys):
+    from lerobot_gaussianwam.sim.libero_recorder import main
+
     run = subprocess.run([str(BIN / "lerobot-gaussianwam-record"), "--controller=teleop", f"--output_dir={tmp_path / 'x'}"],
                          capture_output=True, text=True, timeout=300)
-    assert run.returncode == 2 and "--controller must be scripted or explore" in run.stdout
-    run = subprocess.run([str(BIN / "lerobot-gaussianwam-record"), "--env.task_ids=[99]", f"--output_dir={tmp_path / 'y'}"],
-                         capture_output=True, text=True, timeout=300)
-    assert run.returncode == 2 and "has tasks 0..9, not [99]" in run.stdout
+    assert run.returncode == 2
+    assert run.stderr.strip().splitlines()[-1] == "lerobot-gaussianwam-record: --controller must be scripted or explore, got 'teleop'"
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--env.task_ids=[99]", f"--output_dir={tmp_path / 'y'}"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err == "lerobot-gaussianwam-record: libero_object has tasks 0..9, not [99]\n"
+    assert sorted(tmp_path.iterdir()) == []
 
 
 def test_exploratory_actions_are_smooth_bounded_and_seeded():
@@ -221,9 +227,28 @@ def test_the_channels_name_the_body_of_every_geom(recorded):
     ({"perturbation": "wind"}, r"--perturbation='wind' is not one of \['background', 'camera'"),
     ({"perturbation": "camera", "level": 0}, r"--level must be in 1..5, got 0"),
     ({"first_init_state": -1}, r"--first_init_state must be >= 0, got -1"),
+    ({"num_episodes": 0}, r"--num_episodes must be an integer >= 1, got 0"),
+    ({"image_size": -64}, r"--image_size must be an integer >= 1, got -64"),
 ])
 def test_the_recorder_refuses_bad_perturbation_settings(kwargs, message):
     from lerobot_gaussianwam.sim.libero_recorder import LiberoRecordConfig
 
     with pytest.raises(ValueError, match=message):
         LiberoRecordConfig(**kwargs)
+
+
+def test_recording_over_a_dataset_that_holds_more_than_its_recording_is_refused(recorded, tmp_path):
+    from lerobot_gaussianwam.files import OutputRefused
+    from lerobot_gaussianwam.sim.libero_recorder import LiberoRecordConfig, RecordEnvArgs, record_libero_dataset
+
+    copy = tmp_path / "dataset"
+    shutil.copytree(recorded, copy)
+    (copy / "gaussian_cache").mkdir()
+    (copy / "gaussian_cache" / "manifest.json").write_text("{}")  # a pass's cache: not the recorder's to delete
+    before = {str(p): p.read_bytes() for p in copy.rglob("*") if p.is_file()}
+    with pytest.raises(OutputRefused, match=rf"^--output_dir={copy} is an earlier recorded dataset but also holds files "
+                                            r"it did not write \(gaussian_cache/manifest.json\)"):
+        record_libero_dataset(LiberoRecordConfig(env=RecordEnvArgs(task="libero_object", task_ids=[0]), num_episodes=1,
+                                                 episode_length=2, image_size=64, output_dir=copy))
+    assert {str(p): p.read_bytes() for p in copy.rglob("*") if p.is_file()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dataset"]

@@ -78,3 +78,25 @@ def test_pooled_codes_equal_pooling_the_full_code_map():
     full = segmentation_codes(ids, dim=16).permute(0, 1, 4, 2, 3)
     expected = resize_features_to_grid(full, 14).permute(0, 1, 4, 2, 3)
     torch.testing.assert_close(pooled_segmentation_codes(ids, 14, dim=16), expected, atol=1e-6, rtol=1e-5)
+
+
+def test_the_tabletop_recorder_refuses_sizes_that_record_nothing():
+    from lerobot_gaussianwam.config_errors import ConfigError
+    from lerobot_gaussianwam.sim.tabletop_dataset import RecordConfig
+
+    with pytest.raises(ConfigError, match=r"^--episode_length must be an integer >= 1, got 0$"):
+        RecordConfig(episode_length=0)
+
+
+def test_the_tabletop_recorder_writes_a_new_dataset_or_nothing(tabletop_root, tmp_path):
+    from lerobot_gaussianwam.files import OutputRefused
+    from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
+
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    with pytest.raises(OutputRefused, match=r"--root=.*mine already exists and is not written by this package as a "
+                                            r"recorded dataset \(1 files: notes.txt\)"):
+        record_tabletop_dataset(tmp_path / "mine", num_episodes=1, episode_length=1)
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["mine", "notes.txt"]
+    assert sorted(p.name for p in tabletop_root.iterdir()) == [
+        ".gaussianwam_output.json", "data", "images", "meta", "sim_channels"]

@@ -1,6 +1,9 @@
 """lerobot-train on a locally recorded tabletop dataset, resume, export, Hub upload content."""
 
 import json
+import os
+import re
+import stat
 import subprocess
 import sys
 from pathlib import Path
@@ -11,6 +14,7 @@ from cli import BIN, lerobot_train, run_cli
 
 from lerobot_gaussianwam.distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
 from lerobot_gaussianwam.distillation.export import export_plain_policy
+from lerobot_gaussianwam.files import OUTPUT_MARKER, OutputRefused
 from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
 from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, TeacherConfig
 
@@ -81,7 +85,8 @@ def test_export_gives_a_plain_fastwam_that_acts_identically(trained, tmp_path):
     checkpoint = trained[0] / "checkpoints" / "last" / "pretrained_model"
     exported = export_plain_policy(checkpoint, tmp_path / "fastwam")
     assert sorted(p.name for p in exported.iterdir()) == sorted(
-        ["README.md", "config.json", "model.safetensors"] + [p.name for p in checkpoint.glob("policy_*processor*")]
+        [OUTPUT_MARKER, "README.md", "config.json", "model.safetensors"]
+        + [p.name for p in checkpoint.glob("policy_*processor*")]
     )
     assert not list(tmp_path.glob(".fastwam*")), "no staging folder may be left behind"
     trained_policy = GaussianWamFastWamPolicy.from_pretrained(checkpoint)
@@ -100,6 +105,50 @@ def test_export_gives_a_plain_fastwam_that_acts_identically(trained, tmp_path):
     assert sum(p.numel() for p in plain.parameters()) == sum(p.numel() for p in trained_policy.parameters()) - heads
 
 
+def tree(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_export_replaces_only_an_earlier_export_and_refuses_anything_else_untouched(trained, tmp_path):
+    checkpoint = trained[0] / "checkpoints" / "last" / "pretrained_model"
+    run_before = tree(trained[0])
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me")
+    (tmp_path / "file").write_text("keep me too")
+    result = run_cli([str(BIN / "lerobot-gaussianwam-export"), f"--policy.path={checkpoint}", f"--output_dir={trained[0]}"],
+                     cwd=tmp_path, check=False)  # the training run's own directory, from the command line
+    assert result.returncode == 2 and result.stderr.strip().splitlines()[-1].startswith(
+        f"lerobot-gaussianwam-export: --output_dir={trained[0]} already exists and is not written by this package as "
+        "a plain policy export ("), result.stderr
+    for output, message in (
+        (mine, f"--output_dir={mine} already exists and is not written by this package as a plain policy export "
+               "(1 files: notes.txt); pass a new directory, or remove it yourself"),
+        (tmp_path / "file", f"--output_dir={tmp_path / 'file'} is a file, not a directory: pass a new directory"),
+        (Path("."), "--output_dir=. already exists and is not written by this package as a plain policy export"),
+    ):
+        with pytest.raises(OutputRefused, match=f"^{re.escape(message)}"):
+            export_plain_policy(checkpoint, output)
+    assert tree(trained[0]) == run_before  # the training run lost nothing
+    assert (mine / "notes.txt").read_text() == "keep me" and (tmp_path / "file").read_text() == "keep me too"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "mine"]  # nothing staged, nothing moved aside
+    first = tree(export_plain_policy(checkpoint, tmp_path / "export"))
+    (tmp_path / "export" / "model.safetensors").write_bytes(b"stale")
+    export_plain_policy(checkpoint, tmp_path / "export")  # an earlier export of its own is replaced whole
+    assert tree(tmp_path / "export") == first
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["export", "file", "mine"]
+
+
+def test_exports_are_readable_by_others_as_the_umask_says(trained, tmp_path):
+    old = os.umask(0o022)
+    try:
+        exported = export_plain_policy(trained[0] / "checkpoints" / "last" / "pretrained_model", tmp_path / "fastwam")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(exported.stat().st_mode) == 0o755
+    assert {stat.S_IMODE(p.stat().st_mode) for p in exported.iterdir()} == {0o644}
+
+
 def test_exported_config_decodes_without_the_plugin(trained, tmp_path):
     exported = export_plain_policy(trained[0] / "checkpoints" / "last" / "pretrained_model", tmp_path / "fastwam")
     code = (
@@ -111,15 +160,16 @@ def test_exported_config_decodes_without_the_plugin(trained, tmp_path):
     subprocess.run([sys.executable, "-c", code], check=True, cwd=tmp_path)
 
 
-def test_export_refuses_a_checkpoint_that_is_not_gaussianwam(trained, tmp_path):
+def test_export_refuses_a_checkpoint_that_is_not_gaussianwam(trained, tmp_path, capsys):
+    from lerobot_gaussianwam.distillation.export import main
+
     exported = export_plain_policy(trained[0] / "checkpoints" / "last" / "pretrained_model", tmp_path / "fastwam")
-    result = subprocess.run(
-        [str(BIN / "lerobot-gaussianwam-export"), f"--policy.path={exported}", f"--output_dir={tmp_path / 'again'}"],
-        capture_output=True, text=True,
-    )
-    assert result.returncode == 2
-    assert result.stderr.strip().splitlines()[-1] == (
-        f"lerobot-gaussianwam-export: {exported} is a 'fastwam' checkpoint, not a gaussianwam_cosmos or gaussianwam_fastwam one: nothing to export"
+    with pytest.raises(SystemExit) as exit_info:
+        main([f"--policy.path={exported}", f"--output_dir={tmp_path / 'again'}"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err == (
+        f"lerobot-gaussianwam-export: {exported} is a 'fastwam' checkpoint, not a gaussianwam_cosmos or "
+        "gaussianwam_fastwam one: nothing to export\n"
     )
     assert not (tmp_path / "again").exists()
 

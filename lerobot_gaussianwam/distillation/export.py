@@ -13,20 +13,20 @@ from __future__ import annotations
 
 import json
 import shutil
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import draccus
 from safetensors.torch import load_file, save_file
 
-from ..config_errors import ConfigError
-from ..files import atomic_directory
+from ..commands import reported_user_errors
+from ..files import atomic_directory, check_output_directory
 from .config import DistillationConfig
 from .policy import HEADS_ATTRIBUTE
 from .processor import GaussianTargetsStep
 
 PREPROCESSOR = "policy_preprocessor"
+EXPORT_KIND = "plain policy export"
 
 
 @dataclass
@@ -62,17 +62,19 @@ def _read_config(checkpoint: Path) -> DistillationConfig:
 
 
 def export_plain_policy(checkpoint: str | Path, output_dir: str | Path) -> Path:
-    """Write the plain base checkpoint; ``output_dir`` appears whole or not at all."""
+    """Write the plain base checkpoint; ``output_dir`` appears whole or not at all, and
+    replaces only an earlier export (``files.check_output_directory``)."""
     from lerobot.processor import PolicyProcessorPipeline
 
     checkpoint, output_dir = Path(checkpoint), Path(output_dir)
+    check_output_directory(output_dir, EXPORT_KIND)  # before any work: nothing of the user's is replaced
     config = _read_config(checkpoint)
     weights = checkpoint / "model.safetensors"
     if not weights.is_file():
         raise ValueError(f"{checkpoint} has no model.safetensors")
     state = {k: v for k, v in load_file(weights).items() if not k.startswith(f"{HEADS_ATTRIBUTE}.")}
     plain = config.plain_config()
-    with atomic_directory(output_dir) as staging:
+    with atomic_directory(output_dir, EXPORT_KIND) as staging:
         plain.save_pretrained(staging)
         save_file(state, staging / "model.safetensors", metadata={"format": "pt"})
         if (checkpoint / f"{PREPROCESSOR}.json").is_file():
@@ -97,12 +99,9 @@ def _exported_card(checkpoint: Path, config: DistillationConfig, plain_type: str
 
 
 def main(argv: list[str] | None = None) -> None:
-    config = draccus.parse(ExportConfig, args=argv)
-    try:
+    with reported_user_errors("lerobot-gaussianwam-export"):
+        config = draccus.parse(ExportConfig, args=argv)
         path = export_plain_policy(config.policy.path, config.output_dir)
-    except (ValueError, ConfigError) as error:
-        print(f"lerobot-gaussianwam-export: {error}", file=sys.stderr)
-        raise SystemExit(2) from None
     plain_type = json.loads((path / "config.json").read_text())["type"]
     print(f"wrote a plain {plain_type} checkpoint to {path}")
 

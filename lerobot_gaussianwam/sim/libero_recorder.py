@@ -44,9 +44,13 @@ import draccus
 import numpy as np
 import torch
 
+from ..commands import reported_user_errors
 from ..envs.robosuite_internals import mujoco_data, mujoco_model
+from ..config_errors import check_number
+from ..files import atomic_directory
 from ..lerobot_internals import libero_suite, libero_task_env, quat_to_axis_angle
 from ..sim_channels import write_sim_episode
+from . import DATASET_KIND
 from .mujoco_cameras import CameraRenderer
 
 CAMERAS = {"agentview": "observation.images.image", "robot0_eye_in_hand": "observation.images.image2"}
@@ -87,6 +91,9 @@ class LiberoRecordConfig:
             raise ValueError(f"--level must be in 1..{MAX_LEVEL}, got {self.level}")
         if self.first_init_state < 0:
             raise ValueError(f"--first_init_state must be >= 0, got {self.first_init_state}")
+        for name in ("num_episodes", "episode_length", "image_size"):
+            check_number(f"--{name}", getattr(self, name), low=1, integer=True)
+        check_number("--seed", self.seed, low=0, integer=True)
 
 
 def exploratory_actions(length: int, seed: int) -> np.ndarray:  # [length, 7] in [-1, 1]
@@ -205,7 +212,9 @@ def record_episode(env, obs: dict, controller, dataset, task: str, config: Liber
 
 
 def record_libero_dataset(config: LiberoRecordConfig):
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    """Record ``config.num_episodes`` episodes into ``config.output_dir``, which appears
+    whole or not at all and must be new (or an empty directory). Returns its metadata."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from .. import envs  # noqa: F401  (LIBERO offline set-up)
 
     suite = libero_suite(config.env.task)
@@ -213,8 +222,17 @@ def record_libero_dataset(config: LiberoRecordConfig):
     unknown = [t for t in task_ids if not 0 <= t < len(suite.tasks)]
     if unknown:
         raise ValueError(f"{config.env.task} has tasks 0..{len(suite.tasks) - 1}, not {unknown}")
+    with atomic_directory(Path(config.output_dir), DATASET_KIND) as staging:
+        _record(staging, suite, task_ids, config)
+    return LeRobotDatasetMetadata(config.repo_id, root=config.output_dir)
+
+
+def _record(root: Path, suite, task_ids: list[int], config: LiberoRecordConfig) -> None:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root.rmdir()  # LeRobotDataset.create makes the dataset's root itself
     dataset = LeRobotDataset.create(
-        repo_id=config.repo_id, fps=20, root=config.output_dir, robot_type="panda", use_videos=False,
+        repo_id=config.repo_id, fps=20, root=root, robot_type="panda", use_videos=False,
         features=dataset_features(config.image_size),
     )
     libero_envs = {}
@@ -238,23 +256,19 @@ def record_libero_dataset(config: LiberoRecordConfig):
             dataset.save_episode()
             if config.sim_channels:
                 first = dataset.meta.total_frames - len(views)
-                write_sim_episode(config.output_dir, episode, first, views, list(CAMERAS.values()),
+                write_sim_episode(root, episode, first, views, list(CAMERAS.values()),
                                   image_flip=IMAGE_FLIP, geom_bodies=geom_bodies(mujoco_model(libero.sim)))
     finally:
         for env in libero_envs.values():
             env.close()
     dataset.finalize()
-    return dataset
 
 
 def main(argv: list[str] | None = None) -> None:
-    try:
+    with reported_user_errors("lerobot-gaussianwam-record"):
         config = draccus.parse(LiberoRecordConfig, args=argv)
         dataset = record_libero_dataset(config)
-    except (ValueError, draccus.utils.ParsingError) as error:  # bad suite, task ids or controller
-        print(f"lerobot-gaussianwam-record: {error.__cause__ or error}")
-        raise SystemExit(2) from None
-    print(f"recorded {dataset.meta.total_episodes} episodes, {dataset.meta.total_frames} frames to {config.output_dir}")
+    print(f"recorded {dataset.total_episodes} episodes, {dataset.total_frames} frames to {config.output_dir}")
 
 
 if __name__ == "__main__":

@@ -21,7 +21,10 @@ import draccus
 import numpy as np
 import torch
 
+from ..commands import reported_user_errors
 from ..distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
+from ..config_errors import check_number, reported_config_errors
+from ..files import atomic_directory
 from ..gaussian_field.config import TeacherConfig
 from ..policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import fastwam_layout
 from ..gaussian_field.layout import TokenLayout
@@ -29,6 +32,7 @@ from ..gaussian_field.pipeline import GaussianTeacher
 from ..gaussian_field.targets import TargetMaps
 from ..sim_channels import write_sim_episode
 from ..teachers.sim import sim_teacher_inputs
+from . import DATASET_KIND
 from .mujoco_cameras import CameraRenderer, mujoco
 from .tabletop import CAMERAS, tabletop_xml
 
@@ -94,9 +98,21 @@ def record_tabletop_dataset(
 ):
     """Render, fit the teacher on every frame (unless ``with_targets`` is off: then
     the targets come from the preprocessing pass), and write the dataset at ``root``;
-    the cameras as PNG frames, or with ``videos`` as MP4 files like the Hub's LIBERO."""
+    the cameras as PNG frames, or with ``videos`` as MP4 files like the Hub's LIBERO.
+    The dataset appears at ``root`` whole, or not at all; ``root`` must be new (or
+    an empty directory). Returns its metadata."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    with atomic_directory(Path(root), DATASET_KIND, flag="--root") as staging:
+        _record(staging, repo_id, num_episodes, episode_length, image_size, teacher_config, with_targets, videos)
+    return LeRobotDatasetMetadata(repo_id, root=root)
+
+
+def _record(root: Path, repo_id: str, num_episodes: int, episode_length: int, image_size: int,
+            teacher_config: TeacherConfig | None, with_targets: bool, videos: bool) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    root.rmdir()  # LeRobotDataset.create makes the dataset's root itself
     teacher = GaussianTeacher(teacher_config or TeacherConfig())
     # The views in sorted camera order, as FastWAM tiles them (CAMERAS is sorted).
     layout = fastwam_layout(camera_keys(), image_size=(image_size, image_size * len(CAMERAS)))
@@ -134,7 +150,6 @@ def record_tabletop_dataset(
         first = dataset.meta.total_frames - len(views)
         write_sim_episode(root, episode, first, views, camera_keys())
     dataset.finalize()
-    return dataset
 
 
 def _target_columns(targets: TargetMaps, direct: TargetMaps, t: int) -> dict:
@@ -160,15 +175,21 @@ class RecordConfig:
     with_targets: bool = False
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
 
+    def __post_init__(self) -> None:
+        with reported_config_errors():
+            for name in ("num_episodes", "episode_length", "image_size"):
+                check_number(f"--{name}", getattr(self, name), low=1, integer=True)
 
-def main() -> None:
-    config = draccus.parse(RecordConfig)
-    dataset = record_tabletop_dataset(
-        config.root, config.repo_id, config.num_episodes, config.episode_length, config.image_size, config.teacher,
-        config.with_targets,
-    )
+
+def main(argv: list[str] | None = None) -> None:
+    with reported_user_errors("lerobot-gaussianwam-tabletop"):
+        config = draccus.parse(RecordConfig, args=argv)
+        dataset = record_tabletop_dataset(
+            config.root, config.repo_id, config.num_episodes, config.episode_length, config.image_size, config.teacher,
+            config.with_targets,
+        )
     what = "with Gaussian targets" if config.with_targets else "with simulator channels for the teacher"
-    print(f"wrote {dataset.num_episodes} episodes, {dataset.num_frames} frames {what} to {config.root}")
+    print(f"wrote {dataset.total_episodes} episodes, {dataset.total_frames} frames {what} to {config.root}")
 
 
 if __name__ == "__main__":

@@ -36,8 +36,8 @@ from pathlib import Path
 
 import torch
 
-from ..commands import installed_command, offline_environment
-from ..config_errors import ConfigError
+from ..commands import installed_command, offline_environment, reported_user_errors
+from ..config_errors import ConfigError, check_number, reported_config_errors
 from ..envs.perturbations import MAX_LEVEL
 from ..files import atomic_write_bytes
 from ..benchmark.results import COLUMNS
@@ -117,6 +117,13 @@ class StudyConfig:
         if self.heldout_first_init_state < self.train_episodes:
             raise ConfigError(f"held-out init states start at {self.heldout_first_init_state}, inside the "
                               f"{self.train_episodes} training ones")
+        with reported_config_errors():
+            for name in ("train_episodes", "heldout_episodes", "episode_length", "image_size", "steps", "batch_size",
+                         "probe_train_stride", "probe_heldout_stride", "tsne_tokens", "open_loop_stride",
+                         "closed_loop_episode_length"):
+                check_number(f"--{name}", getattr(self, name), low=1, integer=True)
+            check_number("--fit_steps", self.fit_steps, low=0, integer=True)
+            check_number("--probe_ridge", self.probe_ridge, low=0)
 
     def settings(self) -> dict:
         """What the results depend on (not where they go or which stages run now)."""
@@ -178,15 +185,12 @@ def record(config: StudyConfig, paths: Layout) -> dict:
 
     def one(target: Path, episodes: int, first_init_state: int, **kwargs) -> None:
         if target.is_dir():
-            return  # recorded by an earlier run: datasets are renamed into place when complete
-        partial = target.with_name(target.name + ".partial")
-        shutil.rmtree(partial, ignore_errors=True)
+            return  # recorded by an earlier run: the recorder renames a dataset into place when complete
         print(f"recording {target.name}", flush=True)
         record_libero_dataset(LiberoRecordConfig(
             env=RecordEnvArgs(task=config.suite, task_ids=list(config.task_ids)), num_episodes=episodes,
-            episode_length=config.episode_length, output_dir=partial, repo_id=REPO_ID, image_size=config.image_size,
+            episode_length=config.episode_length, output_dir=target, repo_id=REPO_ID, image_size=config.image_size,
             first_init_state=first_init_state, **kwargs))
-        partial.rename(target)
 
     one(paths.train_data, config.train_episodes, 0)
     one(paths.heldout, config.heldout_episodes, config.heldout_first_init_state)
@@ -504,8 +508,6 @@ def main(argv: list[str] | None = None) -> None:
     import draccus
 
     logging.basicConfig(level=logging.WARNING)
-    try:
+    with reported_user_errors("cpu_study"):
         config = draccus.parse(StudyConfig, args=argv)
         run_study(config)
-    except (ConfigError, draccus.utils.ParsingError) as error:
-        raise SystemExit(f"cpu_study: {error}") from None

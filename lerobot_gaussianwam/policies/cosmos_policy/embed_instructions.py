@@ -8,7 +8,6 @@ once, into the safetensors file Cosmos Policy reads with ``--policy.text_embeddi
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +16,8 @@ import draccus
 import torch
 from torch import Tensor
 
+from ...commands import reported_user_errors
+from ...config_errors import check_device, check_number, reported_config_errors
 from ...files import atomic_write_bytes
 from .components import TINY_DIT, T5TextEncoder, pretrained_text_encoder, tiny_text_encoder
 
@@ -36,6 +37,12 @@ class EmbedConfig:
     max_tokens: int = 512
     batch_size: int = 8
     device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        with reported_config_errors():
+            check_number("--max_tokens", self.max_tokens, low=1, integer=True)
+            check_number("--batch_size", self.batch_size, low=1, integer=True)
+            check_device("--device", self.device)
 
 
 def embed_instructions(
@@ -77,12 +84,9 @@ def run_embed(config: EmbedConfig) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    config = draccus.parse(EmbedConfig, args=argv)
-    try:
+    with reported_user_errors("lerobot-gaussianwam-cosmos-embed"):
+        config = draccus.parse(EmbedConfig, args=argv)
         path = run_embed(config)
-    except ValueError as error:
-        print(f"lerobot-gaussianwam-cosmos-embed: {error}", file=sys.stderr)
-        raise SystemExit(2) from None
     print(f"wrote the embeddings of {config.dataset.repo_id}'s instructions to {path}")
 
 

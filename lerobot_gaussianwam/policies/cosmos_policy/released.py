@@ -17,7 +17,6 @@ import io
 import json
 import pickle
 import re
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,12 +24,14 @@ import draccus
 import torch
 from torch import Tensor
 
-from ...files import atomic_directory
+from ...commands import reported_user_errors
+from ...files import atomic_directory, check_output_directory
 
 RELEASED_REPO = "nvidia/Cosmos-Policy-LIBERO-Predict2-2B"
 STATISTICS_FILE = "libero_dataset_statistics.json"
 EMBEDDINGS_FILE = "libero_t5_embeddings.pkl"
 CONVERTED_EMBEDDINGS = "text_embeddings.safetensors"
+CONVERTED_KIND = "converted Cosmos Policy checkpoint"
 
 # Original (cosmos-policy / Cosmos-Predict2 MinimalV1LVGDiT) -> diffusers CosmosTransformer3DModel names,
 # applied in order to a key without its ``net.`` prefix. The adaLN renames come before the attention ones
@@ -194,13 +195,14 @@ def convert_released_checkpoint(source: str, output_dir: str | Path, checkpoint_
     from .modeling_cosmos_policy import CosmosPolicy
     from .processor_cosmos_policy import make_cosmos_policy_pre_post_processors
 
+    check_output_directory(Path(output_dir), CONVERTED_KIND)  # before any work: nothing of the user's is replaced
     config = config or released_config()
     statistics = read_dataset_statistics(_source_file(source, STATISTICS_FILE))
     embeddings = read_t5_embeddings_pickle(_source_file(source, EMBEDDINGS_FILE))
     policy = CosmosPolicy(config)
     load_original_dit(policy.transformer, read_original_checkpoint(_source_file(source, checkpoint_file)))
     preprocessor, postprocessor = make_cosmos_policy_pre_post_processors(config, statistics)
-    with atomic_directory(Path(output_dir)) as staging:
+    with atomic_directory(Path(output_dir), CONVERTED_KIND) as staging:
         policy.save_pretrained(staging)
         save_file(embeddings, staging / CONVERTED_EMBEDDINGS)
         preprocessor.save_pretrained(staging)
@@ -216,12 +218,9 @@ class ConvertConfig:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = draccus.parse(ConvertConfig, args=argv)
-    try:
+    with reported_user_errors("lerobot-gaussianwam-cosmos-convert"):
+        args = draccus.parse(ConvertConfig, args=argv)
         path = convert_released_checkpoint(args.source, args.output_dir, args.checkpoint_file)
-    except ValueError as error:
-        print(f"lerobot-gaussianwam-cosmos-convert: {error}", file=sys.stderr)
-        raise SystemExit(2) from None
     print(f"wrote a cosmos_policy checkpoint to {path}")
 
 
