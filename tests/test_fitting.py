@@ -33,7 +33,7 @@ def test_targets_are_only_valid_on_geometry_and_never_nan(tabletop_inputs):
     inputs = dict(tabletop_inputs)
     depth = inputs["depth"].clone()
     depth[:, 0, :40] = float("nan")  # top of view 0: no geometry
-    depth[:, 0, 40:50] = -1.0
+    depth[:, 0, 40:50] = 0.0  # a depth sensor's "no return"; negative depth is refused
     depth[:, 0, 50:56] = float("inf")
     inputs["depth"] = depth
     result = teacher(5)(**inputs)

@@ -279,7 +279,7 @@ def test_render_settings_are_checked():
 
 
 def test_log_alpha_cut_is_checked():
-    with pytest.raises(ConfigError, match=r"render.sparse_log_alpha_cut must be in \[-80, 0\), got -100.0"):
+    with pytest.raises(ConfigError, match=r"^render.sparse_log_alpha_cut must be a finite number >= -80 and < 0, got -100.0$"):
         RenderConfig(sparse_log_alpha_cut=-100.0)
 
 

@@ -20,6 +20,7 @@ from abc import abstractmethod
 from dataclasses import dataclass
 from typing import ClassVar
 
+from ..config_errors import check_number
 from ..gaussian_field.layout import TokenLayout
 from .losses import DistillationWeights
 from .targets import check_distill_mode, target_keys
@@ -126,10 +127,9 @@ class DistillationConfig:
         (and again whenever the cameras change)."""
         check_distill_mode(self.distill_mode)
         for name in ("lambda_g", "lambda_sem", "lambda_depth", "lambda_alpha"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.target_feature_dim < 1:
-            raise ValueError(f"target_feature_dim must be >= 1, got {self.target_feature_dim}")
+            check_number(name, getattr(self, name), low=0)
+        check_number("target_feature_dim", self.target_feature_dim, low=1, integer=True)
+        check_number("head_hidden_dim", self.head_hidden_dim, low=0, integer=True)
         layers = self.num_distill_layers
         if self.distill_layer is not None and not 1 <= self.distill_layer <= layers:
             raise ValueError(f"distill_layer must be in 1..{layers} (the {self.distill_site}s), got {self.distill_layer}")

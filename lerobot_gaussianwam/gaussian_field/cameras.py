@@ -19,8 +19,31 @@ from torch import Tensor
 from .config import GeometryMaskConfig
 
 
+class TeacherInputError(ValueError):
+    """Teacher inputs that no Gaussian field can be fitted to; ``where`` is the index of the
+    first bad one over the leading dimensions (for a batch: (sample, view))."""
+
+    def __init__(self, message: str, where: tuple[int, ...]) -> None:
+        super().__init__(message)
+        self.where = where
+
+
+def first_failing(ok: Tensor) -> tuple[int, ...] | None:
+    """The index of the first False of the bool tensor ``ok``, None when all hold."""
+    bad = (~ok).nonzero()
+    return tuple(int(i) for i in bad[0]) if len(bad) else None
+
+
+def refuse_unless(ok: Tensor, message: str) -> None:
+    """Raise ``TeacherInputError(message)`` at the first False of ``ok``."""
+    where = first_failing(ok)
+    if where is not None:
+        raise TeacherInputError(message, where)
+
+
 def check_cameras(intrinsics: Tensor, extrinsics: Tensor) -> None:
-    """Raise one clear error when camera matrices have the wrong shape or are not finite."""
+    """Raise one clear error when camera matrices have the wrong shape, are not finite, or
+    have focal lengths that are not positive (a ``TeacherInputError`` saying which camera)."""
     if intrinsics.shape[-2:] != (3, 3):
         raise ValueError(f"intrinsics must be [..., 3, 3], got {tuple(intrinsics.shape)}")
     if extrinsics.shape[-2:] not in ((3, 4), (4, 4)):
@@ -30,10 +53,10 @@ def check_cameras(intrinsics: Tensor, extrinsics: Tensor) -> None:
             f"intrinsics {tuple(intrinsics.shape)} and extrinsics {tuple(extrinsics.shape)} "
             "must have the same leading (batch, view) dimensions"
         )
-    if not torch.isfinite(intrinsics).all():
-        raise ValueError("intrinsics contain NaN or inf")
-    if not torch.isfinite(extrinsics).all():
-        raise ValueError("extrinsics contain NaN or inf")
+    refuse_unless(torch.isfinite(intrinsics).flatten(-2).all(-1), "intrinsics contain NaN or inf")
+    refuse_unless(torch.isfinite(extrinsics).flatten(-2).all(-1), "extrinsics contain NaN or inf")
+    focal = intrinsics.diagonal(dim1=-2, dim2=-1)[..., :2]
+    refuse_unless((focal > 0).all(-1), "intrinsics have focal lengths that are not positive (fx, fy must be > 0)")
 
 
 def scale_intrinsics(

@@ -6,11 +6,10 @@ this project's choice (the paper gives none) and is marked as such.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Literal
 
-from ..config_errors import reported_config_errors
+from ..config_errors import check_number, reported_config_errors
 
 
 @dataclass
@@ -30,6 +29,14 @@ class GeometryMaskConfig:
     threshold: float = 0.5
     quantile: float = 0.2
     min_depth: float = 1e-3
+
+    def __post_init__(self) -> None:
+        with reported_config_errors():
+            if self.mode not in ("absolute", "quantile"):
+                raise ValueError(f"geometry.mode must be 'absolute' or 'quantile', got {self.mode!r}")
+            check_number("geometry.threshold", self.threshold)
+            check_number("geometry.quantile", self.quantile, low=0, high=1)
+            check_number("geometry.min_depth", self.min_depth, low=0)
 
 
 @dataclass
@@ -64,8 +71,11 @@ class RenderConfig:
             if self.backend not in ("auto", "dense", "sparse", "gsplat"):
                 raise ValueError(f"render.backend must be 'auto', 'dense', 'sparse' or 'gsplat', got {self.backend!r}")
             # Below -80 exp() leaves float32's normal range (the dense path's floor too).
-            if not -80.0 <= self.sparse_log_alpha_cut < 0.0:
-                raise ValueError(f"render.sparse_log_alpha_cut must be in [-80, 0), got {self.sparse_log_alpha_cut}")
+            check_number("render.sparse_log_alpha_cut", self.sparse_log_alpha_cut, low=-80, high=0, high_open=True)
+            check_number("render.eps2d", self.eps2d, low=0)
+            check_number("render.near_plane", self.near_plane, low=0, low_open=True)
+            check_number("render.alpha_max", self.alpha_max, low=0, high=1, low_open=True, high_open=True)
+            check_number("render.cull_sigma", self.cull_sigma, low=0)
 
 
 @dataclass
@@ -87,6 +97,11 @@ class FitLossConfig:
     weight_drift: float = 0.01
     weight_feature: float = 0.1
 
+    def __post_init__(self) -> None:
+        with reported_config_errors():
+            for name in ("lambda_sem", "lambda_depth", "lambda_cov", "weight_scale", "weight_drift", "weight_feature"):
+                check_number(f"loss.{name}", getattr(self, name), low=0)
+
 
 @dataclass
 class FitOptimConfig:
@@ -99,6 +114,12 @@ class FitOptimConfig:
     lr_opacity: float = 0.05  # on opacity logits
     lr_feature: float = 0.01
     optimize_features: bool = False  # paper: features "optionally refined"
+
+    def __post_init__(self) -> None:
+        with reported_config_errors():
+            check_number("optim.steps", self.steps, low=0, integer=True)
+            for name in ("lr_center", "lr_rotation", "lr_scale", "lr_opacity", "lr_feature"):
+                check_number(f"optim.{name}", getattr(self, name), low=0)
 
 
 @dataclass
@@ -125,13 +146,9 @@ class TeacherConfig:
 
     def __post_init__(self) -> None:
         with reported_config_errors():
-            if self.grid_size < 1:
-                raise ValueError(f"grid_size must be >= 1, got {self.grid_size}")
-            if not 0.0 < self.init_opacity < 1.0:
-                raise ValueError(f"init_opacity must be in (0, 1), got {self.init_opacity}")
-            if not 0.0 <= self.tau_alpha < 1.0:
-                raise ValueError(f"tau_alpha must be in [0, 1), got {self.tau_alpha}")
-            if self.optim.steps < 0:
-                raise ValueError(f"optim.steps must be >= 0, got {self.optim.steps}")
-            if not math.isfinite(self.init_scale) or self.init_scale <= 0:
-                raise ValueError(f"init_scale must be positive, got {self.init_scale}")
+            check_number("grid_size", self.grid_size, low=1, integer=True)
+            check_number("feature_dim", self.feature_dim, low=1, integer=True)
+            check_number("init_opacity", self.init_opacity, low=0, high=1, low_open=True, high_open=True)
+            check_number("tau_alpha", self.tau_alpha, low=0, high=1, high_open=True)
+            check_number("init_scale", self.init_scale, low=0, low_open=True)
+            check_number("init_thickness", self.init_thickness, low=0, low_open=True)

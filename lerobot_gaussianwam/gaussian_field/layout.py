@@ -114,6 +114,9 @@ def tiled_layout(
     views = len(cameras)
     if views == 0:
         raise ValueError(f"layout {name!r} needs at least one camera")
+    if height < token_stride or width < token_stride * views:
+        raise ValueError(f"image size {height}x{width} gives no token: {views} views of {token_stride}-px tokens "
+                         f"need at least {token_stride}x{token_stride * views}")
     if height % token_stride or width % (token_stride * views):
         raise ValueError(
             f"image size {height}x{width} does not split into {views} views of {token_stride}-px tokens: "

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .cameras import check_cameras, geometry_valid_mask, resize_features_to_grid, resize_to_grid
+from .cameras import check_cameras, geometry_valid_mask, refuse_unless, resize_features_to_grid, resize_to_grid
 from .config import TeacherConfig
 from .fitting import FitHistory, GridObservation, fit_gaussian_field, render_field
 from .gaussians import GaussianField, init_gaussian_field
@@ -51,7 +51,7 @@ class GaussianTeacher:
 
     def prepare(
         self,
-        depth: Tensor,  # [B, V, H, W] z-depth; NaN, inf, <= 0 mark missing geometry
+        depth: Tensor,  # [B, V, H, W] z-depth; NaN, inf, 0 mark missing geometry (negative is refused)
         confidence: Tensor,  # [B, V, H, W]
         intrinsics: Tensor,  # [B, V, 3, 3] of the H x W depth map
         extrinsics: Tensor,  # [B, V, 3, 4] OpenCV camera-from-world
@@ -66,12 +66,13 @@ class GaussianTeacher:
                 f"cameras {list(intrinsics.shape)} / {list(extrinsics.shape)} do not match depth {list(depth.shape)}"
             )
         check_cameras(intrinsics, extrinsics)
+        finite = torch.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=-1.0)
+        refuse_unless((finite >= 0).flatten(2).all(-1), "depth has negative values (missing geometry is NaN, inf or 0)")
         if features.ndim != 5 or features.shape[:2] != depth.shape[:2]:
             raise ValueError(f"features must be [B, V, C, H, W] with B, V of depth {list(depth.shape[:2])}, got {list(features.shape)}")
         if features.shape[2] != config.feature_dim:
             raise ValueError(f"features have {features.shape[2]} channels, the teacher expects feature_dim={config.feature_dim}")
-        if not torch.isfinite(features).all():
-            raise ValueError("semantic features contain NaN or inf")
+        refuse_unless(torch.isfinite(features).flatten(2).all(-1), "semantic features contain NaN or inf")
         depth, confidence, intrinsics = depth.float(), confidence.float(), intrinsics.float()
         depth_grid, conf_grid, intrinsics_grid = resize_to_grid(depth, confidence, intrinsics, config.grid_size)
         return GridObservation(

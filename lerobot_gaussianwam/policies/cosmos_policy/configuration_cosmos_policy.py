@@ -12,7 +12,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from torch.optim import Optimizer
 from torch.optim.lr_scheduler import LambdaLR
 
-from ...config_errors import reported_config_errors
+from ...config_errors import check_number, reported_config_errors
 from .components import PREDICT2_2B_DIT, TINY_DIT, TINY_TEXT_TOKENS
 from .latent_layout import NUM_LATENT_FRAMES
 
@@ -138,15 +138,33 @@ class CosmosConfig(PreTrainedConfig):
                 self.dit_config = dict(TINY_DIT if self.preset == "tiny" else PREDICT2_2B_DIT)
             if self.preset == "tiny":
                 self.text_max_tokens = TINY_TEXT_TOKENS
+            check_number("image_size", self.image_size, low=16, integer=True)
             if self.image_size % 16:
                 raise ValueError(f"image_size must be a multiple of 16 (8x VAE, 2x2 patches), got {self.image_size}")
-            if not 0 < self.crop_area <= 1:
-                raise ValueError(f"crop_area must be in (0, 1], got {self.crop_area}")
+            self._check_numbers()
             if self.n_action_steps > self.chunk_size:
                 raise ValueError(f"n_action_steps ({self.n_action_steps}) cannot exceed chunk_size ({self.chunk_size})")
-            if self.num_inference_steps < 1:
-                raise ValueError(f"num_inference_steps must be >= 1, got {self.num_inference_steps}")
             self.optimizer_betas = tuple(self.optimizer_betas)
+
+    def _check_numbers(self) -> None:
+        for name in ("n_obs_steps", "chunk_size", "n_action_steps", "text_max_tokens", "num_inference_steps"):
+            check_number(name, getattr(self, name), low=1, integer=True)
+        check_number("crop_area", self.crop_area, low=0, high=1, low_open=True)
+        check_number("rotation_degrees", self.rotation_degrees, low=0, high=180)
+        check_number("value_gamma", self.value_gamma, low=0, high=1)
+        check_number("loss_scale", self.loss_scale, low=0, low_open=True)
+        check_number("sigma_min", self.sigma_min, low=0, low_open=True)
+        check_number("sigma_max", self.sigma_max, low=self.sigma_min, low_open=True)
+        if self.jpeg_quality is not None:
+            check_number("jpeg_quality", self.jpeg_quality, low=1, high=100, integer=True)
+        check_number("optimizer_lr", self.optimizer_lr, low=0, low_open=True)
+        for beta in self.optimizer_betas:
+            check_number("optimizer_betas", beta, low=0, high=1, high_open=True)
+        check_number("optimizer_weight_decay", self.optimizer_weight_decay, low=0)
+        check_number("optimizer_grad_clip_norm", self.optimizer_grad_clip_norm, low=0, low_open=True)
+        check_number("scheduler_warmup_steps", self.scheduler_warmup_steps, low=0, integer=True)
+        check_number("scheduler_decay_end_step", self.scheduler_decay_end_step, low=0, integer=True)
+        check_number("scheduler_final_lr_ratio", self.scheduler_final_lr_ratio, low=0)
 
     @property
     def cameras(self) -> tuple[str, str]:
