@@ -14,6 +14,7 @@ A record is the frame's targets on the token grid [F, h, w] of the layout
     semantic         [F, h, w, C]   float16   T_sem
     alpha            [F, h, w]      float16   T_alpha
     valid            [F, h, w]      uint8     T_valid
+    checksum         []             uint64    of the fields above
 
 followed, only in a cache made with the direct 2D maps (``manifest.direct_2d``),
 by the teachers' own maps (the direct 2D baseline's targets):
@@ -21,16 +22,25 @@ by the teachers' own maps (the direct 2D baseline's targets):
     direct_depth     [F, h, w]      float32
     direct_semantic  [F, h, w, C]   float16
     direct_valid     [F, h, w]      uint8     M_geo on the token grid
+    direct_checksum  []             uint64    of the three direct fields
 
 (``record_fields`` gives the byte offsets). A frame is one contiguous read: a
 random training batch costs one read per frame, whatever the cache's size, and
 the reads of a batch are all requested before the first is waited for
 (``bench/cache_loading.py``: 1.7 ms a batch of 32 from disk at LIBERO's size).
 
+A cache proves its content. A checksum is the 64-bit xxh3 of a part's bytes,
+seeded with the frame's global index (so a record copied to another frame fails
+too); every lookup verifies the records it reads and that their targets are
+finite, and an error names the shard and the frame. Opening a cache for training
+checks the manifest's own checksum and every shard's header and size, so a
+truncated or foreign shard is named before the first step. The pass refuses
+non-finite targets before it writes them.
+
 Every file is written under a temporary name and renamed, so a shard on disk
-is always whole; a rerun recomputes only the shards that are missing, in the
-same batches, so an interrupted and resumed pass writes the same bytes as an
-uninterrupted one.
+is always whole; a rerun verifies the shards that are there and recomputes the
+missing or damaged ones, in the same batches, so an interrupted and resumed pass
+writes the same bytes as an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -44,16 +54,20 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import save
+import xxhash
+from safetensors.torch import load, save
 from torch import Tensor
 
+from .dataset_identity import dataset_identity
 from .files import atomic_write_bytes
 from .gaussian_field.layout import TokenLayout, layout_dict, layout_from_dict
 from .gaussian_field.targets import TargetMaps
 
 MANIFEST = "manifest.json"
 # 2: one record per frame; direct 2D maps optional (manifest.direct_2d); the layout records its camera order.
-CACHE_VERSION = 2
+# 3: a checksum ends each part of a record; the manifest carries its own checksum; content in the dataset identity.
+CACHE_VERSION = 3
+CHECKSUM = np.dtype("<u8")
 _WILL_NEED = getattr(os, "POSIX_FADV_WILLNEED", None)  # not on every OS; reads are then requested one by one
 READ_AHEAD = 64  # frames whose reads are in flight together (each holds a file open meanwhile)
 
@@ -77,9 +91,11 @@ class RecordField:
 def record_fields(token_grid: tuple[int, int, int], feature_dim: int, direct_2d: bool) -> tuple[RecordField, ...]:
     """The fields of a frame's record, in order, with their byte offsets."""
     grid = tuple(token_grid)
-    specs = [("depth", "<f4", grid), ("semantic", "<f2", (*grid, feature_dim)), ("alpha", "<f2", grid), ("valid", "|u1", grid)]
+    specs = [("depth", "<f4", grid), ("semantic", "<f2", (*grid, feature_dim)), ("alpha", "<f2", grid), ("valid", "|u1", grid),
+             ("checksum", CHECKSUM, ())]
     if direct_2d:
-        specs += [("direct_depth", "<f4", grid), ("direct_semantic", "<f2", (*grid, feature_dim)), ("direct_valid", "|u1", grid)]
+        specs += [("direct_depth", "<f4", grid), ("direct_semantic", "<f2", (*grid, feature_dim)), ("direct_valid", "|u1", grid),
+                  ("direct_checksum", CHECKSUM, ())]
     fields, offset = [], 0
     for name, dtype, shape in specs:
         field = RecordField(name, np.dtype(dtype), shape, offset)
@@ -92,21 +108,44 @@ def shard_name(shard: int) -> str:
     return f"shard-{shard:05d}.safetensors"
 
 
+def record_checksums(part: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """The checksum of each row of ``part`` [n, bytes] uint8: xxh3-64 seeded with the
+    row's global frame index ``indices`` [n]."""
+    return np.array([xxhash.xxh3_64_intdigest(row, seed=int(i)) for row, i in zip(part, indices)], dtype=CHECKSUM)
+
+
+def _check_finite(name: str, values: np.ndarray, indices: Tensor) -> None:  # as stored: float16 overflows too
+    bad = ~np.isfinite(values.reshape(len(values), -1)).all(1)
+    if bad.any():
+        raise ValueError(f"the {name} targets of frame {int(indices[bad.nonzero()[0][0]])} are not finite "
+                         "(as stored): nothing was written")
+
+
 def shard_tensors(indices: Tensor, gaussian: TargetMaps, direct: TargetMaps | None = None) -> dict[str, Tensor]:
-    """The tensors of one shard from the token-grid targets of its frames (batch = frames)."""
+    """The tensors of one shard from the token-grid targets of its frames (batch = frames);
+    non-finite targets are refused, naming the frame."""
     grid, feature_dim = tuple(gaussian.valid.shape[1:]), gaussian.semantic.shape[-1]
     maps = {
         "depth": gaussian.depth, "semantic": gaussian.semantic, "alpha": gaussian.alpha, "valid": gaussian.valid,
     }
     if direct is not None:
         maps |= {"direct_depth": direct.depth, "direct_semantic": direct.semantic, "direct_valid": direct.valid}
-    columns = []
+    rows = indices.to(torch.int64).contiguous()
+    columns, part = [], []
     for field in record_fields(grid, feature_dim, direct is not None):
-        values = maps[field.name].detach().cpu().numpy().astype(field.dtype)
+        if field.dtype == CHECKSUM:  # closes the fields since the last checksum
+            joined = np.concatenate(part, axis=1)
+            columns += [joined, record_checksums(joined, rows.numpy())[:, None].view(np.uint8)]
+            part = []
+            continue
+        with np.errstate(over="ignore"):  # a value float16 cannot hold becomes inf, refused just below
+            values = maps[field.name].detach().cpu().numpy().astype(field.dtype)
+        if field.dtype.kind == "f":
+            _check_finite(field.name, values, rows)
         if values.shape[1:] != field.shape:
             raise ValueError(f"{field.name} targets have shape {list(values.shape[1:])}, the record holds {list(field.shape)}")
-        columns.append(np.ascontiguousarray(values).view(np.uint8).reshape(len(values), field.nbytes))
-    return {"index": indices.to(torch.int64).contiguous(), "records": torch.from_numpy(np.concatenate(columns, axis=1))}
+        part.append(np.ascontiguousarray(values).view(np.uint8).reshape(len(values), field.nbytes))
+    return {"index": rows, "records": torch.from_numpy(np.concatenate(columns, axis=1))}
 
 
 def write_shard(root: Path, shard: int, tensors: dict[str, Tensor], fingerprint: str) -> Path:
@@ -146,13 +185,14 @@ class CacheManifest:
         start = shard * self.shard_size
         return start, min(start + self.shard_size, self.num_frames)
 
+    def _content(self) -> dict:
+        return {"version": self.version, "fingerprint": self.fingerprint, "shard_size": self.shard_size,
+                "num_frames": self.num_frames, "layout": self.layout, "feature_dim": self.feature_dim,
+                "direct_2d": self.direct_2d}
+
     def to_json(self) -> str:
-        return json.dumps(
-            {"version": self.version, "fingerprint": self.fingerprint, "shard_size": self.shard_size,
-             "num_frames": self.num_frames, "layout": self.layout, "feature_dim": self.feature_dim,
-             "direct_2d": self.direct_2d},
-            indent=2, sort_keys=True,
-        )
+        content = self._content()
+        return json.dumps(content | {"checksum": _checksum_of(content)}, indent=2, sort_keys=True)
 
     @classmethod
     def read(cls, root: Path) -> "CacheManifest":
@@ -168,25 +208,22 @@ class CacheManifest:
             raise CacheError(f"{path} is a version {version} cache; this package reads version "
                              f"{CACHE_VERSION}: rerun lerobot-gaussianwam-precompute into a new --output_dir")
         try:
-            return cls(
+            manifest = cls(
                 fingerprint=data["fingerprint"], shard_size=int(data["shard_size"]), num_frames=int(data["num_frames"]),
                 layout=data["layout"], feature_dim=int(data["feature_dim"]), direct_2d=bool(data["direct_2d"]),
                 version=version,
             )
         except (ValueError, KeyError, TypeError) as error:
             raise CacheError(f"{path} is not a valid cache manifest: {error}") from None
+        if data.get("checksum") != _checksum_of({k: v for k, v in data.items() if k != "checksum"}):
+            raise CacheError(f"{path} was changed after the pass wrote it (its checksum no longer matches its "
+                             "content), so its shards cannot be trusted to match it: rerun lerobot-gaussianwam-precompute "
+                             "into a new --output_dir")
+        return manifest
 
 
-def dataset_identity(meta) -> dict:
-    """What a cache must match in a dataset: its name, size, cameras and format revision."""
-    return {
-        "repo_id": meta.repo_id,
-        "revision": str(meta.info.get("codebase_version")),
-        "num_frames": int(meta.total_frames),
-        "num_episodes": int(meta.total_episodes),
-        "fps": int(meta.fps),
-        "camera_keys": sorted(meta.camera_keys),
-    }
+def _checksum_of(content: dict) -> str:
+    return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def read_safetensors_header(path: Path) -> tuple[dict, int]:
@@ -268,7 +305,9 @@ class GaussianCache:
         differing = sorted(k for k in expected if found.get(k) != expected[k])
         if differing:
             details = ", ".join(f"{k}: cache {found.get(k)!r} vs dataset {expected[k]!r}" for k in differing)
-            raise CacheError(f"Gaussian cache {self.root} does not match the dataset ({details})")
+            hint = ("; the dataset's content differs from what the targets were made from (re-recorded or edited "
+                    "since): rerun lerobot-gaussianwam-precompute on it") if "content" in differing else ""
+            raise CacheError(f"Gaussian cache {self.root} does not match the dataset ({details}){hint}")
 
     def check_layout(self, layout: TokenLayout | dict) -> None:
         """Refuse targets composed in another camera order or on another token grid."""
@@ -308,6 +347,12 @@ class GaussianCache:
             opened = self._shards[shard] = _Shard(path, shard, stop - start, self.manifest.digest, self._record_bytes)
         return opened
 
+    def check_shards(self) -> None:
+        """Open every shard: each must be there, be this cache's, and be as long as its
+        header says (headers only; the records are verified as they are read)."""
+        for shard in range(self.manifest.num_shards):
+            self._shard(shard)
+
     def lookup(self, indices: Tensor, direct: bool = False) -> dict[str, Tensor]:
         """Targets of the frames ``indices`` [B], each [B, F, h, w(, C)] float32 (valid: bool):
         ``semantic``, ``depth``, ``alpha``, ``valid``; with ``direct``, the teachers' own
@@ -321,7 +366,7 @@ class GaussianCache:
         if indices.min() < 0 or indices.max() >= num_frames:
             bad = indices[(indices < 0) | (indices >= num_frames)][0].item()
             raise CacheError(f"frame index {bad} has no target in Gaussian cache {self.root} ({num_frames} frames)")
-        fields = [f for f in self._record if f.name.startswith("direct_") == direct]
+        fields = [f for f in self._record if f.name.startswith("direct_") == direct]  # the part's checksum last
         span = (fields[0].offset, fields[-1].offset + fields[-1].nbytes)
         buffer = np.empty((len(indices), span[1] - span[0]), dtype=np.uint8)
         shards, offsets = np.divmod(indices.numpy(), self.manifest.shard_size)
@@ -338,13 +383,69 @@ class GaussianCache:
             finally:
                 for _, f in pending:
                     f.close()
+        self._verify(buffer, indices.numpy(), shards)
         out = {}
-        for field in fields:
+        for field in fields[:-1]:
             start = field.offset - span[0]
             column = np.ascontiguousarray(buffer[:, start : start + field.nbytes]).view(field.dtype)
             values = torch.from_numpy(column.reshape(len(indices), *field.shape))
             out[field.name.removeprefix("direct_")] = values.bool() if field.name.endswith("valid") else values.float()
+            if field.dtype.kind == "f":
+                self._check_finite(field.name, out[field.name.removeprefix("direct_")], indices, shards)
         return out
+
+    def _verify(self, rows: np.ndarray, indices: np.ndarray, shards: np.ndarray) -> None:
+        """Each row [n, bytes] of one record part ends with the checksum of the rest."""
+        stored = np.ascontiguousarray(rows[:, -CHECKSUM.itemsize :]).view(CHECKSUM)[:, 0]
+        found = record_checksums(rows[:, : -CHECKSUM.itemsize], indices)
+        bad = np.flatnonzero(stored != found)
+        if len(bad):
+            row = bad[0]
+            raise CacheError(f"Gaussian cache shard {self.root / shard_name(int(shards[row]))} is corrupt: the record of "
+                             f"frame {int(indices[row])} fails its checksum; delete the shard and rerun the pass")
+
+    def _check_finite(self, name: str, values: Tensor, indices: Tensor, shards: np.ndarray) -> None:
+        bad = ~torch.isfinite(values.flatten(1)).all(1)
+        if bad.any():
+            row = int(bad.nonzero()[0, 0])
+            raise CacheError(f"Gaussian cache shard {self.root / shard_name(int(shards[row]))} holds non-finite {name} "
+                             f"targets for frame {int(indices[row])}; delete the shard and rerun the pass")
+
+
+def shard_problem(root: Path, manifest: CacheManifest, shard: int) -> str | None:
+    """What is wrong with shard ``shard`` of the cache at ``root`` (None: it is whole and
+    right), read in full: its header, its frame indices, every record's checksums and
+    finite targets."""
+    path = Path(root) / shard_name(shard)
+    if not path.is_file():
+        return "missing"
+    record = manifest.record
+    record_bytes = sum(f.nbytes for f in record)
+    start, stop = manifest.shard_range(shard)
+    try:
+        _Shard(path, shard, stop - start, manifest.digest, record_bytes)
+        tensors = load(path.read_bytes())
+    except (CacheError, OSError, ValueError, RuntimeError) as error:  # safetensors raises its own errors as these
+        return str(error)
+    indices = np.arange(start, stop)
+    if not np.array_equal(tensors["index"].numpy(), indices):
+        return "its frame indices are not the shard's"
+    records = tensors["records"].numpy()
+    part_start = 0
+    for field in record:
+        end = field.offset + field.nbytes
+        if field.dtype == CHECKSUM:
+            stored = np.ascontiguousarray(records[:, field.offset : end]).view(CHECKSUM)[:, 0]
+            bad = np.flatnonzero(stored != record_checksums(records[:, part_start : field.offset], indices))
+            if len(bad):
+                return f"the record of frame {start + int(bad[0])} fails its checksum"
+            part_start = end
+        elif field.dtype.kind == "f":
+            values = np.ascontiguousarray(records[:, field.offset : end]).view(field.dtype)
+            bad = np.flatnonzero(~np.isfinite(values).all(1))
+            if len(bad):
+                return f"the {field.name} targets of frame {start + int(bad[0])} are not finite"
+    return None
 
 
 def save_manifest(root: Path, manifest: CacheManifest) -> None:

@@ -30,12 +30,24 @@ from safetensors.torch import save
 from tqdm import tqdm
 
 from . import __version__
-from .cache import CacheError, CacheManifest, dataset_identity, save_manifest, shard_name, shard_tensors, write_shard
-from .config_errors import ConfigError
+from .cache import (
+    MANIFEST,
+    CacheError,
+    CacheManifest,
+    save_manifest,
+    shard_name,
+    shard_problem,
+    shard_tensors,
+    write_shard,
+)
+from .commands import reported_user_errors
+from .config_errors import check_device, check_number, reported_config_errors
+from .dataset_identity import dataset_identity
 from .distillation.config import DistillationConfig, configured_for_dataset
-from .files import atomic_write_bytes
+from .files import OutputRefused, atomic_write_bytes
 from .report.figures import save_teacher_figure
 from .sharding import gather_on_first, process_device, process_share
+from .gaussian_field.cameras import TeacherInputError
 from .gaussian_field.config import TeacherConfig
 from .gaussian_field.layout import TokenLayout, layout_dict
 from .gaussian_field.pipeline import GaussianTeacher, TeacherResult
@@ -75,6 +87,22 @@ class TeacherArgs:
     projection_seed: int = 0  # seeds the orthogonal CLIP-to-64-D map
     fit: TeacherConfig = field(default_factory=TeacherConfig)
 
+    def __post_init__(self) -> None:
+        with reported_config_errors():
+            self.check()
+
+    def check(self) -> None:
+        if self.geometry not in GEOMETRY_TEACHERS:
+            raise ValueError(f"geometry teacher {self.geometry!r} is not available; choose one of {list(GEOMETRY_TEACHERS)}")
+        if self.semantic not in SEMANTIC_TEACHERS:
+            raise ValueError(f"semantic teacher {self.semantic!r} is not available; choose one of {list(SEMANTIC_TEACHERS)}")
+        mask = self.fit.geometry
+        if self.geometry == "vggt" and mask.mode == "absolute" and mask.threshold < 1.0:
+            # VGGT's confidences are 1 + exp(.) >= 1: an absolute threshold below 1 would keep every cell.
+            raise ValueError(f"--teacher.fit.geometry.threshold={mask.threshold} keeps every VGGT cell (its confidences "
+                             "are >= 1); use --teacher.fit.geometry.mode=quantile or a threshold above 1")
+        check_number("--teacher.projection_seed", self.projection_seed, low=0, integer=True)
+
 
 @dataclass
 class PrecomputeConfig:
@@ -92,6 +120,37 @@ class PrecomputeConfig:
     shard_index: int = 0
     report_frames: int = 3  # frames pictured in the quality report
 
+    def __post_init__(self) -> None:
+        with reported_config_errors():
+            self.check()
+
+    def check(self) -> None:
+        """Every setting the pass takes, checked before any work (also when the config is built in Python)."""
+        self.teacher.check()
+        check_number("--batch_size", self.batch_size, low=1, integer=True)
+        check_number("--shard_size", self.shard_size, low=1, integer=True)
+        check_number("--report_frames", self.report_frames, low=0, integer=True)
+        check_number("--num_shards", self.num_shards, low=1, integer=True)
+        check_number("--shard_index", self.shard_index, low=0, high=self.num_shards - 1, integer=True)
+        check_device("--device", self.device)
+        if self.dataset.root is not None:
+            root = Path(self.dataset.root)
+            if not (root / "meta" / "info.json").is_file():
+                # Checked here: LeRobotDataset would try the Hub for it, and leave an empty directory behind.
+                raise ValueError(f"there is no dataset at --dataset.root={root} (no meta/info.json): record one, "
+                                 "or fix the path")
+        if self.output_dir is not None:
+            check_cache_directory(Path(self.output_dir))
+
+
+def check_cache_directory(output: Path) -> None:
+    """The pass writes into a new or empty directory, or resumes a cache; anything else is refused."""
+    if output.exists() and not output.is_dir():
+        raise OutputRefused(f"--output_dir={output} is a file, not a directory: pass a new directory for the cache")
+    if output.is_dir() and not (output / MANIFEST).is_file() and any(output.iterdir()):
+        raise OutputRefused(f"--output_dir={output} holds files and is not a Gaussian cache (it has no {MANIFEST}): "
+                            "pass a new or empty directory, or the cache to resume")
+
 
 def policy_layout(policy: PreTrainedConfig | None, meta) -> TokenLayout:
     """The token layout (camera order included) of the policy the targets are for,
@@ -102,20 +161,6 @@ def policy_layout(policy: PreTrainedConfig | None, meta) -> TokenLayout:
     if not isinstance(policy, DistillationConfig):
         raise ValueError(f"policy type {policy.type!r} has no Gaussian token layout; use a GaussianWAM policy type")
     return configured_for_dataset(policy, meta).token_layout
-
-
-def _check_config(config: PrecomputeConfig, meta) -> None:
-    if config.teacher.geometry not in GEOMETRY_TEACHERS:
-        raise ValueError(f"geometry teacher {config.teacher.geometry!r} is not available; choose one of {list(GEOMETRY_TEACHERS)}")
-    if config.teacher.semantic not in SEMANTIC_TEACHERS:
-        raise ValueError(f"semantic teacher {config.teacher.semantic!r} is not available; choose one of {list(SEMANTIC_TEACHERS)}")
-    mask = config.teacher.fit.geometry
-    if config.teacher.geometry == "vggt" and mask.mode == "absolute" and mask.threshold < 1.0:
-        # VGGT's confidences are 1 + exp(.) >= 1: an absolute threshold below 1 would keep every cell.
-        raise ValueError(f"--teacher.fit.geometry.threshold={mask.threshold} keeps every VGGT cell (its confidences "
-                         "are >= 1); use --teacher.fit.geometry.mode=quantile or a threshold above 1")
-    if not 0 <= config.shard_index < config.num_shards:
-        raise ValueError(f"shard_index must be in 0..{config.num_shards - 1}, got {config.shard_index}")
 
 
 def _fingerprint(config: PrecomputeConfig, meta, layout: TokenLayout, clip: ClipSemanticTeacher | None) -> dict:
@@ -177,20 +222,28 @@ class QualityStats:
         }
 
 
-def run_precompute(config: PrecomputeConfig) -> dict:
+def open_dataset(args: DatasetArgs):
+    """The pass's dataset; one error naming it when it is neither at ``root`` nor on the Hub."""
+    from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError, OfflineModeIsEnabled
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    root = config.dataset.root
-    if root is not None and not (Path(root) / "meta" / "info.json").is_file():
-        # Checked here: LeRobotDataset would try the Hub for it, and leave an empty directory behind.
-        raise ValueError(f"there is no dataset at {root} (no meta/info.json): record one, or fix --dataset.root")
+    try:
+        return LeRobotDataset(args.repo_id, root=args.root)
+    except (HfHubHTTPError, LocalEntryNotFoundError, OfflineModeIsEnabled) as error:
+        reason = str(error).splitlines()[0]
+        raise ValueError(f"dataset {args.repo_id!r} is not on this machine and could not be fetched from the Hub "
+                         f"({reason}): pass --dataset.root=<the dataset's directory>, or go online") from None
+
+
+def run_precompute(config: PrecomputeConfig) -> dict:
+    config.check()
     config = dataclasses.replace(config, device=process_device(config.device))
-    dataset = LeRobotDataset(config.dataset.repo_id, root=root)
+    dataset = open_dataset(config.dataset)
     meta = dataset.meta
-    _check_config(config, meta)
     layout = policy_layout(config.policy, meta)
     cameras = list(layout.cameras)
     output = Path(config.output_dir) if config.output_dir else Path(meta.root) / "gaussian_cache"
+    check_cache_directory(output)
     clip = None
     if config.teacher.semantic == "clip":
         clip = ClipSemanticTeacher(
@@ -203,14 +256,8 @@ def run_precompute(config: PrecomputeConfig) -> dict:
         num_frames=meta.total_frames, layout=layout_dict(layout), feature_dim=config.teacher.fit.feature_dim,
         direct_2d=config.direct_2d,
     )
-    if (output / "manifest.json").exists():
-        existing = CacheManifest.read(output)
-        if existing.to_json() != manifest.to_json():
-            raise CacheError(f"{output} holds a cache made differently (another dataset, teacher or setting); "
-                             "pass another --output_dir or delete it")
-    else:
-        save_manifest(output, manifest)
-    if clip is not None and not (output / "projection.safetensors").exists():
+    _claim_cache(output, manifest)
+    if clip is not None:
         atomic_write_bytes(output / "projection.safetensors", save({"projection": clip.projection}))
 
     with process_share(config.num_shards, config.shard_index) as share:
@@ -218,7 +265,7 @@ def run_precompute(config: PrecomputeConfig) -> dict:
         for k in mine:  # leftovers of an interrupted write of one of this process's shards
             for stale in output.glob(f".{shard_name(k)}.*.tmp"):
                 stale.unlink()
-        todo = [k for k in mine if not (output / shard_name(k)).is_file()]
+        todo = _shards_to_compute(output, manifest, mine)
         start_time = time.perf_counter()
         channels = SimChannels(meta.root) if uses_sim(config) and todo else None
         mirror_features, mirror_targets = mirroring(config, channels)  # converted once each, in the pass
@@ -248,6 +295,38 @@ def run_precompute(config: PrecomputeConfig) -> dict:
     if written:
         _write_report(output, summary, pictures, cameras, mirror_images=mirror_targets)
     return summary
+
+
+def _claim_cache(output: Path, manifest: CacheManifest) -> None:
+    """Write ``manifest`` unless ``output`` is a cache made the same way already. A cache
+    made differently is refused when it holds shards; without any (a pass that failed
+    before its first shard) its manifest is simply replaced."""
+    if (output / MANIFEST).is_file():
+        try:
+            same = CacheManifest.read(output).to_json() == manifest.to_json()
+        except CacheError:
+            same = False
+        if same:
+            return
+        if any(output.glob("shard-*.safetensors")):
+            raise CacheError(f"{output} holds a cache made differently (another dataset, teacher or setting); "
+                             "pass another --output_dir or delete it")
+    save_manifest(output, manifest)
+
+
+def _shards_to_compute(output: Path, manifest: CacheManifest, shards: list[int]) -> list[int]:
+    """The ``shards`` that are missing, or there but not whole and right (verified in full:
+    a damaged shard is computed again rather than trusted)."""
+    todo = []
+    for k in shards:
+        if not (output / shard_name(k)).is_file():
+            todo.append(k)
+            continue
+        problem = shard_problem(output, manifest, k)
+        if problem is not None:
+            print(f"{output / shard_name(k)} is damaged ({problem}): computing it again", flush=True)
+            todo.append(k)
+    return todo
 
 
 def mirroring(config: PrecomputeConfig, channels: SimChannels | None) -> tuple[bool, bool]:
@@ -295,7 +374,12 @@ def _compute_shards(config: PrecomputeConfig, dataset, manifest: CacheManifest, 
                         inputs["features"] = clip(images)
                 if mirror_features:
                     inputs["features"] = inputs["features"].flip(-1)
-                result = teacher(**{key: inputs[key].to(config.device) for key in (*GEOMETRY_KEYS, "features")})
+                try:
+                    result = teacher(**{key: inputs[key].to(config.device) for key in (*GEOMETRY_KEYS, "features")})
+                except TeacherInputError as error:
+                    sample, view = error.where[:2]
+                    raise ValueError(f"frame {begin + sample}, camera {cameras[view]}: {error}; "
+                                     f"no target was written for shard {k}") from None
                 stats.add(result)
                 gaussian, direct = result.token_targets(layout, mirror=mirror_targets)
                 gaussian_parts.append(gaussian)
@@ -305,7 +389,10 @@ def _compute_shards(config: PrecomputeConfig, dataset, manifest: CacheManifest, 
                     pictures.append((begin, frames[0] if frames else dataset[begin], result))
                 bar.update(end - begin)
             direct = _cat(direct_parts) if config.direct_2d else None
-            tensors = shard_tensors(torch.arange(first, stop), _cat(gaussian_parts), direct)
+            try:
+                tensors = shard_tensors(torch.arange(first, stop), _cat(gaussian_parts), direct)
+            except ValueError as error:  # non-finite targets
+                raise ValueError(f"shard {k}: {error}") from None
             write_shard(output, k, {n: t.cpu() for n, t in tensors.items()}, manifest.digest)
     return stats, pictures
 
@@ -375,12 +462,9 @@ def parse_cli(args: list[str]) -> PrecomputeConfig:
 
 
 def main(argv: list[str] | None = None) -> None:
-    try:
+    with reported_user_errors("lerobot-gaussianwam-precompute"):
         config = parse_cli(sys.argv[1:] if argv is None else argv)
         summary = run_precompute(config)
-    except (ValueError, ConfigError) as error:  # CacheError included
-        print(f"lerobot-gaussianwam-precompute: {error}")
-        raise SystemExit(2) from None
     print_summary(summary)
 
 

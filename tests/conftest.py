@@ -69,6 +69,17 @@ def tabletop_views():
 
 
 @pytest.fixture(scope="session")
+def tabletop_root(tmp_path_factory):
+    """A tabletop dataset of 2 episodes of 5 frames with its simulator channels, recorded once
+    for the session: tests read it, and copy it to change it."""
+    from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
+
+    root = tmp_path_factory.mktemp("tabletop") / "tabletop"
+    record_tabletop_dataset(root, num_episodes=2, episode_length=5)
+    return root
+
+
+@pytest.fixture(scope="session")
 def tiny_vggt_dir(tmp_path_factory):
     """A VGGT at toy size with random weights, saved like a checkpoint directory."""
     from lerobot_gaussianwam.teachers.vggt import save_vggt

@@ -7,18 +7,19 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import pytest
 import torch
 
 from lerobot_gaussianwam.cache import CacheError, GaussianCache
+from lerobot_gaussianwam.dataset_identity import dataset_identity
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import (
     GaussianWamFastWamConfig,
     fastwam_layout,
 )
-from lerobot_gaussianwam.precompute import PrecomputeConfig, TeacherArgs, DatasetArgs, run_precompute
-from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
+from passes import precompute_config
+
+from lerobot_gaussianwam.precompute import PrecomputeConfig, run_precompute
 from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, TeacherConfig
 from lerobot_gaussianwam.gaussian_field.layout import TokenLayout
 from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
@@ -31,19 +32,9 @@ BIN = Path(sys.executable).parent
 CAMERAS = ["observation.images.front", "observation.images.side"]
 
 
-def precompute_config(root: Path, output: Path, steps: int = 5, **kwargs) -> PrecomputeConfig:
-    kwargs.setdefault("policy", GaussianWamFastWamConfig(preset="tiny", device="cpu"))
-    return PrecomputeConfig(
-        dataset=DatasetArgs(repo_id="local/tabletop", root=root), output_dir=output, batch_size=2, shard_size=4,
-        teacher=TeacherArgs(fit=TeacherConfig(optim=FitOptimConfig(steps=steps))), **kwargs,
-    )
-
-
 @pytest.fixture(scope="module")
-def dataset_root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("data") / "tabletop"
-    record_tabletop_dataset(root, num_episodes=2, episode_length=5, with_targets=False)
-    return root
+def dataset_root(tabletop_root) -> Path:
+    return tabletop_root
 
 
 @pytest.fixture(scope="module")
@@ -97,12 +88,14 @@ def test_the_direct_2d_maps_are_stored_only_when_asked_for(dataset_root, cache_d
     assert torch.equal(cache.lookup(torch.arange(10))["semantic"], GaussianCache(cache_dir).lookup(torch.arange(10))["semantic"])
 
 
-def test_a_cache_from_another_dataset_or_layout_is_refused(cache_dir):
+def test_a_cache_from_another_dataset_or_layout_is_refused(cache_dir, dataset_root):
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
     cache = GaussianCache(cache_dir)
-    other = SimpleNamespace(repo_id="local/tabletop", info={"codebase_version": "v3.0"}, total_frames=11,
-                            total_episodes=2, fps=10, camera_keys=CAMERAS)
+    identity = dataset_identity(LeRobotDatasetMetadata("local/tabletop", root=dataset_root))
+    cache.check_dataset_identity(identity)
     with pytest.raises(CacheError, match="does not match the dataset .*num_frames: cache 10 vs dataset 11"):
-        cache.check_dataset(other)
+        cache.check_dataset_identity(identity | {"num_frames": 11})
     with pytest.raises(CacheError, match="token layout"):
         cache.check_layout(TokenLayout("per_view", ((0,), (1,)), (14, 14), tuple(CAMERAS)))
     with pytest.raises(CacheError, match=r"composed its views in the camera order \['observation.images.front', "
@@ -130,7 +123,7 @@ def test_missing_frames_and_corrupt_shards_are_refused(cache_dir, tmp_path):
         GaussianCache(broken).lookup(torch.tensor([5]))
     manifest = json.loads((broken / "manifest.json").read_text())
     (broken / "manifest.json").write_text(json.dumps(manifest | {"version": 99}))
-    with pytest.raises(CacheError, match="is a version 99 cache; this package reads version 2"):
+    with pytest.raises(CacheError, match="is a version 99 cache; this package reads version 3"):
         GaussianCache(broken)
 
 
@@ -326,28 +319,32 @@ def test_precompute_with_vggt_geometry(dataset_root, tiny_vggt_dir, tmp_path):
     assert relative[first].median() < 0.05
 
 
-def test_the_pass_says_there_is_no_dataset_at_a_wrong_root_and_creates_nothing(tmp_path):
-    result = subprocess.run(
-        [str(BIN / "lerobot-gaussianwam-precompute"), "--dataset.repo_id=local/none", f"--dataset.root={tmp_path / 'none'}",
-         "--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"],
-        capture_output=True, text=True, timeout=300, env={**os.environ, "HF_HUB_OFFLINE": "1"},
-    )
-    assert result.returncode == 2
-    assert result.stdout.strip().splitlines()[-1] == (
-        f"lerobot-gaussianwam-precompute: there is no dataset at {tmp_path / 'none'} (no meta/info.json): "
-        "record one, or fix --dataset.root"
+def precompute_main(argv: list[str], capsys) -> tuple[int, str]:
+    """The pass's command line in this process: its exit status and what it printed on stderr."""
+    from lerobot_gaussianwam.precompute import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    return exit_info.value.code, capsys.readouterr().err
+
+
+def test_the_pass_says_there_is_no_dataset_at_a_wrong_root_and_creates_nothing(tmp_path, capsys):
+    code, err = precompute_main(["--dataset.repo_id=local/none", f"--dataset.root={tmp_path / 'none'}",
+                                 "--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"], capsys)
+    assert code == 2
+    assert err.strip().splitlines()[-1] == (
+        f"lerobot-gaussianwam-precompute: there is no dataset at --dataset.root={tmp_path / 'none'} (no meta/info.json): "
+        "record one, or fix the path"
     )
     assert not (tmp_path / "none").exists()
 
 
-def test_a_bad_policy_flag_of_the_pass_names_its_reason(tmp_path):
-    result = subprocess.run(
-        [str(BIN / "lerobot-gaussianwam-precompute"), "--dataset.repo_id=local/none", f"--dataset.root={tmp_path}",
-         "--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--policy.distill_layer=99"],
-        capture_output=True, text=True, timeout=300,
-    )
-    assert result.returncode != 0
-    assert "distill_layer must be in 1..2 (the video-expert layers), got 99" in result.stdout + result.stderr
+def test_a_bad_policy_flag_of_the_pass_names_its_reason(tmp_path, capsys):
+    code, err = precompute_main(["--dataset.repo_id=local/none", f"--dataset.root={tmp_path}",
+                                 "--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--policy.distill_layer=99"],
+                                capsys)
+    assert code == 2
+    assert "distill_layer must be in 1..2 (the video-expert layers), got 99" in err
 
 
 @pytest.mark.parametrize(("geometry", "semantic", "mirror_features", "mirror_targets"), [

@@ -147,10 +147,11 @@ def test_a_plain_lerobot_policy_gets_the_targets_in_its_batch(dataset_root):
 
 
 def _copy_with_manifest(cache: Path, destination: Path, edit) -> Path:
+    """A copy of ``cache`` whose manifest (as JSON data) ``edit`` changed, written as the pass writes one."""
     shutil.copytree(cache, destination)
     data = json.loads((destination / "manifest.json").read_text())
     edit(data)
-    (destination / "manifest.json").write_text(json.dumps(data))
+    save_manifest(destination, CacheManifest(**{key: value for key, value in data.items() if key != "checksum"}))
     return destination
 
 
@@ -250,7 +251,8 @@ def test_training_a_checkpoint_on_another_dataset_than_its_cache_is_refused(data
     same = LeRobotDataset(REPO_ID, root=dataset_root).meta
     check_checkpoint_step(tmp_path / "checkpoint", same)  # resuming on its own dataset
     other = SimpleNamespace(repo_id="lerobot/libero_object_image", info={"codebase_version": "v3.0"}, total_frames=66984,
-                            total_episodes=454, fps=10, camera_keys=["observation.images.image", "observation.images.image2"])
+                            total_episodes=454, fps=10, camera_keys=["observation.images.image", "observation.images.image2"],
+                            root=tmp_path, tasks=None, episodes=None)  # a dataset's metadata, without its files
     with pytest.raises(CacheError, match=r"reads the Gaussian cache .* of dataset 'local/tabletop' \(10 frames\), not of "
                                          r"'lerobot/libero_object_image' \(66984 frames\): to train on this dataset from "
                                          r"its weights, export it"):

@@ -28,7 +28,8 @@ import torch
 from lerobot.configs import PipelineFeatureType, PolicyFeature
 from lerobot.processor import DeviceProcessorStep, ProcessorStep, ProcessorStepRegistry, TransitionKey
 
-from ..cache import CacheError, GaussianCache, dataset_identity
+from ..cache import CacheError, GaussianCache
+from ..dataset_identity import dataset_identity
 from ..lerobot_internals import runtime_dataset_meta
 from ..gaussian_field.layout import layout_dict
 from .config import DistillationConfig
@@ -50,7 +51,7 @@ class GaussianTargetsStep(ProcessorStep):
         layout: the token layout the targets must be on (``layout_dict``), camera
             order included; None accepts the cache's.
         feature_dim: channels the semantic targets must have; None accepts the cache's.
-        dataset: the dataset identity (``cache.dataset_identity``) the cache must
+        dataset: the dataset identity (``dataset_identity.dataset_identity``) the cache must
             have been made from; None skips the check.
     """
 
@@ -69,6 +70,7 @@ class GaussianTargetsStep(ProcessorStep):
         """The cache, opened and checked once (a clear error for a missing or mismatched one)."""
         if self._cache is None:
             root = Path(self.cache_dir)
+            _refuse_file(root, f"the {STEP_NAME} step's cache_dir")
             if not root.is_dir():
                 raise CacheError(
                     f"Gaussian cache {root} does not exist: training needs its targets (evaluating or exporting "
@@ -84,6 +86,7 @@ class GaussianTargetsStep(ProcessorStep):
                 cache.check_feature_dim(self.feature_dim)
             if self.distill_mode == "direct_2d":
                 cache.check_direct_2d()
+            cache.check_shards()  # a missing, foreign or truncated shard is named before the first step
             self._cache = cache
         return self._cache
 
@@ -117,6 +120,12 @@ class GaussianTargetsStep(ProcessorStep):
         return features
 
 
+def _refuse_file(root: Path, what: str) -> None:
+    if root.exists() and not root.is_dir():
+        raise CacheError(f"{what}={root} is a file; a Gaussian cache is the directory lerobot-gaussianwam-precompute "
+                         "writes (with manifest.json and its shards)")
+
+
 def insert_targets_step(pipeline, step: GaussianTargetsStep):
     """Put ``step`` into a preprocessor before its first device step (so the targets
     travel to the policy's device with the rest of the batch), or last if it has none."""
@@ -137,8 +146,10 @@ def targets_step_for(config: DistillationConfig, dataset_meta=None) -> GaussianT
     dataset_meta = dataset_meta if dataset_meta is not None else runtime_dataset_meta(config)
     if config.gaussian_cache is not None:
         root = Path(config.gaussian_cache)
+        _refuse_file(root, "--policy.gaussian_cache")
         if not root.is_dir():
-            raise CacheError(f"gaussian_cache {root} does not exist")
+            raise CacheError(f"--policy.gaussian_cache={root} does not exist: run lerobot-gaussianwam-precompute "
+                             "into it, or pass the directory it wrote")
     elif dataset_meta is not None and (Path(dataset_meta.root) / DEFAULT_CACHE_DIR).is_dir():
         root = Path(dataset_meta.root) / DEFAULT_CACHE_DIR
     else:
