@@ -7,16 +7,19 @@ writes table.md, table.json and bars.png (LIBERO, Camera, Robot, Lang., Light,
 BG, Noise, Layout, Overall), one row per method in the order given, from the
 per-episode logs an evaluation run appends to, and sources.json: how many episodes
 of each column came from LIBERO-Plus's official tasks and how many from the
-procedural wrappers, over all the logs.
+procedural wrappers, over all the logs. table.md names the checkpoint of each row
+(from the ``run.json`` the benchmark runner writes beside its log).
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import draccus
 
+from lerobot_gaussianwam.commands import reported_user_errors
 from lerobot_gaussianwam.config_errors import ConfigError
 from lerobot_gaussianwam.benchmark.results import (
     ResultLog,
@@ -25,6 +28,7 @@ from lerobot_gaussianwam.benchmark.results import (
     success_table,
     write_tables,
 )
+from lerobot_gaussianwam.benchmark.runner import RUN_RECORD
 
 
 @dataclass
@@ -41,16 +45,16 @@ class MakeTableConfig:
 
 
 def main(argv: list[str] | None = None) -> None:
-    try:
+    with reported_user_errors("make_table"):
         config = draccus.parse(MakeTableConfig, args=argv)
-    except (ConfigError, draccus.utils.ParsingError) as error:
-        raise SystemExit(f"make_table: {error}") from None
-    rows, everything = {}, []
+    rows, everything, checkpoints = {}, [], {}
     for method, path in config.logs.items():
         results = ResultLog(path).read()
         rows[method] = success_table(results)
         everything += results
-    write_tables(config.output_dir, rows, sources=dimension_sources(everything))
+        record = Path(path).parent / RUN_RECORD  # written beside its log by the benchmark runner
+        checkpoints[method] = json.loads(record.read_text()) if record.is_file() else None
+    write_tables(config.output_dir, rows, sources=dimension_sources(everything), checkpoints=checkpoints)
     print(markdown_table(rows), end="")
     print(f"wrote {config.output_dir}/table.md, table.json, sources.json, bars.png")
 

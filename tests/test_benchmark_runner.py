@@ -1,12 +1,23 @@
 """The benchmark runner: one lerobot-eval rollout per logged episode, crash-safe and resumable."""
 
+import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import pytest
 
+from lerobot_gaussianwam.config_errors import ConfigError
+
 from lerobot_gaussianwam.benchmark.results import ResultLog
-from lerobot_gaussianwam.benchmark.runner import BenchmarkConfig, PolicyRunner, run_benchmark
+from lerobot_gaussianwam.benchmark.runner import (
+    BenchmarkConfig,
+    PolicyRunner,
+    checkpoint_digest,
+    claim_output,
+    run_benchmark,
+    run_record,
+)
 
 
 @pytest.fixture(scope="module")
@@ -66,6 +77,35 @@ def test_runner_logs_each_episode_survives_a_crash_and_resumes(checkpoint, tmp_p
     assert json.loads((tmp_path / "run" / "sources.json").read_text()) == {
         "LIBERO": {"LIBERO": 2}, "Noise": {"procedural wrappers": 2}}
     assert run_benchmark(config)["episodes_run"] == 0  # all logged: nothing reruns
+    assert (f"Checkpoints:\n- tiny: `{checkpoint.resolve()}` (files "
+            f"{checkpoint_digest(checkpoint)[:12]}, seed 1000)\n") in (tmp_path / "run" / "table.md").read_text()
+
+
+def test_a_rerun_with_another_seed_or_checkpoint_is_refused_before_any_episode(checkpoint, tmp_path):
+    config = BenchmarkConfig(policy_path=checkpoint, suites=["libero_object"], dimensions=["clean"], task_ids=[0],
+                             n_episodes=1, observation_size=64, output_dir=tmp_path / "run", method="tiny")
+    claim_output(config.output_dir, run_record(config))
+    with pytest.raises(ValueError, match=rf"^--output_dir={tmp_path / 'run'} holds the episodes of another run \(of "
+                                         rf"{checkpoint.resolve()}: seed 1000 there, 7 now\); pass a new --output_dir$"):
+        run_benchmark(dataclasses.replace(config, seed=7))
+    other = tmp_path / "other"
+    shutil.copytree(checkpoint, other)
+    (other / "config.json").write_text((other / "config.json").read_text() + "\n")  # another checkpoint's files
+    with pytest.raises(ValueError, match=r"holds the episodes of another run \(of .*: checkpoint_digest '[0-9a-f]+' there, "
+                                         r"'[0-9a-f]+' now\)"):
+        run_benchmark(dataclasses.replace(config, policy_path=other))
+    moved = tmp_path / "moved"
+    shutil.copytree(checkpoint, moved)  # the same checkpoint elsewhere: its episodes are still its own
+    claim_output(config.output_dir, run_record(dataclasses.replace(config, policy_path=moved)))
+
+
+def test_a_log_of_unknown_origin_is_not_extended(checkpoint, tmp_path):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "episodes.jsonl").write_text('{"suite": "libero_object"}\n')
+    config = BenchmarkConfig(policy_path=checkpoint, output_dir=tmp_path / "run")
+    with pytest.raises(ValueError, match=r"holds an episode log without run.json, so whose episodes they are is unknown; "
+                                         r"pass a new --output_dir$"):
+        run_benchmark(config)
 
 
 def test_runner_runs_official_liberoplus_tasks_and_says_so(checkpoint, tmp_path):
@@ -97,3 +137,5 @@ def test_runner_refuses_unknown_suites_dimensions_and_levels():
         BenchmarkConfig(levels=[0])
     with pytest.raises(ValueError, match="add --official_tasks=true"):
         BenchmarkConfig(official_task_ids=[0])
+    with pytest.raises(ConfigError, match=r"^--n_episodes must be an integer >= 1, got 0$"):
+        BenchmarkConfig(n_episodes=0)

@@ -1,3 +1,4 @@
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -65,9 +66,11 @@ def test_log_survives_a_crash_mid_line_and_resumes(tmp_path):
 
 
 def test_make_table_cli_writes_markdown_json_and_plot(tmp_path):
-    log = ResultLog(tmp_path / "a.jsonl")
+    log = ResultLog(tmp_path / "a" / "episodes.jsonl")
     for i, success in enumerate([True, True, False]):
         log.append(result("robot", 1, success, episode=i))
+    record = {"checkpoint": "/runs/g/pretrained_model", "checkpoint_digest": "0123456789abcdef0123", "seed": 1000}
+    (tmp_path / "a" / "run.json").write_text(json.dumps(record))  # the runner's record beside its log
     out = tmp_path / "table"
     other = ResultLog(tmp_path / "b.jsonl")
     other.append(result("robot", 1, False))
@@ -77,11 +80,20 @@ def test_make_table_cli_writes_markdown_json_and_plot(tmp_path):
     assert "| FastWAM + GaussianWAM | -- | -- | 66.67 |" in run.stdout
     assert run.stdout.index("| FastWAM + GaussianWAM |") < run.stdout.index("| FastWAM | -- | -- | 0.00 |")
     assert "- procedural wrappers: Robot" in (out / "table.md").read_text()
+    assert ("Checkpoints:\n- FastWAM + GaussianWAM: `/runs/g/pretrained_model` (files 0123456789ab, seed 1000)\n"
+            "- FastWAM: checkpoint not recorded\n") in (out / "table.md").read_text()
     assert (out / "table.json").is_file() and (out / "bars.png").read_bytes()[:4] == b"\x89PNG"
 
 
-def test_make_table_names_a_log_that_is_not_there(tmp_path):
-    run = subprocess.run([sys.executable, str(ROOT / "eval" / "make_table.py"), f"--logs={{A: {tmp_path / 'none.jsonl'}}}"],
-                         capture_output=True, text=True)
-    assert run.returncode == 1
-    assert f"make_table: no episode log at ['{tmp_path / 'none.jsonl'}']" in run.stderr
+def test_make_table_names_a_log_that_is_not_there(tmp_path, capsys, monkeypatch):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_table", ROOT / "eval" / "make_table.py")
+    script = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "make_table", script)  # draccus reads its config's annotations there
+    spec.loader.exec_module(script)
+    main = script.main  # the script's main, in this process
+    with pytest.raises(SystemExit) as exit_info:
+        main([f"--logs={{A: {tmp_path / 'none.jsonl'}}}"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err == f"make_table: no episode log at ['{tmp_path / 'none.jsonl'}']\n"

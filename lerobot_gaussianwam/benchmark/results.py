@@ -163,15 +163,30 @@ def save_bar_plot(path: str | Path, rows: dict[str, dict[str, float | None]]) ->
     return save_figure(fig, path)
 
 
+def checkpoints_note(checkpoints: dict[str, dict | None]) -> str:
+    """One markdown line per row naming the checkpoint it came from (a ``run.json`` record)."""
+    lines = []
+    for method, record in checkpoints.items():
+        if record is None:
+            lines.append(f"- {method}: checkpoint not recorded\n")
+        else:
+            lines.append(f"- {method}: `{record['checkpoint']}` (files {record['checkpoint_digest'][:12]}, "
+                         f"seed {record['seed']})\n")
+    return "".join(lines)
+
+
 def write_tables(output_dir: str | Path, rows: dict[str, dict[str, float | None]],
-                 sources: dict[str, dict[str, int]] | None = None) -> None:
-    """table.md (with the sources under it), table.json and bars.png of the given rows,
-    and sources.json when ``sources`` is given, each written atomically."""
+                 sources: dict[str, dict[str, int]] | None = None,
+                 checkpoints: dict[str, dict | None] | None = None) -> None:
+    """table.md (with the sources and the rows' checkpoints under it), table.json and
+    bars.png of the given rows, and sources.json when ``sources`` is given, each written atomically."""
     output_dir = Path(output_dir)
     text = markdown_table(rows)
     if sources:
         text += "\nEpisodes by source:\n" + sources_note(sources)
         atomic_write_bytes(output_dir / "sources.json", json.dumps(sources, indent=2).encode())
+    if checkpoints:
+        text += "\nCheckpoints:\n" + checkpoints_note(checkpoints)
     atomic_write_bytes(output_dir / "table.md", text.encode())
     atomic_write_bytes(output_dir / "table.json", json.dumps(rows, indent=2).encode())
     save_bar_plot(output_dir / "bars.png", rows)

@@ -11,24 +11,37 @@ Each result is appended to the episode log as soon as the episode ends, so a run
 that crashes loses nothing already run, and a rerun skips every logged episode.
 At the end the paper's table is written from the whole log.
 
+A log holds the episodes of one run: ``run.json`` beside it records the checkpoint
+(its path and a digest of its files) and the settings an episode's outcome depends
+on, and a rerun into the same ``--output_dir`` with another checkpoint, seed or such
+setting is refused, so that a table never shows one policy's episodes under
+another's name. The table names the checkpoint its row came from.
+
 The rollouts are lerobot-eval's own (``eval_policy`` on a one-env vector env),
 with the policy and processors loaded as lerobot-eval loads them.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
+import xxhash
 
 from ..envs.libero_setup import SUITES
 from ..envs.official_tasks import OFFICIAL_DIMENSIONS
 from ..envs.perturbations import MAX_LEVEL
+from ..config_errors import check_device, check_number, reported_config_errors
+from ..files import OUTPUT_MARKER, atomic_write_bytes
 from .results import DIMENSIONS, EpisodeResult, ResultLog, dimension_sources, success_table, write_tables
 
 PERTURBED = tuple(d for d in DIMENSIONS if d != "clean")
+RUN_RECORD = "run.json"
+# What an episode's outcome depends on besides its cell: a log's episodes all share these.
+RUN_IDENTITY = ("checkpoint_digest", "seed", "perturbation_seed", "episode_length", "observation_size")
 
 
 @dataclass
@@ -51,6 +64,13 @@ class BenchmarkConfig:
     method: str = "policy"  # the row name in the table
 
     def __post_init__(self) -> None:
+        with reported_config_errors():
+            check_number("--n_episodes", self.n_episodes, low=1, integer=True)
+            check_number("--observation_size", self.observation_size, low=1, integer=True)
+            if self.episode_length is not None:
+                check_number("--episode_length", self.episode_length, low=1, integer=True)
+            check_number("--seed", self.seed, low=0, integer=True)
+            check_number("--perturbation_seed", self.perturbation_seed, low=0, integer=True)
         unknown = [s for s in self.suites if s not in SUITES]
         if unknown:
             raise ValueError(f"unknown LIBERO suites {unknown}; choose from {list(SUITES)}")
@@ -138,9 +158,49 @@ def position_episode(env, episode: int) -> None:
         sub_env.episode = episode
 
 
+def checkpoint_digest(path: Path) -> str:
+    """A digest of every file of a checkpoint directory (weights, config, processors)."""
+    digest = xxhash.xxh3_128()
+    for file in sorted(p for p in Path(path).rglob("*") if p.is_file() and p.name not in ("README.md", OUTPUT_MARKER)):
+        digest.update(str(file.relative_to(path)).encode() + b"\0")
+        with open(file, "rb") as f:
+            while chunk := f.read(1 << 24):
+                digest.update(chunk)
+    return digest.hexdigest()
+
+
+def run_record(config: BenchmarkConfig) -> dict:
+    """Whose episodes a log holds: the checkpoint and the settings of RUN_IDENTITY."""
+    path = Path(config.policy_path).resolve()
+    if not (path / "config.json").is_file():
+        raise ValueError(f"--policy_path={config.policy_path} is not a policy checkpoint (it has no config.json)")
+    return {"checkpoint": str(path), "checkpoint_digest": checkpoint_digest(path), "seed": config.seed,
+            "perturbation_seed": config.perturbation_seed, "episode_length": config.episode_length,
+            "observation_size": config.observation_size, "method": config.method}
+
+
+def claim_output(output_dir: Path, record: dict) -> None:
+    """Refuse an output directory whose episodes are another run's; else record this run there."""
+    path, log = Path(output_dir) / RUN_RECORD, Path(output_dir) / "episodes.jsonl"
+    if path.is_file():
+        saved = json.loads(path.read_text())
+        differing = [key for key in RUN_IDENTITY if saved.get(key) != record[key]]
+        if differing:
+            details = ", ".join(f"{key} {saved.get(key)!r} there, {record[key]!r} now" for key in differing)
+            raise ValueError(f"--output_dir={output_dir} holds the episodes of another run (of {saved.get('checkpoint')}: "
+                             f"{details}); pass a new --output_dir")
+    elif log.is_file() and log.stat().st_size:
+        raise ValueError(f"--output_dir={output_dir} holds an episode log without {RUN_RECORD}, so whose episodes "
+                         "they are is unknown; pass a new --output_dir")
+    atomic_write_bytes(path, json.dumps(record, indent=1).encode())
+
+
 def run_benchmark(config: BenchmarkConfig, runner: PolicyRunner | None = None) -> dict:
-    if config.policy_path is None and runner is None:
+    if config.policy_path is None:
         raise ValueError("--policy_path is required")
+    check_device("--device", config.device)  # here, not when parsed: a GPU recipe parses on any machine
+    record = run_record(config)
+    claim_output(config.output_dir, record)
     log = ResultLog(Path(config.output_dir) / "episodes.jsonl")
     done = log.done()
     ran = 0
@@ -170,5 +230,5 @@ def run_benchmark(config: BenchmarkConfig, runner: PolicyRunner | None = None) -
                 env.close()
     results = log.read()
     rows = {config.method: success_table(results)}
-    write_tables(config.output_dir, rows, sources=dimension_sources(results))
+    write_tables(config.output_dir, rows, sources=dimension_sources(results), checkpoints={config.method: record})
     return {"episodes_run": ran, "episodes_logged": len(results), "table": rows[config.method]}
