@@ -90,13 +90,22 @@ def lookup_seconds(cache_dir: Path, frames: int, batch_size: int, batches: int) 
     return passes[0], passes[1]
 
 
+def print_lookup(args, size: int, cold: list[float], warm: list[float]) -> None:
+    print(f"cache: {args.frames} frames in {-(-args.frames // args.shard_size)} shards, {size / 1e9:.2f} GB, started cold")
+    print(f"targets step, {args.batches} random batches of {args.batch_size} from disk: first {cold[0] * 1e3:.2f} ms "
+          f"(opening the cache included), 90th percentile {sorted(cold)[int(0.9 * len(cold))] * 1e3:.2f} ms, "
+          f"max {max(cold) * 1e3:.2f} ms")
+    print(f"median targets lookup per batch, from disk: {statistics.median(cold) * 1e3:.3f} ms")
+    print(f"median targets lookup per batch, from the page cache: {statistics.median(warm) * 1e3:.3f} ms")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=270_000)
     parser.add_argument("--shard_size", type=int, default=256)
     parser.add_argument("--batch_size", type=int, default=32)
     parser.add_argument("--batches", type=int, default=200)
-    parser.add_argument("--dataset_batches", type=int, default=20)
+    parser.add_argument("--dataset_batches", type=int, default=20, help="0: time the lookup alone")
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -104,6 +113,9 @@ def main() -> None:
         write_synthetic_cache(cache_dir, fastwam_layout(CAMERAS), args.frames, args.shard_size, on_shard=evict_from_page_cache)
         size = sum(p.stat().st_size for p in cache_dir.glob("shard-*.safetensors"))
         cold, warm = lookup_seconds(cache_dir, args.frames, args.batch_size, args.batches)
+        if not args.dataset_batches:
+            print_lookup(args, size, cold, warm)
+            return
         from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
 
         images, videos = Path(tmp) / "tabletop_png", Path(tmp) / "tabletop_mp4"
@@ -112,16 +124,12 @@ def main() -> None:
         load = {name: statistics.median(dataset_batch_seconds(args.batch_size, args.dataset_batches, root, backend))
                 for name, root, backend in (("PNG frames", images, None), ("MP4, torchcodec", videos, "torchcodec"),
                                             ("MP4, pyav", videos, "pyav"))}
-    load_s, cold_s, warm_s = load["PNG frames"], statistics.median(cold), statistics.median(warm)
-    print(f"cache: {args.frames} frames in {-(-args.frames // args.shard_size)} shards, {size / 1e9:.2f} GB, started cold")
-    print(f"targets step, {args.batches} random batches of {args.batch_size} from disk: first {cold[0] * 1e3:.2f} ms, "
-          f"90th percentile {sorted(cold)[int(0.9 * len(cold))] * 1e3:.2f} ms, max {max(cold) * 1e3:.2f} ms")
+    load_s, cold_s = load["PNG frames"], statistics.median(cold)
+    print_lookup(args, size, cold, warm)
     for name, seconds in load.items():
         print(f"LeRobotDataset, {args.dataset_batches} batches of {args.batch_size}, {name}: median {seconds * 1e3:.1f} ms")
     print(f"video decoding, torchcodec / pyav (pyav is lerobot's fallback when torchcodec's FFmpeg libraries "
           f"are missing): {load['MP4, torchcodec'] / load['MP4, pyav']:.2f}")
-    print(f"median targets lookup per batch, from disk: {cold_s * 1e3:.3f} ms")
-    print(f"median targets lookup per batch, from the page cache: {warm_s * 1e3:.3f} ms")
     print(f"target loading (from disk) / dataset loading: {cold_s / load_s:.4f} (PNG), "
           f"{cold_s / load['MP4, torchcodec']:.4f} (MP4, torchcodec)")
 

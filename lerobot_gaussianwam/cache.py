@@ -31,11 +31,12 @@ the reads of a batch are all requested before the first is waited for
 
 A cache proves its content. A checksum is the 64-bit xxh3 of a part's bytes,
 seeded with the frame's global index (so a record copied to another frame fails
-too); every lookup verifies the records it reads and that their targets are
-finite, and an error names the shard and the frame. Opening a cache for training
-checks the manifest's own checksum and every shard's header and size, so a
-truncated or foreign shard is named before the first step. The pass refuses
-non-finite targets before it writes them.
+too); a reader verifies each record, its checksum and that its targets are finite,
+the first time it reads it (the first epoch pays; later epochs read verified
+records), and an error names the shard and the frame. Opening a cache for training checks the manifest's
+own checksum and every shard's header and size, so a truncated or foreign shard is
+named before the first step. The pass refuses non-finite targets before it writes
+them; the pass's verification of finished shards checks both.
 
 Every file is written under a temporary name and renamed, so a shard on disk
 is always whole; a rerun verifies the shards that are there and recomputes the
@@ -291,6 +292,9 @@ class GaussianCache:
         self._record = self.manifest.record
         self._record_bytes = sum(f.nbytes for f in self._record)
         self._shards: dict[int, _Shard] = {}
+        # Per record part: whether this reader has verified it already.
+        self._verified = {False: np.zeros(self.manifest.num_frames, dtype=bool),
+                          True: np.zeros(self.manifest.num_frames if self.manifest.direct_2d else 0, dtype=bool)}
 
     @property
     def cameras(self) -> list[str]:
@@ -383,31 +387,35 @@ class GaussianCache:
             finally:
                 for _, f in pending:
                     f.close()
-        self._verify(buffer, indices.numpy(), shards)
+        rows = indices.numpy()
+        fresh = np.flatnonzero(~self._verified[direct][rows])  # rows this reader has not verified before
+        self._check_checksums(buffer[fresh], rows[fresh], shards[fresh])
         out = {}
         for field in fields[:-1]:
             start = field.offset - span[0]
             column = np.ascontiguousarray(buffer[:, start : start + field.nbytes]).view(field.dtype)
             values = torch.from_numpy(column.reshape(len(indices), *field.shape))
-            out[field.name.removeprefix("direct_")] = values.bool() if field.name.endswith("valid") else values.float()
+            name = field.name.removeprefix("direct_")
+            out[name] = values.bool() if field.name.endswith("valid") else values.float()
             if field.dtype.kind == "f":
-                self._check_finite(field.name, out[field.name.removeprefix("direct_")], indices, shards)
+                self._check_finite(name, out[name][fresh], rows[fresh], shards[fresh])
+        self._verified[direct][rows[fresh]] = True
         return out
 
-    def _verify(self, rows: np.ndarray, indices: np.ndarray, shards: np.ndarray) -> None:
+    def _check_checksums(self, rows: np.ndarray, indices: np.ndarray, shards: np.ndarray) -> None:
         """Each row [n, bytes] of one record part ends with the checksum of the rest."""
         stored = np.ascontiguousarray(rows[:, -CHECKSUM.itemsize :]).view(CHECKSUM)[:, 0]
-        found = record_checksums(rows[:, : -CHECKSUM.itemsize], indices)
-        bad = np.flatnonzero(stored != found)
+        bad = np.flatnonzero(stored != record_checksums(rows[:, : -CHECKSUM.itemsize], indices))
         if len(bad):
             row = bad[0]
             raise CacheError(f"Gaussian cache shard {self.root / shard_name(int(shards[row]))} is corrupt: the record of "
                              f"frame {int(indices[row])} fails its checksum; delete the shard and rerun the pass")
 
-    def _check_finite(self, name: str, values: Tensor, indices: Tensor, shards: np.ndarray) -> None:
-        bad = ~torch.isfinite(values.flatten(1)).all(1)
-        if bad.any():
-            row = int(bad.nonzero()[0, 0])
+    def _check_finite(self, name: str, values: Tensor, indices: np.ndarray, shards: np.ndarray) -> None:
+        """A record written by another program may pass its checksum and still hold NaN."""
+        bad = np.flatnonzero(~torch.isfinite(values.flatten(1)).all(1).numpy())
+        if len(bad):
+            row = bad[0]
             raise CacheError(f"Gaussian cache shard {self.root / shard_name(int(shards[row]))} holds non-finite {name} "
                              f"targets for frame {int(indices[row])}; delete the shard and rerun the pass")
 

@@ -6,7 +6,6 @@ import json
 import os
 import shutil
 import stat
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +13,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
-from cli import BIN
 from passes import precompute_config
 from safetensors import safe_open
 from safetensors.torch import load_file, save
@@ -84,21 +82,54 @@ def test_a_record_moved_to_another_frame_fails_its_checksum(cache_dir, tmp_path)
         GaussianCache(cache).lookup(torch.tensor([1]))
 
 
-def test_non_finite_targets_are_named_when_read(cache_dir, tmp_path):
+def nan_depth(records: np.ndarray, record: dict, row: int, recompute_checksums_of: np.ndarray | None = None) -> None:
+    """NaN in the depth of ``row``; with ``recompute_checksums_of`` (the rows' frame indices), checksums
+    recomputed, as a writer without the pass's check would leave it."""
+    offset = record["depth"].offset
+    records[row, offset : offset + 4] = np.frombuffer(np.float32(np.nan).tobytes(), np.uint8)
+    if recompute_checksums_of is not None:
+        end = record["checksum"].offset
+        records[:, end : end + 8] = record_checksums(records[:, :end], recompute_checksums_of)[:, None].view(np.uint8)
+
+
+def test_nan_in_a_shards_depth_is_named_by_shard_and_frame(cache_dir, tmp_path):
     cache = copy_of(cache_dir, tmp_path)
     record = {f.name: f for f in GaussianCache(cache).manifest.record}
-
-    def nan_depth_frame_3(records):  # as a writer without the pass's check would leave it: checksums recomputed
-        offset = record["depth"].offset
-        records[3, offset : offset + 4] = np.frombuffer(np.float32(np.nan).tobytes(), np.uint8)
-        end = record["checksum"].offset
-        records[:, end : end + 8] = record_checksums(records[:, :end], np.arange(0, 4))[:, None].view(np.uint8)
-
-    rewrite_shard(cache / shard_name(0), nan_depth_frame_3)
+    rewrite_shard(cache / shard_name(0), lambda records: nan_depth(records, record, 3))
     assert GaussianCache(cache).lookup(torch.tensor([0, 1, 2]))["depth"].isfinite().all()
+    with pytest.raises(CacheError, match=rf"^Gaussian cache shard {cache / shard_name(0)} is corrupt: the record of "
+                                         r"frame 3 fails its checksum; delete the shard and rerun the pass$"):
+        GaussianCache(cache).lookup(torch.tensor([2, 3]))
+
+
+def test_a_reader_verifies_each_record_once(cache_dir, tmp_path):
+    cache = copy_of(cache_dir, tmp_path)
+    reader = GaussianCache(cache)
+    reader.lookup(torch.tensor([5]))
+    rewrite_shard(cache / shard_name(1), lambda records: records.__setitem__((1, 7), records[1, 7] ^ 1))
+    reader.lookup(torch.tensor([5]))  # verified at its first read: not read again for its checksum
+    with pytest.raises(CacheError, match="the record of frame 5 fails its checksum"):
+        GaussianCache(cache).lookup(torch.tensor([5]))  # a new reader (a new run) checks it
+
+
+def test_non_finite_targets_behind_valid_checksums_are_named_when_read(cache_dir, tmp_path):
+    cache = copy_of(cache_dir, tmp_path)
+    record = {f.name: f for f in GaussianCache(cache).manifest.record}
+    rewrite_shard(cache / shard_name(0), lambda records: nan_depth(records, record, 3, np.arange(4)))
     with pytest.raises(CacheError, match=rf"^Gaussian cache shard {cache / shard_name(0)} holds non-finite depth "
                                          r"targets for frame 3; delete the shard and rerun the pass$"):
-        GaussianCache(cache).lookup(torch.tensor([2, 3]))
+        GaussianCache(cache).lookup(torch.tensor([1, 3]))
+
+
+def test_non_finite_targets_behind_valid_checksums_are_recomputed_by_the_pass(cache_dir, tabletop_root, tmp_path, capsys):
+    cache = copy_of(cache_dir, tmp_path)
+    record = {f.name: f for f in GaussianCache(cache).manifest.record}
+    rewrite_shard(cache / shard_name(0), lambda records: nan_depth(records, record, 3, np.arange(4)))
+    summary = run_precompute(precompute_config(tabletop_root, cache))
+    assert f"{cache / shard_name(0)} is damaged (the depth targets of frame 3 are not finite): computing it again" in \
+        capsys.readouterr().out
+    assert (summary["shards_written"], summary["shards_skipped"]) == (1, 2)
+    assert (cache / shard_name(0)).read_bytes() == (cache_dir / shard_name(0)).read_bytes()
 
 
 def test_the_pass_refuses_non_finite_targets_before_writing_them():
@@ -275,11 +306,18 @@ def _umask() -> int:
     return mask
 
 
-def test_the_pass_without_arguments_says_what_it_needs_in_one_line(tmp_path):
-    result = subprocess.run([str(BIN / "lerobot-gaussianwam-precompute")], capture_output=True, text=True, timeout=300,
-                            cwd=tmp_path, env={**os.environ, "HF_HUB_OFFLINE": "1", "HF_LEROBOT_HOME": str(tmp_path / "home")})
-    assert result.returncode == 2 and result.stdout == ""
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith(
+def test_the_pass_without_arguments_says_what_it_needs_in_one_line(tmp_path, monkeypatch, capsys):
+    import huggingface_hub.constants
+
+    from lerobot_gaussianwam.precompute import main
+
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)  # HF_HUB_OFFLINE=1, read at import
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exit_info:
+        main([])
+    assert exit_info.value.code == 2
+    out, err = capsys.readouterr()
+    lines = err.strip().splitlines()
+    assert out == "" and len(lines) == 1 and lines[0].startswith(
         "lerobot-gaussianwam-precompute: dataset 'local/tabletop' is not on this machine and could not be fetched from the Hub")
     assert lines[0].endswith("pass --dataset.root=<the dataset's directory>, or go online")

@@ -158,7 +158,7 @@ def test_plain_cosmos_policy_trains_with_lerobot_train_with_its_augmentation(dat
     assert config["type"] == "cosmos_policy" and config["image_augmentation"] is True
 
 
-def test_the_datasets_instructions_are_embedded_once_for_the_policy_to_read(dataset_root, tmp_path):
+def test_the_datasets_instructions_are_embedded_once_for_the_policy_to_read(dataset_root, tmp_path, capsys):
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from safetensors.torch import load_file
 
@@ -172,7 +172,10 @@ def test_the_datasets_instructions_are_embedded_once_for_the_policy_to_read(data
     tasks = list(LeRobotDatasetMetadata("local/libero", root=dataset_root).tasks.index)
     assert sorted(embeddings) == sorted(tasks)
     torch.testing.assert_close(embeddings[tasks[0]], tiny_text_encoder(TINY_DIT["text_embed_dim"])([tasks[0]])[0])
-    missing = run_cli([str(BIN / "lerobot-gaussianwam-cosmos-embed"), "--dataset.repo_id=local/libero",
-                       f"--dataset.root={tmp_path / 'nowhere'}", "--preset=tiny", f"--output={output}"], cwd=tmp_path, check=False)
-    assert missing.returncode == 2
-    assert missing.stderr.strip().splitlines()[-1] == f"lerobot-gaussianwam-cosmos-embed: there is no dataset at {tmp_path / 'nowhere'}"
+    from lerobot_gaussianwam.policies.cosmos_policy.embed_instructions import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--dataset.repo_id=local/libero", f"--dataset.root={tmp_path / 'nowhere'}", "--preset=tiny",
+              f"--output={output}"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err == f"lerobot-gaussianwam-cosmos-embed: there is no dataset at {tmp_path / 'nowhere'}\n"

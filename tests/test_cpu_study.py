@@ -76,11 +76,14 @@ def test_the_wall_time_sums_every_run_of_a_stage(tmp_path):
     assert stage_times(paths) == {"train": 90.5, "probe": 5.0}
 
 
-def test_a_rerun_with_other_settings_is_refused_before_anything_runs(study):
+def test_a_rerun_with_other_settings_is_refused_before_anything_runs(study, capsys):
+    from lerobot_gaussianwam.study.stages import main
+
     root, command, _ = study
-    run = run_cli([*command, "--steps=3"], cwd=root, check=False, timeout=300)
-    assert run.returncode == 2
-    assert f"{root / 'out'} holds a study with other settings" in run.stderr
+    with pytest.raises(SystemExit) as exit_info:
+        main([*command[2:], "--steps=3"])  # the command's flags, in this process
+    assert exit_info.value.code == 2
+    assert f"{root / 'out'} holds a study with other settings" in capsys.readouterr().err
 
 
 def test_unknown_arms_and_sizes_are_refused_with_the_choices(capsys):

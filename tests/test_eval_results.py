@@ -1,5 +1,4 @@
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -65,7 +64,18 @@ def test_log_survives_a_crash_mid_line_and_resumes(tmp_path):
         result("lighting", 1, True)
 
 
-def test_make_table_cli_writes_markdown_json_and_plot(tmp_path):
+def make_table_main(monkeypatch):
+    """eval/make_table.py's main, loaded in this process."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_table", ROOT / "eval" / "make_table.py")
+    script = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "make_table", script)  # draccus reads its config's annotations there
+    spec.loader.exec_module(script)
+    return script.main
+
+
+def test_make_table_cli_writes_markdown_json_and_plot(tmp_path, monkeypatch, capsys):
     log = ResultLog(tmp_path / "a" / "episodes.jsonl")
     for i, success in enumerate([True, True, False]):
         log.append(result("robot", 1, success, episode=i))
@@ -74,11 +84,11 @@ def test_make_table_cli_writes_markdown_json_and_plot(tmp_path):
     out = tmp_path / "table"
     other = ResultLog(tmp_path / "b.jsonl")
     other.append(result("robot", 1, False))
-    run = subprocess.run([sys.executable, str(ROOT / "eval" / "make_table.py"),
-                          f'--logs={{"FastWAM + GaussianWAM": {log.path}, FastWAM: {other.path}}}',
-                          f"--output_dir={out}"], capture_output=True, text=True, check=True)
-    assert "| FastWAM + GaussianWAM | -- | -- | 66.67 |" in run.stdout
-    assert run.stdout.index("| FastWAM + GaussianWAM |") < run.stdout.index("| FastWAM | -- | -- | 0.00 |")
+    make_table_main(monkeypatch)([f'--logs={{"FastWAM + GaussianWAM": {log.path}, FastWAM: {other.path}}}',
+                                  f"--output_dir={out}"])
+    stdout = capsys.readouterr().out
+    assert "| FastWAM + GaussianWAM | -- | -- | 66.67 |" in stdout
+    assert stdout.index("| FastWAM + GaussianWAM |") < stdout.index("| FastWAM | -- | -- | 0.00 |")
     assert "- procedural wrappers: Robot" in (out / "table.md").read_text()
     assert ("Checkpoints:\n- FastWAM + GaussianWAM: `/runs/g/pretrained_model` (files 0123456789ab, seed 1000)\n"
             "- FastWAM: checkpoint not recorded\n") in (out / "table.md").read_text()
@@ -86,14 +96,7 @@ def test_make_table_cli_writes_markdown_json_and_plot(tmp_path):
 
 
 def test_make_table_names_a_log_that_is_not_there(tmp_path, capsys, monkeypatch):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("make_table", ROOT / "eval" / "make_table.py")
-    script = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, "make_table", script)  # draccus reads its config's annotations there
-    spec.loader.exec_module(script)
-    main = script.main  # the script's main, in this process
     with pytest.raises(SystemExit) as exit_info:
-        main([f"--logs={{A: {tmp_path / 'none.jsonl'}}}"])
+        make_table_main(monkeypatch)([f"--logs={{A: {tmp_path / 'none.jsonl'}}}"])
     assert exit_info.value.code == 2
     assert capsys.readouterr().err == f"make_table: no episode log at ['{tmp_path / 'none.jsonl'}']\n"

@@ -144,14 +144,12 @@ def test_scripted_controller_reaches_the_object_and_closes_on_it():
 def test_recorder_refuses_unknown_tasks_and_controllers(tmp_path, capsys):
     from lerobot_gaussianwam.sim.libero_recorder import main
 
-    run = subprocess.run([str(BIN / "lerobot-gaussianwam-record"), "--controller=teleop", f"--output_dir={tmp_path / 'x'}"],
-                         capture_output=True, text=True, timeout=300)
-    assert run.returncode == 2
-    assert run.stderr.strip().splitlines()[-1] == "lerobot-gaussianwam-record: --controller must be scripted or explore, got 'teleop'"
-    with pytest.raises(SystemExit) as exit_info:
-        main(["--env.task_ids=[99]", f"--output_dir={tmp_path / 'y'}"])
-    assert exit_info.value.code == 2
-    assert capsys.readouterr().err == "lerobot-gaussianwam-record: libero_object has tasks 0..9, not [99]\n"
+    for argv, message in ((["--controller=teleop"], "--controller must be scripted or explore, got 'teleop'"),
+                          (["--env.task_ids=[99]"], "libero_object has tasks 0..9, not [99]")):
+        with pytest.raises(SystemExit) as exit_info:
+            main([*argv, f"--output_dir={tmp_path / 'x'}"])
+        assert exit_info.value.code == 2
+        assert capsys.readouterr().err.splitlines()[-1] == f"lerobot-gaussianwam-record: {message}"  # after robosuite's warnings
     assert sorted(tmp_path.iterdir()) == []
 
 

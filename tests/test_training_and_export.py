@@ -109,18 +109,20 @@ def tree(root: Path) -> dict[str, bytes]:
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-def test_export_replaces_only_an_earlier_export_and_refuses_anything_else_untouched(trained, tmp_path):
+def test_export_replaces_only_an_earlier_export_and_refuses_anything_else_untouched(trained, tmp_path, capsys):
     checkpoint = trained[0] / "checkpoints" / "last" / "pretrained_model"
     run_before = tree(trained[0])
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "notes.txt").write_text("keep me")
     (tmp_path / "file").write_text("keep me too")
-    result = run_cli([str(BIN / "lerobot-gaussianwam-export"), f"--policy.path={checkpoint}", f"--output_dir={trained[0]}"],
-                     cwd=tmp_path, check=False)  # the training run's own directory, from the command line
-    assert result.returncode == 2 and result.stderr.strip().splitlines()[-1].startswith(
+    from lerobot_gaussianwam.distillation.export import main
+
+    with pytest.raises(SystemExit) as exit_info:  # the training run's own directory, from the command line
+        main([f"--policy.path={checkpoint}", f"--output_dir={trained[0]}"])
+    assert exit_info.value.code == 2 and capsys.readouterr().err.startswith(
         f"lerobot-gaussianwam-export: --output_dir={trained[0]} already exists and is not written by this package as "
-        "a plain policy export ("), result.stderr
+        "a plain policy export (")
     for output, message in (
         (mine, f"--output_dir={mine} already exists and is not written by this package as a plain policy export "
                "(1 files: notes.txt); pass a new directory, or remove it yourself"),
