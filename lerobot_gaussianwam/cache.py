@@ -387,37 +387,43 @@ class GaussianCache:
             finally:
                 for _, f in pending:
                     f.close()
-        rows = indices.numpy()
-        fresh = np.flatnonzero(~self._verified[direct][rows])  # rows this reader has not verified before
-        self._check_checksums(buffer[fresh], rows[fresh], shards[fresh])
-        out = {}
+        out, columns = {}, {}
         for field in fields[:-1]:
             start = field.offset - span[0]
-            column = np.ascontiguousarray(buffer[:, start : start + field.nbytes]).view(field.dtype)
+            column = columns[field] = np.ascontiguousarray(buffer[:, start : start + field.nbytes]).view(field.dtype)
             values = torch.from_numpy(column.reshape(len(indices), *field.shape))
-            name = field.name.removeprefix("direct_")
-            out[name] = values.bool() if field.name.endswith("valid") else values.float()
-            if field.dtype.kind == "f":
-                self._check_finite(name, out[name][fresh], rows[fresh], shards[fresh])
-        self._verified[direct][rows[fresh]] = True
+            out[field.name.removeprefix("direct_")] = values.bool() if field.name.endswith("valid") else values.float()
+        rows = indices.numpy()
+        fresh = np.flatnonzero(~self._verified[direct][rows])  # rows this reader has not verified before
+        if len(fresh):
+            self._verify(buffer[fresh], columns, fresh, rows[fresh], shards[fresh])
+            self._verified[direct][rows[fresh]] = True
         return out
 
-    def _check_checksums(self, rows: np.ndarray, indices: np.ndarray, shards: np.ndarray) -> None:
-        """Each row [n, bytes] of one record part ends with the checksum of the rest."""
-        stored = np.ascontiguousarray(rows[:, -CHECKSUM.itemsize :]).view(CHECKSUM)[:, 0]
-        bad = np.flatnonzero(stored != record_checksums(rows[:, : -CHECKSUM.itemsize], indices))
+    def _verify(self, records: np.ndarray, columns: dict, fresh: np.ndarray, indices: np.ndarray, shards: np.ndarray) -> None:
+        """Records [n, bytes] of one part end with the checksum of the rest; their float
+        ``columns`` (rows ``fresh``) must be finite (a record written by another program may
+        pass its checksum and still hold NaN)."""
+        stored = np.ascontiguousarray(records[:, -CHECKSUM.itemsize :]).view(CHECKSUM)[:, 0]
+        bad = np.flatnonzero(stored != record_checksums(records[:, : -CHECKSUM.itemsize], indices))
         if len(bad):
-            row = bad[0]
-            raise CacheError(f"Gaussian cache shard {self.root / shard_name(int(shards[row]))} is corrupt: the record of "
-                             f"frame {int(indices[row])} fails its checksum; delete the shard and rerun the pass")
+            raise CacheError(f"Gaussian cache shard {self.root / shard_name(int(shards[bad[0]]))} is corrupt: the record "
+                             f"of frame {int(indices[bad[0]])} fails its checksum; delete the shard and rerun the pass")
+        for field, column in columns.items():
+            if field.dtype.kind != "f":
+                continue
+            bad = np.flatnonzero(~_all_finite(column if len(fresh) == len(column) else column[fresh]))
+            if len(bad):
+                raise CacheError(f"Gaussian cache shard {self.root / shard_name(int(shards[bad[0]]))} holds non-finite "
+                                 f"{field.name.removeprefix('direct_')} targets for frame {int(indices[bad[0]])}; "
+                                 "delete the shard and rerun the pass")
 
-    def _check_finite(self, name: str, values: Tensor, indices: np.ndarray, shards: np.ndarray) -> None:
-        """A record written by another program may pass its checksum and still hold NaN."""
-        bad = np.flatnonzero(~torch.isfinite(values.flatten(1)).all(1).numpy())
-        if len(bad):
-            row = bad[0]
-            raise CacheError(f"Gaussian cache shard {self.root / shard_name(int(shards[row]))} holds non-finite {name} "
-                             f"targets for frame {int(indices[row])}; delete the shard and rerun the pass")
+
+def _all_finite(values: np.ndarray) -> np.ndarray:  # [n, m] float16 or float32 -> [n] bool
+    """Whether each row is finite, read from the exponent bits (all ones: inf or NaN); six
+    times faster than ``np.isfinite`` on float16, which numpy computes element by element."""
+    exponent = {2: np.uint16(0x7C00), 4: np.uint32(0x7F800000)}[values.dtype.itemsize]
+    return ((values.view(exponent.dtype) & exponent) != exponent).all(1)
 
 
 def shard_problem(root: Path, manifest: CacheManifest, shard: int) -> str | None:
