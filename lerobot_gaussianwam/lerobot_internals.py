@@ -6,6 +6,7 @@ When lerobot moves, this is the module to mend.
 
 from __future__ import annotations
 
+import inspect
 from typing import Any
 
 
@@ -39,6 +40,27 @@ def take_fastwam_auto_base(config) -> str | None:
     config.pretrained_path = None
     config._auto_pretrained_path = False
     return base
+
+
+def training_image_transforms() -> Any | None:
+    """The ``--dataset.image_transforms`` settings (``ImageTransformsConfig``) of the
+    lerobot-train run this call is part of, or None outside lerobot-train.
+
+    lerobot-train applies those transforms inside ``LeRobotDataset.__getitem__``, before
+    any processor, and hands a policy only the dataset's metadata; the settings live on
+    the ``TrainPipelineConfig`` its ``train`` holds while it builds the policy, found here
+    on the call stack. A geometric transform there would move the images away from their
+    cached targets, and nothing else tells a policy it is on.
+    """
+    from lerobot.configs.train import TrainPipelineConfig
+
+    frame = inspect.currentframe()
+    while frame is not None:
+        config = frame.f_locals.get("cfg")
+        if isinstance(config, TrainPipelineConfig):
+            return config.dataset.image_transforms
+        frame = frame.f_back
+    return None
 
 
 # ----------------------------------------------------------------------------- lerobot's LIBERO env

@@ -206,13 +206,28 @@ def test_the_config_defaults_are_the_originals_and_bad_values_are_refused():
         CosmosConfig(wrist_camera="observation.images.wrist", **features()).validate_features()
 
 
-def test_the_schedule_warms_up_then_decays_to_three_tenths():
+def test_the_schedule_is_the_originals_two_cycles():
     config = CosmosConfig(**features())
     parameter = torch.nn.Parameter(torch.zeros(1))
     optimizer = torch.optim.AdamW([parameter], lr=1.0)
     scheduler = config.get_scheduler_preset().build(optimizer, 40_000)
-    factors = [scheduler.lr_lambdas[0](step) for step in (0, 500, 1000, 15_500, 30_000, 40_000)]
-    assert factors == pytest.approx([0.0, 0.5, 1.0, 0.65, 0.3, 0.3])
+    factors = [scheduler.lr_lambdas[0](step) for step in (0, 500, 1000, 15_500, 30_000, 30_001, 40_000)]
+    assert factors == pytest.approx([1e-6, 0.5 + 0.5e-6, 1.0, 0.65, 0.3, 0.06, 0.06])
+    one_cycle = CosmosConfig(scheduler_second_cycle_ratio=None, **features()).get_scheduler_preset()
+    assert one_cycle.factor(40_000) == pytest.approx(0.3)
+
+
+def test_every_sample_of_a_batch_starts_from_the_originals_one_environment_noise(policy):
+    batch = observation(training_batch(2))
+    batch["observation.images.image"][1] = batch["observation.images.image"][0]
+    batch["observation.images.image2"][1] = batch["observation.images.image2"][0]
+    batch["observation.state"][1] = batch["observation.state"][0]
+    batch["task"] = [batch["task"][0]] * 2
+    policy.eval()
+    both = policy.sample_sequence(batch)
+    alone = policy.sample_sequence({k: v[:1] for k, v in batch.items()})
+    torch.testing.assert_close(both[1:], alone, rtol=0, atol=1e-5)  # batched arithmetic: float rounding only
+    torch.testing.assert_close(both[0], both[1], rtol=0, atol=1e-5)
 
 
 def test_training_loss_weights_the_x0_error_and_reaches_every_block(policy):
@@ -275,14 +290,28 @@ def test_a_saved_tiny_checkpoint_reloads_to_the_same_actions_in_a_new_process(po
 
 
 def test_augmentation_moves_all_images_of_a_sample_alike_and_samples_differently():
-    from lerobot_gaussianwam.policies.cosmos_policy.images import ImageAugmentation, augment
+    from lerobot_gaussianwam.policies.cosmos_policy.images import ImageAugmentation, augment, draw_augmentation
 
     image = torch.rand(1, 1, 3, 32, 32, generator=torch.Generator().manual_seed(0))
     images = image.expand(2, 3, 3, 32, 32)  # two samples of three identical images
-    out = augment(images, ImageAugmentation(), generator=torch.Generator().manual_seed(1))
+    draws = draw_augmentation(2, 32, ImageAugmentation(), generator=torch.Generator().manual_seed(1))
+    out = augment(images, draws, ImageAugmentation())
     assert out.shape == images.shape and 0 <= out.min() and out.max() <= 1
     assert torch.equal(out[0, 0], out[0, 1]) and torch.equal(out[0, 0], out[0, 2])
     assert not torch.allclose(out[0, 0], out[1, 0])
+
+
+def test_the_augmentation_draws_the_originals_ranges():
+    from lerobot_gaussianwam.policies.cosmos_policy.images import ImageAugmentation, draw_augmentation
+
+    augmentation = ImageAugmentation()
+    assert augmentation.crop_side(224) == 213  # torchvision's RandomResizedCrop rounds sqrt(0.9) * 224
+    draws = draw_augmentation(4000, 224, augmentation, generator=torch.Generator().manual_seed(0))
+    for name, low, high in (("brightness", 0.7, 1.3), ("contrast", 0.6, 1.4), ("saturation", 0.5, 1.5),
+                            ("hue", -0.05, 0.05), ("degrees", -5.0, 5.0)):
+        values = getattr(draws, name)
+        assert low <= values.min() < low + 0.01 * (high - low) and high - 0.01 * (high - low) < values.max() <= high, name
+    assert set(draws.top.tolist()) == set(range(12)) and set(draws.left.tolist()) == set(range(12))
 
 
 def test_inference_images_are_mirrored_jpeg_compressed_and_centre_cropped_as_the_release_evaluates():

@@ -1,13 +1,18 @@
 """gaussianwam_cosmos: Cosmos Policy with the Gaussian distillation heads on a DiT block's
 current-observation tokens (latent frames 2 and 3)."""
 
+import dataclasses
+
 import pytest
 import torch
 from lerobot.policies.factory import get_policy_class
 
 from lerobot_gaussianwam.distillation import TARGET_KEYS
+from lerobot_gaussianwam.distillation.image_warp import warp_targets
 from lerobot_gaussianwam.distillation.policy import distillation_card_section
+from lerobot_gaussianwam.policies.cosmos_policy import latent_layout
 from lerobot_gaussianwam.policies.cosmos_policy.configuration_cosmos_policy import CosmosConfig
+from lerobot_gaussianwam.policies.cosmos_policy.images import AUGMENTATION_DRAWS
 from lerobot_gaussianwam.policies.cosmos_policy.modeling_cosmos_policy import CosmosPolicy
 from lerobot_gaussianwam.policies.gaussianwam_cosmos.configuration_gaussianwam_cosmos import GaussianWamCosmosConfig
 from lerobot_gaussianwam.config_errors import ConfigError
@@ -47,14 +52,43 @@ def test_the_layout_is_one_latent_frame_a_view_wrist_first_and_the_paper_default
     assert layout.token_grid == (2, 14, 14)
     assert config.distill_layer_index == 27 and config.num_distill_layers == 28  # the last of 28 DiT blocks
     assert (config.lambda_sem, config.lambda_depth, config.lambda_alpha) == (0.01, 0.01, 0.005)
-    assert config.image_augmentation is False
+    assert config.image_augmentation is True  # Cosmos Policy's recipe, the targets moved with it
     assert tiny_config().token_layout == layout  # the tiny preset shares the full one's layout
 
 
-def test_augmentation_that_would_move_the_images_off_their_targets_is_refused():
-    with pytest.raises(ConfigError, match="image_augmentation crops and rotates the images, away from their cached Gaussian targets"):
-        tiny_config(image_augmentation=True)
-    assert tiny_config(image_augmentation=True, lambda_g=0.0).image_augmentation  # plain Cosmos Policy may augment
+def test_cosmos_policy_and_cosmos_g_draw_the_same_augmentation():
+    batch = batch_with_targets()
+    plain = CosmosPolicy(tiny_config().plain_config()).train()
+    ours = GaussianWamCosmosPolicy(tiny_config()).train()
+    torch.manual_seed(3)
+    expected = plain.with_augmentation_draws(batch)[AUGMENTATION_DRAWS]
+    torch.manual_seed(3)
+    drawn, warps = ours.training_image_warps(batch)
+    assert all(torch.equal(getattr(drawn[AUGMENTATION_DRAWS], f.name), getattr(expected, f.name))
+               for f in dataclasses.fields(expected))
+    assert [stage.shape for stage in warps] == [(BATCH, 2, 2, 3)] * 2  # the crop and the rotation
+    assert all(torch.equal(stage[:, 0], stage[:, 1]) for stage in warps)  # both views alike
+    unchanged, no_warps = ours.eval().training_image_warps(batch)  # evaluation: no augmentation
+    assert unchanged is batch and no_warps is None
+
+
+@pytest.mark.parametrize("flip_images", [False, True])
+def test_after_the_augmentation_every_valid_target_names_the_pixel_its_token_sees(flip_images):
+    from test_image_warp import assert_targets_name_the_pixels_seen, augmentation_without_colour, coordinate_images, coordinate_targets
+
+    policy = GaussianWamCosmosPolicy(tiny_config(flip_images=flip_images)).train()
+    policy.augmentation = augmentation_without_colour(crop_area=0.7, rotation_degrees=30.0)
+    images = coordinate_images(BATCH * 2, 64, 64).unflatten(0, (BATCH, 2))  # [B, T, 3, H, W]: each pixel its place
+    batch = {**training_batch(BATCH), "observation.images.image": images, "observation.images.image2": images.clone()}
+    torch.manual_seed(0)
+    batch, warps = policy.training_image_warps(batch)
+    seen = policy.camera_images(batch, step=1, training=True)  # as the DiT receives them, in [-1, 1]
+    targets = coordinate_targets(BATCH, policy.config.token_layout)
+    moved = warp_targets(targets, warps, policy.config.token_layout)
+    for view, frame in enumerate((latent_layout.WRIST, latent_layout.AGENTVIEW)):
+        image = (seen[frame] + 1) / 2
+        image = image.flip(-1) if flip_images else image  # the heads' grid is the DiT's mirrored back
+        assert_targets_name_the_pixels_seen({name: value[:, view : view + 1] for name, value in moved.items()}, image, (14, 14))
 
 
 def test_the_heads_read_the_tokens_of_latent_frames_two_and_three(policy):

@@ -5,6 +5,8 @@
 - ``config``: the settings every GaussianWAM policy config carries (a mixin);
 - ``policy``: the policy mixin (heads, L_G on the captured tokens, metrics, model card);
 - ``processor``: the ``gaussianwam_targets`` processor step that joins cached targets to a batch;
+- ``image_warp``: geometric image transforms as warps, and the targets moved with them;
+- ``dataset_transforms``: which of lerobot's dataset image transforms the targets survive;
 - ``export``: a trained checkpoint as the plain base policy.
 
 A base policy supplies only what differs (see ``config.DistillationConfig`` and

@@ -22,7 +22,10 @@ from typing import Any
 from torch import Tensor, nn
 
 from .base_weights import base_weights_file, is_loading_checkpoint, load_matching_weights, loading_checkpoint
+from ..lerobot_internals import training_image_transforms
 from .config import DistillationConfig
+from .dataset_transforms import check_dataset_image_transforms
+from .image_warp import warp_targets
 from .losses import GaussianDistillationHeads, check_targets, distillation_losses
 from .processor import check_checkpoint_step
 
@@ -35,6 +38,8 @@ class GaussianDistillationPolicy:
     config: DistillationConfig
 
     def __init__(self, config: DistillationConfig, dataset_stats: dict[str, dict[str, Tensor]] | None = None, **kwargs: Any):
+        if config.distillation_enabled:  # before the base is built: a refused run wastes no time
+            check_dataset_image_transforms(training_image_transforms())
         super().__init__(config, dataset_stats, **kwargs)
         # Built only when trained: with distillation off the policy is the base, with the same
         # parameters, state-dict keys and random draws.
@@ -72,6 +77,14 @@ class GaussianDistillationPolicy:
     def current_observation_start(self) -> int:
         """Index of the first current-observation token; the layout's grid follows from there."""
 
+    def training_image_warps(self, batch: dict[str, Any]) -> tuple[dict[str, Any], Tensor | None]:
+        """The batch the base's forward is to train on, with the random geometric transforms
+        of its images drawn now, and their warps [B, V, 2, 3] (``image_warp``'s convention:
+        from the heads' token grid to the images the targets were rendered for, per view of
+        the layout); None when the images reach the tokens untransformed. A base that
+        moves its images in training says how here."""
+        return batch, None
+
     # The core.
 
     def current_observation_tokens(self, tokens: Tensor) -> Tensor:
@@ -99,6 +112,9 @@ class GaussianDistillationPolicy:
             raise ValueError("distillation is off (every distillation loss is switched off or lambda_g is 0)")
         config = self.config
         targets = check_targets(batch, config.token_layout.token_grid, config.target_feature_dim, config.target_keys)
+        batch, warps = self.training_image_warps(batch)
+        if warps is not None:  # the images reach the tokens moved: the targets move with them
+            targets = warp_targets(targets, warps, config.token_layout)
         captured: dict[str, Tensor] = {}
 
         def keep_hidden_tokens(_module, _inputs, output):

@@ -19,27 +19,34 @@ from .latent_layout import NUM_LATENT_FRAMES
 PRESETS = ("full", "tiny")
 PROPRIO_FORMATS = ("state", "libero_released")
 RELEASED_PROPRIO_DIM = 9  # [gripper_qpos (2), eef_pos (3), eef_quat xyzw (4)]
+WARMUP_START = 1e-6  # the original's f_start: the first step trains at 1e-6 of the peak rate
 
 
 @LRSchedulerConfig.register_subclass("warmup_linear_decay")
 @dataclass
 class WarmupLinearDecaySchedulerConfig(LRSchedulerConfig):
-    """Linear warm-up from 0 over ``num_warmup_steps``, then linear decay to
-    ``final_lr_ratio`` of the peak at ``decay_end_step``, flat after (Cosmos Policy's schedule)."""
+    """Cosmos Policy's LIBERO schedule (the original's two-cycle ``LambdaLinearScheduler``):
+    a first cycle with a linear warm-up from ``WARMUP_START`` of the peak over
+    ``num_warmup_steps`` and a linear decay to ``final_lr_ratio`` at ``decay_end_step``; a
+    second cycle at ``second_cycle_ratio`` of the peak, flat, from the step after it
+    (None: stay at ``final_lr_ratio``)."""
 
     num_warmup_steps: int = 1000
     decay_end_step: int = 30000
     final_lr_ratio: float = 0.3
+    second_cycle_ratio: float | None = 0.06
 
     def build(self, optimizer: Optimizer, num_training_steps: int) -> LambdaLR:
-        def factor(step: int) -> float:
-            if step < self.num_warmup_steps:
-                return step / max(1, self.num_warmup_steps)
-            span = max(1, self.decay_end_step - self.num_warmup_steps)
-            progress = min(1.0, (step - self.num_warmup_steps) / span)
-            return 1.0 + progress * (self.final_lr_ratio - 1.0)
+        return LambdaLR(optimizer, self.factor)
 
-        return LambdaLR(optimizer, factor)
+    def factor(self, step: int) -> float:
+        """The learning rate at ``step`` over the peak."""
+        if step > self.decay_end_step:
+            return self.final_lr_ratio if self.second_cycle_ratio is None else self.second_cycle_ratio
+        if step < self.num_warmup_steps:
+            return WARMUP_START + (1.0 - WARMUP_START) * step / self.num_warmup_steps
+        span = max(1, self.decay_end_step - self.num_warmup_steps)
+        return self.final_lr_ratio + (1.0 - self.final_lr_ratio) * (self.decay_end_step - step) / span
 
 
 @PreTrainedConfig.register_subclass("cosmos_policy")
@@ -70,11 +77,12 @@ class CosmosConfig(PreTrainedConfig):
             LIBERO's images turned 180 degrees from lerobot's, i.e. mirrored).
         jpeg_quality: JPEG-compress images at this quality at inference (the released
             evaluation uses 95); None leaves them.
-        image_augmentation: train with the original's augmentation, the same for every
-            image of a sample: a random crop of ``crop_area`` of the image resized back,
-            a rotation of up to ``rotation_degrees`` and colour jitter; at inference the
-            centre crop of ``crop_area`` resized back. GaussianWAM turns it off (the
-            crop and rotation would move the images away from their cached targets).
+        image_augmentation: train with the original's augmentation (``images.ImageAugmentation``),
+            the same draw for every image of a sample: a random crop of ``crop_area`` of
+            the image resized back (213 px of 224), a rotation of up to
+            ``rotation_degrees`` and colour jitter; at inference the centre crop of
+            ``crop_area`` resized back (212 px, as the original). GaussianWAM moves its
+            targets with the crop and the rotation.
         value_gamma: discount of the value target: the return of the frame at t + chunk_size
             (clamped to the episode's last frame) for a reward of 1 at the episode's end,
             rescaled to [-1, 1]. Every episode is taken as a success (demonstrations).
@@ -82,8 +90,13 @@ class CosmosConfig(PreTrainedConfig):
         sigma_max, sigma_min: the sampler's Karras grid; ``num_inference_steps`` network
             evaluations (the last a clean denoise at ``sigma_min``).
         sampling_seed: seed of every chunk's initial noise, drawn as the original draws it
-            (numpy's ``RandomState(seed).standard_normal``; 195 in its LIBERO evaluation): a
-            deterministic policy. None draws from torch's global generator.
+            (numpy's ``RandomState(seed).standard_normal``, anew for every chunk; 195 in its
+            LIBERO evaluation), for each sample of a batch alike, as the original's calls of one
+            environment at a time give: a deterministic policy. None draws from torch's
+            global generator.
+        scheduler_*: the learning-rate schedule (``WarmupLinearDecaySchedulerConfig``), the
+            original's LIBERO one by default: 1k warm-up steps, linear decay to 0.3 at 30k,
+            then 0.06 of ``optimizer_lr``.
     """
 
     preset: str = "full"
@@ -118,6 +131,7 @@ class CosmosConfig(PreTrainedConfig):
     scheduler_warmup_steps: int = 1000
     scheduler_decay_end_step: int = 30000
     scheduler_final_lr_ratio: float = 0.3
+    scheduler_second_cycle_ratio: float | None = 0.06
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
@@ -165,6 +179,8 @@ class CosmosConfig(PreTrainedConfig):
         check_number("scheduler_warmup_steps", self.scheduler_warmup_steps, low=0, integer=True)
         check_number("scheduler_decay_end_step", self.scheduler_decay_end_step, low=0, integer=True)
         check_number("scheduler_final_lr_ratio", self.scheduler_final_lr_ratio, low=0)
+        if self.scheduler_second_cycle_ratio is not None:
+            check_number("scheduler_second_cycle_ratio", self.scheduler_second_cycle_ratio, low=0)
 
     @property
     def cameras(self) -> tuple[str, str]:
@@ -214,7 +230,7 @@ class CosmosConfig(PreTrainedConfig):
     def get_scheduler_preset(self) -> WarmupLinearDecaySchedulerConfig:
         return WarmupLinearDecaySchedulerConfig(
             num_warmup_steps=self.scheduler_warmup_steps, decay_end_step=self.scheduler_decay_end_step,
-            final_lr_ratio=self.scheduler_final_lr_ratio,
+            final_lr_ratio=self.scheduler_final_lr_ratio, second_cycle_ratio=self.scheduler_second_cycle_ratio,
         )
 
     def validate_features(self) -> None:

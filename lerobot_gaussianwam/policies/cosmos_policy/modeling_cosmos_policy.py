@@ -24,7 +24,16 @@ from .components import (
     tiny_vae,
 )
 from .configuration_cosmos_policy import CosmosConfig
-from .images import ImageAugmentation, augment, centre_crop, jpeg_roundtrip, resize_square
+from .images import (
+    AUGMENTATION_DRAWS,
+    AugmentationDraws,
+    ImageAugmentation,
+    augment,
+    centre_crop,
+    draw_augmentation,
+    jpeg_roundtrip,
+    resize_square,
+)
 from .rectified_flow import SigmaDistribution, karras_sigmas, loss_weight, multistep_sample, preconditioning
 
 
@@ -79,7 +88,7 @@ class CosmosPolicy(PreTrainedPolicy):
         self.config = config
         self.transformer = build_transformer(config.dit_config)
         self._frozen: FrozenComponents | None = None
-        self.augmentation = ImageAugmentation(config.crop_area, config.rotation_degrees)
+        self.augmentation = ImageAugmentation(crop_area=config.crop_area, rotation_degrees=config.rotation_degrees)
         self.sigma_distribution = SigmaDistribution()
         self.reset()
 
@@ -110,9 +119,17 @@ class CosmosPolicy(PreTrainedPolicy):
 
     # Inputs.
 
+    def with_augmentation_draws(self, batch: dict[str, Any]) -> dict[str, Any]:
+        """The training batch with its augmentation's random draws (``AUGMENTATION_DRAWS``),
+        drawn now unless the batch has them; unchanged when the policy does not augment."""
+        if not (self.config.image_augmentation and self.training) or AUGMENTATION_DRAWS in batch:
+            return batch
+        return {**batch, AUGMENTATION_DRAWS: draw_augmentation(len(batch[ACTION]), self.config.image_size, self.augmentation)}
+
     def camera_images(self, batch: dict[str, Any], step: int | None, training: bool) -> dict[int, Tensor]:
         """Latent frame -> its image [B, 3, S, S] in [-1, 1]: the current views (and, with
-        ``step`` = 1 in training, the future ones), prepared as the original prepares them."""
+        ``step`` = 1 in training, the future ones), prepared as the original prepares them;
+        in training, augmented by the batch's ``AUGMENTATION_DRAWS``."""
         frames = {L.WRIST: (self.config.wrist_camera, 0), L.AGENTVIEW: (self.config.agentview_camera, 0)}
         if step is not None:
             frames.update({L.FUTURE_WRIST: (self.config.wrist_camera, step), L.FUTURE_AGENTVIEW: (self.config.agentview_camera, step)})
@@ -130,7 +147,8 @@ class CosmosPolicy(PreTrainedPolicy):
             flat = jpeg_roundtrip(flat, self.config.jpeg_quality)
         flat = resize_square(flat, self.config.image_size)
         if self.config.image_augmentation and training:
-            flat = augment(flat.unflatten(0, (batch_size, count)), self.augmentation).flatten(0, 1)
+            draws: AugmentationDraws = batch[AUGMENTATION_DRAWS]
+            flat = augment(flat.unflatten(0, (batch_size, count)), draws, self.augmentation).flatten(0, 1)
         elif self.config.image_augmentation:
             flat = centre_crop(flat, self.config.crop_area)
         prepared = (flat * 2.0 - 1.0).unflatten(0, (batch_size, count))
@@ -193,7 +211,7 @@ class CosmosPolicy(PreTrainedPolicy):
                 "step, made from the dataset's episodes (train through lerobot-train or make_pre_post_processors "
                 "with the dataset's metadata on the config)"
             )
-        images = self.camera_images(batch, step=1, training=self.training)
+        images = self.camera_images(self.with_augmentation_draws(batch), step=1, training=self.training)
         latents = self.frozen.vae(L.pixel_video(images))
         actions = batch[ACTION].float()
         batch_size = actions.shape[0]
@@ -239,8 +257,9 @@ class CosmosPolicy(PreTrainedPolicy):
         shape = (batch_size, channels, L.NUM_LATENT_FRAMES, height, width)
         if self.config.sampling_seed is None:
             noise = torch.randn(shape, dtype=torch.float64)
-        else:  # the original's draw, for the same noise on any device
-            noise = torch.from_numpy(np.random.RandomState(self.config.sampling_seed).standard_normal(shape))
+        else:  # the original's draw (one environment a call), for the same noise on any device and in any batch
+            one = np.random.RandomState(self.config.sampling_seed).standard_normal(shape[1:])
+            noise = torch.from_numpy(one).expand(shape)
         noise = noise.to(device=condition.device, dtype=torch.float64)  # the solver runs in float64, as the original
         condition = condition.double()
         conditioned = L.NUM_CONDITION_FRAMES

@@ -28,16 +28,10 @@ class GaussianWamCosmosConfig(CosmosConfig, DistillationConfig):
     """Cosmos Policy trained with Gaussian distillation: every field of
     ``CosmosConfig``, the distillation settings of ``DistillationConfig``
     (``distill_layer`` counts the DiT's blocks, 28 in the full preset; the heads read
-    the clean current-observation latent frames, wrist then agentview), and:
-
-    Args:
-        image_augmentation: off by default here, and refused while distillation is on:
-            the original's random crop and rotation would move each image away from its
-            cached targets, which are rendered for the uncropped view. (Without it the
-            policy is evaluated on the uncropped image too.)
+    the clean current-observation latent frames, wrist then agentview). It trains with
+    Cosmos Policy's augmentation (``image_augmentation``) like the plain policy: the
+    targets move with each sample's crop and rotation (``distillation.image_warp``).
     """
-
-    image_augmentation: bool = False
 
     base_name = "Cosmos Policy"
     distill_site = "DiT block"
@@ -45,11 +39,6 @@ class GaussianWamCosmosConfig(CosmosConfig, DistillationConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         with reported_config_errors():
-            if self.image_augmentation and self.distillation_enabled:
-                raise ValueError(
-                    "image_augmentation crops and rotates the images, away from their cached Gaussian targets: "
-                    "keep it off while distillation is on (lambda_g=0 or every distillation loss off trains plain Cosmos Policy)"
-                )
             self.check_distillation_settings()
 
     @property

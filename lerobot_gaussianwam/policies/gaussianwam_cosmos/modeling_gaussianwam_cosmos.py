@@ -1,6 +1,7 @@
 """GaussianWAM on Cosmos Policy: the distillation heads read a DiT block's tokens of the
 clean current-observation latent frames (wrist, agentview) during training; inference
-is Cosmos Policy's own sampler."""
+is Cosmos Policy's own sampler. The training images are augmented as Cosmos Policy's
+are, and the targets move with them."""
 
 from __future__ import annotations
 
@@ -8,8 +9,10 @@ from typing import Any
 
 from torch import Tensor, nn
 
+from ...distillation.image_warp import horizontal_flip_warp, mirrored
 from ...distillation.policy import GaussianDistillationPolicy
 from ..cosmos_policy import latent_layout
+from ..cosmos_policy.images import AUGMENTATION_DRAWS
 from ..cosmos_policy.modeling_cosmos_policy import CosmosPolicy
 from .configuration_gaussianwam_cosmos import GaussianWamCosmosConfig
 
@@ -39,6 +42,19 @@ class GaussianWamCosmosPolicy(GaussianDistillationPolicy, CosmosPolicy):
     def current_observation_start(self) -> int:
         rows, columns = self.config.token_grid
         return latent_layout.WRIST * rows * columns  # 392 at 224 px: frames 2 (wrist) and 3 (agentview)
+
+    def training_image_warps(self, batch: dict[str, Any]) -> tuple[dict[str, Any], list[Tensor] | None]:
+        """Each sample's crop and rotation (both views alike), seen on the token grid that
+        ``current_observation_tokens`` mirrors back onto the dataset's images."""
+        batch = self.with_augmentation_draws(batch)
+        draws = batch.get(AUGMENTATION_DRAWS)
+        if draws is None:
+            return batch, None
+        stages = draws.warp_stages(self.augmentation, self.config.image_size)  # each [B, 2, 3], on the mirrored image
+        if self.config.flip_images:
+            stages = mirrored(stages, horizontal_flip_warp(len(draws)))
+        views = self.config.token_layout.num_views
+        return batch, [stage[:, None].expand(-1, views, 2, 3) for stage in stages]
 
     def current_observation_tokens(self, tokens: Tensor) -> Tensor:  # [B, S, D] -> [B, 2, h, w, D]
         """With ``flip_images`` the DiT sees each view mirrored; its token grid is mirrored back
