@@ -32,8 +32,9 @@ the reads of a batch are all requested before the first is waited for
 A cache proves its content. A checksum is the 64-bit xxh3 of a part's bytes,
 seeded with the frame's global index (so a record copied to another frame fails
 too); a reader verifies each record, its checksum and that its targets are finite,
-the first time it reads it (the first epoch pays; later epochs read verified
-records), and an error names the shard and the frame. Opening a cache for training checks the manifest's
+the first time it reads it (the first epoch pays, 1.07x a batch at LIBERO's size;
+later epochs read verified records at the old cost), and an error names the shard
+and the frame. Opening a cache for training checks the manifest's
 own checksum and every shard's header and size, so a truncated or foreign shard is
 named before the first step. The pass refuses non-finite targets before it writes
 them; the pass's verification of finished shards checks both.

@@ -82,7 +82,8 @@ def test_the_cosmos_recipes_hold_the_papers_settings_and_build_at_the_tiny_prese
     preset = cfg.policy.get_optimizer_preset()
     assert (preset.lr, preset.betas, preset.weight_decay) == (1e-4, (0.9, 0.99), 0.1)
     distilled = cfg.policy.type == "gaussianwam_cosmos"
-    assert cfg.policy.image_augmentation is not distilled
+    assert cfg.policy.image_augmentation  # both train with Cosmos Policy's augmentation
+    assert cfg.policy.get_scheduler_preset().second_cycle_ratio == 0.06
     if distilled:
         assert cfg.policy.distill_layer_index == 27 and cfg.policy.lambda_alpha == 0.005
     tiny = parse_train(name, "--policy.device=cpu", "--policy.preset=tiny").policy

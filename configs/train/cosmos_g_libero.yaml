@@ -3,8 +3,8 @@
 # 5k iterations at an effective batch of 1920, Cosmos Policy's LIBERO setting (the paper: 8 GPUs x 30 x 8
 # accumulation steps; lerobot-train has no gradient accumulation, so batch_size is per process: 8 x 240);
 # Cosmos Policy's AdamW preset (lr 1e-4, betas 0.9 / 0.99, weight decay 0.1, 1k warm-up, then linear towards
-# 0.3x at 30k); the heads on the last of the 28 DiT blocks; no image augmentation (the crop and rotation
-# would move the images off their cached targets).
+# 0.3x at 30k, 0.06x after); the heads on the last of the 28 DiT blocks; Cosmos Policy's image augmentation,
+# the targets moved with each sample's crop and rotation.
 # First cache the targets for the cosmos layout:
 #   lerobot-gaussianwam-precompute --dataset.repo_id=HuggingFaceVLA/libero --policy.type=gaussianwam_cosmos \
 #       --teacher.geometry=vggt --teacher.semantic=clip --device=cuda
@@ -19,7 +19,7 @@ policy:
   lambda_depth: 0.01
   lambda_alpha: 0.005
   distill_layer: null  # the last of the 28 DiT blocks
-  image_augmentation: false
+  image_augmentation: true
   push_to_hub: false
 steps: 5000
 batch_size: 240
