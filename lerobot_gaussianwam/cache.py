@@ -116,8 +116,23 @@ def record_checksums(part: np.ndarray, indices: np.ndarray) -> np.ndarray:
     return np.array([xxhash.xxh3_64_intdigest(row, seed=int(i)) for row, i in zip(part, indices)], dtype=CHECKSUM)
 
 
+def failed_checksums(part: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """The rows of ``part`` [n, bytes] uint8, record bytes followed by their checksum, whose
+    checksum does not match (their positions in ``part``)."""
+    stored = np.ascontiguousarray(part[:, -CHECKSUM.itemsize :]).view(CHECKSUM)[:, 0]
+    return np.flatnonzero(stored != record_checksums(part[:, : -CHECKSUM.itemsize], indices))
+
+
+def finite_rows(values: np.ndarray) -> np.ndarray:  # [n, ...] float16 or float32 -> [n] bool
+    """Whether each row is finite, read from the exponent bits (all ones: inf or NaN); six
+    times faster than ``np.isfinite`` on float16, which numpy computes element by element."""
+    exponent = {2: np.uint16(0x7C00), 4: np.uint32(0x7F800000)}[values.dtype.itemsize]
+    bits = np.ascontiguousarray(values).view(exponent.dtype).reshape(len(values), -1)
+    return ((bits & exponent) != exponent).all(1)
+
+
 def _check_finite(name: str, values: np.ndarray, indices: Tensor) -> None:  # as stored: float16 overflows too
-    bad = ~np.isfinite(values.reshape(len(values), -1)).all(1)
+    bad = ~finite_rows(values)
     if bad.any():
         raise ValueError(f"the {name} targets of frame {int(indices[bad.nonzero()[0][0]])} are not finite "
                          "(as stored): nothing was written")
@@ -405,26 +420,18 @@ class GaussianCache:
         """Records [n, bytes] of one part end with the checksum of the rest; their float
         ``columns`` (rows ``fresh``) must be finite (a record written by another program may
         pass its checksum and still hold NaN)."""
-        stored = np.ascontiguousarray(records[:, -CHECKSUM.itemsize :]).view(CHECKSUM)[:, 0]
-        bad = np.flatnonzero(stored != record_checksums(records[:, : -CHECKSUM.itemsize], indices))
+        bad = failed_checksums(records, indices)
         if len(bad):
             raise CacheError(f"Gaussian cache shard {self.root / shard_name(int(shards[bad[0]]))} is corrupt: the record "
                              f"of frame {int(indices[bad[0]])} fails its checksum; delete the shard and rerun the pass")
         for field, column in columns.items():
             if field.dtype.kind != "f":
                 continue
-            bad = np.flatnonzero(~_all_finite(column if len(fresh) == len(column) else column[fresh]))
+            bad = np.flatnonzero(~finite_rows(column if len(fresh) == len(column) else column[fresh]))
             if len(bad):
                 raise CacheError(f"Gaussian cache shard {self.root / shard_name(int(shards[bad[0]]))} holds non-finite "
                                  f"{field.name.removeprefix('direct_')} targets for frame {int(indices[bad[0]])}; "
                                  "delete the shard and rerun the pass")
-
-
-def _all_finite(values: np.ndarray) -> np.ndarray:  # [n, m] float16 or float32 -> [n] bool
-    """Whether each row is finite, read from the exponent bits (all ones: inf or NaN); six
-    times faster than ``np.isfinite`` on float16, which numpy computes element by element."""
-    exponent = {2: np.uint16(0x7C00), 4: np.uint32(0x7F800000)}[values.dtype.itemsize]
-    return ((values.view(exponent.dtype) & exponent) != exponent).all(1)
 
 
 def shard_problem(root: Path, manifest: CacheManifest, shard: int) -> str | None:
@@ -450,14 +457,13 @@ def shard_problem(root: Path, manifest: CacheManifest, shard: int) -> str | None
     for field in record:
         end = field.offset + field.nbytes
         if field.dtype == CHECKSUM:
-            stored = np.ascontiguousarray(records[:, field.offset : end]).view(CHECKSUM)[:, 0]
-            bad = np.flatnonzero(stored != record_checksums(records[:, part_start : field.offset], indices))
+            bad = failed_checksums(records[:, part_start:end], indices)
             if len(bad):
                 return f"the record of frame {start + int(bad[0])} fails its checksum"
             part_start = end
         elif field.dtype.kind == "f":
             values = np.ascontiguousarray(records[:, field.offset : end]).view(field.dtype)
-            bad = np.flatnonzero(~np.isfinite(values).all(1))
+            bad = np.flatnonzero(~finite_rows(values))
             if len(bad):
                 return f"the {field.name} targets of frame {start + int(bad[0])} are not finite"
     return None
