@@ -7,7 +7,6 @@ import torch.nn.functional as F
 from torchvision.transforms.v2 import functional as TF
 
 from lerobot_gaussianwam.distillation.image_warp import (
-    compose,
     crop_warp,
     horizontal_flip_warp,
     identity_warp,
@@ -95,7 +94,6 @@ def test_a_crop_shows_its_own_corner_at_the_output_corner():
     theta = crop_warp(torch.tensor([10.0]), torch.tensor([20.0]), 100.0, 50.0, (200, 100))
     corner = theta[0] @ torch.tensor([-1.0, -1.0, 1.0])
     torch.testing.assert_close(corner, torch.tensor([2 * 20 / 100 - 1, 2 * 10 / 200 - 1]))
-    torch.testing.assert_close(compose(theta, identity_warp(1)), theta)
 
 
 def test_the_identity_keeps_targets_bit_for_bit_and_each_view_moves_on_its_own():

@@ -4,8 +4,8 @@ A warp ``theta`` [..., 2, 3] maps a point of a transformed image to the point of
 original image it shows, both in normalised coordinates: x to the right, y down,
 -1 and 1 at the outer edges of the first and last pixels (torch's
 ``align_corners=False``, what ``torch.nn.functional.affine_grid`` takes). The
-transforms an augmentation applies one after another compose into one warp
-(``compose``), so the images and their targets are moved by the same numbers.
+transforms an augmentation applies one after another are its stages, built from the
+same numbers that move its images.
 
 The targets sit on a token grid whose cells tile the image, so a cell's target in
 the transformed image is the original target map sampled at the point its centre
@@ -79,26 +79,10 @@ def rotation_warp(
     return theta
 
 
-def compose(*warps: Tensor) -> Tensor:  # each [..., 2, 3] -> [..., 2, 3]
-    """The warp of transforms applied in the order given: ``compose(crop, rotation)`` is a
-    crop, then a rotation of the cropped image (a point p of the result shows the
-    original at ``crop(rotation(p))``)."""
-    total = _square(warps[0])
-    for warp in warps[1:]:
-        total = total @ _square(warp)
-    return total[..., :2, :]
-
-
 def mirrored(stages: Sequence[Tensor], flip: Tensor) -> list[Tensor]:
     """The stages of a transform of a mirrored image, seen through the mirror ``flip``
     (before and after): for a grid read mirrored back, such as a mirrored image's tokens."""
     return [flip, *stages, flip]
-
-
-def _square(warp: Tensor) -> Tensor:  # [..., 2, 3] -> [..., 3, 3]
-    bottom = torch.zeros(*warp.shape[:-2], 1, 3, dtype=warp.dtype, device=warp.device)
-    bottom[..., 0, 2] = 1.0
-    return torch.cat([warp, bottom], dim=-2)
 
 
 def warp_view_maps(
@@ -109,15 +93,13 @@ def warp_view_maps(
     """Each cell of the transformed view reads the maps at the point its centre shows; it
     is valid only if that point lies inside the image at every stage (a crop's rotation
     brings in black corners though the original goes on) and every cell it reads is."""
-    theta = compose(*stages).to(maps)
-    shape = list(maps.shape)
-    point = F.affine_grid(torch.eye(2, 3).to(maps).expand(len(maps), 2, 3), shape, align_corners=False)  # [N, h, w, 2]
-    inside = torch.ones(point.shape[:-1], dtype=torch.bool, device=maps.device)
-    for stage in reversed(stages):
+    identity = torch.eye(2, 3).to(maps).expand(len(maps), 2, 3)
+    grid = F.affine_grid(identity, list(maps.shape), align_corners=False)  # [N, h, w, 2]: the cell centres
+    inside = torch.ones(grid.shape[:-1], dtype=torch.bool, device=maps.device)
+    for stage in reversed(stages):  # from the output back, through each stage's input image
         stage = stage.to(maps)
-        point = torch.einsum("nij,nhwj->nhwi", stage[:, :, :2], point) + stage[:, None, None, :, 2]
-        inside &= (point.abs() <= 1.0).all(-1)
-    grid = F.affine_grid(theta, shape, align_corners=False)
+        grid = torch.einsum("nij,nhwj->nhwi", stage[:, :, :2], grid) + stage[:, None, None, :, 2]
+        inside &= (grid.abs() <= 1.0).all(-1)
     # Border padding: a point inside the image but beyond the last cell centre reads that cell.
     values = F.grid_sample(maps, grid, mode="bilinear", padding_mode="border", align_corners=False)
     touched = F.grid_sample(valid[:, None].to(maps), grid, mode="bilinear", padding_mode="border", align_corners=False)
