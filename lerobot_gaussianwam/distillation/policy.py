@@ -77,12 +77,12 @@ class GaussianDistillationPolicy:
     def current_observation_start(self) -> int:
         """Index of the first current-observation token; the layout's grid follows from there."""
 
-    def training_image_warps(self, batch: dict[str, Any]) -> tuple[dict[str, Any], Tensor | None]:
+    def training_image_warps(self, batch: dict[str, Any]) -> tuple[dict[str, Any], list[Tensor] | None]:
         """The batch the base's forward is to train on, with the random geometric transforms
-        of its images drawn now, and their warps [B, V, 2, 3] (``image_warp``'s convention:
-        from the heads' token grid to the images the targets were rendered for, per view of
-        the layout); None when the images reach the tokens untransformed. A base that
-        moves its images in training says how here."""
+        of its images drawn now, and their stages, each [B, V, 2, 3] (``image_warp``'s
+        convention: from the heads' token grid back to the images the targets were rendered
+        for, per view of the layout); None when the images reach the tokens untransformed.
+        A base that moves its images in training says how here."""
         return batch, None
 
     # The core.

@@ -65,7 +65,7 @@ def draw_augmentation(
     batch: int, size: int, augmentation: ImageAugmentation, generator: torch.Generator | None = None
 ) -> AugmentationDraws:
     """The random draws of ``batch`` samples of ``size`` x ``size`` images."""
-    uniform = torch.rand(batch, 6, generator=generator, dtype=torch.float64)
+    uniform = torch.rand(batch, 5, generator=generator, dtype=torch.float64)
     places = size - augmentation.crop_side(size) + 1
     top, left = (torch.randint(0, places, (2, batch), generator=generator)).unbind(0)
 
