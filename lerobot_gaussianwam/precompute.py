@@ -52,6 +52,7 @@ from .gaussian_field.config import TeacherConfig
 from .gaussian_field.layout import TokenLayout, layout_dict
 from .gaussian_field.pipeline import GaussianTeacher, TeacherResult
 from .gaussian_field.targets import TargetMaps
+from .image_frame import CAMERA, ImageFrame, convert, teacher_frame
 from .teachers import clip as clip_teacher
 from .teachers import sim as sim_teacher
 from .teachers import vggt as vggt_teacher
@@ -62,14 +63,8 @@ from .teachers.vggt import VGGT_MODEL_ID, VGGTGeometryTeacher
 
 GEOMETRY_TEACHERS = ("sim", "vggt")
 SEMANTIC_TEACHERS = ("sim", "clip")
-# The frame each teacher's maps are in (its module's MAP_FRAME): "images", the dataset's stored
-# images, or "cameras", the simulator's cameras, which the stored images mirror when the channels say so.
+# The frame each teacher's maps are in, as its module declares it.
 MAP_FRAMES = {"sim": sim_teacher.MAP_FRAME, "vggt": vggt_teacher.MAP_FRAME, "clip": clip_teacher.MAP_FRAME}
-
-
-def mirrored_between(frame: str, other: str, images_mirror_cameras: bool) -> bool:
-    """Whether maps in ``frame`` must be mirrored to be in ``other``."""
-    return images_mirror_cameras and frame != other
 GEOMETRY_KEYS = ("depth", "confidence", "intrinsics", "extrinsics")
 
 @dataclass
@@ -268,9 +263,8 @@ def run_precompute(config: PrecomputeConfig) -> dict:
         todo = _shards_to_compute(output, manifest, mine)
         start_time = time.perf_counter()
         channels = SimChannels(meta.root) if uses_sim(config) and todo else None
-        mirror_features, mirror_targets = mirroring(config, channels)  # converted once each, in the pass
-        stats, pictures = _compute_shards(config, dataset, manifest, layout, output, todo, clip, channels,
-                                          mirror_features, mirror_targets)
+        image_frames = pass_frames(config, channels)
+        stats, pictures = _compute_shards(config, dataset, manifest, layout, output, todo, clip, channels, image_frames)
         # the reporting process waits here for the others: the time is the whole pass's
         gathered = gather_on_first(share, (stats, len(todo), len(mine)))
         seconds = time.perf_counter() - start_time
@@ -293,7 +287,7 @@ def run_precompute(config: PrecomputeConfig) -> dict:
         "quality": stats.summary(),
     }
     if written:
-        _write_report(output, summary, pictures, cameras, mirror_images=mirror_targets)
+        _write_report(output, summary, pictures, cameras, image_frames)
     return summary
 
 
@@ -329,14 +323,23 @@ def _shards_to_compute(output: Path, manifest: CacheManifest, shards: list[int])
     return todo
 
 
-def mirroring(config: PrecomputeConfig, channels: SimChannels | None) -> tuple[bool, bool]:
-    """(features, targets): whether the semantic teacher's maps flip into the frame the fit
-    runs in (the geometry teacher's), and whether the fit's targets flip into the stored
-    images' frame, the policy's."""
-    images_mirror_cameras = channels is not None and channels.image_flip == "horizontal"
-    fit_frame = MAP_FRAMES[config.teacher.geometry]
-    return (mirrored_between(MAP_FRAMES[config.teacher.semantic], fit_frame, images_mirror_cameras),
-            mirrored_between(fit_frame, "images", images_mirror_cameras))
+@dataclass(frozen=True)
+class PassFrames:
+    """The frames the pass converts between: the dataset's stored images (which the cache's
+    targets are in, as the policy sees them), the semantic teacher's maps, and the fit's,
+    which are the geometry teacher's."""
+
+    images: ImageFrame
+    semantic: ImageFrame
+    fit: ImageFrame
+
+
+def pass_frames(config: PrecomputeConfig, channels: SimChannels | None) -> PassFrames:
+    """Without simulator channels nothing relates the images to a physical camera: the
+    images are taken as the cameras' own views (only the simulator teacher needs more)."""
+    images = channels.image_frame if channels is not None else CAMERA
+    return PassFrames(images, teacher_frame(MAP_FRAMES[config.teacher.semantic], images),
+                      teacher_frame(MAP_FRAMES[config.teacher.geometry], images))
 
 
 def uses_sim(config: PrecomputeConfig) -> bool:
@@ -345,7 +348,7 @@ def uses_sim(config: PrecomputeConfig) -> bool:
 
 def _compute_shards(config: PrecomputeConfig, dataset, manifest: CacheManifest, layout: TokenLayout, output: Path,
                     todo: list[int], clip: ClipSemanticTeacher | None, channels: SimChannels | None,
-                    mirror_features: bool, mirror_targets: bool) -> tuple[QualityStats, list]:
+                    image_frames: PassFrames) -> tuple[QualityStats, list]:
     """Fit and write the shards ``todo``: their quality statistics and the first frames' pictures."""
     cameras = list(layout.cameras)
     vggt = VGGTGeometryTeacher(config.teacher.vggt_model, config.device) if config.teacher.geometry == "vggt" and todo else None
@@ -372,8 +375,7 @@ def _compute_shards(config: PrecomputeConfig, dataset, manifest: CacheManifest, 
                         inputs |= vggt(images)
                     if clip is not None:
                         inputs["features"] = clip(images)
-                if mirror_features:
-                    inputs["features"] = inputs["features"].flip(-1)
+                inputs["features"] = convert(inputs["features"], image_frames.semantic, image_frames.fit)  # [B, V, C, G, G]
                 try:
                     result = teacher(**{key: inputs[key].to(config.device) for key in (*GEOMETRY_KEYS, "features")})
                 except TeacherInputError as error:
@@ -381,7 +383,7 @@ def _compute_shards(config: PrecomputeConfig, dataset, manifest: CacheManifest, 
                     raise ValueError(f"frame {begin + sample}, camera {cameras[view]}: {error}; "
                                      f"no target was written for shard {k}") from None
                 stats.add(result)
-                gaussian, direct = result.token_targets(layout, mirror=mirror_targets)
+                gaussian, direct = result.token_targets(layout, image_frames.fit, image_frames.images)
                 gaussian_parts.append(gaussian)
                 if config.direct_2d:
                     direct_parts.append(direct)
@@ -407,12 +409,12 @@ def _sizes(output: Path, manifest: CacheManifest) -> dict:
     return {"bytes_per_frame_gaussian": gaussian, "bytes_per_frame_on_disk": on_disk / max(manifest.num_frames, 1)}
 
 
-def _write_report(output: Path, summary: dict, pictures, cameras: list[str], mirror_images: bool = False) -> None:
+def _write_report(output: Path, summary: dict, pictures, cameras: list[str], image_frames: PassFrames) -> None:
     report = output / "report"
     for index, frame, result in pictures:  # the first frame of a batch: row 0
         obs, row = result.observation, 0
         images = torch.stack([frame[c] for c in cameras])
-        images = images.flip(-1) if mirror_images else images  # shown as the teacher's cameras see them
+        images = convert(images, image_frames.images, image_frames.fit)  # [V, 3, H, W], shown as the fit's maps are
         images = images.permute(0, 2, 3, 1).mul(255).round().to(torch.uint8).numpy()
         save_teacher_figure(
             report / f"frame_{index:06d}.png", images,

@@ -27,6 +27,7 @@ from safetensors.torch import load_file, save
 from torch import Tensor
 
 from .files import atomic_write_bytes
+from .image_frame import ImageFrame, frame_named
 
 if TYPE_CHECKING:
     from .sim.mujoco_cameras import CameraViews
@@ -108,6 +109,11 @@ class SimChannels:
         self._lengths = [infos[i][2] for i in order]
         self._cache: OrderedDict[int, dict[str, Tensor]] = OrderedDict()
         self._cached_episodes = cached_episodes
+
+    @property
+    def image_frame(self) -> ImageFrame:
+        """The frame of the dataset's stored images, relative to these channels' cameras."""
+        return frame_named(self.image_flip)
 
     def _episode(self, position: int) -> dict[str, Tensor]:
         if position not in self._cache:

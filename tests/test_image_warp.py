@@ -8,12 +8,12 @@ from torchvision.transforms.v2 import functional as TF
 
 from lerobot_gaussianwam.distillation.image_warp import (
     crop_warp,
-    horizontal_flip_warp,
     identity_warp,
     rotation_warp,
     warp_targets,
 )
 from lerobot_gaussianwam.gaussian_field.layout import TokenLayout
+from lerobot_gaussianwam.image_frame import MIRROR
 from lerobot_gaussianwam.policies.cosmos_policy.images import ImageAugmentation, augment, draw_augmentation
 
 ONE_VIEW = TokenLayout("one", ((0,),), (14, 14))
@@ -75,7 +75,7 @@ def test_after_the_cosmos_augmentation_every_valid_target_names_the_pixel_it_sit
 
 def test_a_flip_mirrors_the_targets_exactly():
     targets = coordinate_targets(2, ONE_VIEW)
-    moved = warp_targets(targets, [horizontal_flip_warp(2)[:, None]], ONE_VIEW)
+    moved = warp_targets(targets, [MIRROR.warp(2)[:, None]], ONE_VIEW)
     torch.testing.assert_close(moved["semantic"], targets["semantic"].flip(3), rtol=0, atol=1e-6)
     assert moved["valid"].all()
     assert_targets_name_the_pixels_seen(moved, coordinate_images(2, 224, 224).flip(-1), (14, 14))
@@ -100,7 +100,7 @@ def test_the_identity_keeps_targets_bit_for_bit_and_each_view_moves_on_its_own()
     g = torch.Generator().manual_seed(0)
     targets = {"semantic": torch.randn(2, 1, 7, 14, 4, generator=g), "depth": torch.rand(2, 1, 7, 14, generator=g),
                "alpha": torch.rand(2, 1, 7, 14, generator=g), "valid": torch.rand(2, 1, 7, 14, generator=g) < 0.7}
-    warps = torch.stack([identity_warp(2), horizontal_flip_warp(2)], dim=1)  # view 0 kept, view 1 mirrored
+    warps = torch.stack([identity_warp(2), MIRROR.warp(2)], dim=1)  # view 0 kept, view 1 mirrored
     moved = warp_targets(targets, [warps], TWO_VIEWS)
     left, right = slice(0, 7), slice(7, 14)
     assert torch.equal(moved["valid"][..., left], targets["valid"][..., left])

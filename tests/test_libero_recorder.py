@@ -90,6 +90,7 @@ def test_the_pass_runs_on_the_recorded_dataset(recorded, tmp_path):
     from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, TeacherConfig
     from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
     from lerobot_gaussianwam.gaussian_field.targets import targets_from_teacher_maps
+    from lerobot_gaussianwam.image_frame import CAMERA, MIRROR
     from lerobot_gaussianwam.teachers.sim import sim_teacher_batch
 
     config = PrecomputeConfig(
@@ -108,7 +109,7 @@ def test_the_pass_runs_on_the_recorded_dataset(recorded, tmp_path):
     direct = targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid)
     layout = fastwam_layout(CAMERAS)
     cached = cache.lookup(torch.tensor([0]), direct=True)["depth"].flatten()
-    torch.testing.assert_close(cached, layout.compose(direct.mirrored()).depth.flatten().float())
+    torch.testing.assert_close(cached, layout.compose(direct.converted(CAMERA, MIRROR)).depth.flatten().float())
     assert not torch.allclose(cached, layout.compose(direct).depth.flatten().float())
 
 

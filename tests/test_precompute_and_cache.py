@@ -354,12 +354,49 @@ def test_a_bad_policy_flag_of_the_pass_names_its_reason(tmp_path, capsys):
     ("vggt", "clip", False, False),
 ])
 def test_on_a_mirrored_dataset_each_map_is_mirrored_once(geometry, semantic, mirror_features, mirror_targets):
-    from lerobot_gaussianwam.precompute import MAP_FRAMES, mirrored_between
+    from types import SimpleNamespace
 
-    fit_frame = MAP_FRAMES[geometry]
-    assert mirrored_between(MAP_FRAMES[semantic], fit_frame, images_mirror_cameras=True) is mirror_features
-    assert mirrored_between(fit_frame, "images", images_mirror_cameras=True) is mirror_targets
-    assert mirrored_between(MAP_FRAMES[semantic], "images", images_mirror_cameras=False) is False
+    from lerobot_gaussianwam.image_frame import CAMERA, MIRROR
+    from lerobot_gaussianwam.precompute import pass_frames
+
+    config = SimpleNamespace(teacher=SimpleNamespace(geometry=geometry, semantic=semantic))
+    frames = pass_frames(config, SimpleNamespace(image_frame=MIRROR))  # channels declaring mirrored images
+    assert frames.semantic.change_to(frames.fit) == (MIRROR if mirror_features else CAMERA)
+    assert frames.fit.change_to(frames.images) == (MIRROR if mirror_targets else CAMERA)
+    unmirrored = pass_frames(config, SimpleNamespace(image_frame=CAMERA))
+    assert unmirrored.semantic.change_to(unmirrored.fit) == CAMERA == unmirrored.fit.change_to(unmirrored.images)
+
+
+def declare_image_flip(dataset_root: Path, image_flip: str) -> None:
+    """Rewrite the simulator channels' declaration of how the stored images relate to their cameras."""
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    for path in sorted((dataset_root / "sim_channels").glob("episode_*.safetensors")):
+        with safe_open(path, "pt") as f:
+            tensors, metadata = {k: f.get_tensor(k) for k in f.keys()}, f.metadata()
+        info = json.loads(metadata["channels"]) | {"image_flip": image_flip}
+        save_file(tensors, path, metadata={"channels": json.dumps(info)})
+
+
+def test_a_cache_of_mirrored_channels_is_the_cache_of_unmirrored_ones_mirrored_view_by_view(
+        dataset_root, cache_dir, tmp_path):
+    import shutil
+
+    mirrored_root = tmp_path / "mirrored"
+    shutil.copytree(dataset_root, mirrored_root)
+    declare_image_flip(mirrored_root, "horizontal")
+    run_precompute(precompute_config(mirrored_root, tmp_path / "cache"))
+    frames = torch.arange(10)
+    straight, mirrored = GaussianCache(cache_dir).lookup(frames), GaussianCache(tmp_path / "cache").lookup(frames)
+
+    def each_view_mirrored(tokens: torch.Tensor, width_dim: int) -> torch.Tensor:  # the two views side by side
+        return torch.cat([view.flip(width_dim) for view in tokens.chunk(2, dim=width_dim)], dim=width_dim)
+
+    assert torch.equal(mirrored["valid"], each_view_mirrored(straight["valid"], -1))
+    assert straight["valid"].any() and (mirrored["depth"] - straight["depth"]).abs().max() > 0.05  # a real mirror
+    for name, width_dim in (("semantic", -2), ("depth", -1), ("alpha", -1)):
+        torch.testing.assert_close(mirrored[name], each_view_mirrored(straight[name], width_dim), rtol=1e-3, atol=1e-3)
 
 
 @pytest.mark.parametrize(("device", "world", "local_rank", "expected"), [

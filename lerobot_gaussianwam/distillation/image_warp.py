@@ -34,12 +34,6 @@ def identity_warp(batch: int, device: torch.device | None = None) -> Tensor:  # 
     return torch.eye(2, 3, device=device).expand(batch, 2, 3).clone()
 
 
-def horizontal_flip_warp(batch: int, device: torch.device | None = None) -> Tensor:  # [B, 2, 3]: x -> -x
-    theta = identity_warp(batch, device)
-    theta[:, 0, 0] = -1.0
-    return theta
-
-
 def crop_warp(
     top: Tensor,  # [B] first row of the crop, pixels
     left: Tensor,  # [B] first column, pixels
@@ -77,12 +71,6 @@ def rotation_warp(
     theta[:, 1, 0] = sin * width / height
     theta[:, 1, 1] = cos
     return theta
-
-
-def mirrored(stages: Sequence[Tensor], flip: Tensor) -> list[Tensor]:
-    """The stages of a transform of a mirrored image, seen through the mirror ``flip``
-    (before and after): for a grid read mirrored back, such as a mirrored image's tokens."""
-    return [flip, *stages, flip]
 
 
 def warp_view_maps(

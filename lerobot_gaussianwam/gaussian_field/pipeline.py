@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ..image_frame import CAMERA, ImageFrame
 from .cameras import check_cameras, geometry_valid_mask, refuse_unless, resize_features_to_grid, resize_to_grid
 from .config import TeacherConfig
 from .fitting import FitHistory, GridObservation, fit_gaussian_field, render_field
@@ -32,15 +33,15 @@ class TeacherResult:
         cosine = torch.nn.functional.cosine_similarity(rendered.features, obs.features, dim=-1)
         return depth_error[valid], cosine[valid]
 
-    def token_targets(self, layout: TokenLayout, mirror: bool = False) -> tuple[TargetMaps, TargetMaps]:
-        """On the layout's token grid: the Gaussian targets, and the teachers' own maps
-        (the direct 2D baseline's targets). ``mirror`` flips every view left-right first,
-        for images stored as the mirror of the cameras the teacher was fitted in."""
+    def token_targets(self, layout: TokenLayout, fit_frame: ImageFrame = CAMERA,
+                      image_frame: ImageFrame = CAMERA) -> tuple[TargetMaps, TargetMaps]:
+        """On the layout's token grid, in the frame of the images the policy sees: the
+        Gaussian targets, and the teachers' own maps (the direct 2D baseline's targets).
+        The fit ran on maps in ``fit_frame``; each view goes to ``image_frame`` first."""
         obs = self.observation
         direct = targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid)
-        if mirror:
-            return layout.compose(self.targets.mirrored()), layout.compose(direct.mirrored())
-        return layout.compose(self.targets), layout.compose(direct)
+        return (layout.compose(self.targets.converted(fit_frame, image_frame)),
+                layout.compose(direct.converted(fit_frame, image_frame)))
 
 
 class GaussianTeacher:

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ..image_frame import CHANNELS_LAST, ImageFrame, convert
 from .renderer import RenderOutput
 
 
@@ -24,9 +25,10 @@ class TargetMaps:
     alpha: Tensor  # [B, S, H, W]
     valid: Tensor  # [B, S, H, W] bool
 
-    def mirrored(self) -> "TargetMaps":
-        """Every map flipped left-right (along W)."""
-        return TargetMaps(self.semantic.flip(-2), self.depth.flip(-1), self.alpha.flip(-1), self.valid.flip(-1))
+    def converted(self, source: ImageFrame, target: ImageFrame) -> "TargetMaps":
+        """Every map taken from the image frame ``source`` to ``target``."""
+        return TargetMaps(convert(self.semantic, source, target, CHANNELS_LAST), convert(self.depth, source, target),
+                          convert(self.alpha, source, target), convert(self.valid, source, target))
 
     def __post_init__(self) -> None:
         lead = tuple(self.valid.shape)

@@ -287,7 +287,8 @@ def body_class(body: str) -> str:
 
 def class_maps(root: Path, indices: list[int], cameras: list[str], vocabulary: list[str]) -> torch.Tensor:
     """Per-pixel class ids [B, V, H, W] of frames ``indices`` from the simulator channels,
-    mirrored like the stored images, -1 where nothing is."""
+    in the stored images' frame, -1 where nothing is."""
+    from ..image_frame import CAMERA, convert
     from ..sim_channels import SimChannels, episode_geom_bodies
 
     channels = SimChannels(root)
@@ -301,7 +302,7 @@ def class_maps(root: Path, indices: list[int], cameras: list[str], vocabulary: l
             lookup[episode] = torch.tensor([vocabulary.index(body_class(b)) for b in episode_geom_bodies(root, episode)])
         geoms = segmentation[row]
         out[row] = torch.where(geoms >= 0, lookup[episode][geoms.clamp_min(0)], -1)
-    return out.flip(-1) if channels.image_flip == "horizontal" else out
+    return convert(out, CAMERA, channels.image_frame)  # the channels are of their cameras
 
 
 def class_vocabulary(roots: list[Path]) -> list[str]:

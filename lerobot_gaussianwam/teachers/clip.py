@@ -20,8 +20,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..image_frame import OF_ITS_IMAGES
+
 CLIP_MODEL_ID = "openai/clip-vit-base-patch16"
-MAP_FRAME = "images"  # its feature maps are on the grid of the images it is given (the dataset's)
+MAP_FRAME = OF_ITS_IMAGES  # its feature maps are on the grid of the images it is given (the dataset's)
 # CLIP's image normalisation (transformers' CLIPImageProcessor defaults).
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)

@@ -14,12 +14,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..image_frame import CAMERA
+
 if TYPE_CHECKING:
     from ..sim.mujoco_cameras import CameraViews
 
 # Its maps are the simulator's physical cameras' views, which a dataset's stored images may
 # mirror (the channels' ``image_flip``: LIBERO's policy images are the cameras' mirror).
-MAP_FRAME = "cameras"
+MAP_FRAME = CAMERA
 
 
 def camera_name(camera_key: str) -> str:

@@ -26,10 +26,11 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..files import atomic_write_bytes
+from ..image_frame import OF_ITS_IMAGES
 from .vggt_model import VGGT, VGGTConfig, pose_encoding_to_cameras
 
 VGGT_MODEL_ID = "facebook/VGGT-1B"
-MAP_FRAME = "images"  # its depth and cameras are of the images it is given (the dataset's)
+MAP_FRAME = OF_ITS_IMAGES  # its depth and cameras are of the images it is given (the dataset's)
 WEIGHT_FILES = ("model.safetensors", "model.pt")
 UNUSED_PREFIXES = ("point_head.", "track_head.")  # heads in the checkpoint that the teacher does not run
 

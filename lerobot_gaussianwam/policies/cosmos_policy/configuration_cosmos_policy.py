@@ -13,6 +13,7 @@ from torch.optim import Optimizer
 from torch.optim.lr_scheduler import LambdaLR
 
 from ...config_errors import check_number, reported_config_errors
+from ...image_frame import CAMERA, MIRROR, ImageFrame
 from .components import PREDICT2_2B_DIT, TINY_DIT, TINY_TEXT_TOKENS
 from .latent_layout import NUM_LATENT_FRAMES
 
@@ -181,6 +182,11 @@ class CosmosConfig(PreTrainedConfig):
         check_number("scheduler_final_lr_ratio", self.scheduler_final_lr_ratio, low=0)
         if self.scheduler_second_cycle_ratio is not None:
             check_number("scheduler_second_cycle_ratio", self.scheduler_second_cycle_ratio, low=0)
+
+    @property
+    def input_flips(self) -> ImageFrame:
+        """The flips that take the dataset's images to the images the network sees."""
+        return MIRROR if self.flip_images else CAMERA
 
     @property
     def cameras(self) -> tuple[str, str]:

@@ -140,9 +140,7 @@ class CosmosPolicy(PreTrainedPolicy):
             images.append(image)
         stacked = torch.stack(images, dim=1).float()  # [B, K, 3, H, W]
         batch_size, count = stacked.shape[:2]
-        flat = stacked.flatten(0, 1)
-        if self.config.flip_images:
-            flat = flat.flip(-1)
+        flat = self.config.input_flips.apply(stacked.flatten(0, 1))  # [BK, 3, H, W]
         if self.config.jpeg_quality is not None and not training:
             flat = jpeg_roundtrip(flat, self.config.jpeg_quality)
         flat = resize_square(flat, self.config.image_size)

@@ -9,7 +9,7 @@ from typing import Any
 
 from torch import Tensor, nn
 
-from ...distillation.image_warp import horizontal_flip_warp, mirrored
+from ...image_frame import CAMERA, CHANNELS_LAST
 from ...distillation.policy import GaussianDistillationPolicy
 from ..cosmos_policy import latent_layout
 from ..cosmos_policy.images import AUGMENTATION_DRAWS
@@ -50,14 +50,15 @@ class GaussianWamCosmosPolicy(GaussianDistillationPolicy, CosmosPolicy):
         draws = batch.get(AUGMENTATION_DRAWS)
         if draws is None:
             return batch, None
-        stages = draws.warp_stages(self.augmentation, self.config.image_size)  # each [B, 2, 3], on the mirrored image
-        if self.config.flip_images:
-            stages = mirrored(stages, horizontal_flip_warp(len(draws)))
+        stages = draws.warp_stages(self.augmentation, self.config.image_size)  # each [B, 2, 3], on the network's input
+        if self.config.input_flips != CAMERA:  # seen from the dataset's images: flipped in, and back
+            flips = self.config.input_flips.warp(len(draws))
+            stages = [flips, *stages, flips]
         views = self.config.token_layout.num_views
         return batch, [stage[:, None].expand(-1, views, 2, 3) for stage in stages]
 
     def current_observation_tokens(self, tokens: Tensor) -> Tensor:  # [B, S, D] -> [B, 2, h, w, D]
-        """With ``flip_images`` the DiT sees each view mirrored; its token grid is mirrored back
-        so that the heads predict on the grid of the dataset's images, which the cached targets are on."""
-        grid = super().current_observation_tokens(tokens)
-        return grid.flip(3) if self.config.flip_images else grid
+        """The DiT sees each view flipped by ``input_flips`` (mirrored with ``flip_images``); its
+        token grid goes back to the dataset's images' frame, which the cached targets are in."""
+        grid = super().current_observation_tokens(tokens)  # [B, 2, h, w, D]
+        return self.config.input_flips.apply(grid, CHANNELS_LAST)
