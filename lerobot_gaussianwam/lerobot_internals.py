@@ -136,6 +136,15 @@ def quat_to_axis_angle(quat):  # [B, 4] (x, y, z, w) -> [B, 3]
     return LiberoProcessorStep()._quat2axisangle(quat)
 
 
+def fastwam_training_video(batch: dict, config) -> Any:  # [B, 3, T, H, W]
+    """The video FastWAM trains on, built from a batch's camera images exactly as its
+    ``forward`` builds it (``_stack_video_from_images``: lerobot has no public function for
+    it, and a picture of the training images must show what the model receives)."""
+    from lerobot.policies.fastwam import modeling_fastwam
+
+    return modeling_fastwam._stack_video_from_images(batch, config)
+
+
 # What the functions above reach, for a test that fails with one clear message when a new
 # lerobot moves them: (module, object, attribute) of classes and modules, and the
 # attributes a built LiberoEnv instance must have.
@@ -145,5 +154,6 @@ LEROBOT_PRIVATE_NAMES = (
     ("lerobot.envs.libero", "LiberoEnv", "_ensure_env"),
     ("lerobot.processor.env_processor", "LiberoProcessorStep", "_quat2axisangle"),
     ("lerobot.policies.fastwam.modeling_fastwam", "FastWAMPolicy", "_build_core_model"),
+    ("lerobot.policies.fastwam.modeling_fastwam", None, "_stack_video_from_images"),
 )
 LIBERO_ENV_PRIVATE_ATTRIBUTES = ("_env", "_task_bddl_file", "_init_states")

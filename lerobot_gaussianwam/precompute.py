@@ -45,7 +45,7 @@ from .config_errors import check_device, check_number, reported_config_errors
 from .dataset_identity import dataset_identity
 from .distillation.config import DistillationConfig, configured_for_dataset
 from .files import OutputRefused, atomic_write_bytes
-from .report.figures import save_teacher_figure
+from .report.figures import save_target_overlay, save_teacher_figure, view_targets
 from .sharding import gather_on_first, process_device, process_share
 from .gaussian_field.cameras import TeacherInputError
 from .gaussian_field.config import TeacherConfig
@@ -236,7 +236,6 @@ def run_precompute(config: PrecomputeConfig) -> dict:
     dataset = open_dataset(config.dataset)
     meta = dataset.meta
     layout = policy_layout(config.policy, meta)
-    cameras = list(layout.cameras)
     output = Path(config.output_dir) if config.output_dir else Path(meta.root) / "gaussian_cache"
     check_cache_directory(output)
     clip = None
@@ -287,7 +286,7 @@ def run_precompute(config: PrecomputeConfig) -> dict:
         "quality": stats.summary(),
     }
     if written:
-        _write_report(output, summary, pictures, cameras, image_frames)
+        _write_report(output, summary, pictures, layout, image_frames)
     return summary
 
 
@@ -399,6 +398,10 @@ def _compute_shards(config: PrecomputeConfig, dataset, manifest: CacheManifest, 
     return stats, pictures
 
 
+def _uint8_pictures(images: torch.Tensor):  # [V, 3, H, W] in [0, 1] -> [V, H, W, 3] uint8
+    return images.permute(0, 2, 3, 1).clamp(0, 1).mul(255).round().to(torch.uint8).numpy()
+
+
 def _cat(parts: list[TargetMaps]) -> TargetMaps:
     return TargetMaps(*(torch.cat([getattr(p, n) for p in parts]) for n in ("semantic", "depth", "alpha", "valid")))
 
@@ -409,19 +412,25 @@ def _sizes(output: Path, manifest: CacheManifest) -> dict:
     return {"bytes_per_frame_gaussian": gaussian, "bytes_per_frame_on_disk": on_disk / max(manifest.num_frames, 1)}
 
 
-def _write_report(output: Path, summary: dict, pictures, cameras: list[str], image_frames: PassFrames) -> None:
+def _write_report(output: Path, summary: dict, pictures, layout: TokenLayout, image_frames: PassFrames) -> None:
+    """Per pictured frame, the fit (``frame_*.png``, in the fit's frame) and the cached targets
+    over the dataset's images (``frame_*_targets.png``, as the policy's tokens see them)."""
     report = output / "report"
+    names = [camera_name(c) for c in layout.cameras]
     for index, frame, result in pictures:  # the first frame of a batch: row 0
         obs, row = result.observation, 0
-        images = torch.stack([frame[c] for c in cameras])
-        images = convert(images, image_frames.images, image_frames.fit)  # [V, 3, H, W], shown as the fit's maps are
-        images = images.permute(0, 2, 3, 1).mul(255).round().to(torch.uint8).numpy()
+        stored = torch.stack([frame[c] for c in layout.cameras])  # [V, 3, H, W], the dataset's images
+        images = _uint8_pictures(convert(stored, image_frames.images, image_frames.fit))  # shown as the fit's maps are
         save_teacher_figure(
             report / f"frame_{index:06d}.png", images,
             torch.where(obs.geo_valid, obs.depth, torch.nan)[row], result.rendered.depth[row],
             result.rendered.alpha[row], result.targets.valid[row], result.rendered.features[row],
-            view_names=[camera_name(c) for c in cameras], title=f"frame {index}",
+            view_names=names, title=f"frame {index}",
         )
+        tokens, _ = result.token_targets(layout, image_frames.fit, image_frames.images)
+        cached = view_targets(dataclasses.asdict(tokens), layout, row)
+        save_target_overlay(report / f"frame_{index:06d}_targets.png", _uint8_pictures(stored), **cached,
+                            view_names=names, title=f"frame {index}: the cached targets on the dataset's images")
     atomic_write_bytes(report / "quality.json", json.dumps(summary, indent=2).encode())
 
 

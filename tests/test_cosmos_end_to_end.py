@@ -49,6 +49,23 @@ def test_the_cache_is_on_the_cosmos_layout(dataset_root):
     assert 0.3 < targets["valid"].float().mean() <= 1.0
 
 
+def test_inspect_pictures_the_augmented_views_of_cosmos_g_with_their_targets(dataset_root, tmp_path, capsys):
+    from PIL import Image
+
+    from test_training_and_export import inspect_main
+
+    output = tmp_path / "inspect"
+    code, out = inspect_main(["--policy.type=gaussianwam_cosmos", "--policy.preset=tiny", "--policy.device=cpu",
+                              "--policy.push_to_hub=false", "--dataset.repo_id=local/libero",
+                              f"--dataset.root={dataset_root}", f"--output_dir={output}", "--samples=1"], capsys)
+    assert code == 0, out
+    summary = json.loads((output / "inspection.json").read_text())
+    assert summary["policy"] == "gaussianwam_cosmos" and len(summary["frames"]) == 1
+    with Image.open(output / summary["pictures"][0]) as picture:
+        width, height = picture.size
+    assert width > 1000 and height > 400  # two views (wrist, agentview) of five panels
+
+
 def test_lerobot_train_logs_the_distillation_losses_and_saves_a_checkpoint(trained):
     _, log = trained
     for name in ("loss_sem:", "loss_depth:", "loss_alpha:", "loss_action:", "loss_value:", "step:2 "):

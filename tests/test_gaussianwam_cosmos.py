@@ -8,7 +8,6 @@ import torch
 from lerobot.policies.factory import get_policy_class
 
 from lerobot_gaussianwam.distillation import TARGET_KEYS
-from lerobot_gaussianwam.distillation.image_warp import warp_targets
 from lerobot_gaussianwam.distillation.policy import distillation_card_section
 from lerobot_gaussianwam.policies.cosmos_policy import latent_layout
 from lerobot_gaussianwam.policies.cosmos_policy.configuration_cosmos_policy import CosmosConfig
@@ -79,16 +78,20 @@ def test_after_the_augmentation_every_valid_target_names_the_pixel_its_token_see
     policy = GaussianWamCosmosPolicy(tiny_config(flip_images=flip_images)).train()
     policy.augmentation = augmentation_without_colour(crop_area=0.7, rotation_degrees=30.0)
     images = coordinate_images(BATCH * 2, 64, 64).unflatten(0, (BATCH, 2))  # [B, T, 3, H, W]: each pixel its place
-    batch = {**training_batch(BATCH), "observation.images.image": images, "observation.images.image2": images.clone()}
-    torch.manual_seed(0)
-    batch, warps = policy.training_image_warps(batch)
-    seen = policy.camera_images(batch, step=1, training=True)  # as the DiT receives them, in [-1, 1]
     targets = coordinate_targets(BATCH, policy.config.token_layout)
-    moved = warp_targets(targets, warps, policy.config.token_layout)
-    for view, frame in enumerate((latent_layout.WRIST, latent_layout.AGENTVIEW)):
-        image = (seen[frame] + 1) / 2
-        image = image.flip(-1) if flip_images else image  # the heads' grid is the DiT's mirrored back
-        assert_targets_name_the_pixels_seen({name: value[:, view : view + 1] for name, value in moved.items()}, image, (14, 14))
+    targets["semantic"] = torch.nn.functional.pad(targets["semantic"], (0, 62))  # (x, y), then zeros to 64 channels
+    batch = {**training_batch(BATCH), "observation.images.image": images, "observation.images.image2": images.clone(),
+             **{TARGET_KEYS[name]: value for name, value in targets.items()}}
+    torch.manual_seed(0)
+    seen, moved = policy.training_views(batch)  # what the DiT receives, in the dataset's frame; the targets moved
+    torch.manual_seed(0)
+    drawn, _ = policy.training_image_warps(batch)
+    as_received = policy.camera_images(drawn, step=None, training=True)[latent_layout.AGENTVIEW]  # in [-1, 1]
+    torch.testing.assert_close(seen[:, 1], policy.config.input_flips.apply((as_received + 1) / 2).clamp(0, 1))
+    for view in range(2):
+        view_targets = {name: value[:, view : view + 1] for name, value in moved.items()}
+        view_targets["semantic"] = view_targets["semantic"][..., :2]
+        assert_targets_name_the_pixels_seen(view_targets, seen[:, view], (14, 14))
 
 
 def test_the_heads_read_the_tokens_of_latent_frames_two_and_three(policy):

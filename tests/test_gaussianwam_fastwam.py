@@ -90,6 +90,22 @@ def test_training_forward_adds_and_logs_the_distillation_losses(policy):
     assert all(not layer._forward_hooks for layer in policy.model.mot.layers)
 
 
+def test_the_training_views_are_the_current_frame_fastwam_builds_with_targets_on_its_pixels(policy):
+    from test_image_warp import assert_targets_name_the_pixels_seen, coordinate_images, coordinate_targets
+
+    layout = policy.config.token_layout  # one camera, 224 x 448: 7 x 14 tokens
+    images = coordinate_images(BATCH * 9, 224, 448).unflatten(0, (BATCH, 9))  # [B, T, 3, H, W]
+    images[:, 1:] = 0.0  # only the current frame holds the coordinates
+    targets = coordinate_targets(BATCH, layout)
+    targets["semantic"] = torch.nn.functional.pad(targets["semantic"], (0, 62))
+    batch = {**training_batch(), "observation.images.image": images, **{TARGET_KEYS[n]: v for n, v in targets.items()}}
+    seen, moved = policy.training_views(batch)
+    assert seen.shape == (BATCH, 1, 3, 224, 448)
+    torch.testing.assert_close(seen[:, 0], images[:, 0], rtol=0, atol=1e-6)  # FastWAM moves no pixel
+    assert torch.equal(moved["semantic"], targets["semantic"]) and torch.equal(moved["valid"], targets["valid"])
+    assert_targets_name_the_pixels_seen({**moved, "semantic": moved["semantic"][..., :2]}, seen[:, 0], layout.view_tokens)
+
+
 def test_a_batch_without_valid_cells_adds_exactly_zero(policy):
     torch.manual_seed(0)
     wam_loss, gaussian_loss, metrics = policy.losses(training_batch(valid_fraction=0.0))

@@ -66,7 +66,9 @@ def test_summary_size_and_report(cache_dir, dataset_root):
     assert summary["bytes_per_frame_gaussian"] <= 16 * 1024
     # the default cache holds the Gaussian targets only: index, semantic, depth, alpha, valid and headers
     assert summary["bytes_per_frame_on_disk"] <= 16 * 1024
-    assert sorted(p.name for p in (cache_dir / "report").glob("*.png"))
+    # the first frame of each of the first 3 batches: the fit, and the cached targets over the dataset's images
+    assert sorted(p.name for p in (cache_dir / "report").glob("*.png")) == [
+        f"frame_{i:06d}{kind}.png" for i in (0, 2, 4) for kind in ("", "_targets")]
     assert (cache_dir / "report" / "quality.json").is_file()
 
 

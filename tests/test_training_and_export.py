@@ -55,6 +55,45 @@ def test_recorded_dataset_has_cameras_state_actions_and_targets(dataset_root):
         assert torch.nn.functional.cosine_similarity(moved, dataset[first]["action"][:2], dim=0) > 0.7
 
 
+def inspect_main(args: list[str], capsys) -> tuple[int, str]:
+    from lerobot_gaussianwam.inspection import main
+
+    try:
+        main(args)
+    except SystemExit as exit_info:
+        return exit_info.code, capsys.readouterr().err
+    return 0, capsys.readouterr().out
+
+
+def test_inspect_pictures_sampled_frames_with_their_targets_as_training_sees_them(dataset_root, tmp_path, capsys):
+    from PIL import Image
+
+    output = tmp_path / "inspect"
+    code, out = inspect_main(["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--policy.device=cpu",
+                              "--policy.push_to_hub=false", "--dataset.repo_id=local/tabletop",
+                              f"--dataset.root={dataset_root}", f"--output_dir={output}", "--samples=2", "--seed=3"], capsys)
+    assert code == 0
+    summary = json.loads((output / "inspection.json").read_text())
+    frames = summary["frames"]
+    assert summary["pictures"] == [f"frame_{i:06d}.png" for i in frames]
+    assert f"2 pictures of frames {frames} in {output}/" in out
+    with Image.open(output / summary["pictures"][0]) as picture:
+        width, height = picture.size
+    assert width > 1000 and height > 150  # five panels a row, one row a view
+    expected = torch.randperm(12, generator=torch.Generator().manual_seed(3))[:2].sort().values.tolist()
+    assert frames == expected  # drawn from the whole dataset with --seed, so a rerun pictures the same
+
+
+def test_inspect_refuses_a_policy_without_targets_before_reading_the_dataset(tmp_path, capsys):
+    code, err = inspect_main(["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--policy.lambda_g=0",
+                              "--policy.push_to_hub=false", "--dataset.repo_id=local/none",
+                              f"--dataset.root={tmp_path / 'none'}", f"--output_dir={tmp_path / 'inspect'}"], capsys)
+    assert code == 2
+    assert err.strip() == ("lerobot-gaussianwam-inspect: distillation is off for this policy (every distillation loss is "
+                           "switched off or lambda_g is 0): there are no targets to picture")
+    assert not (tmp_path / "inspect").exists() and not (tmp_path / "none").exists()
+
+
 def test_lerobot_train_logs_the_distillation_losses_and_saves_a_checkpoint(trained):
     output, log = trained
     for name in ("loss_sem:", "loss_depth:", "loss_alpha:", "gaussian_valid_fraction:", "step:4 "):

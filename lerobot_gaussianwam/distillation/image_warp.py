@@ -107,25 +107,23 @@ def warp_targets(
         if stage.shape != (batch, layout.num_views, 2, 3):
             raise ValueError(f"image warps have shape {list(stage.shape)}, expected {[batch, layout.num_views, 2, 3]} "
                              f"(one per sample and view of layout {layout.name!r})")
-    h, w = layout.view_tokens
     names = [name for name in ("semantic", "depth", "alpha") if name in targets]
     out = {name: torch.zeros_like(targets[name], dtype=torch.float32) for name in names}
     out["valid"] = torch.zeros_like(targets["valid"], dtype=torch.bool)
-    for frame, views in enumerate(layout.frames):
-        for slot, view in enumerate(views):
-            columns = slice(slot * w, (slot + 1) * w)
-            stacked = torch.cat([_channels_first(targets[name][:, frame, :, columns]) for name in names], dim=1)
-            valid = targets["valid"][:, frame, :, columns].bool()
-            values, moved_valid = warp_view_maps(stacked.float(), valid, [stage[:, view] for stage in stages])
-            start = 0
-            for name in names:
-                count = targets[name].shape[-1] if name == "semantic" else 1
-                part = values[:, start : start + count]
-                part = part.permute(0, 2, 3, 1) if name == "semantic" else part[:, 0]
-                out[name][:, frame, :, columns] = torch.where(
-                    moved_valid[..., None] if name == "semantic" else moved_valid, part, 0.0)
-                start += count
-            out["valid"][:, frame, :, columns] = moved_valid
+    for view in range(layout.num_views):
+        frame, columns = layout.view_cells(view)
+        stacked = torch.cat([_channels_first(targets[name][:, frame, :, columns]) for name in names], dim=1)
+        valid = targets["valid"][:, frame, :, columns].bool()
+        values, moved_valid = warp_view_maps(stacked.float(), valid, [stage[:, view] for stage in stages])
+        start = 0
+        for name in names:
+            count = targets[name].shape[-1] if name == "semantic" else 1
+            part = values[:, start : start + count]
+            part = part.permute(0, 2, 3, 1) if name == "semantic" else part[:, 0]
+            out[name][:, frame, :, columns] = torch.where(
+                moved_valid[..., None] if name == "semantic" else moved_valid, part, 0.0)
+            start += count
+        out["valid"][:, frame, :, columns] = moved_valid
     return out
 
 

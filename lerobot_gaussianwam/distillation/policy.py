@@ -85,6 +85,11 @@ class GaussianDistillationPolicy:
         A base that moves its images in training says how here."""
         return batch, None
 
+    @abstractmethod
+    def distill_view_images(self, batch: dict[str, Any]) -> Tensor:  # [B, V, 3, H, W] in [0, 1]
+        """Each view of the layout (its camera order) as the network sees it in training, with
+        the batch's drawn augmentation, in the frame of the dataset's images (the targets')."""
+
     # The core.
 
     def current_observation_tokens(self, tokens: Tensor) -> Tensor:
@@ -111,10 +116,7 @@ class GaussianDistillationPolicy:
         if not self.config.distillation_enabled:
             raise ValueError("distillation is off (every distillation loss is switched off or lambda_g is 0)")
         config = self.config
-        targets = check_targets(batch, config.token_layout.token_grid, config.target_feature_dim, config.target_keys)
-        batch, warps = self.training_image_warps(batch)
-        if warps is not None:  # the images reach the tokens moved: the targets move with them
-            targets = warp_targets(targets, warps, config.token_layout)
+        batch, targets = self.training_targets(batch)
         captured: dict[str, Tensor] = {}
 
         def keep_hidden_tokens(_module, _inputs, output):
@@ -133,6 +135,23 @@ class GaussianDistillationPolicy:
         metrics.update({name: float(value.detach()) for name, value in terms.items()})
         metrics["loss_gaussian"] = float(gaussian_loss.detach())
         return base_loss, gaussian_loss, metrics
+
+    def training_targets(self, batch: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Tensor]]:
+        """The batch with its augmentation drawn, and its targets where the heads will see
+        them: on the token grid of the images as the augmentation moved them."""
+        config = self.config
+        targets = check_targets(batch, config.token_layout.token_grid, config.target_feature_dim, config.target_keys)
+        batch, warps = self.training_image_warps(batch)
+        if warps is not None:  # the images reach the tokens moved: the targets move with them
+            targets = warp_targets(targets, warps, config.token_layout)
+        return batch, targets
+
+    def training_views(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, Tensor]]:
+        """What a training step shows the heads for a preprocessed batch: each view's image
+        [B, V, 3, H, W] in [0, 1] and the targets on the token grid, both as the augmentation
+        drawn now left them (what ``lerobot-gaussianwam-inspect`` pictures)."""
+        batch, targets = self.training_targets(batch)
+        return self.distill_view_images(batch).clamp(0.0, 1.0), targets
 
     def get_optim_params(self):
         params = list(super().get_optim_params())

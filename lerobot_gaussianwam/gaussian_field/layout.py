@@ -60,6 +60,15 @@ class TokenLayout:
         f, h, w = self.token_grid
         return f * h * w
 
+    def view_cells(self, view: int) -> tuple[int, slice]:
+        """Where view ``view``'s tokens sit on the grid: its token frame and its columns there."""
+        for frame, views in enumerate(self.frames):
+            if view in views:
+                width = self.view_tokens[1]
+                slot = views.index(view)
+                return frame, slice(slot * width, (slot + 1) * width)
+        raise ValueError(f"layout {self.name!r} has views 0..{self.num_views - 1}, not {view}")
+
     def compose(self, maps: TargetMaps) -> TargetMaps:
         """Per-view maps [B, V, G, G, ...] -> token maps [B, frames, h, w, ...].
 

@@ -64,13 +64,19 @@ def save_teacher_figure(
             (colors[v], {}),
         ]
         for c, (picture, style) in enumerate(panels):
-            ax = axes[v, c]
-            ax.imshow(picture, interpolation="nearest", **style)
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if v == 0:
-                ax.set_title(columns[c], fontsize=9)
-        axes[v, 0].set_ylabel(names[v], fontsize=9)
+            axes[v, c].imshow(picture, interpolation="nearest", **style)
+    return _save_grid(fig, axes, columns, names, title, path)
+
+
+def _save_grid(fig, axes, columns: list[str], rows: list[str], title: str | None, path: str | Path) -> Path:
+    """Label a figure's grid of pictures (a column per panel, a row per view) and save it."""
+    for ax in axes.flat:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    for c, name in enumerate(columns):
+        axes[0, c].set_title(name, fontsize=9)
+    for v, name in enumerate(rows):
+        axes[v, 0].set_ylabel(name, fontsize=9)
     if title:
         fig.suptitle(title, fontsize=10)
     return save_figure(fig, path)
@@ -91,3 +97,59 @@ def save_figure(fig, path: str | Path) -> Path:
     path = Path(path)
     atomic_write_bytes(path, buffer.getvalue())
     return path
+
+
+def save_target_overlay(
+    path: str | Path,
+    images: np.ndarray,  # [V, H, W, 3] uint8, each view as the policy sees it
+    semantic: Tensor,  # [V, h, w, C] the targets on each view's token cells
+    depth: Tensor,  # [V, h, w]
+    alpha: Tensor,  # [V, h, w]
+    valid: Tensor,  # [V, h, w] bool
+    view_names: list[str] | tuple[str, ...] | None = None,
+    title: str | None = None,
+) -> Path:
+    """image | depth | coverage | valid mask | semantics (PCA), each target drawn over the
+    image on the cells its tokens see (a token's cell spans H / h x W / w pixels): the
+    check that every target sits on the pixel its token sees."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    views, height, width = images.shape[:3]
+    names = list(view_names) if view_names is not None else [f"view {v}" for v in range(views)]
+    depths = depth[valid]
+    vmin, vmax = (depths.min().item(), depths.max().item()) if depths.numel() else (0.0, 1.0)
+    colors = pca_colors(semantic, valid)
+    columns = ["image", "depth", "coverage", "valid mask", "semantics (PCA)"]
+    extent = (0, width, height, 0)  # the token maps stretched over the image's pixels
+    fig, axes = plt.subplots(views, len(columns), figsize=(2.4 * len(columns), 2.5 * views * height / width), squeeze=False)
+    for v in range(views):
+        mask = ~valid[v].numpy()
+        overlays = [
+            None,
+            (np.ma.masked_where(mask, depth[v].numpy()), {"cmap": "viridis", "vmin": vmin, "vmax": vmax}),
+            (alpha[v].numpy(), {"cmap": "magma", "vmin": 0, "vmax": 1}),
+            (np.ma.masked_where(mask, np.ones(mask.shape)), {"cmap": "cool", "vmin": 0, "vmax": 1}),
+            (np.concatenate([colors[v], np.where(mask, 0.0, 1.0)[..., None]], axis=-1), {}),
+        ]
+        for c, overlay in enumerate(overlays):
+            ax = axes[v, c]
+            ax.imshow(images[v], interpolation="nearest")
+            if overlay is not None:
+                picture, style = overlay
+                ax.imshow(picture, interpolation="nearest", extent=extent, alpha=0.6, **style)
+            ax.set_xlim(0, width)
+            ax.set_ylim(height, 0)
+    return _save_grid(fig, axes, columns, names, title, path)
+
+
+def view_targets(targets: dict[str, Tensor], layout, sample: int) -> dict[str, Tensor]:
+    """One sample's targets on the token grid [frames, h, w, ...] -> per view [V, h, w, ...]."""
+    out = {}
+    for name in ("semantic", "depth", "alpha", "valid"):
+        cells = [layout.view_cells(v) for v in range(layout.num_views)]
+        out[name] = torch.stack([targets[name][sample, frame, :, columns] for frame, columns in cells]).float()
+    out["valid"] = out["valid"].bool()
+    return out

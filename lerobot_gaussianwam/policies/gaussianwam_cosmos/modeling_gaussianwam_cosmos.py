@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import torch
 from torch import Tensor, nn
 
 from ...image_frame import CAMERA, CHANNELS_LAST
@@ -56,6 +57,11 @@ class GaussianWamCosmosPolicy(GaussianDistillationPolicy, CosmosPolicy):
             stages = [flips, *stages, flips]
         views = self.config.token_layout.num_views
         return batch, [stage[:, None].expand(-1, views, 2, 3) for stage in stages]
+
+    def distill_view_images(self, batch: dict[str, Any]) -> Tensor:  # [B, 2, 3, S, S] in [0, 1]
+        images = self.camera_images(batch, step=None, training=self.training)  # latent frame -> [B, 3, S, S] in [-1, 1]
+        views = torch.stack([images[latent_layout.WRIST], images[latent_layout.AGENTVIEW]], dim=1)
+        return self.config.input_flips.apply(views).add(1.0).div(2.0)  # back to the dataset's images' frame
 
     def current_observation_tokens(self, tokens: Tensor) -> Tensor:  # [B, S, D] -> [B, 2, h, w, D]
         """The DiT sees each view flipped by ``input_flips`` (mirrored with ``flip_images``); its

@@ -6,11 +6,13 @@ from __future__ import annotations
 import contextlib
 from typing import Any
 
+import torch
 from torch import Tensor, nn
 
 from lerobot.policies.fastwam.modeling_fastwam import FastWAMPolicy
 
 from ...distillation.policy import GaussianDistillationPolicy
+from ...lerobot_internals import fastwam_training_video
 from ..tiny_wan import tiny_wan_components
 from .configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
 
@@ -38,6 +40,12 @@ class GaussianWamFastWamPolicy(GaussianDistillationPolicy, FastWAMPolicy):
 
     def current_observation_start(self) -> int:
         return 0  # the first latent frame is the clean current observation
+
+    def distill_view_images(self, batch: dict[str, Any]) -> Tensor:  # [B, V, 3, H, W / V] in [0, 1]
+        """The current frame of the video FastWAM builds from the cameras (sorted, side by side,
+        as the layout has them; the dataset's images untransformed), cut back into its views."""
+        video = fastwam_training_video(batch, self.config)  # [B, 3, T, H, W]
+        return torch.stack(video[:, :, 0].chunk(self.config.token_layout.num_views, dim=-1), dim=1)
 
     def _build_core_model(self, config: GaussianWamFastWamConfig):
         builder = tiny_wan_components() if config.preset == "tiny" else contextlib.nullcontext()
