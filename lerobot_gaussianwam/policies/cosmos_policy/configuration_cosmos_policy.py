@@ -86,7 +86,14 @@ class CosmosConfig(PreTrainedConfig):
             targets with the crop and the rotation.
         value_gamma: discount of the value target: the return of the frame at t + chunk_size
             (clamped to the episode's last frame) for a reward of 1 at the episode's end,
-            rescaled to [-1, 1]. Every episode is taken as a success (demonstrations).
+            rescaled to [-1, 1], for a demonstration or a successful rollout; -1 throughout a
+            failed rollout (``rollouts``: a dataset's ``episode.rollout`` and ``episode.success``).
+        demonstration_sampling_prob, success_rollout_sampling_prob: the recipe's mix (0.5 and
+            0.5: half demonstrations, half rollouts, half of those successes), met in
+            expectation by weighting each kind's loss (the frames are sampled uniformly).
+        rollout_world_model_prob: a rollout sample is a world-model sample (the action chunk
+            clean, the future generated) with this probability, else a value sample
+            (everything but the value clean); demonstrations generate action, future and value.
         loss_scale: factor of the weighted x0 loss (10, as the original).
         sigma_max, sigma_min: the sampler's Karras grid; ``num_inference_steps`` network
             evaluations (the last a clean denoise at ``sigma_min``).
@@ -119,6 +126,9 @@ class CosmosConfig(PreTrainedConfig):
     crop_area: float = 0.9
     rotation_degrees: float = 5.0
     value_gamma: float = 0.99
+    demonstration_sampling_prob: float = 0.5
+    success_rollout_sampling_prob: float = 0.5
+    rollout_world_model_prob: float = 0.5
     loss_scale: float = 10.0
     sigma_max: float = 80.0
     sigma_min: float = 4.0
@@ -167,6 +177,8 @@ class CosmosConfig(PreTrainedConfig):
         check_number("crop_area", self.crop_area, low=0, high=1, low_open=True)
         check_number("rotation_degrees", self.rotation_degrees, low=0, high=180)
         check_number("value_gamma", self.value_gamma, low=0, high=1)
+        for name in ("demonstration_sampling_prob", "success_rollout_sampling_prob", "rollout_world_model_prob"):
+            check_number(name, getattr(self, name), low=0, high=1)
         check_number("loss_scale", self.loss_scale, low=0, low_open=True)
         check_number("sigma_min", self.sigma_min, low=0, low_open=True)
         check_number("sigma_max", self.sigma_max, low=self.sigma_min, low_open=True)

@@ -34,6 +34,7 @@ from .images import (
     jpeg_roundtrip,
     resize_square,
 )
+from .rollouts import DEMONSTRATION, SAMPLE_KIND_KEY, SAMPLE_WEIGHT_KEY
 from .rectified_flow import SigmaDistribution, karras_sigmas, loss_weight, multistep_sample, preconditioning
 
 
@@ -179,8 +180,7 @@ class CosmosPolicy(PreTrainedPolicy):
         def per_frame(c: Tensor) -> Tensor:
             return c[:, None, :, None, None].to(x_sigma)
 
-        condition_mask = torch.zeros(batch, 1, frames, height, width, device=x_sigma.device, dtype=dtype)
-        condition_mask[:, :, : L.NUM_CONDITION_FRAMES] = 1.0
+        condition_mask = (sigma == 0).to(dtype)[:, None, :, None, None].expand(batch, 1, frames, height, width)
         padding_mask = torch.zeros(1, 1, height, width, device=x_sigma.device, dtype=dtype)
         output = self.transformer(
             hidden_states=(per_frame(pre.c_in) * x_sigma).to(dtype),
@@ -193,10 +193,23 @@ class CosmosPolicy(PreTrainedPolicy):
         )[0]
         return per_frame(pre.c_skip) * x_sigma + per_frame(pre.c_out) * output.to(x_sigma.dtype)
 
-    def condition_sigma(self, sigma: Tensor, frames: int) -> Tensor:  # [B] -> [B, T]
-        per_frame = sigma[:, None].expand(-1, frames).clone()
-        per_frame[:, : L.NUM_CONDITION_FRAMES] = 0.0
-        return per_frame
+    def clean_frames(self, batch: dict[str, Any], batch_size: int) -> Tensor:  # [B, T] bool
+        """The frames each training sample keeps clean: the conditioning frames for a
+        demonstration; for a rollout also the action chunk (a world-model sample) or every
+        frame but the value (a value sample), drawn with ``rollout_world_model_prob``."""
+        clean = torch.zeros(batch_size, L.NUM_LATENT_FRAMES, dtype=torch.bool)
+        clean[:, : L.NUM_CONDITION_FRAMES] = True
+        kinds = batch.get(SAMPLE_KIND_KEY)
+        if kinds is None or not bool((kinds.cpu() != DEMONSTRATION).any()):
+            return clean  # no draw: a demonstration-only run keeps its random stream
+        rollout = kinds.cpu() != DEMONSTRATION
+        world_model = rollout & (torch.rand(batch_size) < self.config.rollout_world_model_prob)
+        clean[world_model, L.ACTION] = True
+        clean[rollout & ~world_model, : L.VALUE] = True
+        return clean
+
+    def condition_sigma(self, sigma: Tensor, clean: Tensor) -> Tensor:  # [B], [B, T] bool -> [B, T]
+        return torch.where(clean.to(sigma.device), 0.0, sigma[:, None].expand(clean.shape))
 
     # Training.
 
@@ -221,15 +234,18 @@ class CosmosPolicy(PreTrainedPolicy):
 
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
         x0 = self.clean_latents(batch)
-        batch_size, _, frames = x0.shape[:3]
+        batch_size = x0.shape[0]
         text = self.text_embeddings(batch, batch_size)
         sigma = self.sigma_distribution.sample(batch_size).to(x0.device)
-        per_frame_sigma = self.condition_sigma(sigma, frames)
+        per_frame_sigma = self.condition_sigma(sigma, self.clean_frames(batch, batch_size))
         x_sigma = x0 + per_frame_sigma[:, None, :, None, None] * torch.randn_like(x0)
         x0_hat = self.denoise(x_sigma, per_frame_sigma, text)
         frame_error = ((x0_hat - x0) ** 2).mean(dim=(1, 3, 4))  # [B, T], exactly 0 on the conditioning frames
-        # The mean over all frames, conditioning ones included, as the original takes it.
-        loss = self.config.loss_scale * (loss_weight(sigma) * frame_error.mean(dim=1)).mean()
+        # The mean over all frames, conditioning ones included, as the original takes it;
+        # each sample weighted for the recipe's mix of demonstrations and rollouts.
+        weight = batch.get(SAMPLE_WEIGHT_KEY)
+        weight = torch.ones(batch_size, device=x0.device) if weight is None else weight.to(x0.device).float()
+        loss = self.config.loss_scale * (weight * loss_weight(sigma) * frame_error.mean(dim=1)).mean()
         metrics = {
             "loss_action": float(frame_error[:, L.ACTION].mean().detach()),
             "loss_future_proprio": float(frame_error[:, L.FUTURE_PROPRIO].mean().detach()),

@@ -1,7 +1,8 @@
 """Processors of Cosmos Policy: lerobot's default steps (images untouched, proprio and
 actions min-max scaled to [-1, 1]), plus
 
-- ``cosmos_value``: the value target of each training frame, from its episode's end;
+- ``cosmos_value``: the value target of each training frame, from its episode's end
+  (-1 throughout a failed rollout), with the frame's kind and loss weight (``rollouts``);
 - ``cosmos_libero_proprio``: lerobot's 8-D LIBERO state -> the 9-D proprio the
   released checkpoint was trained on (``proprio_format="libero_released"``).
 """
@@ -27,6 +28,15 @@ from torch import Tensor
 from ...lerobot_internals import runtime_dataset_meta
 from .configuration_cosmos_policy import RELEASED_PROPRIO_DIM, CosmosConfig
 from .latent_layout import VALUE_KEY
+from .rollouts import (
+    FAILURE_ROLLOUT,
+    KINDS,
+    SAMPLE_KIND_KEY,
+    SAMPLE_WEIGHT_KEY,
+    episode_kinds,
+    kind_frames,
+    kind_weights,
+)
 
 
 def value_targets(
@@ -48,13 +58,16 @@ def value_targets(
 @ProcessorStepRegistry.register(name="cosmos_value")
 @dataclass
 class CosmosValueStep(ProcessorStep):
-    """Adds ``value_target`` to a training transition that has ``index`` and
-    ``episode_index`` (an environment observation passes through). The episode ends
-    are its state, saved with the preprocessor, so a resumed run needs no dataset meta."""
+    """Adds ``value_target``, ``sample_kind`` and ``sample_weight`` to a training transition
+    that has ``index`` and ``episode_index`` (an environment observation passes through).
+    The episode ends and kinds and the kinds' weights are its state, saved with the
+    preprocessor, so a resumed run needs no dataset meta."""
 
     offset: int = 16
     gamma: float = 0.99
     episode_ends: Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.long))
+    episode_kinds: Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.long))  # [E], one of KINDS
+    kind_weights: Tensor = field(default_factory=lambda: torch.ones(len(KINDS)))  # [3]
 
     def __call__(self, transition):
         data = transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}
@@ -63,10 +76,13 @@ class CosmosValueStep(ProcessorStep):
         if len(self.episode_ends) == 0:
             raise ValueError("the cosmos_value step knows no episodes: make the processors with the dataset's metadata")
         index = torch.as_tensor(data["index"]).reshape(-1)
-        episode = torch.as_tensor(data["episode_index"]).reshape(-1)
+        episode = torch.as_tensor(data["episode_index"]).reshape(-1).long()
+        value = value_targets(index, episode, self.episode_ends, self.offset, self.gamma)
+        kinds = self.episode_kinds.to(episode.device)[episode] if len(self.episode_kinds) else torch.zeros_like(episode)
+        value = torch.where(kinds == FAILURE_ROLLOUT, -1.0, value)  # a failure's reward is 0: its return is 0 throughout
         transition = dict(transition)
         transition[TransitionKey.COMPLEMENTARY_DATA] = {
-            **data, VALUE_KEY: value_targets(index, episode, self.episode_ends, self.offset, self.gamma)
+            **data, VALUE_KEY: value, SAMPLE_KIND_KEY: kinds, SAMPLE_WEIGHT_KEY: self.kind_weights.to(value.device)[kinds],
         }
         return transition
 
@@ -74,10 +90,13 @@ class CosmosValueStep(ProcessorStep):
         return {"offset": self.offset, "gamma": self.gamma}
 
     def state_dict(self) -> dict[str, Tensor]:
-        return {"episode_ends": self.episode_ends}
+        return {"episode_ends": self.episode_ends, "episode_kinds": self.episode_kinds, "kind_weights": self.kind_weights}
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
         self.episode_ends = state["episode_ends"].long()
+        # A preprocessor saved before the kinds existed trained on demonstrations only.
+        self.episode_kinds = state.get("episode_kinds", torch.zeros(len(self.episode_ends), dtype=torch.long)).long()
+        self.kind_weights = state.get("kind_weights", torch.ones(len(KINDS))).float()
 
     def transform_features(self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]):
         return features
@@ -138,5 +157,8 @@ def make_cosmos_policy_pre_post_processors(
     dataset_meta = runtime_dataset_meta(config)
     if dataset_meta is not None:
         value_step.episode_ends = episode_ends(dataset_meta)
+        value_step.episode_kinds = episode_kinds(dataset_meta)
+        value_step.kind_weights = kind_weights(kind_frames(dataset_meta, value_step.episode_kinds),
+                                               config.demonstration_sampling_prob, config.success_rollout_sampling_prob)
     input_steps += [value_step, steps.to_device, steps.normalize]
     return make_policy_processor_pipelines(input_steps=input_steps, output_steps=[steps.unnormalize, steps.to_cpu])
