@@ -66,6 +66,30 @@ def test_inspect_pictures_the_augmented_views_of_cosmos_g_with_their_targets(dat
     assert width > 1000 and height > 400  # two views (wrist, agentview) of five panels
 
 
+def test_rollouts_of_the_trained_policy_are_recorded_with_its_actions_and_their_success_flags(trained, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies import make_pre_post_processors
+
+    from lerobot_gaussianwam.policies.gaussianwam_cosmos.modeling_gaussianwam_cosmos import GaussianWamCosmosPolicy
+
+    checkpoint, output = checkpoint_of(trained), tmp_path / "rollouts"
+    run_cli([str(BIN / "lerobot-gaussianwam-record"), "--env.task=libero_object", "--env.task_ids=[0]", "--num_episodes=1",
+             "--episode_length=3", "--image_size=64", "--controller=policy", f"--policy.path={checkpoint}",
+             "--policy.device=cpu", "--sim_channels=false", f"--output_dir={output}"], cwd=tmp_path)
+    dataset = LeRobotDataset("local/libero", root=output)
+    assert dataset.meta.total_frames == 3
+    frame = dataset[0]
+    assert (frame["episode.rollout"].item(), frame["episode.success"].item()) == (1.0, 0.0)  # 3 steps: a failure
+    # the stored action is the policy's own on the stored observation (the first of its chunk)
+    policy = GaussianWamCosmosPolicy.from_pretrained(checkpoint).eval()
+    preprocessor, postprocessor = make_pre_post_processors(policy.config, pretrained_path=checkpoint)
+    observation = {key: frame[key][None] for key in ("observation.images.image", "observation.images.image2",
+                                                      "observation.state")} | {"task": [frame["task"]]}
+    with torch.inference_mode():
+        action = postprocessor(policy.select_action(preprocessor(observation)))
+    torch.testing.assert_close(action[0], frame["action"], rtol=1e-4, atol=1e-4)
+
+
 def test_lerobot_train_logs_the_distillation_losses_and_saves_a_checkpoint(trained):
     _, log = trained
     for name in ("loss_sem:", "loss_depth:", "loss_alpha:", "loss_action:", "loss_value:", "step:2 "):

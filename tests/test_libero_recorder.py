@@ -145,7 +145,9 @@ def test_scripted_controller_reaches_the_object_and_closes_on_it():
 def test_recorder_refuses_unknown_tasks_and_controllers(tmp_path, capsys):
     from lerobot_gaussianwam.sim.libero_recorder import main
 
-    for argv, message in ((["--controller=teleop"], "--controller must be scripted or explore, got 'teleop'"),
+    for argv, message in ((["--controller=teleop"], "--controller must be one of scripted, explore, policy, got 'teleop'"),
+                          (["--controller=policy"], "--controller=policy drives the episodes with --policy.path=CHECKPOINT, "
+                                                    "and only it does"),
                           (["--env.task_ids=[99]"], "libero_object has tasks 0..9, not [99]")):
         with pytest.raises(SystemExit) as exit_info:
             main([*argv, f"--output_dir={tmp_path / 'x'}"])

@@ -14,6 +14,11 @@ demonstrations are not reachable offline, so the actions come from one of two so
   pick-and-place episodes (5 of 6 tried); an episode ends early when the task succeeds.
 - ``explore``: smooth random end-effector deltas (each axis a sum of two sines with
   per-episode frequencies and phases, drifting down) and the gripper closing halfway.
+- ``policy``: the actions of a trained policy (``--policy.path=CHECKPOINT``, any lerobot
+  policy type), driven as lerobot-eval drives it (lerobot's observation conversion, the
+  LIBERO env processors, the policy's own processors). Its episodes are rollouts: the
+  dataset gets the per-episode ``episode.rollout`` and ``episode.success`` columns
+  (``policies.cosmos_policy.rollouts``) that Cosmos Policy's recipe trains on.
 
 Stored as lerobot's LIBERO env gives observations to a policy after its
 ``LiberoProcessorStep``: ``observation.images.image`` (agentview) and
@@ -37,22 +42,26 @@ perturbed scene. ``--sim_channels=false`` skips the simulator channels (faster).
 from __future__ import annotations
 
 import contextlib
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import draccus
 import numpy as np
 import torch
+from lerobot.configs import PreTrainedConfig, parser
 
 from ..commands import reported_user_errors
 from ..envs.robosuite_internals import mujoco_data, mujoco_model
 from ..config_errors import check_number
 from ..files import atomic_directory
 from ..lerobot_internals import libero_suite, libero_task_env, quat_to_axis_angle
+from ..policies.cosmos_policy.rollouts import episode_flag_features, episode_flags
 from ..sim_channels import write_sim_episode
 from . import DATASET_KIND
 from .mujoco_cameras import CameraRenderer
 
+CONTROLLERS = ("scripted", "explore", "policy")
 CAMERAS = {"agentview": "observation.images.image", "robot0_eye_in_hand": "observation.images.image2"}
 RAW_KEYS = {"agentview": "image", "robot0_eye_in_hand": "image2"}  # lerobot's names in observation["pixels"]
 IMAGE_FLIP = "horizontal"
@@ -73,7 +82,8 @@ class LiberoRecordConfig:
     repo_id: str = "local/libero"
     image_size: int = 128
     seed: int = 0
-    controller: str = "scripted"  # scripted | explore
+    controller: str = "scripted"  # scripted | explore | policy
+    policy: PreTrainedConfig | None = None  # with --controller=policy: --policy.path=CHECKPOINT
     first_init_state: int = 0  # episode e starts from LIBERO's init state first_init_state + e
     perturbation: str | None = None  # a LIBERO-Plus dimension of --env.type=libero_perturbed
     level: int = 3  # its severity, 1..5 (with --perturbation)
@@ -83,8 +93,8 @@ class LiberoRecordConfig:
     def __post_init__(self) -> None:
         from ..envs.perturbations import MAX_LEVEL, PERTURBATIONS
 
-        if self.controller not in ("scripted", "explore"):
-            raise ValueError(f"--controller must be scripted or explore, got {self.controller!r}")
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"--controller must be one of {', '.join(CONTROLLERS)}, got {self.controller!r}")
         if self.perturbation is not None and self.perturbation not in PERTURBATIONS:
             raise ValueError(f"--perturbation={self.perturbation!r} is not one of {sorted(PERTURBATIONS)}")
         if self.perturbation is not None and not 1 <= self.level <= MAX_LEVEL:
@@ -132,7 +142,8 @@ class GraspScript:
         name, _, gripper = self.PHASES[index]
         return name, gripper
 
-    def __call__(self, t: int, eef_pos: np.ndarray) -> np.ndarray:
+    def __call__(self, t: int, obs: dict) -> np.ndarray:
+        eef_pos = np.asarray(obs["robot_state"]["eef"]["pos"])
         positions = self.problem.sim.data.body_xpos
         grasp = positions[self.grasp_body] + self.jitter * np.array([1, 1, 0])
         name, gripper = self.phase(t)
@@ -148,6 +159,46 @@ class GraspScript:
         return np.concatenate([delta, np.zeros(3), [gripper]]).astype(np.float32)
 
 
+class PolicyActions:
+    """A trained policy's actions in one LIBERO env, as lerobot-eval computes them: the env's
+    observation through lerobot's ``preprocess_observation``, the env's processors (LIBERO's
+    turn of the images and its 8-D state) and the policy's own, ``select_action``, back out."""
+
+    def __init__(self, policy_config: PreTrainedConfig, suite_name: str) -> None:
+        from lerobot.envs.configs import LiberoEnv as LiberoEnvConfig
+        from lerobot.envs.factory import make_env_pre_post_processors
+        from lerobot.policies import make_policy, make_pre_post_processors
+
+        env_config = LiberoEnvConfig(task=suite_name)
+        self.policy = make_policy(policy_config, env_cfg=env_config).eval()
+        device = {"device_processor": {"device": policy_config.device}}
+        self.preprocessor, self.postprocessor = make_pre_post_processors(
+            policy_config, pretrained_path=policy_config.pretrained_path, preprocessor_overrides=device)
+        self.env_preprocessor, self.env_postprocessor = make_env_pre_post_processors(env_config, policy_config)
+        self.task = ""
+
+    def start(self, task: str) -> None:
+        self.policy.reset()
+        self.task = task
+
+    def __call__(self, t: int, obs: dict) -> np.ndarray:  # [7]
+        from lerobot.envs.utils import preprocess_observation
+        from lerobot.utils.constants import ACTION
+
+        observation = preprocess_observation(_with_batch_dim(obs)) | {"task": [self.task]}
+        observation = self.preprocessor(self.env_preprocessor(observation))
+        with torch.inference_mode():
+            action = self.postprocessor(self.policy.select_action(observation))
+        action = self.env_postprocessor({ACTION: action})[ACTION]
+        return action[0].to("cpu").numpy().astype(np.float32)
+
+
+def _with_batch_dim(obs):  # a single env's observation as a vector env of one gives it
+    if isinstance(obs, dict):
+        return {key: _with_batch_dim(value) for key, value in obs.items()}
+    return np.asarray(obs)[None]
+
+
 def policy_state(robot_state: dict) -> np.ndarray:
     """The 8-D observation.state that lerobot's LiberoProcessorStep builds."""
     quat = torch.as_tensor(np.asarray(robot_state["eef"]["quat"]), dtype=torch.float32)[None]
@@ -160,14 +211,15 @@ def policy_image(raw: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(raw[::-1, ::-1])
 
 
-def dataset_features(image_size: int) -> dict:
+def dataset_features(image_size: int, rollouts: bool = False) -> dict:
+    """lerobot's LIBERO features; for rollouts of a policy, with the per-episode flags."""
     features = {
         key: {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
         for key in CAMERAS.values()
     }
     features["observation.state"] = {"dtype": "float32", "shape": (8,), "names": None}
     features["action"] = {"dtype": "float32", "shape": (7,), "names": None}
-    return features
+    return features | (episode_flag_features() if rollouts else {})
 
 
 def geom_bodies(model) -> list[str]:
@@ -192,22 +244,26 @@ def make_env(suite, task_id: int, config: LiberoRecordConfig):
 
 
 def record_episode(env, obs: dict, controller, dataset, task: str, config: LiberoRecordConfig) -> list:
-    """Step one episode with the controller, adding its frames; the rendered simulator
-    channels of each frame (empty with ``sim_channels`` off)."""
+    """Step one episode with the controller, adding its frames (for a policy's rollout with
+    its success flags, once it is known); the rendered simulator channels of each frame
+    (empty with ``sim_channels`` off)."""
     sim = libero_task_env(env.unwrapped).sim
     size = config.image_size
-    views = []
+    views, frames, success = [], [], False
     with CameraRenderer(mujoco_model(sim), size, size) if config.sim_channels else contextlib.nullcontext() as renderer:
         for t in range(config.episode_length):
-            action = controller(t, np.asarray(obs["robot_state"]["eef"]["pos"]))
+            action = controller(t, obs)
             if renderer is not None:
                 views.append(renderer.render(mujoco_data(sim), list(CAMERAS)))
             frame = {key: policy_image(obs["pixels"][RAW_KEYS[cam]]) for cam, key in CAMERAS.items()}
-            frame |= {"observation.state": policy_state(obs["robot_state"]), "action": action, "task": task}
-            dataset.add_frame(frame)
-            obs, _, terminated, _, _ = env.step(action)
+            frames.append(frame | {"observation.state": policy_state(obs["robot_state"]), "action": action, "task": task})
+            obs, _, terminated, _, info = env.step(action)
+            success = bool(info.get("is_success", False))
             if terminated:
                 break
+    flags = episode_flags(rollout=True, success=success) if config.controller == "policy" else {}
+    for frame in frames:
+        dataset.add_frame(frame | flags)
     return views
 
 
@@ -217,6 +273,8 @@ def record_libero_dataset(config: LiberoRecordConfig):
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from .. import envs  # noqa: F401  (LIBERO offline set-up)
 
+    if (config.controller == "policy") != (config.policy is not None):
+        raise ValueError("--controller=policy drives the episodes with --policy.path=CHECKPOINT, and only it does")
     suite = libero_suite(config.env.task)
     task_ids = config.env.task_ids or [0]
     unknown = [t for t in task_ids if not 0 <= t < len(suite.tasks)]
@@ -233,8 +291,9 @@ def _record(root: Path, suite, task_ids: list[int], config: LiberoRecordConfig) 
     root.rmdir()  # LeRobotDataset.create makes the dataset's root itself
     dataset = LeRobotDataset.create(
         repo_id=config.repo_id, fps=20, root=root, robot_type="panda", use_videos=False,
-        features=dataset_features(config.image_size),
+        features=dataset_features(config.image_size, rollouts=config.controller == "policy"),
     )
+    policy = PolicyActions(config.policy, config.env.task) if config.controller == "policy" else None
     libero_envs = {}
     try:
         for episode in range(config.num_episodes):
@@ -249,6 +308,9 @@ def _record(root: Path, suite, task_ids: list[int], config: LiberoRecordConfig) 
             task = env.get_wrapper_attr("task_description")  # the language dimension's paraphrase
             if config.controller == "scripted":
                 controller = GraspScript(libero, config.episode_length, config.seed + init_state)
+            elif config.controller == "policy":
+                policy.start(task)
+                controller = policy
             else:
                 explore = exploratory_actions(config.episode_length, config.seed + init_state)
                 controller = lambda t, _: explore[t]  # noqa: E731
@@ -264,9 +326,20 @@ def _record(root: Path, suite, task_ids: list[int], config: LiberoRecordConfig) 
     dataset.finalize()
 
 
+def parse_cli(args: list[str]) -> LiberoRecordConfig:
+    """The recorder's config; ``--policy.path=CHECKPOINT`` (with any ``--policy.*`` overrides)
+    reads the policy's config from a checkpoint, as lerobot-eval does."""
+    policy_path = parser.get_path_arg("policy", args)
+    config = draccus.parse(LiberoRecordConfig, args=parser.filter_path_args(["policy"], args))
+    if policy_path:
+        config.policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=parser.get_cli_overrides("policy", args))
+        config.policy.pretrained_path = Path(policy_path)
+    return config
+
+
 def main(argv: list[str] | None = None) -> None:
     with reported_user_errors("lerobot-gaussianwam-record"):
-        config = draccus.parse(LiberoRecordConfig, args=argv)
+        config = parse_cli(sys.argv[1:] if argv is None else argv)
         dataset = record_libero_dataset(config)
     print(f"recorded {dataset.total_episodes} episodes, {dataset.total_frames} frames to {config.output_dir}")
 
