@@ -74,9 +74,10 @@ def test_demo_refuses_unknown_stages(capsys):
 
 def test_every_command_line_is_installed_and_runs_its_main():
     scripts = {e.name: e for e in importlib.metadata.entry_points(group="console_scripts") if e.name.startswith("lerobot-gaussianwam")}
-    assert sorted(scripts) == ["lerobot-gaussianwam-cosmos-convert", "lerobot-gaussianwam-cosmos-embed",
-                               "lerobot-gaussianwam-demo", "lerobot-gaussianwam-export", "lerobot-gaussianwam-precompute",
-                               "lerobot-gaussianwam-record", "lerobot-gaussianwam-tabletop"]
+    assert sorted(scripts) == ["lerobot-gaussianwam-cosmos-convert", "lerobot-gaussianwam-cosmos-data",
+                               "lerobot-gaussianwam-cosmos-embed", "lerobot-gaussianwam-demo", "lerobot-gaussianwam-export",
+                               "lerobot-gaussianwam-inspect", "lerobot-gaussianwam-precompute", "lerobot-gaussianwam-record",
+                               "lerobot-gaussianwam-tabletop"]
     for name, entry in scripts.items():
         main = entry.load()
         assert main.__name__ == "main" and (Path(sys.executable).parent / name).is_file(), name
