@@ -66,9 +66,13 @@ def test_inspect_pictures_the_augmented_views_of_cosmos_g_with_their_targets(dat
     assert width > 1000 and height > 400  # two views (wrist, agentview) of five panels
 
 
-def test_rollouts_of_the_trained_policy_are_recorded_with_its_actions_and_their_success_flags(trained, tmp_path):
+def test_rollouts_of_the_trained_policy_are_recorded_with_its_actions_and_their_success_flags(trained, dataset_root,
+                                                                                             tmp_path):
+    from lerobot.datasets.dataset_tools import merge_datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies import make_pre_post_processors
+
+    from lerobot_gaussianwam.policies.cosmos_policy.rollouts import FAILURE_ROLLOUT, episode_kinds
 
     from lerobot_gaussianwam.policies.gaussianwam_cosmos.modeling_gaussianwam_cosmos import GaussianWamCosmosPolicy
 
@@ -88,6 +92,12 @@ def test_rollouts_of_the_trained_policy_are_recorded_with_its_actions_and_their_
     with torch.inference_mode():
         action = postprocessor(policy.select_action(preprocessor(observation)))
     torch.testing.assert_close(action[0], frame["action"], rtol=1e-4, atol=1e-4)
+    # the scripted recording and the rollouts merge with lerobot's own tool into the one dataset the recipe reads
+    demonstrations = LeRobotDataset("local/libero", root=dataset_root)
+    merged = merge_datasets([demonstrations, dataset], "local/mix", output_dir=tmp_path / "mix")
+    assert merged.meta.total_frames == demonstrations.meta.total_frames + 3
+    kinds = episode_kinds(merged.meta)
+    assert kinds.tolist() == [*episode_kinds(demonstrations.meta).tolist(), FAILURE_ROLLOUT]
 
 
 def test_lerobot_train_logs_the_distillation_losses_and_saves_a_checkpoint(trained):

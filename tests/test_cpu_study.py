@@ -16,7 +16,8 @@ STUDY = [sys.executable, str(ROOT / "eval" / "cpu_study.py")]
 SMALL = ["--task_ids=[0]", "--train_episodes=2", "--heldout_episodes=1", "--heldout_first_init_state=10",
          "--episode_length=24", "--dimensions=[noise]", "--levels=[5]", "--arms=[fastwam,gaussianwam]", "--seeds=[0]",
          "--steps=2", "--batch_size=2", "--tsne_tokens=60", "--probe_train_stride=2", "--open_loop_stride=8",
-         "--closed_loop_dimensions=[clean]", "--closed_loop_episode_length=4"]
+         "--closed_loop_dimensions=[clean]", "--closed_loop_episode_length=4", "--closed_loop_task_ids=[0]",
+         "--fit_steps=5", "--image_size=64"]
 
 
 @pytest.fixture(scope="module")

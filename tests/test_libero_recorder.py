@@ -130,7 +130,7 @@ def test_scripted_controller_reaches_the_object_and_closes_on_it():
         start = np.linalg.norm(obs["robot_state"]["eef"]["pos"][:2] - problem.sim.data.body_xpos[script.grasp_body][:2])
         grippers = []
         for t in range(int(script.phase_ends[1])):  # above, then down
-            action = script(t, np.asarray(obs["robot_state"]["eef"]["pos"]))
+            action = script(t, obs)
             grippers.append(action[-1])
             obs, *_ = env.step(action)
         eef = obs["robot_state"]["eef"]["pos"]

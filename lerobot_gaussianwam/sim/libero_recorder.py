@@ -16,9 +16,12 @@ demonstrations are not reachable offline, so the actions come from one of two so
   per-episode frequencies and phases, drifting down) and the gripper closing halfway.
 - ``policy``: the actions of a trained policy (``--policy.path=CHECKPOINT``, any lerobot
   policy type), driven as lerobot-eval drives it (lerobot's observation conversion, the
-  LIBERO env processors, the policy's own processors). Its episodes are rollouts: the
-  dataset gets the per-episode ``episode.rollout`` and ``episode.success`` columns
-  (``policies.cosmos_policy.rollouts``) that Cosmos Policy's recipe trains on.
+  LIBERO env processors, the policy's own processors). Its episodes are rollouts.
+
+Every recording carries the per-episode ``episode.rollout`` (1 for a policy's episodes) and
+``episode.success`` columns (``policies.cosmos_policy.rollouts``) that Cosmos Policy's recipe
+reads, so that recordings of demonstrations and of rollouts merge into one dataset
+(``lerobot-edit-dataset --operation.type=merge``).
 
 Stored as lerobot's LIBERO env gives observations to a policy after its
 ``LiberoProcessorStep``: ``observation.images.image`` (agentview) and
@@ -211,15 +214,15 @@ def policy_image(raw: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(raw[::-1, ::-1])
 
 
-def dataset_features(image_size: int, rollouts: bool = False) -> dict:
-    """lerobot's LIBERO features; for rollouts of a policy, with the per-episode flags."""
+def dataset_features(image_size: int) -> dict:
+    """lerobot's LIBERO features and the per-episode rollout and success flags."""
     features = {
         key: {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
         for key in CAMERAS.values()
     }
     features["observation.state"] = {"dtype": "float32", "shape": (8,), "names": None}
     features["action"] = {"dtype": "float32", "shape": (7,), "names": None}
-    return features | (episode_flag_features() if rollouts else {})
+    return features | episode_flag_features()
 
 
 def geom_bodies(model) -> list[str]:
@@ -261,7 +264,7 @@ def record_episode(env, obs: dict, controller, dataset, task: str, config: Liber
             success = bool(info.get("is_success", False))
             if terminated:
                 break
-    flags = episode_flags(rollout=True, success=success) if config.controller == "policy" else {}
+    flags = episode_flags(rollout=config.controller == "policy", success=success)
     for frame in frames:
         dataset.add_frame(frame | flags)
     return views
@@ -291,7 +294,7 @@ def _record(root: Path, suite, task_ids: list[int], config: LiberoRecordConfig) 
     root.rmdir()  # LeRobotDataset.create makes the dataset's root itself
     dataset = LeRobotDataset.create(
         repo_id=config.repo_id, fps=20, root=root, robot_type="panda", use_videos=False,
-        features=dataset_features(config.image_size, rollouts=config.controller == "policy"),
+        features=dataset_features(config.image_size),
     )
     policy = PolicyActions(config.policy, config.env.task) if config.controller == "policy" else None
     libero_envs = {}

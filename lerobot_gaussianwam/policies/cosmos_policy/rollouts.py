@@ -8,7 +8,8 @@ them is all demonstrations):
 - ``episode.rollout``: 1 for a policy rollout, 0 for a demonstration;
 - ``episode.success``: 1 when the episode succeeded, 0 when it failed.
 
-A failed episode's value target is -1 at every frame (its reward is 0). The original draws
+A failed episode, a rollout or a recording that missed its goal, is a failure: its value
+target is -1 at every frame (its reward is 0) and it is sampled as a rollout. The original draws
 half its samples from demonstrations and half from rollouts, half of those successes
 (``demonstration_sampling_prob``, ``success_rollout_sampling_prob``); lerobot-train samples
 frames uniformly, so each kind's loss is weighted by its share in the recipe over its share
@@ -42,8 +43,9 @@ def episode_flags(rollout: bool, success: bool) -> dict:
 
 
 def kinds_of(rollout: Tensor, success: Tensor) -> Tensor:  # [N], [N] -> [N] long, one of KINDS
+    """A failed episode is a failure, rollout or not (a scripted recording can fail too)."""
     rollout, success = rollout.reshape(-1) > 0.5, success.reshape(-1) > 0.5
-    return torch.where(rollout, torch.where(success, SUCCESS_ROLLOUT, FAILURE_ROLLOUT), DEMONSTRATION).long()
+    return torch.where(success, torch.where(rollout, SUCCESS_ROLLOUT, DEMONSTRATION), FAILURE_ROLLOUT).long()
 
 
 def episode_kinds(dataset_meta) -> Tensor:  # [E] long: the kind of each episode index
