@@ -115,8 +115,10 @@ def test_compiled_teacher_gives_the_eager_results(tabletop_inputs):
     config = TeacherConfig(optim=FitOptimConfig(steps=3), compile=True)
     compiled = GaussianTeacher(config)(**tabletop_inputs)
     assert torch.equal(compiled.targets.valid, eager.targets.valid)
+    # Inductor's fused kernels sum in another order, by how much depends on the CPU's vector width,
+    # and three Adam steps carry the rounding: depths of ~2 m agree to ~5e-4 on an AVX-512 machine.
     for name in ("semantic", "depth", "alpha"):
-        torch.testing.assert_close(getattr(compiled.targets, name), getattr(eager.targets, name), atol=1e-4, rtol=0)
+        torch.testing.assert_close(getattr(compiled.targets, name), getattr(eager.targets, name), atol=1e-4, rtol=1e-3)
     torch.testing.assert_close(compiled.history.loss, eager.history.loss, atol=1e-5, rtol=1e-4)
 
 
