@@ -169,7 +169,7 @@ def stage_commands(config: DemoConfig, paths: Paths) -> dict[str, list[list[str]
     }
 
 
-def run_stageinstalled_command(command: list[str], cwd: Path) -> None:
+def run_stage_command(command: list[str], cwd: Path) -> None:
     """Run one command line with its output shown as it comes; a failure stops the demo."""
     print("$ " + shlex.join(command), flush=True)
     env = offline_environment()
@@ -203,7 +203,7 @@ def run_pipeline(config: DemoConfig) -> dict[str, Path]:
             run_teacher_figure(config)
         else:
             for command in commands[stage]:
-                run_stageinstalled_command(command, cwd=paths.root)
+                run_stage_command(command, cwd=paths.root)
         seconds[stage] = time.perf_counter() - start
     outputs = {
         "teacher figure": paths.root / "teacher.png",
