@@ -387,7 +387,7 @@ def _compute_shards(config: PrecomputeConfig, dataset, manifest: CacheManifest, 
                 if config.direct_2d:
                     direct_parts.append(direct)
                 if len(pictures) < config.report_frames:
-                    pictures.append((begin, frames[0] if frames else dataset[begin], result))
+                    pictures.append((begin, frames[0] if frames else dataset[begin], _on_cpu(result)))
                 bar.update(end - begin)
             direct = _cat(direct_parts) if config.direct_2d else None
             try:
@@ -396,6 +396,16 @@ def _compute_shards(config: PrecomputeConfig, dataset, manifest: CacheManifest, 
                 raise ValueError(f"shard {k}: {error}") from None
             write_shard(output, k, {n: t.cpu() for n, t in tensors.items()}, manifest.digest)
     return stats, pictures
+
+
+def _on_cpu(result: TeacherResult) -> TeacherResult:
+    """A batch's result with its maps on the CPU, where the report draws them (the fit may run on a GPU)."""
+    def moved(part):
+        return dataclasses.replace(part, **{f.name: getattr(part, f.name).cpu() for f in dataclasses.fields(part)
+                                            if isinstance(getattr(part, f.name), torch.Tensor)})
+
+    return dataclasses.replace(result, observation=moved(result.observation), rendered=moved(result.rendered),
+                               targets=moved(result.targets))
 
 
 def _uint8_pictures(images: torch.Tensor):  # [V, 3, H, W] in [0, 1] -> [V, H, W, 3] uint8

@@ -28,6 +28,7 @@ from lerobot_gaussianwam.policies.cosmos_policy.rollouts import (
     SAMPLE_KIND_KEY,
     SAMPLE_WEIGHT_KEY,
     SUCCESS_ROLLOUT,
+    UNKNOWN,
     episode_kinds,
     kind_frames,
     kind_weights,
@@ -154,10 +155,14 @@ def test_a_failed_rollouts_value_is_minus_one_throughout_and_each_kind_is_weight
     kinds = episode_kinds(meta)
     assert kinds.tolist() == [DEMONSTRATION, DEMONSTRATION, SUCCESS_ROLLOUT, FAILURE_ROLLOUT]
     counts = kind_frames(meta, kinds)
-    assert counts.tolist() == [38, 20, 20]
+    assert counts.tolist() == [38, 0, 20, 20]
     weights = kind_weights(counts, demonstration_prob=0.5, success_rollout_prob=0.5)
-    torch.testing.assert_close(weights, torch.tensor([0.5 * 78 / 38, 0.25 * 78 / 20, 0.25 * 78 / 20]))
+    torch.testing.assert_close(weights, torch.tensor([0.5 * 78 / 38, 0.5 * 78 / 38, 0.25 * 78 / 20, 0.25 * 78 / 20]))
     step = CosmosValueStep(offset=16, gamma=0.99, episode_ends=episode_ends(meta), episode_kinds=kinds, kind_weights=weights)
+    unread = CosmosValueStep(episode_ends=episode_ends(meta), episode_kinds=torch.tensor([0, 0, 2, UNKNOWN]))
+    with pytest.raises(ValueError, match=r"^episodes \[3\] were not in the dataset's data files when the processors "
+                                         r"were made: their rollout and success flags are unknown$"):
+        unread({TransitionKey.COMPLEMENTARY_DATA: {"index": torch.tensor([60]), "episode_index": torch.tensor([3])}})
     index = torch.tensor([0, 19, 38, 58, 77])
     episode = torch.tensor([0, 0, 2, 3, 3])
     out = step({TransitionKey.COMPLEMENTARY_DATA: {"index": index, "episode_index": episode}})[TransitionKey.COMPLEMENTARY_DATA]
@@ -169,11 +174,16 @@ def test_a_failed_rollouts_value_is_minus_one_throughout_and_each_kind_is_weight
     assert torch.equal(restored.episode_kinds, kinds) and torch.equal(restored.kind_weights, weights)
 
 
-def test_a_demonstration_only_dataset_keeps_weight_one_and_a_mix_that_excludes_it_is_refused():
-    torch.testing.assert_close(kind_weights(torch.tensor([10, 0, 0]), 0.5, 0.5), torch.tensor([1.0, 0.0, 0.0]))
-    with pytest.raises(ValueError, match=r"^the sampling probabilities give no weight to the kinds this dataset holds "
-                                         r"\(demonstration\)$"):
-        kind_weights(torch.tensor([10, 0, 0]), 0.0, 0.5)
+def test_failed_demonstrations_train_as_demonstrations_and_a_mix_that_excludes_all_data_is_refused(caplog):
+    # a scripted recording that missed its goal: value -1, but weighted and sampled as a demonstration
+    torch.testing.assert_close(kind_weights(torch.tensor([9, 1, 0, 0]), 0.5, 0.5), torch.tensor([1.0, 1.0, 0.0, 0.0]))
+    with pytest.raises(ValueError, match=r"^the sampling probabilities give no weight to what this dataset holds "
+                                         r"\(demonstrations\)$"):
+        kind_weights(torch.tensor([10, 0, 0, 0]), 0.0, 0.5)
+    # no successful rollouts: the recipe's 0.5 and 0.25 renormalised to 2/3 and 1/3, on a few failed rollouts
+    weights = kind_weights(torch.tensor([990, 0, 0, 10]), 0.5, 0.5)
+    torch.testing.assert_close(weights, torch.tensor([2 / 3 * 1000 / 990, 2 / 3 * 1000 / 990, 0.0, 1 / 3 * 1000 / 10]))
+    assert "weights the failed rollouts (10 of 1000 frames) by 33.3: a few frames carry 33% of the loss" in caplog.text
 
 
 @pytest.fixture(scope="module")

@@ -84,6 +84,27 @@ def test_inspect_pictures_sampled_frames_with_their_targets_as_training_sees_the
     assert frames == expected  # drawn from the whole dataset with --seed, so a rerun pictures the same
 
 
+def test_the_overlay_draws_the_direct_2d_maps_without_a_coverage_panel(tmp_path):
+    from PIL import Image
+
+    from lerobot_gaussianwam.gaussian_field.layout import TokenLayout
+    from lerobot_gaussianwam.report.figures import save_target_overlay, view_targets
+
+    layout = TokenLayout("two", ((0, 1),), (4, 4))
+    g = torch.Generator().manual_seed(0)
+    targets = {"semantic": torch.randn(1, 1, 4, 8, 5, generator=g), "depth": torch.rand(1, 1, 4, 8, generator=g),
+               "alpha": torch.rand(1, 1, 4, 8, generator=g), "valid": torch.rand(1, 1, 4, 8, generator=g) > 0.3}
+    maps = view_targets(targets, layout, 0)
+    assert torch.equal(maps["depth"][1], targets["depth"][0, 0, :, 4:])  # view 1: the right half of the frame
+    images = torch.zeros(2, 32, 32, 3, dtype=torch.uint8).numpy()
+    widths = []
+    for name, chosen in (("gaussian", maps), ("direct", {k: v for k, v in maps.items() if k != "alpha"})):
+        save_target_overlay(tmp_path / f"{name}.png", images, **chosen)
+        with Image.open(tmp_path / f"{name}.png") as picture:
+            widths.append(picture.size[0])
+    assert widths[1] < 0.9 * widths[0]  # four panels instead of five
+
+
 def test_inspect_refuses_a_policy_without_targets_before_reading_the_dataset(tmp_path, capsys):
     code, err = inspect_main(["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--policy.lambda_g=0",
                               "--policy.push_to_hub=false", "--dataset.repo_id=local/none",

@@ -104,14 +104,15 @@ def save_target_overlay(
     images: np.ndarray,  # [V, H, W, 3] uint8, each view as the policy sees it
     semantic: Tensor,  # [V, h, w, C] the targets on each view's token cells
     depth: Tensor,  # [V, h, w]
-    alpha: Tensor,  # [V, h, w]
     valid: Tensor,  # [V, h, w] bool
+    alpha: Tensor | None = None,  # [V, h, w]; None for targets without coverage (the direct 2D maps)
     view_names: list[str] | tuple[str, ...] | None = None,
     title: str | None = None,
 ) -> Path:
     """image | depth | coverage | valid mask | semantics (PCA), each target drawn over the
     image on the cells its tokens see (a token's cell spans H / h x W / w pixels): the
-    check that every target sits on the pixel its token sees."""
+    check that every target sits on the pixel its token sees. Without ``alpha`` the
+    coverage panel is left out."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -123,6 +124,8 @@ def save_target_overlay(
     vmin, vmax = (depths.min().item(), depths.max().item()) if depths.numel() else (0.0, 1.0)
     colors = pca_colors(semantic, valid)
     columns = ["image", "depth", "coverage", "valid mask", "semantics (PCA)"]
+    if alpha is None:
+        columns.remove("coverage")
     extent = (0, width, height, 0)  # the token maps stretched over the image's pixels
     fig, axes = plt.subplots(views, len(columns), figsize=(2.4 * len(columns), 2.5 * views * height / width), squeeze=False)
     for v in range(views):
@@ -130,7 +133,7 @@ def save_target_overlay(
         overlays = [
             None,
             (np.ma.masked_where(mask, depth[v].numpy()), {"cmap": "viridis", "vmin": vmin, "vmax": vmax}),
-            (alpha[v].numpy(), {"cmap": "magma", "vmin": 0, "vmax": 1}),
+            *([] if alpha is None else [(alpha[v].numpy(), {"cmap": "magma", "vmin": 0, "vmax": 1})]),
             (np.ma.masked_where(mask, np.ones(mask.shape)), {"cmap": "cool", "vmin": 0, "vmax": 1}),
             (np.concatenate([colors[v], np.where(mask, 0.0, 1.0)[..., None]], axis=-1), {}),
         ]
@@ -146,9 +149,10 @@ def save_target_overlay(
 
 
 def view_targets(targets: dict[str, Tensor], layout, sample: int) -> dict[str, Tensor]:
-    """One sample's targets on the token grid [frames, h, w, ...] -> per view [V, h, w, ...]."""
+    """One sample's targets on the token grid [frames, h, w, ...] -> per view [V, h, w, ...]
+    (the ones it has: the direct 2D maps have no alpha)."""
     out = {}
-    for name in ("semantic", "depth", "alpha", "valid"):
+    for name in [n for n in ("semantic", "depth", "alpha", "valid") if n in targets]:
         cells = [layout.view_cells(v) for v in range(layout.num_views)]
         out[name] = torch.stack([targets[name][sample, frame, :, columns] for frame, columns in cells]).float()
     out["valid"] = out["valid"].bool()

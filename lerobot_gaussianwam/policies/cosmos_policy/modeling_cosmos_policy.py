@@ -34,7 +34,7 @@ from .images import (
     jpeg_roundtrip,
     resize_square,
 )
-from .rollouts import DEMONSTRATION, SAMPLE_KIND_KEY, SAMPLE_WEIGHT_KEY
+from .rollouts import SAMPLE_KIND_KEY, SAMPLE_WEIGHT_KEY, SUCCESS_ROLLOUT
 from .rectified_flow import SigmaDistribution, karras_sigmas, loss_weight, multistep_sample, preconditioning
 
 
@@ -200,9 +200,9 @@ class CosmosPolicy(PreTrainedPolicy):
         clean = torch.zeros(batch_size, L.NUM_LATENT_FRAMES, dtype=torch.bool)
         clean[:, : L.NUM_CONDITION_FRAMES] = True
         kinds = batch.get(SAMPLE_KIND_KEY)
-        if kinds is None or not bool((kinds.cpu() != DEMONSTRATION).any()):
+        if kinds is None or not bool((kinds.cpu() >= SUCCESS_ROLLOUT).any()):
             return clean  # no draw: a demonstration-only run keeps its random stream
-        rollout = kinds.cpu() != DEMONSTRATION
+        rollout = kinds.cpu() >= SUCCESS_ROLLOUT  # a successful or a failed rollout
         world_model = rollout & (torch.rand(batch_size) < self.config.rollout_world_model_prob)
         clean[world_model, L.ACTION] = True
         clean[rollout & ~world_model, : L.VALUE] = True

@@ -115,9 +115,11 @@ def rollouts(root: Path, suite: str | None = None) -> Iterator[Episode]:
             task = task.decode() if isinstance(task, bytes) else str(task)
             if not task:
                 raise ValueError(f"{path} has no task_description attribute: its instruction is unknown")
+            if "success" not in f.attrs:
+                raise ValueError(f"{path} has no success attribute: whether the rollout succeeded is unknown")
             yield Episode(task, _images(f, "primary_images"), _images(f, "wrist_images"),
                           np.asarray(f["actions"], dtype=np.float32), np.asarray(f["proprio"], dtype=np.float32),
-                          rollout=True, success=bool(f.attrs.get("success", False)))
+                          rollout=True, success=bool(f.attrs["success"]))
 
 
 def _check(episode: Episode, where: str) -> None:

@@ -29,10 +29,11 @@ from ...lerobot_internals import runtime_dataset_meta
 from .configuration_cosmos_policy import RELEASED_PROPRIO_DIM, CosmosConfig
 from .latent_layout import VALUE_KEY
 from .rollouts import (
-    FAILURE_ROLLOUT,
+    FAILED,
     KINDS,
     SAMPLE_KIND_KEY,
     SAMPLE_WEIGHT_KEY,
+    UNKNOWN,
     episode_kinds,
     kind_frames,
     kind_weights,
@@ -79,7 +80,11 @@ class CosmosValueStep(ProcessorStep):
         episode = torch.as_tensor(data["episode_index"]).reshape(-1).long()
         value = value_targets(index, episode, self.episode_ends, self.offset, self.gamma)
         kinds = self.episode_kinds.to(episode.device)[episode] if len(self.episode_kinds) else torch.zeros_like(episode)
-        value = torch.where(kinds == FAILURE_ROLLOUT, -1.0, value)  # a failure's reward is 0: its return is 0 throughout
+        if bool((kinds == UNKNOWN).any()):
+            raise ValueError(f"episodes {sorted(set(episode[kinds == UNKNOWN].tolist()))} were not in the dataset's data "
+                             "files when the processors were made: their rollout and success flags are unknown")
+        failed = (kinds[:, None] == torch.tensor(FAILED, device=kinds.device)).any(-1)
+        value = torch.where(failed, -1.0, value)  # a failure's reward is 0: its return is 0 throughout
         transition = dict(transition)
         transition[TransitionKey.COMPLEMENTARY_DATA] = {
             **data, VALUE_KEY: value, SAMPLE_KIND_KEY: kinds, SAMPLE_WEIGHT_KEY: self.kind_weights.to(value.device)[kinds],
