@@ -58,10 +58,11 @@ from ..commands import reported_user_errors
 from ..envs.robosuite_internals import mujoco_data, mujoco_model
 from ..config_errors import check_number
 from ..files import atomic_directory
-from ..lerobot_internals import libero_suite, libero_task_env, quat_to_axis_angle
-from ..policies.cosmos_policy.rollouts import episode_flag_features, episode_flags
+from ..lerobot_internals import libero_suite, libero_task_env
+from ..policies.cosmos_policy.rollouts import episode_flags
 from ..sim_channels import write_sim_episode
 from . import DATASET_KIND
+from .libero_format import libero_features, libero_state
 from .mujoco_cameras import CameraRenderer
 
 CONTROLLERS = ("scripted", "explore", "policy")
@@ -204,25 +205,13 @@ def _with_batch_dim(obs):  # a single env's observation as a vector env of one g
 
 def policy_state(robot_state: dict) -> np.ndarray:
     """The 8-D observation.state that lerobot's LiberoProcessorStep builds."""
-    quat = torch.as_tensor(np.asarray(robot_state["eef"]["quat"]), dtype=torch.float32)[None]
-    axis_angle = quat_to_axis_angle(quat)[0].numpy()
-    return np.concatenate([robot_state["eef"]["pos"], axis_angle, robot_state["gripper"]["qpos"]]).astype(np.float32)
+    eef, gripper = robot_state["eef"], robot_state["gripper"]
+    return libero_state(np.asarray(eef["pos"])[None], np.asarray(eef["quat"])[None], np.asarray(gripper["qpos"])[None])[0]
 
 
 def policy_image(raw: np.ndarray) -> np.ndarray:
     """robosuite's buffer as the policy sees it after LiberoProcessorStep (180-degree turn)."""
     return np.ascontiguousarray(raw[::-1, ::-1])
-
-
-def dataset_features(image_size: int) -> dict:
-    """lerobot's LIBERO features and the per-episode rollout and success flags."""
-    features = {
-        key: {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
-        for key in CAMERAS.values()
-    }
-    features["observation.state"] = {"dtype": "float32", "shape": (8,), "names": None}
-    features["action"] = {"dtype": "float32", "shape": (7,), "names": None}
-    return features | episode_flag_features()
 
 
 def geom_bodies(model) -> list[str]:
@@ -294,7 +283,7 @@ def _record(root: Path, suite, task_ids: list[int], config: LiberoRecordConfig) 
     root.rmdir()  # LeRobotDataset.create makes the dataset's root itself
     dataset = LeRobotDataset.create(
         repo_id=config.repo_id, fps=20, root=root, robot_type="panda", use_videos=False,
-        features=dataset_features(config.image_size),
+        features=libero_features(config.image_size, config.image_size),
     )
     policy = PolicyActions(config.policy, config.env.task) if config.controller == "policy" else None
     libero_envs = {}

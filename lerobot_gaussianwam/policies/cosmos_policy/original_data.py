@@ -32,13 +32,12 @@ from pathlib import Path
 
 import draccus
 import numpy as np
-import torch
 
 from ...commands import reported_user_errors
 from ...files import atomic_directory
 from ...image_frame import CAMERA, CHANNELS_LAST, MIRROR, convert
-from ...lerobot_internals import quat_to_axis_angle
-from .rollouts import episode_flag_features, episode_flags
+from ...sim.libero_format import libero_features, libero_state
+from .rollouts import episode_flags
 
 DATA_REPO = "nvidia/LIBERO-Cosmos-Policy"
 DEMONSTRATIONS, ROLLOUTS = "success_only", "all_episodes"
@@ -70,8 +69,7 @@ def instruction_from_file_name(name: str) -> str:
 
 def lerobot_state(proprio: np.ndarray) -> np.ndarray:  # [T, 9] -> [T, 8]
     """The original's [gripper_qpos, eef_pos, eef_quat] as lerobot's LIBERO state [eef_pos, axis-angle, gripper_qpos]."""
-    axis_angle = quat_to_axis_angle(torch.as_tensor(proprio[:, 5:9], dtype=torch.float32)).numpy()
-    return np.concatenate([proprio[:, 2:5], axis_angle, proprio[:, 0:2]], axis=1).astype(np.float32)
+    return libero_state(proprio[:, 2:5], proprio[:, 5:9], proprio[:, 0:2])
 
 
 def _images(group, key: str) -> np.ndarray:  # [T, H, W, 3] uint8, raw or JPEG-decoded
@@ -133,14 +131,6 @@ def _check(episode: Episode, where: str) -> None:
         raise ValueError(f"{where}: the two cameras' images differ in size")
 
 
-def dataset_features(image_size: tuple[int, int], use_videos: bool) -> dict:
-    kind = "video" if use_videos else "image"
-    features = {key: {"dtype": kind, "shape": (*image_size, 3), "names": ["height", "width", "channels"]}
-                for key in ("observation.images.image", "observation.images.image2")}
-    return {**features, "observation.state": {"dtype": "float32", "shape": (8,), "names": None},
-            "action": {"dtype": "float32", "shape": (7,), "names": None}, **episode_flag_features()}
-
-
 @dataclass
 class CosmosDataConfig:
     source: str = DATA_REPO  # a Hub dataset id or a directory holding success_only/ and all_episodes/
@@ -180,7 +170,7 @@ def convert_cosmos_data(config: CosmosDataConfig):
                 if dataset is None:
                     dataset = LeRobotDataset.create(
                         repo_id=config.repo_id, fps=LIBERO_FPS, root=staging, robot_type="panda",
-                        use_videos=config.use_videos, features=dataset_features(episode.agentview.shape[1:3], config.use_videos))
+                        use_videos=config.use_videos, features=libero_features(*episode.agentview.shape[1:3], config.use_videos))
                 _add_episode(dataset, episode)
         if dataset is None:
             raise ValueError(f"{config.source} holds no demonstration" + (f" of {config.suite}" if config.suite else ""))

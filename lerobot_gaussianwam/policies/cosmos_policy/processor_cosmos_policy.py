@@ -68,7 +68,7 @@ class CosmosValueStep(ProcessorStep):
     gamma: float = 0.99
     episode_ends: Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.long))
     episode_kinds: Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.long))  # [E], one of KINDS
-    kind_weights: Tensor = field(default_factory=lambda: torch.ones(len(KINDS)))  # [3]
+    kind_weights: Tensor = field(default_factory=lambda: torch.ones(len(KINDS)))  # [4], one per kind
 
     def __call__(self, transition):
         data = transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}
