@@ -45,7 +45,7 @@ from .config_errors import check_device, check_number, reported_config_errors
 from .dataset_identity import dataset_identity
 from .distillation.config import DistillationConfig, configured_for_dataset
 from .files import OutputRefused, atomic_write_bytes
-from .report.figures import save_target_overlay, save_teacher_figure, view_targets
+from .report.figures import save_target_overlay, save_teacher_figure, uint8_pictures, view_targets
 from .sharding import gather_on_first, process_device, process_share
 from .gaussian_field.cameras import TeacherInputError
 from .gaussian_field.config import TeacherConfig
@@ -408,10 +408,6 @@ def _on_cpu(result: TeacherResult) -> TeacherResult:
                                targets=moved(result.targets))
 
 
-def _uint8_pictures(images: torch.Tensor):  # [V, 3, H, W] in [0, 1] -> [V, H, W, 3] uint8
-    return images.permute(0, 2, 3, 1).clamp(0, 1).mul(255).round().to(torch.uint8).numpy()
-
-
 def _cat(parts: list[TargetMaps]) -> TargetMaps:
     return TargetMaps(*(torch.cat([getattr(p, n) for p in parts]) for n in ("semantic", "depth", "alpha", "valid")))
 
@@ -430,7 +426,7 @@ def _write_report(output: Path, summary: dict, pictures, layout: TokenLayout, im
     for index, frame, result in pictures:  # the first frame of a batch: row 0
         obs, row = result.observation, 0
         stored = torch.stack([frame[c] for c in layout.cameras])  # [V, 3, H, W], the dataset's images
-        images = _uint8_pictures(convert(stored, image_frames.images, image_frames.fit))  # shown as the fit's maps are
+        images = uint8_pictures(convert(stored, image_frames.images, image_frames.fit))  # shown as the fit's maps are
         save_teacher_figure(
             report / f"frame_{index:06d}.png", images,
             torch.where(obs.geo_valid, obs.depth, torch.nan)[row], result.rendered.depth[row],
@@ -439,7 +435,7 @@ def _write_report(output: Path, summary: dict, pictures, layout: TokenLayout, im
         )
         tokens, _ = result.token_targets(layout, image_frames.fit, image_frames.images)
         cached = view_targets(dataclasses.asdict(tokens), layout, row)
-        save_target_overlay(report / f"frame_{index:06d}_targets.png", _uint8_pictures(stored), **cached,
+        save_target_overlay(report / f"frame_{index:06d}_targets.png", uint8_pictures(stored), **cached,
                             view_names=names, title=f"frame {index}: the cached targets on the dataset's images")
     atomic_write_bytes(report / "quality.json", json.dumps(summary, indent=2).encode())
 

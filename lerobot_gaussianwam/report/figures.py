@@ -148,12 +148,16 @@ def save_target_overlay(
     return _save_grid(fig, axes, columns, names, title, path)
 
 
+def uint8_pictures(images: Tensor) -> np.ndarray:  # [V, 3, H, W] in [0, 1] -> [V, H, W, 3] uint8
+    return images.detach().permute(0, 2, 3, 1).clamp(0, 1).mul(255).round().to(torch.uint8).cpu().numpy()
+
+
 def view_targets(targets: dict[str, Tensor], layout, sample: int) -> dict[str, Tensor]:
     """One sample's targets on the token grid [frames, h, w, ...] -> per view [V, h, w, ...]
     (the ones it has: the direct 2D maps have no alpha)."""
+    cells = [layout.view_cells(v) for v in range(layout.num_views)]
     out = {}
     for name in [n for n in ("semantic", "depth", "alpha", "valid") if n in targets]:
-        cells = [layout.view_cells(v) for v in range(layout.num_views)]
         out[name] = torch.stack([targets[name][sample, frame, :, columns] for frame, columns in cells]).float()
     out["valid"] = out["valid"].bool()
     return out
