@@ -23,8 +23,8 @@ from lerobot.configs.train import TrainPipelineConfig
 from .commands import reported_user_errors
 from .config_errors import check_number
 from .distillation.config import DistillationConfig
-from .files import atomic_directory, atomic_write_bytes
-from .report.figures import save_target_overlay, view_targets
+from .files import atomic_directory, atomic_write_bytes, check_output_directory
+from .report.figures import save_target_overlay, uint8_pictures, view_targets
 from .teachers.sim import camera_name
 
 KIND = "inspection pictures"
@@ -46,6 +46,7 @@ def run_inspection(cfg: InspectConfig) -> dict:
 
     check_number("--samples", cfg.samples, low=1, integer=True)
     output = Path(cfg.output_dir) if cfg.output_dir is not None else DEFAULT_OUTPUT
+    check_output_directory(output, KIND)  # before any work: nothing of the user's is replaced
     cfg.output_dir = None  # lerobot-train's checks refuse an existing run directory: the pictures go elsewhere
     cfg.validate()  # --policy.path, presets: as lerobot-train reads them
     if not isinstance(cfg.policy, DistillationConfig):
@@ -67,7 +68,7 @@ def run_inspection(cfg: InspectConfig) -> dict:
     written = []
     with atomic_directory(output, KIND) as staging:
         for row, index in enumerate(frames):
-            pictures = images[row].permute(0, 2, 3, 1).mul(255).round().to(torch.uint8).cpu().numpy()  # [V, H, W, 3]
+            pictures = uint8_pictures(images[row])  # [V, H, W, 3]
             maps = {name: tensor.cpu() for name, tensor in view_targets(targets, layout, row).items()}
             name = f"frame_{index:06d}.png"
             save_target_overlay(staging / name, pictures, **maps, view_names=names,

@@ -223,3 +223,10 @@ def test_a_source_without_demonstrations_is_refused_in_one_line(tmp_path, capsys
     assert capsys.readouterr().err.strip() == (f"lerobot-gaussianwam-cosmos-data: {tmp_path} has no success_only/ "
                                                "directory of demonstrations")
     assert not (tmp_path / "out").exists()
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep")
+    with pytest.raises(SystemExit):
+        main(["--source=nvidia/not-downloaded", f"--output_dir={mine}"])  # refused before the Hub is asked
+    assert capsys.readouterr().err.startswith(f"lerobot-gaussianwam-cosmos-data: --output_dir={mine} already exists")
+    assert (mine / "notes.txt").read_text() == "keep"

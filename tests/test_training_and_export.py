@@ -113,6 +113,14 @@ def test_inspect_refuses_a_policy_without_targets_before_reading_the_dataset(tmp
     assert err.strip() == ("lerobot-gaussianwam-inspect: distillation is off for this policy (every distillation loss is "
                            "switched off or lambda_g is 0): there are no targets to picture")
     assert not (tmp_path / "inspect").exists() and not (tmp_path / "none").exists()
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep")
+    code, err = inspect_main(["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--dataset.repo_id=local/none",
+                              f"--dataset.root={tmp_path / 'none'}", f"--output_dir={mine}"], capsys)
+    assert code == 2 and err.startswith(f"lerobot-gaussianwam-inspect: --output_dir={mine} already exists and is not "
+                                        "written by this package")
+    assert (mine / "notes.txt").read_text() == "keep" and not (tmp_path / "none").exists()  # refused before any work
 
 
 def test_lerobot_train_logs_the_distillation_losses_and_saves_a_checkpoint(trained):

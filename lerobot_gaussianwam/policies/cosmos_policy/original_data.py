@@ -34,7 +34,7 @@ import draccus
 import numpy as np
 
 from ...commands import reported_user_errors
-from ...files import atomic_directory
+from ...files import atomic_directory, check_output_directory
 from ...image_frame import CAMERA, CHANNELS_LAST, MIRROR, convert
 from ...sim.libero_format import libero_features, libero_state
 from .rollouts import episode_flags
@@ -155,6 +155,7 @@ def convert_cosmos_data(config: CosmosDataConfig):
     """Write the converted dataset into ``config.output_dir`` (whole or not at all): its metadata."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
+    check_output_directory(Path(config.output_dir), CONVERTED_KIND)  # before a download: nothing of the user's is replaced
     root = _source_root(config)
     if not (root / DEMONSTRATIONS).is_dir():
         raise ValueError(f"{config.source} has no {DEMONSTRATIONS}/ directory of demonstrations")
