@@ -37,8 +37,11 @@ demo: $(STAMP)
 study: $(STAMP)
 	$(VENV)/bin/python eval/cpu_study.py
 
+# One pytest worker per core, each test module whole on one worker (its module fixtures are made once);
+# the 25 slowest steps are listed at the end.
+TEST_WORKERS ?= auto
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest tests
+	$(VENV)/bin/python -m pytest tests -n $(TEST_WORKERS) --dist loadscope --durations=25
 
 bench: $(STAMP)
 	$(VENV)/bin/python bench/teacher_throughput.py --compile
