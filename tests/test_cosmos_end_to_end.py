@@ -3,6 +3,7 @@ layout, lerobot-train with the distillation losses, resume, export, lerobot-eval
 and LIBERO-Plus, the benchmark runner and the Hub card."""
 
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -28,9 +29,10 @@ def dataset_root(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def trained(dataset_root, tmp_path_factory) -> tuple[Path, str]:
+    """Trained in bf16 autocast, as on a GPU by default (lerobot-train reads --policy.dtype)."""
     output = tmp_path_factory.mktemp("train") / "run"
-    result = lerobot_train(["--policy.type=gaussianwam_cosmos", "--policy.preset=tiny"], "local/libero", dataset_root,
-                           output, steps=2, cwd=dataset_root.parent)
+    result = lerobot_train(["--policy.type=gaussianwam_cosmos", "--policy.preset=tiny", "--policy.dtype=bfloat16"],
+                           "local/libero", dataset_root, output, steps=2, cwd=dataset_root.parent)
     return output, result.stdout + result.stderr
 
 
@@ -105,7 +107,9 @@ def test_lerobot_train_logs_the_distillation_losses_and_saves_a_checkpoint(train
     for name in ("loss_sem:", "loss_depth:", "loss_alpha:", "loss_action:", "loss_value:", "step:2 "):
         assert name in log, name
     checkpoint = checkpoint_of(trained)
-    assert json.loads((checkpoint / "config.json").read_text())["type"] == "gaussianwam_cosmos"
+    config = json.loads((checkpoint / "config.json").read_text())
+    assert config["type"] == "gaussianwam_cosmos" and config["dtype"] == "bfloat16"
+    assert re.search(r"step:2 .* loss:\d+\.\d+ ", log), log[-2000:]  # a finite loss in bf16
     steps = [s["registry_name"] for s in json.loads((checkpoint / "policy_preprocessor.json").read_text())["steps"]]
     assert "gaussianwam_targets" in steps and "cosmos_value" in steps
     from safetensors import safe_open
@@ -146,6 +150,8 @@ def test_the_export_is_a_plain_cosmos_policy_that_acts_bitwise_like_the_checkpoi
         "task": ["pick up the alphabet soup and place it in the basket"],
     }
     assert torch.equal(plain.predict_action_chunk(obs), trained_policy.predict_action_chunk(obs))
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # and under the precision it was trained in
+        assert torch.equal(plain.predict_action_chunk(obs), trained_policy.predict_action_chunk(obs))
     heads = sum(p.numel() for p in trained_policy.distill_heads.parameters())
     assert sum(p.numel() for p in plain.parameters()) == sum(p.numel() for p in trained_policy.parameters()) - heads
 

@@ -30,9 +30,11 @@ def dataset_root(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def trained(dataset_root, tmp_path_factory) -> tuple[Path, str]:
+    """Trained in bf16 autocast: FastWAM's config has no ``dtype``, so lerobot-train's mixed
+    precision follows ``use_amp`` (bf16, torch's autocast type on a CPU)."""
     output = tmp_path_factory.mktemp("train") / "run"
-    result = lerobot_train(["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"], "local/tabletop", dataset_root,
-                           output, steps=4, cwd=dataset_root.parent)
+    result = lerobot_train(["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--policy.use_amp=true"],
+                           "local/tabletop", dataset_root, output, steps=4, cwd=dataset_root.parent)
     return output, result.stdout + result.stderr
 
 
@@ -128,7 +130,9 @@ def test_lerobot_train_logs_the_distillation_losses_and_saves_a_checkpoint(train
     for name in ("loss_sem:", "loss_depth:", "loss_alpha:", "gaussian_valid_fraction:", "step:4 "):
         assert name in log, name
     checkpoint = output / "checkpoints" / "last" / "pretrained_model"
-    assert json.loads((checkpoint / "config.json").read_text())["type"] == "gaussianwam_fastwam"
+    config = json.loads((checkpoint / "config.json").read_text())
+    assert config["type"] == "gaussianwam_fastwam" and config["use_amp"] is True
+    assert re.search(r"step:4 .* loss:\d+\.\d+ ", log), log[-2000:]  # a finite loss in bf16
     from safetensors import safe_open
 
     with safe_open(checkpoint / "model.safetensors", "pt") as f:
@@ -169,6 +173,9 @@ def test_export_gives_a_plain_fastwam_that_acts_identically(trained, tmp_path):
         "task": ["push the red box"],
     }
     assert torch.equal(plain.predict_action_chunk(obs), trained_policy.predict_action_chunk(obs))
+    assert plain.config.use_amp is True  # lerobot-eval evaluates the export in the precision it was trained in
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert torch.equal(plain.predict_action_chunk(obs), trained_policy.predict_action_chunk(obs))
     heads = sum(p.numel() for p in trained_policy.distill_heads.parameters())
     assert sum(p.numel() for p in plain.parameters()) == sum(p.numel() for p in trained_policy.parameters()) - heads
 

@@ -39,6 +39,14 @@ def _head(in_dim: int, out_dim: int, hidden_dim: int) -> nn.Module:
     return nn.Sequential(nn.Linear(in_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, out_dim))
 
 
+def in_float32(device: torch.device) -> torch.autocast:
+    """Autocast switched off. The base trains under lerobot-train's mixed precision, the heads
+    and L_G do not: bf16 keeps 8 bits of mantissa, too few for the depth differences of a few
+    millimetres and the cosines near 1 that L_G is made of, and the heads are too small for
+    bf16 to save time."""
+    return torch.autocast(device_type=device.type, enabled=False)
+
+
 class GaussianDistillationHeads(nn.Module):
     """phi_sem, phi_depth, phi_alpha: small MLPs (or linear maps) per token."""
 
@@ -50,14 +58,16 @@ class GaussianDistillationHeads(nn.Module):
         self.alpha = _head(token_dim, 1, hidden_dim)
 
     def forward(self, tokens: Tensor) -> dict[str, Tensor]:  # [..., D] -> semantic [..., C], depth/alpha [...]
+        """float32 predictions from tokens of any precision, also inside a bf16 / fp16 autocast."""
         if tokens.shape[-1] != self.token_dim:
             raise ValueError(f"tokens have {tokens.shape[-1]} channels, the heads expect {self.token_dim}")
-        tokens = tokens.float()
-        return {
-            "semantic": self.semantic(tokens),
-            "depth": self.depth(tokens)[..., 0],
-            "alpha": torch.sigmoid(self.alpha(tokens)[..., 0]),
-        }
+        with in_float32(tokens.device):
+            tokens = tokens.float()
+            return {
+                "semantic": self.semantic(tokens),
+                "depth": self.depth(tokens)[..., 0],
+                "alpha": torch.sigmoid(self.alpha(tokens)[..., 0]),
+            }
 
 
 def check_targets(
@@ -94,10 +104,16 @@ def distillation_losses(
     targets: dict[str, Tensor],  # the same (alpha optional), plus valid [B, F, h, w] bool
     weights: DistillationWeights,
 ) -> tuple[Tensor, dict[str, Tensor]]:  # L_G (scalar), and each term and the valid fraction
-    """Masked losses over the valid cells of the whole batch; exactly 0 (no NaN) when none is valid.
-    Without an alpha target (the direct 2D baseline) there is no alpha term."""
+    """Masked losses over the valid cells of the whole batch, in float32 (also inside an
+    autocast); exactly 0 (no NaN) when none is valid. Without an alpha target (the direct 2D
+    baseline) there is no alpha term."""
     if weights.use_alpha and "alpha" not in targets:
         raise ValueError("the alpha loss is on but the targets have no alpha (coverage) map")
+    with in_float32(predictions["depth"].device):
+        return _masked_losses({name: value.float() for name, value in predictions.items()}, targets, weights)
+
+
+def _masked_losses(predictions: dict[str, Tensor], targets: dict[str, Tensor], weights: DistillationWeights):
     valid = targets["valid"].to(torch.bool)
     mask = valid.float()
     count = mask.sum().clamp(min=1.0)

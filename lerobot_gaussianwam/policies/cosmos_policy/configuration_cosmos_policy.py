@@ -19,6 +19,8 @@ from .latent_layout import NUM_LATENT_FRAMES
 
 PRESETS = ("full", "tiny")
 PROPRIO_FORMATS = ("state", "libero_released")
+# lerobot-train's mixed precision is read from a policy's ``dtype``: bf16 and fp16 autocast, or none.
+TRAINING_DTYPES = ("bfloat16", "float16", "float32")
 RELEASED_PROPRIO_DIM = 9  # [gripper_qpos (2), eef_pos (3), eef_quat xyzw (4)]
 WARMUP_START = 1e-6  # the original's f_start: the first step trains at 1e-6 of the peak rate
 
@@ -97,6 +99,10 @@ class CosmosConfig(PreTrainedConfig):
         loss_scale: factor of the weighted x0 loss (10, as the original).
         sigma_max, sigma_min: the sampler's Karras grid; ``num_inference_steps`` network
             evaluations (the last a clean denoise at ``sigma_min``).
+        dtype: the precision lerobot-train trains in (it turns this field into accelerate's mixed
+            precision): ``bfloat16`` (autocast; the weights, gradients and optimizer stay float32),
+            ``float16`` or ``float32``; None takes ``bfloat16`` on CUDA, as the original trains,
+            and ``float32`` elsewhere. lerobot-eval autocasts with ``use_amp`` instead.
         sampling_seed: seed of every chunk's initial noise, drawn as the original draws it
             (numpy's ``RandomState(seed).standard_normal``, anew for every chunk; 195 in its
             LIBERO evaluation), for each sample of a batch alike, as the original's calls of one
@@ -134,6 +140,7 @@ class CosmosConfig(PreTrainedConfig):
     sigma_min: float = 4.0
     num_inference_steps: int = 5
     sampling_seed: int | None = 195
+    dtype: str | None = None
 
     optimizer_lr: float = 1e-4
     optimizer_betas: tuple[float, float] = (0.9, 0.99)
@@ -170,6 +177,10 @@ class CosmosConfig(PreTrainedConfig):
             if self.n_action_steps > self.chunk_size:
                 raise ValueError(f"n_action_steps ({self.n_action_steps}) cannot exceed chunk_size ({self.chunk_size})")
             self.optimizer_betas = tuple(self.optimizer_betas)
+            if self.dtype is None:
+                self.dtype = default_training_dtype(self.device)
+            if self.dtype not in TRAINING_DTYPES:
+                raise ValueError(f"unknown dtype {self.dtype!r}; expected one of {list(TRAINING_DTYPES)}")
 
     def _check_numbers(self) -> None:
         for name in ("n_obs_steps", "chunk_size", "n_action_steps", "text_max_tokens", "num_inference_steps"):
@@ -280,4 +291,7 @@ class CosmosConfig(PreTrainedConfig):
             self.input_features[OBS_STATE] = PolicyFeature(type=FeatureType.STATE, shape=(RELEASED_PROPRIO_DIM,))
 
 
-
+def default_training_dtype(device: str) -> str:
+    """bfloat16 on CUDA (the original trains in bf16), float32 elsewhere (bf16 autocast runs on a
+    CPU, but without the CPU's bf16 instructions it is slower than float32)."""
+    return "bfloat16" if str(device).startswith("cuda") else "float32"
