@@ -9,6 +9,7 @@ all over the valid cells of T_valid. Training-time only: nothing here runs at in
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -39,11 +40,13 @@ def _head(in_dim: int, out_dim: int, hidden_dim: int) -> nn.Module:
     return nn.Sequential(nn.Linear(in_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, out_dim))
 
 
-def in_float32(device: torch.device) -> torch.autocast:
+def in_float32(device: torch.device) -> contextlib.AbstractContextManager:
     """Autocast switched off. The base trains under lerobot-train's mixed precision, the heads
     and L_G do not: bf16 keeps 8 bits of mantissa, too few for the depth differences of a few
     millimetres and the cosines near 1 that L_G is made of, and the heads are too small for
-    bf16 to save time."""
+    bf16 to save time. (A device without autocast, such as ``meta``, has nothing to switch off.)"""
+    if not torch.amp.is_autocast_available(device.type):
+        return contextlib.nullcontext()
     return torch.autocast(device_type=device.type, enabled=False)
 
 

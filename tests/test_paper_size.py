@@ -1,0 +1,66 @@
+"""The G policies at the paper's size, built without their weights (parameters on the meta
+device): their parameter counts, the layers the heads read, and a forward at the paper's input."""
+
+import torch
+from lerobot.configs import FeatureType, PolicyFeature
+
+from lerobot_gaussianwam.policies.gaussianwam_cosmos.configuration_gaussianwam_cosmos import GaussianWamCosmosConfig
+from lerobot_gaussianwam.policies.gaussianwam_cosmos.modeling_gaussianwam_cosmos import GaussianWamCosmosPolicy
+from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
+from lerobot_gaussianwam.policies.gaussianwam_fastwam.modeling_gaussianwam_fastwam import GaussianWamFastWamPolicy
+from lerobot_gaussianwam.policies.without_weights import build_without_weights
+
+
+def count(module: torch.nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def heads_count(token_dim: int, hidden: int = 256, features: int = 64) -> int:
+    """phi_sem, phi_depth, phi_alpha: Linear(D, hidden), GELU, Linear(hidden, out) each."""
+    return sum(token_dim * hidden + hidden + hidden * out + out for out in (features, 1, 1))
+
+
+def libero_features() -> dict:
+    cameras = ("observation.images.image", "observation.images.image2")
+    return {
+        "input_features": {key: PolicyFeature(FeatureType.VISUAL, (3, 224, 224)) for key in cameras}
+        | {"observation.state": PolicyFeature(FeatureType.STATE, (8,))},
+        "output_features": {"action": PolicyFeature(FeatureType.ACTION, (7,))},
+    }
+
+
+def test_cosmos_g_at_2b_reads_the_last_of_28_blocks_on_two_14x14_views():
+    policy = build_without_weights(GaussianWamCosmosPolicy, GaussianWamCosmosConfig(device="cpu", **libero_features()))
+    assert all(p.is_meta for p in policy.parameters())
+    assert count(policy.transformer) == 1_956_413_440 and round(count(policy.transformer) / 1e9, 1) == 2.0  # Predict2 2B
+    assert count(policy.distill_heads) == heads_count(2048) == 1_590_594
+    assert policy.distill_layer_module(policy.config.distill_layer_index) is policy.transformer.transformer_blocks[27]
+    captured = {}
+    policy.distill_layer_module(27).register_forward_hook(
+        lambda _module, _inputs, output: captured.update(tokens=policy.distill_hidden_tokens(output)))
+    batch = 2  # the paper's LIBERO input: 9 latent frames of 28 x 28 (224 px), 512 T5 tokens of 1024
+    x0 = policy.denoise(torch.empty(batch, 16, 9, 28, 28, device="meta"), torch.empty(batch, 9, device="meta"),
+                        torch.empty(batch, 512, 1024, device="meta"))
+    assert x0.shape == (batch, 16, 9, 28, 28)
+    assert captured["tokens"].shape == (batch, 9 * 14 * 14, 2048)
+    current = policy.current_observation_tokens(captured["tokens"])
+    assert current.shape == (batch, 2, 14, 14, 2048)  # the wrist and agentview frames, 196 tokens each
+    predictions = policy.distill_heads(current)
+    assert {name: tuple(value.shape) for name, value in predictions.items()} == {
+        "semantic": (batch, 2, 14, 14, 64), "depth": (batch, 2, 14, 14), "alpha": (batch, 2, 14, 14)}
+
+
+def test_fastwam_g_at_full_size_has_the_5b_video_expert_and_reads_layers_10_20_30():
+    config = GaussianWamFastWamConfig(base_model_id=None, device="cpu", **libero_features())
+    policy = build_without_weights(GaussianWamFastWamPolicy, config)
+    # FastWAM moves each expert's blocks onto the MoT's layers: an expert is its own rest and its blocks there
+    video = count(policy.model.video_expert) + sum(count(layer.blocks["video"]) for layer in policy.model.mot.layers)
+    assert video == 4_999_787_712 and round(video / 1e9, 1) == 5.0  # Wan2.2-TI2V-5B's DiT
+    assert count(policy.model.mot) == video + 1_020_886_023  # and the action expert (hidden 1024, 30 layers)
+    assert all(p.is_meta for p in policy.model.mot.parameters())
+    assert count(policy.distill_heads) == heads_count(3072) == 2_377_026
+    assert len(policy.model.mot.layers) == config.num_distill_layers == 30
+    for layer in (10, 20, 30):
+        chosen = GaussianWamFastWamConfig(base_model_id=None, device="cpu", distill_layer=layer, **libero_features())
+        assert policy.distill_layer_module(chosen.distill_layer_index) is policy.model.mot.layers[layer - 1]
+    assert config.token_layout.token_grid == (1, 7, 14)  # two cameras side by side in 224 x 448: 7 x 7 a view
