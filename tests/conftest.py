@@ -4,13 +4,13 @@ import os
 import pytest
 import torch
 
+from lerobot_gaussianwam.gaussian_field.config import TeacherConfig
+
 if os.environ.get("PYTEST_XDIST_WORKER"):
     # The suite runs in one worker per core (make test): one thread each, for the worker and
     # the commands it starts, so that the workers do not fight over the cores.
     os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = "1"
     torch.set_num_threads(1)
-
-from lerobot_gaussianwam.gaussian_field.config import TeacherConfig
 
 
 def look_at_extrinsics(position, target, up=(0.0, 0.0, 1.0)) -> torch.Tensor:  # [3, 4] OpenCV camera-from-world

@@ -29,11 +29,12 @@ from lerobot_gaussianwam.policies.cosmos_policy.rectified_flow import (
 IMAGE = 64  # the dataset's images; the policy resizes them to its 224
 
 
-def features(state_dim: int = 8) -> dict:
+def features(state_dim: int = 8, image_size: int = IMAGE) -> dict:
+    """lerobot's LIBERO features: two cameras of ``image_size`` square, the state, 7-D actions."""
     return {
         "input_features": {
-            "observation.images.image": PolicyFeature(FeatureType.VISUAL, (3, IMAGE, IMAGE)),
-            "observation.images.image2": PolicyFeature(FeatureType.VISUAL, (3, IMAGE, IMAGE)),
+            "observation.images.image": PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size)),
+            "observation.images.image2": PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size)),
             "observation.state": PolicyFeature(FeatureType.STATE, (state_dim,)),
         },
         "output_features": {"action": PolicyFeature(FeatureType.ACTION, (7,))},

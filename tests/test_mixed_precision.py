@@ -33,6 +33,7 @@ def test_the_heads_and_the_losses_compute_in_float32_inside_a_bf16_autocast():
     assert loss.dtype == torch.float32 and torch.equal(loss, expected_loss)
     assert all(torch.equal(terms[name], expected_terms[name]) for name in TERMS)
 
+
 def cosmos_policy_and_batch():
     from test_gaussianwam_cosmos import batch_with_targets, tiny_config
 

@@ -2,7 +2,7 @@
 device): their parameter counts, the layers the heads read, and a forward at the paper's input."""
 
 import torch
-from lerobot.configs import FeatureType, PolicyFeature
+from test_cosmos_policy import features
 
 from lerobot_gaussianwam.policies.gaussianwam_cosmos.configuration_gaussianwam_cosmos import GaussianWamCosmosConfig
 from lerobot_gaussianwam.policies.gaussianwam_cosmos.modeling_gaussianwam_cosmos import GaussianWamCosmosPolicy
@@ -21,12 +21,7 @@ def heads_count(token_dim: int, hidden: int = 256, features: int = 64) -> int:
 
 
 def libero_features() -> dict:
-    cameras = ("observation.images.image", "observation.images.image2")
-    return {
-        "input_features": {key: PolicyFeature(FeatureType.VISUAL, (3, 224, 224)) for key in cameras}
-        | {"observation.state": PolicyFeature(FeatureType.STATE, (8,))},
-        "output_features": {"action": PolicyFeature(FeatureType.ACTION, (7,))},
-    }
+    return features(image_size=224)  # the paper's LIBERO images
 
 
 def test_cosmos_g_at_2b_reads_the_last_of_28_blocks_on_two_14x14_views():
