@@ -19,11 +19,21 @@ def run_cli(command: list[str], cwd: Path, check: bool = True, timeout: int = 90
     return result
 
 
-def lerobot_train(policy_flags: list[str], repo_id: str, root: Path, output: Path, steps: int, cwd: Path, check: bool = True):
-    """lerobot-train on the CPU at batch size 2, logging every step and saving at the last one."""
+def on_processes(processes: int) -> list[str]:
+    """The launcher of a lerobot command on ``processes`` CPU processes (DDP on gloo), as a
+    user starts one on a machine's GPUs; none for one process."""
+    if processes == 1:
+        return []
+    return [str(BIN / "torchrun"), "--standalone", f"--nproc_per_node={processes}", "--no-python"]
+
+
+def lerobot_train(policy_flags: list[str], repo_id: str, root: Path, output: Path, steps: int, cwd: Path,
+                  check: bool = True, processes: int = 1, save_freq: int | None = None):
+    """lerobot-train on the CPU at batch size 2 a process, logging every step and saving at
+    the last one (or every ``save_freq``)."""
     return run_cli(
-        [str(BIN / "lerobot-train"), *policy_flags, f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
+        [*on_processes(processes), str(BIN / "lerobot-train"), *policy_flags, f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
          f"--steps={steps}", "--batch_size=2", "--policy.device=cpu", "--policy.push_to_hub=false",
-         f"--output_dir={output}", "--log_freq=1", f"--save_freq={steps}", "--num_workers=0", "--wandb.enable=false"],
+         f"--output_dir={output}", "--log_freq=1", f"--save_freq={save_freq or steps}", "--num_workers=0", "--wandb.enable=false"],
         cwd=cwd, check=check,
     )

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from cli import BIN, lerobot_train, run_cli
+from cli import BIN, lerobot_train, on_processes, run_cli
 
 from lerobot_gaussianwam.distillation.export import export_plain_policy
 
@@ -29,10 +29,11 @@ def dataset_root(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def trained(dataset_root, tmp_path_factory) -> tuple[Path, str]:
-    """Trained in bf16 autocast, as on a GPU by default (lerobot-train reads --policy.dtype)."""
+    """Trained in bf16 autocast, as on a GPU by default (lerobot-train reads --policy.dtype), on
+    2 CPU processes under torchrun as on a machine's GPUs, each running the targets step on its batch."""
     output = tmp_path_factory.mktemp("train") / "run"
     result = lerobot_train(["--policy.type=gaussianwam_cosmos", "--policy.preset=tiny", "--policy.dtype=bfloat16"],
-                           "local/libero", dataset_root, output, steps=2, cwd=dataset_root.parent)
+                           "local/libero", dataset_root, output, steps=2, cwd=dataset_root.parent, processes=2)
     return output, result.stdout + result.stderr
 
 
@@ -104,7 +105,8 @@ def test_rollouts_of_the_trained_policy_are_recorded_with_its_actions_and_their_
 
 def test_lerobot_train_logs_the_distillation_losses_and_saves_a_checkpoint(trained):
     _, log = trained
-    for name in ("loss_sem:", "loss_depth:", "loss_alpha:", "loss_action:", "loss_value:", "step:2 "):
+    assert "Effective batch size: 2 x 2 = 4" in log
+    for name in ("loss_sem:", "loss_depth:", "loss_alpha:", "loss_action:", "loss_value:", "step:2 smpl:8 "):
         assert name in log, name
     checkpoint = checkpoint_of(trained)
     config = json.loads((checkpoint / "config.json").read_text())
@@ -122,9 +124,10 @@ def test_lerobot_train_logs_the_distillation_losses_and_saves_a_checkpoint(train
 
 def test_resume_continues_from_the_checkpoint(trained, dataset_root):
     config = checkpoint_of(trained) / "train_config.json"
-    result = run_cli([str(BIN / "lerobot-train"), f"--config_path={config}", "--resume=true", "--steps=3"], cwd=dataset_root.parent)
+    result = run_cli([*on_processes(2), str(BIN / "lerobot-train"), f"--config_path={config}", "--resume=true",
+                      "--steps=3"], cwd=dataset_root.parent)
     log = result.stdout + result.stderr
-    assert "step:3 " in log and "step:1 " not in log
+    assert "step:3 smpl:12 " in log and "step:1 " not in log
 
 
 @pytest.fixture(scope="module")

@@ -3,6 +3,7 @@
 import json
 import os
 import re
+import shutil
 import stat
 import subprocess
 import sys
@@ -10,7 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from cli import BIN, lerobot_train, run_cli
+from cli import BIN, lerobot_train, on_processes, run_cli
 
 from lerobot_gaussianwam.distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
 from lerobot_gaussianwam.distillation.export import export_plain_policy
@@ -146,6 +147,47 @@ def test_resume_continues_from_the_checkpoint(trained, dataset_root):
     result = run_cli([str(BIN / "lerobot-train"), f"--config_path={config}", "--resume=true", "--steps=6"], cwd=dataset_root.parent)
     log = result.stdout + result.stderr
     assert "step:5 " in log and "step:6 " in log and "step:1 " not in log
+
+
+@pytest.fixture(scope="module")
+def trained_on_two_processes(dataset_root, tmp_path_factory) -> tuple[Path, str, str]:
+    """torchrun, 2 CPU processes at batch 2 each, without the alpha term: 3 steps saved at 2
+    and 3, then a resume from step 2 to 3 (it writes step 3 again)."""
+    output = tmp_path_factory.mktemp("ddp") / "run"
+    flags = ["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--policy.use_alpha_loss=false"]
+    whole = lerobot_train(flags, "local/tabletop", dataset_root, output, steps=3, cwd=dataset_root.parent, processes=2,
+                          save_freq=2)
+    step_2 = output / "checkpoints" / "000002" / "pretrained_model"
+    shutil.copytree(output / "checkpoints" / "000003", output.parent / "uninterrupted_000003")
+    resumed = run_cli([*on_processes(2), str(BIN / "lerobot-train"), f"--config_path={step_2 / 'train_config.json'}",
+                       "--resume=true"], cwd=dataset_root.parent)
+    return output, whole.stdout + whole.stderr, resumed.stdout + resumed.stderr
+
+
+def logged_step(log: str, step: int) -> dict[str, float]:
+    line = next(line for line in log.splitlines() if f"step:{step} " in line and " loss:" in line)
+    return {name: float(value) for name, value in re.findall(r"(\w+):(-?\d+\.\d+)(?=\s|$)", line)}
+
+
+def test_two_processes_train_with_a_switched_off_term_save_and_resume(trained_on_two_processes):
+    from safetensors.torch import load_file
+
+    output, whole, resumed = trained_on_two_processes
+    assert "Effective batch size: 2 x 2 = 4" in whole
+    assert "step:3 smpl:12 " in whole and "step:3 smpl:12 " in resumed and "step:1 " not in resumed
+    weights = {step: load_file(output.parent / "uninterrupted_000003" / "pretrained_model" / "model.safetensors")
+               if step == 3 else load_file(output / "checkpoints" / f"{step:06d}" / "pretrained_model" / "model.safetensors")
+               for step in (2, 3)}
+    alpha = [key for key in weights[2] if key.startswith("distill_heads.alpha.")]
+    semantic = [key for key in weights[2] if key.startswith("distill_heads.semantic.")]
+    assert alpha and semantic
+    # The switched-off head had no gradient on either process (DDP did not wait for one): AdamW left it as it was.
+    assert all(torch.equal(weights[2][key], weights[3][key]) for key in alpha)
+    assert not all(torch.equal(weights[2][key], weights[3][key]) for key in semantic)
+    # The resumed step 3 starts from step 2's weights on the same frames as the uninterrupted one: the same L_G terms,
+    # reduced over both processes' frames. (The base's noise is drawn again after a resume, so its loss differs.)
+    terms = ("loss_sem", "loss_depth", "gaussian_valid_fraction", "loss_gaussian")
+    assert {t: logged_step(resumed, 3)[t] for t in terms} == {t: logged_step(whole, 3)[t] for t in terms}
 
 
 def test_export_gives_a_plain_fastwam_that_acts_identically(trained, tmp_path):

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from .data_parallel import global_masked_means
 from .targets import TARGET_KEYS
 
 
@@ -106,9 +107,11 @@ def distillation_losses(
     predictions: dict[str, Tensor],  # semantic [B, F, h, w, C], depth / alpha [B, F, h, w]
     targets: dict[str, Tensor],  # the same (alpha optional), plus valid [B, F, h, w] bool
     weights: DistillationWeights,
-) -> tuple[Tensor, dict[str, Tensor]]:  # L_G (scalar), and each term and the valid fraction
+) -> tuple[Tensor, dict[str, Tensor]]:  # L_G (scalar); its terms, itself and the valid fraction (detached)
     """Masked losses over the valid cells of the whole batch, in float32 (also inside an
-    autocast); exactly 0 (no NaN) when none is valid. Without an alpha target (the direct 2D
+    autocast); exactly 0 (no NaN) when none is valid. In a data-parallel run, over the
+    global batch: this process's L_G is its share (``data_parallel``), the terms reported
+    are the global batch's. Without an alpha target (the direct 2D
     baseline) there is no alpha term."""
     if weights.use_alpha and "alpha" not in targets:
         raise ValueError("the alpha loss is on but the targets have no alpha (coverage) map")
@@ -118,26 +121,30 @@ def distillation_losses(
 
 def _masked_losses(predictions: dict[str, Tensor], targets: dict[str, Tensor], weights: DistillationWeights):
     valid = targets["valid"].to(torch.bool)
-    mask = valid.float()
-    count = mask.sum().clamp(min=1.0)
     semantic_target = targets["semantic"].float()
     cosine = nn.functional.cosine_similarity(predictions["semantic"], semantic_target, dim=-1, eps=1e-6)
 
-    def masked_mean(values: Tensor) -> Tensor:
-        return torch.where(valid, values, 0.0).sum() / count
+    def masked_sum(values: Tensor) -> Tensor:
+        return torch.where(valid, values, 0.0).sum()
 
-    terms = {
-        "loss_sem": masked_mean(1.0 - cosine),
-        "loss_depth": masked_mean((predictions["depth"] - targets["depth"].float()).abs()),
+    sums = {
+        "loss_sem": masked_sum(1.0 - cosine),
+        "loss_depth": masked_sum((predictions["depth"] - targets["depth"].float()).abs()),
     }
     if "alpha" in targets:
-        terms["loss_alpha"] = masked_mean((predictions["alpha"] - targets["alpha"].float()).abs())
-    total = predictions["depth"].new_zeros(())
+        sums["loss_alpha"] = masked_sum((predictions["alpha"] - targets["alpha"].float()).abs())
+    # Means over the valid cells of the global batch, also when DDP splits it over processes.
+    terms, reported = global_masked_means(sums, valid.sum(), valid.numel())
+    reported["loss_gaussian"] = _weighted_sum(reported, weights)
+    return _weighted_sum(terms, weights), reported
+
+
+def _weighted_sum(terms: dict[str, Tensor], weights: DistillationWeights) -> Tensor:  # L_G from its terms
+    total = terms["loss_depth"].new_zeros(())
     if weights.use_semantic:
         total = total + weights.lambda_sem * terms["loss_sem"]
     if weights.use_depth:
         total = total + weights.lambda_depth * terms["loss_depth"]
     if weights.use_alpha:
         total = total + weights.lambda_alpha * terms["loss_alpha"]
-    terms["gaussian_valid_fraction"] = mask.mean()
-    return total, terms
+    return total

@@ -132,8 +132,7 @@ class GaussianDistillationPolicy:
         predictions = self.distill_heads(self.current_observation_tokens(captured["tokens"]))
         gaussian_loss, terms = distillation_losses(predictions, targets, config.distillation_weights)
         metrics = dict(metrics)
-        metrics.update({name: float(value.detach()) for name, value in terms.items()})
-        metrics["loss_gaussian"] = float(gaussian_loss.detach())
+        metrics.update({name: float(value) for name, value in terms.items()})  # the global batch's, also under DDP
         return base_loss, gaussian_loss, metrics
 
     def training_targets(self, batch: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Tensor]]:

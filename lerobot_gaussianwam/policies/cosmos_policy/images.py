@@ -67,7 +67,7 @@ def draw_augmentation(
     """The random draws of ``batch`` samples of ``size`` x ``size`` images."""
     uniform = torch.rand(batch, 5, generator=generator, dtype=torch.float64)
     places = size - augmentation.crop_side(size) + 1
-    top, left = (torch.randint(0, places, (2, batch), generator=generator)).unbind(0)
+    top, left = torch.randint(0, places, (batch, 2), generator=generator).unbind(1)  # every draw is batch-first
 
     def between(column: int, amount: float) -> Tensor:  # uniform in [-amount, amount]
         return ((2 * uniform[:, column] - 1) * amount).float()
