@@ -50,6 +50,7 @@ bench: $(STAMP)
 	$(VENV)/bin/python bench/precompute_throughput.py
 	$(VENV)/bin/python bench/cache_loading.py
 	$(VENV)/bin/python bench/env_throughput.py --official
+	$(VENV)/bin/python bench/memory_plan.py
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache

@@ -59,3 +59,35 @@ def test_fastwam_g_at_full_size_has_the_5b_video_expert_and_reads_layers_10_20_3
         chosen = GaussianWamFastWamConfig(base_model_id=None, device="cpu", distill_layer=layer, **libero_features())
         assert policy.distill_layer_module(chosen.distill_layer_index) is policy.model.mot.layers[layer - 1]
     assert config.token_layout.token_grid == (1, 7, 14)  # two cameras side by side in 224 x 448: 7 x 7 a view
+
+
+def test_the_frozen_networks_at_their_published_size_in_the_dtype_the_policies_load_them_in():
+    from lerobot_gaussianwam.policies.without_weights import frozen_networks_without_weights
+
+    def counts(config) -> dict[str, tuple[int, set]]:
+        return {name: (count(net), {p.dtype for p in net.parameters()})
+                for name, net in frozen_networks_without_weights(config).items()}
+
+    assert counts(GaussianWamFastWamConfig(base_model_id=None, device="cpu")) == {
+        "Wan2.2 VAE": (704_688_668, {torch.bfloat16}), "UMT5-XXL encoder": (5_680_910_336, {torch.bfloat16})}
+    cosmos = GaussianWamCosmosConfig(device="cpu", **libero_features())
+    assert counts(cosmos) == {"Wan2.1 VAE": (126_892_531, {torch.float32}), "T5-11B encoder": (4_864_791_552, {torch.float32})}
+    with_embeddings = GaussianWamCosmosConfig(device="cpu", text_embeddings="embeddings.safetensors", **libero_features())
+    assert list(counts(with_embeddings)) == ["Wan2.1 VAE"]  # precomputed instructions: no T5 in training
+
+
+def test_the_memory_plan_prints_each_policys_bytes_and_what_its_recipe_needs():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).parents[1]
+    result = subprocess.run([sys.executable, "bench/memory_plan.py"], cwd=root, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    fastwam, cosmos = result.stdout.split("\nCosmos+G")
+    # FastWAM+G trains its 6.0 B parameters in bf16: weights, gradients and AdamW's two moments, 2 bytes each
+    assert "batch 4 per process" in fastwam and "trained weights             12.1 GB" in fastwam
+    assert "AdamW states                24.1 GB" in fastwam and "weights and states          61.0 GB" in fastwam
+    # Cosmos+G's DiT and heads in float32 (1,958,004,034 x 4 bytes), and the recipe's 240 a process does not fit
+    assert "batch 240 per process" in cosmos and "trained weights              7.8 GB" in cosmos
+    assert "batch 1: fits; batch 30: needs checkpointing; batch 240: does not fit" in cosmos
