@@ -16,12 +16,7 @@ set -euo pipefail
 inputs=outputs/bench/tabletop16.safetensors
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/gsplat-site .whl/gsplat-*.whl
 export PYTHONPATH=/tmp/gsplat-site PYTHONUNBUFFERED=1
-export TORCH_CUDA_ARCH_LIST="${TORCH_CUDA_ARCH_LIST:-$(python3 -c 'import torch; print("%d.%d" % torch.cuda.get_device_capability())')}"
-export MAX_JOBS="${MAX_JOBS:-$(nproc)}"
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
-start=$(date +%s)
-python3 -c "from gsplat.cuda._backend import _C; assert _C is not None, 'gsplat did not build'"
-echo "gsplat's CUDA build: $(( $(date +%s) - start )) s"
+source bench/gsplat_build.sh
 # A failing test must not cost the timings (the device time is spent either way): report it at the end.
 tests=0
 python3 bench/core_only.py -m pytest -q -p no:cacheprovider tests/test_gsplat_backend.py || tests=$?
