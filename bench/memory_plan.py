@@ -6,10 +6,11 @@ therefore needs: weights (trained and frozen), gradients, AdamW's two states, an
 Everything is built on the meta device (``policies/without_weights.py``): the counts and
 dtypes are the policies' own, the frozen networks' are their published configurations.
 Activations are the bytes autograd keeps for the backward pass (``saved_tensors_hooks``) of
-the trained network's forward at the paper's input, measured on meta tensors, in bf16 as under
-lerobot-train's bf16 autocast, with attention keeping what a fused GPU kernel keeps. Each
-storage counts once; the transient peaks of the forward and backward, and of the frozen VAE
-and text encoder (run without gradients), are not in it: read it as a lower estimate.
+the trained network's forward at the paper's input, in bf16: Cosmos+G's on meta tensors, with
+attention keeping what a fused GPU kernel keeps; FastWAM+G's on the CPU at one and two layers
+of the paper's width, taken to its 30. Each storage counts once; the transient peaks of the
+forward and backward, and of the frozen VAE and text encoder (run without gradients), are not
+in it: read it as a lower estimate.
 """
 
 from __future__ import annotations
@@ -130,6 +131,44 @@ def cosmos_activations(policy: GaussianWamCosmosPolicy, batch: int) -> dict[str,
             "blocks": len(blocks)}
 
 
+def fastwam_activations(config: GaussianWamFastWamConfig, layers: int) -> dict[str, float]:
+    """FastWAM+G's training forward for one LIBERO sample (the two cameras side by side at
+    224 x 448, 9 video frames, a 32-step action chunk, 128 text tokens of 4096) at the paper's
+    width with ``layers`` layers per expert, on the CPU in bf16 weights (the video expert's time
+    embedding and head in float32, as FastWAM's CUDA-only float32 autocast regions compute
+    them): saved bytes in all, in the first MoT layer, and that layer's input tokens."""
+    from lerobot_gaussianwam.distillation.targets import TARGET_KEYS
+    from lerobot_gaussianwam.policies.tiny_wan import tiny_wan_components
+
+    sized = GaussianWamFastWamConfig(
+        base_model_id=None, base_weights=None, device="cpu",
+        video_dit_config={**config.video_dit_config, "num_layers": layers},
+        action_dit_config={**config.action_dit_config, "num_layers": layers},
+    )
+    with tiny_wan_components():  # the frozen VAE runs without gradients: its size saves nothing
+        policy = GaussianWamFastWamPolicy(sized).train()
+    for module in ("time_embedding", "time_projection", "head"):  # the float32 regions
+        getattr(policy.model.video_expert, module).float()
+    first = policy.model.mot.layers[0]
+    inputs = {}
+    first.register_forward_pre_hook(lambda _m, args, kwargs: inputs.update(kwargs) or inputs.update(args=args),
+                                    with_kwargs=True)
+    grid = (1, 1, 7, 14)
+    batch = {
+        "observation.images.image": torch.rand(1, 9, 3, 224, 448), "observation.state": torch.zeros(1, 8),
+        "action": torch.zeros(1, sized.action_horizon, 7), "context": torch.zeros(1, sized.context_len, 4096, dtype=torch.bfloat16),
+        "context_mask": torch.ones(1, sized.context_len, dtype=torch.bool),
+        TARGET_KEYS["semantic"]: torch.zeros(*grid, 64), TARGET_KEYS["depth"]: torch.ones(grid),
+        TARGET_KEYS["alpha"]: torch.zeros(grid), TARGET_KEYS["valid"]: torch.ones(grid, dtype=torch.bool),
+    }
+    saved = SavedBytes(policy, inside=first)
+    with saved.hooks():
+        policy.losses(batch)
+    tokens = [t for t in torch.utils._pytree.tree_leaves((inputs.get("args"), inputs)) if torch.is_tensor(t)
+              and t.is_floating_point() and t.ndim == 3 and t.shape[-1] in (3072, 1024)]
+    return {"all": saved.total, "block": saved.inside, "block_input": sum(t.numel() * 2 for t in tokens)}
+
+
 def plan(name: str, trained: int, frozen: dict[str, int], batch: int, activations: dict | None) -> None:
     states = 3 * trained  # gradients and AdamW's two moments, each in the parameters' dtype
     held = trained + sum(frozen.values()) + states
@@ -160,10 +199,16 @@ def main() -> None:
     fastwam_config = GaussianWamFastWamConfig(base_model_id=None, device="cpu")
     fastwam = build_without_weights(GaussianWamFastWamPolicy, fastwam_config)
     frozen = {name: parameter_bytes(net) for name, net in frozen_networks_without_weights(fastwam_config).items()}
+    one, two = fastwam_activations(fastwam_config, 1), fastwam_activations(fastwam_config, 2)
+    layers = fastwam_config.num_distill_layers
+    per_layer = two["all"] - one["all"]
+    activations = {"all": one["all"] - per_layer + layers * per_layer, "block": per_layer,
+                   "block_input": one["block_input"], "blocks": layers}
     plan("FastWAM+G (Wan2.2-TI2V-5B video expert, torch_dtype bfloat16)", optimized_bytes(fastwam), frozen,
-         recipe_batch("fastwam_g_libero.yaml"), None)
-    print("  note: FastWAM's Wan RoPE reads its grid sizes out of a tensor (.tolist()), which a meta or\n"
-          "  fake tensor cannot give, so its forward does not run without weights.")
+         recipe_batch("fastwam_g_libero.yaml"), activations)
+    print(f"  note: activations measured at 1 and 2 layers of the paper's width ({per_layer / GB:.2f} GB a layer\n"
+          f"  and sample) and taken to {layers}: FastWAM's Wan RoPE reads its grid sizes out of a tensor, so its\n"
+          "  forward does not run on the meta device.")
 
     cosmos_config = GaussianWamCosmosConfig(device="cpu", **libero_features())
     cosmos = build_without_weights(GaussianWamCosmosPolicy, cosmos_config)

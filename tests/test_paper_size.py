@@ -88,6 +88,7 @@ def test_the_memory_plan_prints_each_policys_bytes_and_what_its_recipe_needs():
     # FastWAM+G trains its 6.0 B parameters in bf16: weights, gradients and AdamW's two moments, 2 bytes each
     assert "batch 4 per process" in fastwam and "trained weights             12.1 GB" in fastwam
     assert "AdamW states                24.1 GB" in fastwam and "weights and states          61.0 GB" in fastwam
+    assert "one 80 GB GPU at        batch 1: fits; batch 4: fits" in fastwam  # the recipe's batch, tightly
     # Cosmos+G's DiT and heads in float32 (1,958,004,034 x 4 bytes), and the recipe's 240 a process does not fit
     assert "batch 240 per process" in cosmos and "trained weights              7.8 GB" in cosmos
     assert "batch 1: fits; batch 30: needs checkpointing; batch 240: does not fit" in cosmos
