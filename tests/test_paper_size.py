@@ -61,6 +61,30 @@ def test_fastwam_g_at_full_size_has_the_5b_video_expert_and_reads_layers_10_20_3
     assert config.token_layout.token_grid == (1, 7, 14)  # two cameras side by side in 224 x 448: 7 x 7 a view
 
 
+def test_fastwam_g_at_the_papers_width_sees_7x14_tokens_of_3072_for_the_current_frame():
+    """The forward at the paper's input, at full width with one layer an expert (FastWAM's Wan
+    RoPE reads grid sizes out of a tensor, so the meta device cannot run it)."""
+    from test_gaussianwam_fastwam import training_batch
+
+    from lerobot_gaussianwam.policies.tiny_wan import tiny_wan_components
+
+    full = GaussianWamFastWamConfig(base_model_id=None, device="cpu")
+    config = GaussianWamFastWamConfig(
+        base_model_id=None, base_weights=None, device="cpu", torch_dtype="float32",
+        video_dit_config={**full.video_dit_config, "num_layers": 1}, action_dit_config={**full.action_dit_config, "num_layers": 1})
+    with tiny_wan_components():  # the frozen VAE's latents have the Wan2.2 VAE's shape
+        policy = GaussianWamFastWamPolicy(config).train()
+    captured = {}
+    policy.distill_layer_module(0).register_forward_hook(
+        lambda _module, _inputs, output: captured.update(tokens=policy.distill_hidden_tokens(output)))
+    batch = {key: value[:1] for key, value in training_batch().items()}  # 9 frames of 224 x 448, 32 actions
+    batch |= {"context": torch.zeros(1, full.context_len, 4096), "context_mask": torch.ones(1, full.context_len, dtype=torch.bool)}
+    _, gaussian_loss, metrics = policy.losses(batch)
+    assert captured["tokens"].shape == (1, 3 * 7 * 14, 3072)  # 3 latent frames (1 + 8 / 4) of 7 x 14
+    assert policy.current_observation_tokens(captured["tokens"]).shape == (1, 1, 7, 14, 3072)
+    assert torch.isfinite(gaussian_loss) and 0 < metrics["gaussian_valid_fraction"] < 1
+
+
 def test_the_frozen_networks_at_their_published_size_in_the_dtype_the_policies_load_them_in():
     from lerobot_gaussianwam.policies.without_weights import frozen_networks_without_weights
 
