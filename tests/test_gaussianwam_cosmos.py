@@ -184,3 +184,20 @@ def test_with_mirrored_images_the_heads_read_the_token_grid_mirrored_back_onto_t
     current = policy.current_observation_tokens(tokens)
     assert current[0, 0, 0, 0, 0] == 392 + 13 and current[0, 0, 0, 13, 0] == 392  # row 0 of the wrist frame, reversed
     assert current[0, 1, 5, 0, 0] == 588 + 5 * 14 + 13
+
+
+def test_gradient_checkpointing_gives_the_same_losses_and_gradients():
+    def step(checkpointing: bool) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        torch.manual_seed(0)
+        policy = GaussianWamCosmosPolicy(tiny_config(gradient_checkpointing=checkpointing)).train()
+        assert policy.transformer.gradient_checkpointing is checkpointing
+        torch.manual_seed(1)
+        loss, _ = policy.forward(batch_with_targets())
+        loss.backward()
+        return loss.detach(), {name: p.grad for name, p in policy.named_parameters() if p.grad is not None}
+
+    (plain_loss, plain), (loss, grads) = step(False), step(True)
+    torch.testing.assert_close(loss, plain_loss, rtol=0, atol=0)
+    assert grads.keys() == plain.keys() and any(name.startswith("distill_heads.") for name in grads)
+    for name, grad in grads.items():
+        torch.testing.assert_close(grad, plain[name], rtol=1e-5, atol=1e-6, msg=name)

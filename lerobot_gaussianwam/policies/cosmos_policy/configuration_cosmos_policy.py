@@ -103,6 +103,9 @@ class CosmosConfig(PreTrainedConfig):
             precision): ``bfloat16`` (autocast; the weights, gradients and optimizer stay float32),
             ``float16`` or ``float32``; None takes ``bfloat16`` on CUDA, as the original trains,
             and ``float32`` elsewhere. lerobot-eval autocasts with ``use_amp`` instead.
+        gradient_checkpointing: recompute each DiT block's activations in the backward pass
+            instead of keeping them (diffusers' own checkpointing): the same gradients, far
+            less memory a sample (``bench/memory_plan.py``), about one more forward of time.
         sampling_seed: seed of every chunk's initial noise, drawn as the original draws it
             (numpy's ``RandomState(seed).standard_normal``, anew for every chunk; 195 in its
             LIBERO evaluation), for each sample of a batch alike, as the original's calls of one
@@ -141,6 +144,7 @@ class CosmosConfig(PreTrainedConfig):
     num_inference_steps: int = 5
     sampling_seed: int | None = 195
     dtype: str | None = None
+    gradient_checkpointing: bool = False
 
     optimizer_lr: float = 1e-4
     optimizer_betas: tuple[float, float] = (0.9, 0.99)

@@ -88,6 +88,8 @@ class CosmosPolicy(PreTrainedPolicy):
         config.validate_features()
         self.config = config
         self.transformer = build_transformer(config.dit_config)
+        if config.gradient_checkpointing:
+            self.transformer.enable_gradient_checkpointing()
         self._frozen: FrozenComponents | None = None
         self.augmentation = ImageAugmentation(crop_area=config.crop_area, rotation_degrees=config.rotation_degrees)
         self.sigma_distribution = SigmaDistribution()
