@@ -18,15 +18,13 @@ import argparse
 import math
 import platform
 import re
-import shutil
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import torch
 
-from lerobot_gaussianwam.commands import offline_environment
+from lerobot_gaussianwam.commands import installed_command, offline_environment
 
 POLICIES = {  # lerobot-train's precision flags: bf16 autocast
     "gaussianwam_fastwam": ["--policy.use_amp=true"],
@@ -41,12 +39,6 @@ def device_name(device: str) -> str:
     return f"{platform.processor() or platform.machine()} CPU ({torch.get_num_threads()} threads)"
 
 
-def script(name: str) -> str:
-    """A console script: this Python's, else on PATH (where the wheels were installed with --target)."""
-    own = Path(sys.executable).parent / name
-    return str(own) if own.is_file() else (shutil.which(name) or name)
-
-
 def run(command: list[str], cwd: Path) -> tuple[str, float]:
     """The command's output (stdout and stderr) and its seconds; its end on failure."""
     start = time.perf_counter()
@@ -59,7 +51,7 @@ def run(command: list[str], cwd: Path) -> tuple[str, float]:
 
 
 def precompute(policy: str, dataset: Path, cache: Path, device: str, backend: str, fit_steps: int, work: Path) -> str:
-    _, seconds = run([script("lerobot-gaussianwam-precompute"), f"--dataset.repo_id={REPO_ID}",
+    _, seconds = run([installed_command("lerobot-gaussianwam-precompute"), f"--dataset.repo_id={REPO_ID}",
                       f"--dataset.root={dataset}", f"--policy.type={policy}", "--policy.preset=tiny",
                       f"--device={device}", f"--teacher.fit.render.backend={backend}",
                       f"--teacher.fit.optim.steps={fit_steps}", "--batch_size=8",
@@ -71,7 +63,7 @@ def precompute(policy: str, dataset: Path, cache: Path, device: str, backend: st
 
 
 def train(policy: str, dataset: Path, cache: Path, device: str, steps: int, batch_size: int, output: Path, work: Path) -> str:
-    log, seconds = run([script("lerobot-train"), f"--policy.type={policy}", "--policy.preset=tiny",
+    log, seconds = run([installed_command("lerobot-train"), f"--policy.type={policy}", "--policy.preset=tiny",
                         *POLICIES[policy], f"--policy.device={device}", f"--policy.gaussian_cache={cache}",
                         "--policy.push_to_hub=false", f"--dataset.repo_id={REPO_ID}", f"--dataset.root={dataset}",
                         f"--steps={steps}", f"--batch_size={batch_size}", f"--log_freq={steps}", f"--save_freq={steps}",

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import shutil
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -64,8 +65,10 @@ def reported_user_errors(command: str) -> Iterator[None]:
 
 
 def installed_command(name: str) -> str:
-    """The path of console script ``name`` of this Python's environment."""
-    return str(Path(sys.executable).parent / name)
+    """The path of console script ``name`` of this Python's environment, else the one on PATH
+    (packages installed with ``pip install --target`` put their scripts in a folder of their own)."""
+    own = Path(sys.executable).parent / name
+    return str(own) if own.is_file() else (shutil.which(name) or str(own))
 
 
 def offline_environment() -> dict[str, str]:
