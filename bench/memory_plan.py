@@ -169,7 +169,7 @@ def fastwam_activations(config: GaussianWamFastWamConfig, layers: int) -> dict[s
     return {"all": saved.total, "block": saved.inside, "block_input": sum(t.numel() * 2 for t in tokens)}
 
 
-def plan(name: str, trained: int, frozen: dict[str, int], batch: int, activations: dict | None) -> None:
+def plan(name: str, trained: int, frozen: dict[str, int], batch: int, activations: dict) -> None:
     states = 3 * trained  # gradients and AdamW's two moments, each in the parameters' dtype
     held = trained + sum(frozen.values()) + states
     print(f"\n{name}: batch {batch} per process ({GPUS} processes in the recipe)")
@@ -177,12 +177,6 @@ def plan(name: str, trained: int, frozen: dict[str, int], batch: int, activation
             "gradients": trained, "AdamW states": 2 * trained, "weights and states": held}
     for label, size in rows.items():
         print(f"  {label:<24s}{size / GB:8.1f} GB")
-    if activations is None:
-        print(f"  {'activations':<24s}not measured (see the note below)")
-        verdict = "does not fit one 80 GB GPU even before activations" if held > GPU_BYTES else (
-            f"leaves {(GPU_BYTES - held) / GB:.0f} GB of an 80 GB GPU for activations")
-        print(f"  -> {verdict}")
-        return
     per_sample = activations["all"]
     checkpointed = (per_sample - activations["blocks"] * activations["block"]
                     + activations["blocks"] * activations["block_input"] + activations["block"])
@@ -190,9 +184,14 @@ def plan(name: str, trained: int, frozen: dict[str, int], batch: int, activation
     print(f"  {'activations':<24s}{batch * per_sample / GB:8.1f} GB ({per_sample / GB:.2f} GB a sample)")
     print(f"  {'with checkpointing':<24s}{batch * checkpointed / GB:8.1f} GB (each block's input kept, one block recomputed)")
     print(f"  {'per GPU':<24s}{full / GB:8.1f} GB, {kept / GB:.1f} GB with gradient checkpointing")
-    fits = [f"batch {b}: {'fits' if held + b * per_sample <= GPU_BYTES else 'needs checkpointing' if held + b * checkpointed <= GPU_BYTES else 'does not fit'}"
-            for b in sorted({1, batch // GPUS or 1, batch})]
-    print(f"  {'one 80 GB GPU at':<24s}{'; '.join(fits)}")
+
+    def verdict(samples: int) -> str:
+        if held + samples * per_sample <= GPU_BYTES:
+            return "fits"
+        return "needs checkpointing" if held + samples * checkpointed <= GPU_BYTES else "does not fit"
+
+    fits = "; ".join(f"batch {b}: {verdict(b)}" for b in sorted({1, batch // GPUS or 1, batch}))
+    print(f"  {'one 80 GB GPU at':<24s}{fits}")
 
 
 def main() -> None:
