@@ -150,9 +150,8 @@ def fastwam_activations(config: GaussianWamFastWamConfig, layers: int) -> dict[s
     for module in ("time_embedding", "time_projection", "head"):  # the float32 regions
         getattr(policy.model.video_expert, module).float()
     first = policy.model.mot.layers[0]
-    inputs = {}
-    first.register_forward_pre_hook(lambda _m, args, kwargs: inputs.update(kwargs) or inputs.update(args=args),
-                                    with_kwargs=True)
+    tokens = {}  # its output, {"video": [1, S_video, 3072], "action": [1, S_action, 1024]}: the next layer's input
+    first.register_forward_hook(lambda _module, _inputs, output: tokens.update(output))
     grid = (1, 1, 7, 14)
     batch = {
         "observation.images.image": torch.rand(1, 9, 3, 224, 448), "observation.state": torch.zeros(1, 8),
@@ -164,9 +163,8 @@ def fastwam_activations(config: GaussianWamFastWamConfig, layers: int) -> dict[s
     saved = SavedBytes(policy, inside=first)
     with saved.hooks():
         policy.losses(batch)
-    tokens = [t for t in torch.utils._pytree.tree_leaves((inputs.get("args"), inputs)) if torch.is_tensor(t)
-              and t.is_floating_point() and t.ndim == 3 and t.shape[-1] in (3072, 1024)]
-    return {"all": saved.total, "block": saved.inside, "block_input": sum(t.numel() * 2 for t in tokens)}
+    return {"all": saved.total, "block": saved.inside,
+            "block_input": sum(t.numel() * t.element_size() for t in tokens.values())}
 
 
 def plan(name: str, trained: int, frozen: dict[str, int], batch: int, activations: dict) -> None:
