@@ -11,9 +11,12 @@ from lerobot_gaussianwam.commands import offline_environment
 BIN = Path(sys.executable).parent
 
 
-def run_cli(command: list[str], cwd: Path, check: bool = True, timeout: int = 900) -> subprocess.CompletedProcess:
-    """``command`` with the Hub and wandb offline; with ``check``, a failure shows the end of its output."""
-    result = subprocess.run(command, cwd=cwd, env=offline_environment(), capture_output=True, text=True, timeout=timeout)
+def run_cli(command: list[str], cwd: Path, check: bool = True, timeout: int = 900,
+            environment: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    """``command`` with the Hub and wandb offline (or in ``environment``); with ``check``, a
+    failure shows the end of its output."""
+    result = subprocess.run(command, cwd=cwd, env=environment or offline_environment(), capture_output=True, text=True,
+                            timeout=timeout)
     if check:
         assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     return result

@@ -1,13 +1,13 @@
 """Training on several processes (DDP on gloo, the CPU): L_G's masked means are over the
 global batch, so one step on two processes at batch b equals one on one process at 2b."""
 
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import torch
 import torch.multiprocessing as mp
+from cli import on_processes, run_cli
 from torch import distributed
 
 from lerobot_gaussianwam.commands import offline_environment
@@ -42,13 +42,10 @@ def test_the_masked_means_are_over_the_valid_cells_of_both_processes(tmp_path):
 def steps(tmp_path_factory) -> tuple[dict, dict]:
     """tests/data_parallel_step.py alone at batch 4, and under torchrun on 2 processes at 2 each."""
     output = tmp_path_factory.mktemp("data_parallel")
-    environment = offline_environment() | {"OMP_NUM_THREADS": "1"}
     script = str(TESTS / "data_parallel_step.py")
-    for command in ([sys.executable, script, str(output / "one.pt")],
-                    [str(Path(sys.executable).parent / "torchrun"), "--standalone", "--nproc_per_node=2", script,
-                     str(output / "two.pt")]):
-        result = subprocess.run(command, cwd=TESTS, env=environment, capture_output=True, text=True, timeout=600)
-        assert result.returncode == 0, result.stderr[-3000:]
+    environment = offline_environment() | {"OMP_NUM_THREADS": "1"}
+    for processes, name in ((1, "one.pt"), (2, "two.pt")):
+        run_cli([*on_processes(processes), sys.executable, script, str(output / name)], TESTS, environment=environment)
     return tuple(torch.load(output / name, weights_only=False) for name in ("one.pt", "two.pt"))
 
 

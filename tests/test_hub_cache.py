@@ -10,16 +10,14 @@ from pathlib import Path
 
 import pytest
 import torch
-from cli import BIN
+from cli import BIN, run_cli
 from hub_cache import cache_repository, folder_files, offline_with_cache
 
 from lerobot_gaussianwam.cache import GaussianCache
 
 
 def run_offline(command: list[str], cache: Path, cwd: Path) -> subprocess.CompletedProcess:
-    result = subprocess.run(command, cwd=cwd, env=offline_with_cache(cache), capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    return result
+    return run_cli(command, cwd, environment=offline_with_cache(cache))
 
 
 def python_offline(code: str, cache: Path, cwd: Path) -> str:

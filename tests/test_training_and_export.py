@@ -175,9 +175,8 @@ def test_two_processes_train_with_a_switched_off_term_save_and_resume(trained_on
     output, whole, resumed = trained_on_two_processes
     assert "Effective batch size: 2 x 2 = 4" in whole
     assert "step:3 smpl:12 " in whole and "step:3 smpl:12 " in resumed and "step:1 " not in resumed
-    weights = {step: load_file(output.parent / "uninterrupted_000003" / "pretrained_model" / "model.safetensors")
-               if step == 3 else load_file(output / "checkpoints" / f"{step:06d}" / "pretrained_model" / "model.safetensors")
-               for step in (2, 3)}
+    weights = {2: load_file(output / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors"),
+               3: load_file(output.parent / "uninterrupted_000003" / "pretrained_model" / "model.safetensors")}
     alpha = [key for key in weights[2] if key.startswith("distill_heads.alpha.")]
     semantic = [key for key in weights[2] if key.startswith("distill_heads.semantic.")]
     assert alpha and semantic
