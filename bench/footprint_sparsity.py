@@ -1,7 +1,7 @@
 """How sparse the teacher's compositing is, and what a footprint-sparse renderer could save.
 
 Fits a batch of rendered 2-view tabletop samples as bench/teacher_throughput.py does
-(14 x 14 grid, 64-D features, 50 steps, eager, the dense backend) and measures, on the
+(14 x 14 grid, 64-D features, 50 steps, eager, the reference backend) and measures, on the
 renderer's own inputs at every 10th step:
 
 - the Gaussian-pixel pairs whose footprint alpha exceeds exp(--log_alpha_cut): with the
@@ -56,7 +56,7 @@ def main() -> None:
     args = parser.parse_args()
 
     config = TeacherConfig()
-    config.render.backend = "dense"  # the study is of the dense path's pairs and its compositing share
+    config.render.backend = "reference"  # the study is of the reference path's pairs and its compositing share
     teacher = GaussianTeacher(config)
     obs = teacher.prepare(**rendered_batch(args.batch_size, 224))
     grid = config.grid_size

@@ -28,7 +28,7 @@ from lerobot_gaussianwam.gaussian_field.config import TeacherConfig
 from lerobot_gaussianwam.gaussian_field.fitting import GridObservation
 from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
 
-DEFAULT_BACKENDS = {"cpu": ["dense", "sparse"], "cuda": ["dense", "gsplat"]}
+DEFAULT_BACKENDS = {"cpu": ["reference", "cpu"], "cuda": ["reference", "gsplat"]}
 
 
 def rendered_batch(batch_size: int, image_size: int) -> dict[str, torch.Tensor]:

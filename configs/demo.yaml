@@ -33,7 +33,7 @@ teacher:
     near_plane: 0.01
     alpha_max: 0.999
     cull_sigma: 5.0
-    backend: auto        # sparse on the CPU, dense elsewhere; or dense, sparse, gsplat (CUDA)
+    backend: auto        # cpu on the CPU, reference elsewhere; or reference, cpu, gsplat (CUDA)
     sparse_log_alpha_cut: -20.0
   loss:
     lambda_sem: 1.0

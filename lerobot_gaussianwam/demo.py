@@ -24,6 +24,7 @@ runs a subset (e.g. ``--stages=[teacher]`` for the teacher figure alone).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shlex
 import subprocess
@@ -44,6 +45,7 @@ from .sim.mujoco_cameras import CameraRenderer
 from .sim.tabletop import CAMERAS, make_tabletop
 from .gaussian_field.config import TeacherConfig
 from .gaussian_field.pipeline import GaussianTeacher, TeacherResult
+from .gaussian_field.quality import QualityStats
 from .teachers.sim import sim_teacher_inputs
 
 STAGES = ("teacher", "record", "precompute", "train", "export", "evaluate")
@@ -61,7 +63,7 @@ class DemoConfig:
     episodes: int = 4  # recorded with the scripted controller
     episode_length: int = 40
     camera_size: int = 128  # the recorded and evaluated LIBERO cameras
-    fit_steps: int = 50  # of the preprocessing pass
+    fit_steps: int = 50  # of the preprocessing pass (the figure's: --teacher.optim.steps)
     train_steps: int = 40
     batch_size: int = 4
     eval_episode_length: int = 64
@@ -80,20 +82,20 @@ class DemoConfig:
             check_number("--seed", self.seed, low=0, integer=True)
 
 
+# What the figure's run prints of its QualityStats summary, and how it labels it.
+FIT_STATISTICS = {
+    "fit_loss_initial": "L_fit initial", "fit_loss_final": "L_fit final", "geometry_fraction": "M_geo fraction",
+    "valid_fraction": "T_valid fraction", "coverage_on_geometry": "coverage on M_geo",
+    "coverage_off_geometry": "coverage off M_geo", "depth_rel_error_median": "depth rel. error (median)",
+    "semantic_cosine_mean": "semantic cosine (mean)",
+}
+
+
 def fit_statistics(result: TeacherResult) -> dict[str, float]:
-    obs, rendered, targets = result.observation, result.rendered, result.targets
-    geo, valid = obs.geo_valid, targets.valid
-    depth_error, cosine = result.valid_cell_errors()
-    return {
-        "L_fit initial": result.history.loss[0].mean().item(),
-        "L_fit final": result.history.loss[-1].mean().item(),
-        "M_geo fraction": geo.float().mean().item(),
-        "T_valid fraction": valid.float().mean().item(),
-        "coverage on M_geo": rendered.alpha[geo].mean().item(),
-        "coverage off M_geo": rendered.alpha[~geo].mean().item() if (~geo).any() else 0.0,
-        "depth rel. error (median)": depth_error.median().item() if depth_error.numel() else float("nan"),
-        "semantic cosine (mean)": cosine.mean().item() if cosine.numel() else float("nan"),
-    }
+    stats = QualityStats()
+    stats.add(result)
+    summary = stats.summary()
+    return {label: float("nan") if summary[key] is None else summary[key] for key, label in FIT_STATISTICS.items()}
 
 
 def run_teacher_figure(config: DemoConfig) -> Path:
@@ -141,6 +143,26 @@ class Paths:
         self.table = root / "table.md"
 
 
+def changed_flags(settings, defaults, prefix: str) -> list[str]:
+    """``--prefix.field=value`` of each field of the dataclass ``settings`` (nested ones
+    included) that differs from ``defaults``, as draccus parses them back."""
+    flags = []
+    for item in dataclasses.fields(settings):
+        value, default = getattr(settings, item.name), getattr(defaults, item.name)
+        if dataclasses.is_dataclass(value):
+            flags += changed_flags(value, default, f"{prefix}.{item.name}")
+        elif value != default:
+            text = str(value).lower() if isinstance(value, bool) else str(value)
+            flags.append(f"--{prefix}.{item.name}={text}")
+    return flags
+
+
+def pass_teacher_flags(config: DemoConfig) -> list[str]:
+    """The demo's teacher settings as the pass's flags, with the pass's own fitting steps."""
+    fit = dataclasses.replace(config.teacher, optim=dataclasses.replace(config.teacher.optim, steps=config.fit_steps))
+    return changed_flags(fit, TeacherConfig(), "teacher.fit")
+
+
 def stage_commands(config: DemoConfig, paths: Paths) -> dict[str, list[list[str]]]:
     """Each stage's command lines, as a user would type them."""
     policy = ["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"]
@@ -154,7 +176,7 @@ def stage_commands(config: DemoConfig, paths: Paths) -> dict[str, list[list[str]
                     f"--image_size={config.camera_size}", f"--repo_id={REPO_ID}", f"--seed={config.seed}",
                     f"--output_dir={paths.dataset}"]],
         "precompute": [[installed_command("lerobot-gaussianwam-precompute"), f"--dataset.repo_id={REPO_ID}",
-                        f"--dataset.root={paths.dataset}", *policy, f"--teacher.fit.optim.steps={config.fit_steps}",
+                        f"--dataset.root={paths.dataset}", *policy, *pass_teacher_flags(config),
                         "--batch_size=8"]],
         "train": [[installed_command("lerobot-train"), *policy, f"--dataset.repo_id={REPO_ID}", f"--dataset.root={paths.dataset}",
                    f"--steps={config.train_steps}", f"--batch_size={config.batch_size}", "--policy.device=cpu",

@@ -26,7 +26,6 @@ from pathlib import Path
 import draccus
 import torch
 from lerobot.configs import PreTrainedConfig, parser
-from safetensors.torch import save
 from tqdm import tqdm
 
 from . import __version__
@@ -48,55 +47,22 @@ from .files import OutputRefused, atomic_write_bytes
 from .report.figures import save_target_overlay, save_teacher_figure, uint8_pictures, view_targets
 from .sharding import gather_on_first, process_device, process_share
 from .gaussian_field.cameras import TeacherInputError
-from .gaussian_field.config import TeacherConfig
 from .gaussian_field.layout import TokenLayout, layout_dict
 from .gaussian_field.pipeline import GaussianTeacher, TeacherResult
+from .gaussian_field.quality import QualityStats
+from .gaussian_field.renderer import resolve_backend
 from .gaussian_field.targets import TargetMaps
 from .image_frame import CAMERA, ImageFrame, convert, teacher_frame
-from .teachers import clip as clip_teacher
-from .teachers import sim as sim_teacher
-from .teachers import vggt as vggt_teacher
-from .teachers.clip import CLIP_MODEL_ID, ClipSemanticTeacher
 from .sim_channels import SimChannels
-from .teachers.sim import camera_name, sim_teacher_batch
-from .teachers.vggt import VGGT_MODEL_ID, VGGTGeometryTeacher
+from .teachers.choice import TeacherArgs, make_teachers
+from .teachers.interface import GEOMETRY_KEYS, SEMANTIC_KEYS, Teacher, TeacherBatch, checked_inputs
+from .teachers.sim import camera_name
 
-GEOMETRY_TEACHERS = ("sim", "vggt")
-SEMANTIC_TEACHERS = ("sim", "clip")
-# The frame each teacher's maps are in, as its module declares it.
-MAP_FRAMES = {"sim": sim_teacher.MAP_FRAME, "vggt": vggt_teacher.MAP_FRAME, "clip": clip_teacher.MAP_FRAME}
-GEOMETRY_KEYS = ("depth", "confidence", "intrinsics", "extrinsics")
 
 @dataclass
 class DatasetArgs:
     repo_id: str = "local/tabletop"
     root: Path | None = None
-
-
-@dataclass
-class TeacherArgs:
-    geometry: str = "sim"
-    semantic: str = "sim"
-    vggt_model: str = VGGT_MODEL_ID  # a Hub id or a local directory (geometry=vggt)
-    clip_model: str = CLIP_MODEL_ID  # a Hub id or a local directory (semantic=clip)
-    projection_seed: int = 0  # seeds the orthogonal CLIP-to-64-D map
-    fit: TeacherConfig = field(default_factory=TeacherConfig)
-
-    def __post_init__(self) -> None:
-        with reported_config_errors():
-            self.check()
-
-    def check(self) -> None:
-        if self.geometry not in GEOMETRY_TEACHERS:
-            raise ValueError(f"geometry teacher {self.geometry!r} is not available; choose one of {list(GEOMETRY_TEACHERS)}")
-        if self.semantic not in SEMANTIC_TEACHERS:
-            raise ValueError(f"semantic teacher {self.semantic!r} is not available; choose one of {list(SEMANTIC_TEACHERS)}")
-        mask = self.fit.geometry
-        if self.geometry == "vggt" and mask.mode == "absolute" and mask.threshold < 1.0:
-            # VGGT's confidences are 1 + exp(.) >= 1: an absolute threshold below 1 would keep every cell.
-            raise ValueError(f"--teacher.fit.geometry.threshold={mask.threshold} keeps every VGGT cell (its confidences "
-                             "are >= 1); use --teacher.fit.geometry.mode=quantile or a threshold above 1")
-        check_number("--teacher.projection_seed", self.projection_seed, low=0, integer=True)
 
 
 @dataclass
@@ -158,63 +124,18 @@ def policy_layout(policy: PreTrainedConfig | None, meta) -> TokenLayout:
     return configured_for_dataset(policy, meta).token_layout
 
 
-def _fingerprint(config: PrecomputeConfig, meta, layout: TokenLayout, clip: ClipSemanticTeacher | None) -> dict:
+def _fingerprint(config: PrecomputeConfig, meta, layout: TokenLayout, geometry: Teacher, semantic: Teacher) -> dict:
     fit = dataclasses.asdict(config.teacher.fit)
     fit.pop("compile")  # how it ran, not what it computes
     teachers = {"geometry": config.teacher.geometry, "semantic": config.teacher.semantic}
-    if config.teacher.geometry == "vggt":
-        teachers |= {"vggt_model": config.teacher.vggt_model, "vggt_preprocess": "crop"}
-    if clip is not None:
-        teachers |= {"clip_model": clip.model_id, "projection_seed": config.teacher.projection_seed}
     return {
         "dataset": dataset_identity(meta),
-        "teachers": teachers,
+        "teachers": teachers | geometry.fingerprint() | semantic.fingerprint(),
         "teacher_config": fit,
-        "projection_hash": clip.projection_hash if clip is not None else None,  # sim codes need none
         "layout": layout_dict(layout),
         "direct_2d": config.direct_2d,
         "package_version": __version__,
     }
-
-
-@dataclass
-class QualityStats:
-    frames: int = 0
-    valid: float = 0.0
-    coverage: float = 0.0
-    depth_error: list = field(default_factory=list)
-    cosine: list = field(default_factory=list)
-
-    def add(self, result: TeacherResult) -> None:
-        obs, rendered, targets = result.observation, result.rendered, result.targets
-        n = obs.depth.shape[0]
-        self.frames += n
-        self.valid += targets.valid.float().mean((1, 2, 3)).sum().item()
-        geo = obs.geo_valid
-        self.coverage += sum(rendered.alpha[i][geo[i]].mean().item() if geo[i].any() else 0.0 for i in range(n))
-        depth_error, cosine = result.valid_cell_errors()
-        self.depth_error.append(depth_error)
-        self.cosine.append(cosine)
-
-    @classmethod
-    def merged(cls, parts: list[QualityStats]) -> QualityStats:
-        """The statistics of all ``parts`` (one per process) as if one process had computed them."""
-        return cls(frames=sum(p.frames for p in parts), valid=sum(p.valid for p in parts),
-                   coverage=sum(p.coverage for p in parts), depth_error=[e for p in parts for e in p.depth_error],
-                   cosine=[c for p in parts for c in p.cosine])
-
-    def summary(self) -> dict:
-        errors = torch.cat(self.depth_error) if self.depth_error else torch.zeros(0)
-        cosine = torch.cat(self.cosine) if self.cosine else torch.zeros(0)
-        return {
-            "frames": self.frames,
-            "valid_fraction": self.valid / max(self.frames, 1),
-            "coverage_on_geometry": self.coverage / max(self.frames, 1),
-            "depth_rel_error_median": errors.median().item() if errors.numel() else None,
-            "depth_rel_error_mean": errors.mean().item() if errors.numel() else None,
-            "semantic_cosine_mean": cosine.mean().item() if cosine.numel() else None,
-            "semantic_cosine_std": cosine.std().item() if cosine.numel() > 1 else None,
-        }
 
 
 def open_dataset(args: DatasetArgs):
@@ -230,29 +151,33 @@ def open_dataset(args: DatasetArgs):
                          f"({reason}): pass --dataset.root=<the dataset's directory>, or go online") from None
 
 
+def with_resolved_backend(config: PrecomputeConfig) -> PrecomputeConfig:
+    """``config`` with its renderer's backend resolved for its device: the name the fit
+    runs under and the cache's fingerprint records ("auto" and the names of earlier
+    releases computed what their resolved backend computes)."""
+    fit = config.teacher.fit
+    render = dataclasses.replace(fit.render, backend=resolve_backend(fit.render.backend, config.device))
+    teacher = dataclasses.replace(config.teacher, fit=dataclasses.replace(fit, render=render))
+    return dataclasses.replace(config, teacher=teacher)
+
+
 def run_precompute(config: PrecomputeConfig) -> dict:
     config.check()
-    config = dataclasses.replace(config, device=process_device(config.device))
+    config = with_resolved_backend(dataclasses.replace(config, device=process_device(config.device)))
     dataset = open_dataset(config.dataset)
     meta = dataset.meta
     layout = policy_layout(config.policy, meta)
     output = Path(config.output_dir) if config.output_dir else Path(meta.root) / "gaussian_cache"
     check_cache_directory(output)
-    clip = None
-    if config.teacher.semantic == "clip":
-        clip = ClipSemanticTeacher(
-            config.teacher.clip_model, config.teacher.fit.feature_dim, config.device, config.teacher.projection_seed
-        )
-        if clip.grid_size != config.teacher.fit.grid_size:
-            raise ValueError(f"CLIP gives a {clip.grid_size}x{clip.grid_size} token grid, the teacher grid is {config.teacher.fit.grid_size}")
+    geometry, semantic = make_teachers(config.teacher, config.device)
     manifest = CacheManifest(
-        fingerprint=_fingerprint(config, meta, layout, clip), shard_size=config.shard_size,
+        fingerprint=_fingerprint(config, meta, layout, geometry, semantic), shard_size=config.shard_size,
         num_frames=meta.total_frames, layout=layout_dict(layout), feature_dim=config.teacher.fit.feature_dim,
         direct_2d=config.direct_2d,
     )
     _claim_cache(output, manifest)
-    if clip is not None:
-        atomic_write_bytes(output / "projection.safetensors", save({"projection": clip.projection}))
+    for name, data in (geometry.files() | semantic.files()).items():
+        atomic_write_bytes(output / name, data)
 
     with process_share(config.num_shards, config.shard_index) as share:
         mine = share.shards(manifest.num_shards)
@@ -261,9 +186,11 @@ def run_precompute(config: PrecomputeConfig) -> dict:
                 stale.unlink()
         todo = _shards_to_compute(output, manifest, mine)
         start_time = time.perf_counter()
-        channels = SimChannels(meta.root) if uses_sim(config) and todo else None
-        image_frames = pass_frames(config, channels)
-        stats, pictures = _compute_shards(config, dataset, manifest, layout, output, todo, clip, channels, image_frames)
+        teachers = PassTeachers(geometry, semantic)
+        channels = SimChannels(meta.root) if "sim_channels" in teachers.reads and todo else None
+        image_frames = pass_frames(geometry, semantic, channels)
+        stats, pictures = _compute_shards(config, dataset, manifest, layout, output, todo, teachers, channels,
+                                          image_frames)
         # the reporting process waits here for the others: the time is the whole pass's
         gathered = gather_on_first(share, (stats, len(todo), len(mine)))
         seconds = time.perf_counter() - start_time
@@ -333,24 +260,34 @@ class PassFrames:
     fit: ImageFrame
 
 
-def pass_frames(config: PrecomputeConfig, channels: SimChannels | None) -> PassFrames:
+def pass_frames(geometry: Teacher, semantic: Teacher, channels: SimChannels | None) -> PassFrames:
     """Without simulator channels nothing relates the images to a physical camera: the
     images are taken as the cameras' own views (only the simulator teacher needs more)."""
     images = channels.image_frame if channels is not None else CAMERA
-    return PassFrames(images, teacher_frame(MAP_FRAMES[config.teacher.semantic], images),
-                      teacher_frame(MAP_FRAMES[config.teacher.geometry], images))
+    return PassFrames(images, teacher_frame(semantic.map_frame, images), teacher_frame(geometry.map_frame, images))
 
 
-def uses_sim(config: PrecomputeConfig) -> bool:
-    return "sim" in (config.teacher.geometry, config.teacher.semantic)
+@dataclass(frozen=True)
+class PassTeachers:
+    geometry: Teacher
+    semantic: Teacher
+
+    @property
+    def reads(self) -> set[str]:
+        return {self.geometry.reads, self.semantic.reads}
+
+    def inputs(self, batch: TeacherBatch, frames: PassFrames) -> dict[str, torch.Tensor]:
+        """The fit's inputs of ``batch``, the semantic features brought into the fit's frame."""
+        inputs = checked_inputs(self.geometry, batch, GEOMETRY_KEYS) | checked_inputs(self.semantic, batch, SEMANTIC_KEYS)
+        inputs["features"] = convert(inputs["features"], frames.semantic, frames.fit)  # [B, V, C, G, G]
+        return inputs
 
 
 def _compute_shards(config: PrecomputeConfig, dataset, manifest: CacheManifest, layout: TokenLayout, output: Path,
-                    todo: list[int], clip: ClipSemanticTeacher | None, channels: SimChannels | None,
+                    todo: list[int], teachers: PassTeachers, channels: SimChannels | None,
                     image_frames: PassFrames) -> tuple[QualityStats, list]:
     """Fit and write the shards ``todo``: their quality statistics and the first frames' pictures."""
     cameras = list(layout.cameras)
-    vggt = VGGTGeometryTeacher(config.teacher.vggt_model, config.device) if config.teacher.geometry == "vggt" and todo else None
     teacher = GaussianTeacher(config.teacher.fit)
     stats = QualityStats()
     pictures: list[tuple[int, dict, TeacherResult]] = []
@@ -361,20 +298,13 @@ def _compute_shards(config: PrecomputeConfig, dataset, manifest: CacheManifest, 
             gaussian_parts, direct_parts = [], []
             for begin in range(first, stop, config.batch_size):
                 end = min(begin + config.batch_size, stop)
-                inputs = {}
-                if channels is not None:
-                    inputs = sim_teacher_batch(
-                        channels.batch(list(range(begin, end)), cameras), teacher.config.feature_dim,
-                        grid_size=teacher.config.grid_size,
-                    )
-                frames = [dataset[i] for i in range(begin, end)] if clip is not None or vggt is not None else None
-                if frames is not None:
-                    images = torch.stack([torch.stack([f[c] for c in cameras]) for f in frames])  # [B, V, 3, H, W]
-                    if vggt is not None:
-                        inputs |= vggt(images)
-                    if clip is not None:
-                        inputs["features"] = clip(images)
-                inputs["features"] = convert(inputs["features"], image_frames.semantic, image_frames.fit)  # [B, V, C, G, G]
+                frames = [dataset[i] for i in range(begin, end)] if "images" in teachers.reads else None
+                batch = TeacherBatch(
+                    frames=range(begin, end), cameras=tuple(cameras),
+                    images=torch.stack([torch.stack([f[c] for c in cameras]) for f in frames]) if frames else None,
+                    channels=channels.batch(list(range(begin, end)), cameras) if channels is not None else None,
+                )
+                inputs = teachers.inputs(batch, image_frames)
                 try:
                     result = teacher(**{key: inputs[key].to(config.device) for key in (*GEOMETRY_KEYS, "features")})
                 except TeacherInputError as error:

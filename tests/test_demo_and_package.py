@@ -90,6 +90,26 @@ def test_demo_cli_flags_parse():
     assert config.seed == 3 and config.teacher.optim.steps == 7 and config.output_dir == Path("/tmp/x")
 
 
+def test_the_demo_hands_its_teacher_settings_to_its_pass(tmp_path):
+    import dataclasses
+
+    import draccus
+
+    from lerobot_gaussianwam.demo import Paths, stage_commands
+    from lerobot_gaussianwam.precompute import parse_cli
+
+    flags = ["--teacher.tau_alpha=0.001", "--teacher.render.backend=reference", "--teacher.render.eps2d=0.5",
+             "--teacher.optim.optimize_features=true", "--teacher.geometry.mode=quantile", "--fit_steps=9"]
+    config = draccus.parse(DemoConfig, args=flags)
+    paths = Paths(tmp_path)
+    (paths.dataset / "meta").mkdir(parents=True)
+    (paths.dataset / "meta" / "info.json").write_text("{}")  # the pass checks its dataset is there
+    (command,) = stage_commands(config, paths)["precompute"]
+    fit = parse_cli(command[1:]).teacher.fit
+    assert fit == dataclasses.replace(config.teacher, optim=dataclasses.replace(config.teacher.optim, steps=9))
+    assert (fit.render.backend, fit.render.eps2d, fit.tau_alpha, fit.optim.optimize_features) == ("reference", 0.5, 0.001, True)
+
+
 def test_shipped_demo_config_is_the_defaults():
     import draccus
 
@@ -137,11 +157,11 @@ def test_the_teacher_bench_runs_where_lerobot_and_mujoco_are_absent(tmp_path, pl
         "runpy.run_path(sys.argv[0], run_name='__main__')"
     )
     bench = ["bench/core_only.py", "bench/teacher_throughput.py", f"--inputs={saved}", "--batch_size=3", "--batches=1",
-             "--steps=2", "--backends=dense"]
+             "--steps=2", "--backends=reference"]
     result = subprocess.run([sys.executable, "-c", without, *bench], cwd=Path(__file__).parents[1],
                             capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr
     assert f"1 distinct samples of {saved} repeated to a batch of 3" in result.stdout
     assert "batch 3 samples x 2 views, grid 14, 64-D features, 2 steps" in result.stdout
-    assert re.search(r"eager dense: median [\d.]+ s a batch, best [\d.]+ over 1 batches, [\d.]+ samples/s, "
+    assert re.search(r"eager reference: median [\d.]+ s a batch, best [\d.]+ over 1 batches, [\d.]+ samples/s, "
                      r"final fit loss \d\.\d{4}", result.stdout), result.stdout

@@ -83,7 +83,7 @@ def test_gsplat_gets_peaks_cameras_and_channels_in_its_terms(plane_field):
 
 def test_gsplat_backend_refuses_cpu_tensors(plane_field):
     field, obs = plane_field
-    with pytest.raises(ValueError, match="the gsplat renderer runs on CUDA; tensors are on cpu: use backend='sparse' or 'dense' there"):
+    with pytest.raises(ValueError, match=r"^render.backend='gsplat' runs on CUDA, the tensors are on cpu: use render.backend=cpu or reference there$"):
         render(field, obs, "gsplat")
 
 
@@ -100,7 +100,7 @@ def test_gsplat_renders_as_the_sparse_renderer_cut_where_gsplat_cuts(plane_field
     left is gsplat stopping a pixel before the Gaussian that would take its transmittance
     T to 1e-4 or below: with peaks of at most 0.9 that drops at most 1e-4 * 0.9 / 0.1 of coverage."""
     field, obs = plane_field
-    sparse = render(field, obs, "sparse", sparse_log_alpha_cut=math.log(1 / 255))
+    sparse = render(field, obs, "cpu", sparse_log_alpha_cut=math.log(1 / 255))
     rasterized = render(field, obs, "gsplat", device="cuda")
     coverage = rasterized.alpha.cpu()
     torch.testing.assert_close(coverage, sparse.alpha, atol=1.1e-3, rtol=0)
@@ -130,7 +130,7 @@ def test_gsplat_gradients_follow_the_sparse_renderer_s(plane_field):
         loss = sum((output * weight.to(device)).sum() for output, weight in zip(outputs, weights))
         return [gradient.cpu() for gradient in torch.autograd.grad(loss, leaves)]
 
-    for name, rasterized, sparse in zip(("means", "scales", "opacities"), gradients("gsplat", "cuda"), gradients("sparse", "cpu")):
+    for name, rasterized, sparse in zip(("means", "scales", "opacities"), gradients("gsplat", "cuda"), gradients("cpu", "cpu")):
         assert (rasterized - sparse).norm() <= 2e-2 * sparse.norm(), name
 
 

@@ -14,6 +14,7 @@ from cli import BIN, run_cli
 from hub_cache import cache_repository, folder_files, offline_with_cache
 
 from lerobot_gaussianwam.cache import GaussianCache
+from lerobot_gaussianwam.teachers.clip import orthogonal_projection, tensor_hash
 
 
 def run_offline(command: list[str], cache: Path, cwd: Path) -> subprocess.CompletedProcess:
@@ -55,7 +56,8 @@ def test_the_pass_runs_vggt_and_clip_by_their_hub_ids_from_the_cache(hub, tablet
                  "--teacher.fit.optim.steps=3", "--batch_size=5", f"--output_dir={output}"], hub, tmp_path)
     teachers = GaussianCache(output).manifest.fingerprint["teachers"]
     assert teachers == {"geometry": "vggt", "semantic": "clip", "vggt_model": "facebook/VGGT-1B", "vggt_preprocess": "crop",
-                        "clip_model": "openai/clip-vit-base-patch16", "projection_seed": 0}
+                        "clip_model": "openai/clip-vit-base-patch16", "projection_seed": 0,
+                        "projection_hash": tensor_hash(orthogonal_projection(96, 64, seed=0))}
     # CLIP's vision tower is read out of the whole published CLIPModel: the teacher's weights are its weights
     code = ("import torch; from safetensors.torch import load_file; from huggingface_hub import hf_hub_download; "
             "from lerobot_gaussianwam.teachers.clip import ClipSemanticTeacher; "

@@ -107,6 +107,21 @@ def test_a_cache_from_another_dataset_or_layout_is_refused(cache_dir, dataset_ro
     cache.check_layout(fastwam_layout(CAMERAS))
 
 
+def test_the_cache_records_the_backend_the_fit_ran_under(cache_dir, dataset_root):
+    """A cache made under "auto" on the CPU resumes under the names of what that computed
+    ("cpu", and "sparse" of earlier releases), and is refused under the reference backend."""
+    assert GaussianCache(cache_dir).manifest.fingerprint["teacher_config"]["render"]["backend"] == "cpu"
+    for name in ("cpu", "sparse"):
+        config = precompute_config(dataset_root, cache_dir)
+        config.teacher.fit.render.backend = name
+        summary = run_precompute(config)
+        assert (summary["shards_written"], summary["shards_skipped"]) == (0, 3)
+    config = precompute_config(dataset_root, cache_dir)
+    config.teacher.fit.render.backend = "reference"
+    with pytest.raises(CacheError, match="holds a cache made differently"):
+        run_precompute(config)
+
+
 def test_missing_frames_and_corrupt_shards_are_refused(cache_dir, tmp_path):
     with pytest.raises(CacheError, match="frame index 10 has no target"):
         GaussianCache(cache_dir).lookup(torch.tensor([3, 10]))
@@ -243,14 +258,14 @@ def test_clip_teacher_gives_projected_patch_features(tiny_clip):
 
     teacher = ClipSemanticTeacher(str(tiny_clip))
     images = torch.rand(1, 2, 3, 224, 224)
-    features = teacher(images)
+    features = teacher.encode(images)
     assert features.shape == (1, 2, 64, 14, 14) and teacher.grid_size == 14
-    assert torch.equal(features, teacher(images))
+    assert torch.equal(features, teacher.encode(images))
     projection = orthogonal_projection(96, 64)
     torch.testing.assert_close(projection.T @ projection, torch.eye(64), atol=1e-5, rtol=0)
     assert ClipSemanticTeacher(str(tiny_clip)).projection_hash == teacher.projection_hash
     with pytest.raises(ValueError, match=r"images must be \[B, V, 3, H, W\]"):
-        teacher(images[0])
+        teacher.encode(images[0])
 
 
 def first_frame_images(dataset_root: Path) -> torch.Tensor:  # [1, V, 3, H, W]
@@ -279,10 +294,10 @@ def test_precompute_with_clip_semantics_records_its_projection(dataset_root, tin
     run_precompute(config)
     cache = GaussianCache(tmp_path / "clip_cache")
     fingerprint = cache.manifest.fingerprint
-    assert fingerprint["teachers"]["semantic"] == "clip" and fingerprint["projection_hash"]
+    assert fingerprint["teachers"]["semantic"] == "clip" and fingerprint["teachers"]["projection_hash"]
     assert (tmp_path / "clip_cache" / "projection.safetensors").is_file()
     # the semantic targets are CLIP's projected features (and the fitted field renders them)
-    clip_features = ClipSemanticTeacher(str(tiny_clip))(first_frame_images(dataset_root))
+    clip_features = ClipSemanticTeacher(str(tiny_clip)).encode(first_frame_images(dataset_root))
     expected = teachers_own_targets(dataset_root, config, features=clip_features)
     direct = cache.lookup(torch.tensor([0]), direct=True)
     torch.testing.assert_close(direct["semantic"], expected["semantic"], atol=2e-3, rtol=0)  # stored as float16
@@ -311,7 +326,7 @@ def test_precompute_with_vggt_geometry(dataset_root, tiny_vggt_dir, tmp_path):
     # the quarter least confident cells of every view are dropped, the rest is covered
     assert 0.6 < valid.float().mean() < 0.8
     # the depth targets are VGGT's depth, rendered back by the field fitted to it
-    geometry = VGGTGeometryTeacher(str(tiny_vggt_dir))(first_frame_images(dataset_root))
+    geometry = VGGTGeometryTeacher(str(tiny_vggt_dir)).predict(first_frame_images(dataset_root))
     expected = teachers_own_targets(dataset_root, config, **geometry)
     direct = cache.lookup(torch.tensor([0]), direct=True)
     assert torch.equal(direct["valid"], expected["valid"])
@@ -360,12 +375,13 @@ def test_on_a_mirrored_dataset_each_map_is_mirrored_once(geometry, semantic, mir
 
     from lerobot_gaussianwam.image_frame import CAMERA, MIRROR
     from lerobot_gaussianwam.precompute import pass_frames
+    from lerobot_gaussianwam.teachers.choice import GEOMETRY_TEACHERS, SEMANTIC_TEACHERS
 
-    config = SimpleNamespace(teacher=SimpleNamespace(geometry=geometry, semantic=semantic))
-    frames = pass_frames(config, SimpleNamespace(image_frame=MIRROR))  # channels declaring mirrored images
+    teachers = GEOMETRY_TEACHERS[geometry], SEMANTIC_TEACHERS[semantic]
+    frames = pass_frames(*teachers, SimpleNamespace(image_frame=MIRROR))  # channels declaring mirrored images
     assert frames.semantic.change_to(frames.fit) == (MIRROR if mirror_features else CAMERA)
     assert frames.fit.change_to(frames.images) == (MIRROR if mirror_targets else CAMERA)
-    unmirrored = pass_frames(config, SimpleNamespace(image_frame=CAMERA))
+    unmirrored = pass_frames(*teachers, SimpleNamespace(image_frame=CAMERA))
     assert unmirrored.semantic.change_to(unmirrored.fit) == CAMERA == unmirrored.fit.change_to(unmirrored.images)
 
 

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from lerobot_gaussianwam.config_errors import ConfigError
-from lerobot_gaussianwam.gaussian_field import cpu_splatting
+from lerobot_gaussianwam.gaussian_field import cpu_splatting, renderer
 from lerobot_gaussianwam.gaussian_field.compositing import composite
 from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, RenderConfig, TeacherConfig
 from lerobot_gaussianwam.gaussian_field.gaussians import init_gaussian_field
@@ -14,6 +14,7 @@ from lerobot_gaussianwam.gaussian_field.renderer import (
     _quadratic_coefficients,
     project_gaussians,
     render_gaussians,
+    resolve_backend,
 )
 from lerobot_gaussianwam.gaussian_field.cpu_splatting import composite_sparse, project_gaussians_cpu
 from lerobot_gaussianwam.teachers.sim import sim_teacher_inputs
@@ -162,6 +163,14 @@ def tabletop_field(tabletop_views):
     return field, obs
 
 
+@pytest.fixture
+def one_projection(monkeypatch):
+    """The reference backend projecting with the CPU kernel, so that what is compared is the
+    two compositors: the two projections agree to float rounding (tested above), which is
+    enough to swap the order of Gaussians whose depths tie, as level cameras over a floor make them."""
+    monkeypatch.setattr(renderer, "_project_reference", lambda *arguments: renderer._project_cpu(*arguments[:8]))
+
+
 def assert_renders_alike(sparse, dense):
     torch.testing.assert_close(sparse.alpha, dense.alpha, atol=1e-5, rtol=0)
     # Normalised maps are ratios to the coverage: compared where something covers the pixel
@@ -178,27 +187,27 @@ def assert_renders_alike(sparse, dense):
     torch.testing.assert_close(sparse.depth[dense.alpha > 0.5], dense.depth[dense.alpha > 0.5], atol=1e-5, rtol=0)
 
 
-def test_sparse_backend_renders_the_tabletop_as_the_dense_one(tabletop_field):
+def test_sparse_backend_renders_the_tabletop_as_the_dense_one(tabletop_field, one_projection):
     field, obs = tabletop_field
-    assert_renders_alike(render(field, obs, "sparse"), render(field, obs, "dense"))
+    assert_renders_alike(render(field, obs, "cpu"), render(field, obs, "reference"))
 
 
-def test_a_gaussian_grown_over_the_whole_view_renders_alike(tabletop_field):
+def test_a_gaussian_grown_over_the_whole_view_renders_alike(tabletop_field, one_projection):
     field, obs = tabletop_field
     grown = type(field)(**{name: getattr(field, name).clone() for name in vars(field)})
     camera_centre = -obs.extrinsics[0, 0, :3, :3].T @ obs.extrinsics[0, 0, :3, 3]
     nearest = (grown.means[0] - camera_centre).norm(dim=-1).masked_fill(~grown.mask[0], torch.inf).argmin()
     grown.scales[0, nearest] *= 80.0
     grown.opacities[0, nearest] = 0.5
-    dense = render(grown, obs, "dense")
+    dense = render(grown, obs, "reference")
     assert dense.alpha[0, 0].min() > 0.4  # it covers every pixel of the view
-    assert_renders_alike(render(grown, obs, "sparse"), dense)
+    assert_renders_alike(render(grown, obs, "cpu"), dense)
 
 
-def test_sparse_backend_gradients_match_the_dense_ones(tabletop_field):
+def test_sparse_backend_gradients_match_the_dense_ones(tabletop_field, one_projection):
     field, obs = tabletop_field
     grads = {}
-    for backend in ("dense", "sparse"):
+    for backend in ("reference", "cpu"):
         params = {name: getattr(field, name).double().clone().requires_grad_() for name in ("means", "quats", "scales", "opacities")}
         out = render_gaussians(
             **params, features=field.features.double(), viewmats=obs.extrinsics.double(), intrinsics=obs.intrinsics.double(),
@@ -209,17 +218,17 @@ def test_sparse_backend_gradients_match_the_dense_ones(tabletop_field):
         covered = (out.alpha > 0.5).detach()
         loss = ((out.features * obs.features.double()).sum(-1) * covered).sum() + (out.depth * covered).sum() + out.alpha.sum()
         grads[backend] = torch.autograd.grad(loss, list(params.values()))
-    for name, s, d in zip(("means", "quats", "scales", "opacities"), grads["sparse"], grads["dense"]):
+    for name, s, d in zip(("means", "quats", "scales", "opacities"), grads["cpu"], grads["reference"]):
         torch.testing.assert_close(s, d, atol=1e-6 * d.abs().max().item(), rtol=0, msg=name)
 
 
-def test_sparse_and_dense_teachers_fit_alike(tabletop_views):
+def test_sparse_and_dense_teachers_fit_alike(tabletop_views, one_projection):
     inputs = sim_teacher_inputs(tabletop_views)
     results = {}
-    for backend in ("dense", "sparse"):
+    for backend in ("reference", "cpu"):
         config = TeacherConfig(optim=FitOptimConfig(steps=10), render=RenderConfig(backend=backend))
         results[backend] = GaussianTeacher(config)(**inputs)
-    sparse, dense = results["sparse"], results["dense"]
+    sparse, dense = results["cpu"], results["reference"]
     # The first render is the same; after it the gradients agree to float rounding, which
     # Adam's normalised steps grow on Gaussians whose gradient is ~0 (as for a sample fitted
     # in another batch): the fits part slowly, so they are compared as fits.
@@ -274,7 +283,7 @@ def test_cpu_projection_gradcheck(tabletop_field):
 
 
 def test_render_settings_are_checked():
-    with pytest.raises(ConfigError, match="render.backend must be 'auto', 'dense', 'sparse' or 'gsplat', got 'splat'"):
+    with pytest.raises(ConfigError, match="render.backend must be one of 'auto', 'reference', 'cpu', 'gsplat', got 'splat'"):
         RenderConfig(backend="splat")
 
 
@@ -283,20 +292,39 @@ def test_log_alpha_cut_is_checked():
         RenderConfig(sparse_log_alpha_cut=-100.0)
 
 
-def test_sparse_backend_refuses_tensors_off_the_cpu(tabletop_field):
+def test_cpu_backend_refuses_tensors_off_the_cpu(tabletop_field):
     field, obs = tabletop_field
     on_meta = type(field)(**{name: getattr(field, name).to("meta") for name in vars(field)})
     meta_obs = type(obs)(**{name: getattr(obs, name).to("meta") for name in vars(obs)})
-    with pytest.raises(ValueError, match="the sparse renderer runs on the CPU; tensors are on meta"):
+    with pytest.raises(ValueError, match=r"^render.backend='sparse' runs on the CPU, the tensors are on meta: use render.backend=reference or gsplat there$"):
         render(on_meta, meta_obs, "sparse")
 
 
-def test_a_kernel_that_does_not_build_names_the_dense_backend(monkeypatch):
+@pytest.mark.parametrize(
+    ("backend", "device", "resolved"),
+    [("auto", "cpu", "cpu"), ("auto", "cuda", "reference"), ("auto", "meta", "reference"), ("sparse", "cpu", "cpu"),
+     ("dense", "cpu", "reference"), ("dense", "cuda:1", "reference"), ("reference", "cpu", "reference"),
+     ("cpu", "cpu", "cpu")],
+)
+def test_backends_resolve_to_the_kernels_that_run(backend, device, resolved):
+    assert resolve_backend(backend, device) == resolved
+
+
+def test_a_kernel_that_does_not_build_names_a_backend_that_renders_without_it(tabletop_field, monkeypatch):
+    """The build error's advice works: with the C++ kernels unbuildable, the reference
+    backend still renders, exactly as it does with them."""
     from torch.utils import cpp_extension
+
+    field, obs = tabletop_field
+    expected = render(field, obs, "reference")
 
     def no_compiler(**kwargs):
         raise OSError("c++: command not found")
 
     monkeypatch.setattr(cpp_extension, "load", no_compiler)
-    with pytest.raises(RuntimeError, match=r"did not build: c\+\+: command not found.*--teacher.fit.render.backend=dense"):
-        cpu_splatting._kernels.__wrapped__()
+    monkeypatch.setattr(cpu_splatting, "_kernels", cpu_splatting._kernels.__wrapped__)  # build again, uncached
+    with pytest.raises(RuntimeError, match=r"did not build: c\+\+: command not found.*--teacher.fit.render.backend=reference in the pass"):
+        render(field, obs, "cpu")
+    rendered = render(field, obs, "reference")
+    for name in ("features", "depth", "alpha"):
+        torch.testing.assert_close(getattr(rendered, name), getattr(expected, name), atol=0, rtol=0)

@@ -82,7 +82,7 @@ def test_preprocess_size_follows_the_crop_mode(size, expected):
 def test_teacher_outputs_on_each_cameras_own_grid(tiny_dir):
     teacher = VGGTGeometryTeacher(str(tiny_dir))
     images = torch.rand(2, 2, 3, 96, 128, generator=torch.Generator().manual_seed(1))
-    out = teacher(images)
+    out = teacher.predict(images)
     assert out["depth"].shape == out["confidence"].shape == (2, 2, 96, 128)
     assert out["intrinsics"].shape == (2, 2, 3, 3) and out["extrinsics"].shape == (2, 2, 3, 4)
     assert (out["depth"] > 0).all() and (out["confidence"] >= 1).all()
@@ -94,13 +94,13 @@ def test_teacher_outputs_on_each_cameras_own_grid(tiny_dir):
     torch.testing.assert_close(out["intrinsics"][..., 0, 2], torch.full((2, 2), 28.5 * 128 / 56))
     torch.testing.assert_close(out["intrinsics"][..., 1, 2], torch.full((2, 2), 21.5 * 96 / 42))
     # deterministic, and the same from a second load of the same weights
-    again = VGGTGeometryTeacher(str(tiny_dir))(images)
+    again = VGGTGeometryTeacher(str(tiny_dir)).predict(images)
     for key in out:
         assert torch.equal(out[key], again[key]), key
     # views attend to each other: changing view 1 changes view 0's depth
     other = images.clone()
     other[:, 1] = torch.rand_like(other[:, 1])
-    assert not torch.equal(teacher(other)["depth"][:, 0], out["depth"][:, 0])
+    assert not torch.equal(teacher.predict(other)["depth"][:, 0], out["depth"][:, 0])
 
 
 def test_intrinsics_follow_the_resize_and_crop(tiny_dir):
@@ -109,7 +109,7 @@ def test_intrinsics_follow_the_resize_and_crop(tiny_dir):
     projects it."""
     teacher = VGGTGeometryTeacher(str(tiny_dir))
     images = torch.rand(1, 2, 3, 128, 64, generator=torch.Generator().manual_seed(2))  # tall: 112 rows, 28 cropped
-    out = teacher(images)
+    out = teacher.predict(images)
     x, crop_top = teacher.preprocess(images)
     assert x.shape[-2:] == (56, 56) and crop_top == 28
     _, k_pre = pose_encoding_to_cameras(teacher.model(x)["pose_enc"], (56, 56))
@@ -129,7 +129,7 @@ def test_teacher_drives_the_gaussian_teacher(tiny_dir, config):
     from lerobot_gaussianwam.gaussian_field.config import GeometryMaskConfig
     from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
 
-    geometry = VGGTGeometryTeacher(str(tiny_dir))(torch.rand(1, 2, 3, 112, 112, generator=torch.Generator().manual_seed(3)))
+    geometry = VGGTGeometryTeacher(str(tiny_dir)).predict(torch.rand(1, 2, 3, 112, 112, generator=torch.Generator().manual_seed(3)))
     config.geometry = GeometryMaskConfig(mode="quantile", quantile=0.2)
     config.optim.steps = 3
     features = torch.randn(1, 2, config.feature_dim, 14, 14)

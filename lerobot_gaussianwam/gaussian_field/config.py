@@ -39,6 +39,11 @@ class GeometryMaskConfig:
             check_number("geometry.min_depth", self.min_depth, low=0)
 
 
+# What render.backend may name: "auto" and the three resolved backends.
+RENDER_BACKENDS = ("auto", "reference", "cpu", "gsplat")
+BACKEND_ALIASES = {"dense": "reference", "sparse": "cpu"}
+
+
 @dataclass
 class RenderConfig:
     """Settings of the differentiable splatting renderer."""
@@ -54,22 +59,25 @@ class RenderConfig:
     # view entirely is left out of that view (it would add < 4e-6 to any pixel
     # at 5 sigma). 0 renders every Gaussian everywhere.
     cull_sigma: float = 5.0
-    # "sparse" composites only the Gaussian-pixel pairs whose footprint reaches the
-    # pixel, in a C++ CPU kernel built at first use; "dense" evaluates every pair as
-    # matmuls (the reference, and the path for GPUs); "auto" (project's choice) is
-    # sparse on the CPU, where it is the faster (bench/teacher_throughput.py), and
-    # dense elsewhere. "gsplat" rasterizes with gsplat's CUDA kernels (CUDA tensors,
-    # the optional gsplat package), which skip footprints below 1/255 and stop a pixel
-    # once its transmittance falls below 1e-4: close to dense, not equal.
-    backend: Literal["auto", "dense", "sparse", "gsplat"] = "auto"
-    # The sparse backend skips pairs with log(alpha) at or below this: each weighs
+    # Which kernels project and composite, resolved once by ``renderer.resolve_backend``:
+    # "reference" is pure PyTorch on any device (every Gaussian-pixel pair as matmuls);
+    # "cpu" is the C++ CPU kernels built at first use (the projection, and compositing of
+    # only the pairs whose footprint reaches the pixel); "gsplat" is gsplat's CUDA
+    # kernels (CUDA tensors, the optional gsplat package), which skip footprints below
+    # 1/255 and stop a pixel once its transmittance falls below 1e-4: close to the
+    # reference, not equal. "auto" (project's choice) is "cpu" on the CPU, where it is the
+    # faster (bench/teacher_throughput.py), and "reference" elsewhere. "dense" and
+    # "sparse", the names of earlier releases, stand for "reference" and "cpu".
+    backend: Literal["auto", "reference", "cpu", "gsplat", "dense", "sparse"] = "auto"
+    # The cpu backend skips pairs with log(alpha) at or below this: each weighs
     # < 2e-9 at -20, so a pixel under 500 Gaussians loses < 1e-6 of coverage.
     sparse_log_alpha_cut: float = -20.0
 
     def __post_init__(self) -> None:
         with reported_config_errors():
-            if self.backend not in ("auto", "dense", "sparse", "gsplat"):
-                raise ValueError(f"render.backend must be 'auto', 'dense', 'sparse' or 'gsplat', got {self.backend!r}")
+            if self.backend not in (*RENDER_BACKENDS, *BACKEND_ALIASES):
+                choices = ", ".join(repr(name) for name in RENDER_BACKENDS)
+                raise ValueError(f"render.backend must be one of {choices}, got {self.backend!r}")
             # Below -80 exp() leaves float32's normal range (the dense path's floor too).
             check_number("render.sparse_log_alpha_cut", self.sparse_log_alpha_cut, low=-80, high=0, high_open=True)
             check_number("render.eps2d", self.eps2d, low=0)
@@ -138,7 +146,7 @@ class TeacherConfig:
     render: RenderConfig = field(default_factory=RenderConfig)
     loss: FitLossConfig = field(default_factory=FitLossConfig)
     optim: FitOptimConfig = field(default_factory=FitOptimConfig)
-    # torch.compile the fitting loss and, on the dense backend, the PyTorch projection
+    # torch.compile the fitting loss and, on the reference backend, the projection
     # and sorting: the same results. It paid (~1.3x) when everything was tensor ops; on
     # the 2-core CPU with the CPU kernels it is no faster than eager
     # (bench/teacher_throughput.py --compile).

@@ -70,9 +70,9 @@ def _kernels():
             )
     except (RuntimeError, OSError) as error:
         raise RuntimeError(
-            f"the sparse renderer's C++ kernels ({_SOURCE.name}) did not build: {error}. They need a C++ compiler "
-            "and ninja; without them render with the dense backend (render.backend=dense: "
-            "--teacher.fit.render.backend=dense in the pass, --teacher.render.backend=dense in the demo)"
+            f"the cpu render backend's C++ kernels ({_SOURCE.name}) did not build: {error}. They need a C++ "
+            "compiler and ninja; without them render with the pure-PyTorch backend (render.backend=reference: "
+            "--teacher.fit.render.backend=reference in the pass, --teacher.render.backend=reference in the demo)"
         ) from error
     return torch.ops.gaussianwam_splat
 
@@ -106,7 +106,7 @@ def project_gaussians_cpu(
     eps2d: float,
 ) -> tuple[Tensor, Tensor, Tensor]:  # means2d [B, V, N, 2], conics [B, V, N, 3], z-depth [B, V, N]
     """``renderer.project_gaussians`` as one kernel: differentiable in means, quats and
-    scales (the cameras are constants here; the dense path differentiates them)."""
+    scales (the cameras are constants here; renderer.project_gaussians differentiates them)."""
     if viewmats.requires_grad or intrinsics.requires_grad:
         raise ValueError("project_gaussians_cpu treats the cameras as constants; they must not require grad")
     return _Project.apply(means, quats, scales, viewmats, intrinsics, width, height, float(near_plane), float(eps2d))

@@ -13,14 +13,14 @@ it at a temperature), its accumulated weight is the usual coverage
 ``1 - prod(1 - alpha)``, and it is what gsplat computes, so gsplat's CUDA
 rasterizer is a third backend (``backend="gsplat"``, ``gsplat_arguments``).
 
-Two compositors of this module share the projection and sorting (``RenderConfig.backend``):
-the dense one evaluates every Gaussian-pixel pair as four tensor ops (the
-Mahalanobis form of all pairs is one matmul against a quadratic pixel basis,
-the composited maps one matmul of the blend weights with the features), runs
-on any device and is the reference; the sparse one (cpu_splatting) lists
-for each pixel the Gaussians whose footprint reaches it and composites only
-those, in C++ CPU kernels (with the projection): on the 14 x 14 teacher grid
-about a quarter of the pairs.
+Three backends render the same field (``RenderConfig.backend``, resolved once by
+``resolve_backend``): "reference" projects with ``project_gaussians`` and evaluates
+every Gaussian-pixel pair as four tensor ops (the Mahalanobis form of all pairs is
+one matmul against a quadratic pixel basis, the composited maps one matmul of the
+blend weights with the features), on any device; "cpu" projects in a C++ kernel and
+composites, for each pixel, only the Gaussians whose footprint reaches it
+(cpu_splatting; on the 14 x 14 teacher grid about a quarter of the pairs); "gsplat"
+hands the field to gsplat's CUDA rasterizer.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import torch
 from torch import Tensor
 
 from .cameras import pixel_centers
-from .config import RenderConfig
+from .config import BACKEND_ALIASES, RenderConfig
 from .compositing import composite
 from .cpu_splatting import composite_sparse, project_gaussians_cpu
 from .gaussians import quat_to_rotmat
@@ -187,7 +187,7 @@ def _sorted_splats(
     height: int,
     config: RenderConfig,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """The dense compositor's inputs, every projected Gaussian sorted front to back in
+    """The reference compositor's inputs, every projected Gaussian sorted front to back in
     every view: quadratic coefficients [B, V, 6, N], features [B, V, N, C], depths
     [B, V, N] and visibility [B, V, N], invisible Gaussians last."""
     visible = _drawn(means2d, conics, in_front, mask, width, height, config)
@@ -221,19 +221,53 @@ def _compiled_projection():
     return torch.compile(project_gaussians, dynamic=False)
 
 
-def _project(
+def _project_reference(
     means, quats, scales, viewmats, intrinsics, width, height, config, compile
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # means2d, conics, depth, in front
-    """The EWA projection, by the CPU kernel (cpu_splatting) where it applies: on CPU
-    tensors, with constant cameras (the fit's), not under torch.compile. Both
-    backends project alike, so they differ only in what they composite."""
-    if means.device.type == "cpu" and not (viewmats.requires_grad or intrinsics.requires_grad or compile):
-        means2d, conics, depth = project_gaussians_cpu(
-            means, quats, scales, viewmats, intrinsics, width, height, config.near_plane, config.eps2d
-        )
-        return means2d, conics, depth, depth.detach() > config.near_plane
     project = _compiled_projection() if compile else project_gaussians
     return project(means, quats, scales, viewmats, intrinsics, width, height, config)
+
+
+def _project_cpu(
+    means, quats, scales, viewmats, intrinsics, width, height, config
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # means2d, conics, depth, in front
+    """The CPU kernel's projection; cameras that need gradients (the kernel treats them
+    as constants, as the fit's are) are projected by ``project_gaussians``, which
+    computes the same values."""
+    if viewmats.requires_grad or intrinsics.requires_grad:
+        return project_gaussians(means, quats, scales, viewmats, intrinsics, width, height, config)
+    means2d, conics, depth = project_gaussians_cpu(
+        means, quats, scales, viewmats, intrinsics, width, height, config.near_plane, config.eps2d
+    )
+    return means2d, conics, depth, depth.detach() > config.near_plane
+
+
+def resolve_backend(backend: str, device: torch.device | str) -> str:
+    """The backend that renders tensors on ``device``: "reference", "cpu" or "gsplat".
+
+    "auto" is "cpu" on the CPU and "reference" elsewhere; the names of earlier
+    releases map to their successors. A backend that cannot run on ``device``
+    is refused here, before any work.
+    """
+    device_type = torch.device(device).type
+    resolved = BACKEND_ALIASES.get(backend, backend)
+    if resolved == "auto":
+        resolved = "cpu" if device_type == "cpu" else "reference"
+    if resolved == "cpu" and device_type != "cpu":
+        raise ValueError(
+            f"render.backend={backend!r} runs on the CPU, the tensors are on {device_type}: "
+            "use render.backend=reference or gsplat there"
+        )
+    if resolved == "gsplat":
+        _import_gsplat()
+    if resolved == "gsplat" and device_type != "cuda":
+        raise ValueError(
+            f"render.backend='gsplat' runs on CUDA, the tensors are on {device_type}: "
+            "use render.backend=cpu or reference there"
+        )
+    if resolved not in ("reference", "cpu", "gsplat"):
+        raise ValueError(f"render.backend must be 'auto', 'reference', 'cpu' or 'gsplat', got {backend!r}")
+    return resolved
 
 
 @functools.cache
@@ -256,7 +290,7 @@ def render_gaussians(
     height: int,
     mask: Tensor | None = None,  # [B, N] bool; False entries are not rendered
     config: RenderConfig | None = None,
-    compile: bool = False,  # dense backend: torch.compile the projection and sorting (same results)
+    compile: bool = False,  # reference backend: torch.compile the projection and sorting (same results)
 ) -> RenderOutput:
     """Render features, expected depth and coverage of every view of every sample.
 
@@ -264,17 +298,15 @@ def render_gaussians(
     z-depth contribute weights ``w_i = alpha_i(p) prod_{j<i} (1 - alpha_j(p))``
     with ``alpha_i(p) = alpha_max o_i exp(-0.5 d^T Sigma2d^-1 d)``.
     Coverage is ``A = sum_i w_i``; features and depth are ``sum_i w_i f_i / A``
-    (0 where nothing covers the pixel). ``config.backend`` picks the compositor:
-    "sparse" skips pairs with ``log alpha_i(p) <= config.sparse_log_alpha_cut``
-    (CPU only), "dense" evaluates them all, "auto" is sparse on the CPU, "gsplat"
-    hands the Gaussians to gsplat's CUDA rasterizer (which skips ``alpha_i(p) < 1/255``).
+    (0 where nothing covers the pixel). ``config.backend`` (``resolve_backend``)
+    picks the kernels: "cpu" skips pairs with ``log alpha_i(p) <= config.sparse_log_alpha_cut``,
+    "reference" evaluates them all, "gsplat" hands the Gaussians to gsplat's CUDA
+    rasterizer (which skips ``alpha_i(p) < 1/255``).
     """
     config = config or RenderConfig()
     _check_inputs(means, quats, scales, opacities, features, viewmats, intrinsics, mask)
-    backend = config.backend
-    if backend == "auto":
-        backend = "sparse" if means.device.type == "cpu" else "dense"
-    compositor = {"sparse": _composite_sparse, "dense": _composite_dense, "gsplat": _composite_gsplat}[backend]
+    backend = resolve_backend(config.backend, means.device)
+    compositor = {"cpu": _composite_cpu, "reference": _composite_reference, "gsplat": _composite_gsplat}[backend]
     rendered_features, rendered_depth, coverage = compositor(
         means, quats, scales, opacities, features, viewmats[..., :3, :], intrinsics, mask, width, height, config, compile
     )
@@ -284,11 +316,11 @@ def render_gaussians(
     )
 
 
-def _composite_dense(
+def _composite_reference(
     means, quats, scales, opacities, features, viewmats, intrinsics, mask, width, height, config, compile
 ) -> tuple[Tensor, Tensor, Tensor]:  # features [B, V, P, C], depth [B, V, P], coverage [B, V, P]
     """Every Gaussian-pixel pair, as dense matmuls (compositing.composite), normalised."""
-    projected = _project(means, quats, scales, viewmats, intrinsics, width, height, config, compile)
+    projected = _project_reference(means, quats, scales, viewmats, intrinsics, width, height, config, compile)
     splat = _compiled_sorted_splats() if compile else _sorted_splats
     coeffs, sorted_features, depth, visible = splat(*projected, opacities, features, mask, width, height, config)
     # Invisible Gaussians are last in every view: cut the tail no view of any sample needs.
@@ -308,19 +340,15 @@ def _normalised(
     return accumulated_features * inverse_coverage[..., None], accumulated_depth * inverse_coverage, coverage
 
 
-def _composite_sparse(
+def _composite_cpu(
     means, quats, scales, opacities, features, viewmats, intrinsics, mask, width, height, config, compile
 ) -> tuple[Tensor, Tensor, Tensor]:  # features [B, V, P, C], depth [B, V, P], coverage [B, V, P]
-    """Only the pairs whose footprint reaches the pixel, composited and normalised by the
-    CPU kernel (cpu_splatting) in each view's front-to-back order."""
-    if means.device.type != "cpu":
-        raise ValueError(
-            f"the sparse renderer runs on the CPU; tensors are on {means.device}: use backend='dense' there"
-        )
-    means2d, conics, depth, in_front = _project(means, quats, scales, viewmats, intrinsics, width, height, config, False)
+    """Only the pairs whose footprint reaches the pixel, projected, composited and normalised
+    by the CPU kernels (cpu_splatting) in each view's front-to-back order."""
+    means2d, conics, depth, in_front = _project_cpu(means, quats, scales, viewmats, intrinsics, width, height, config)
     visible = _drawn(means2d, conics, in_front, mask, width, height, config)
     log_opacity = _log_peak(opacities, config)
-    # The kernel sorts each view as the dense path does: by depth, equal depths by index.
+    # The kernel sorts each view as the reference does: by depth, equal depths by index.
     return composite_sparse(
         means2d, conics, log_opacity, depth, features, visible, width, height, config.sparse_log_alpha_cut, normalise=True
     )
@@ -386,10 +414,6 @@ def _composite_gsplat(
 ) -> tuple[Tensor, Tensor, Tensor]:  # features [B, V, P, C], depth [B, V, P], coverage [B, V, P]
     """gsplat's CUDA projection and tile rasterizer, normalised by the coverage."""
     gsplat = _import_gsplat()
-    if means.device.type != "cuda":
-        raise ValueError(
-            f"the gsplat renderer runs on CUDA; tensors are on {means.device}: use backend='sparse' or 'dense' there"
-        )
     if means.dtype != torch.float32:
         raise ValueError(f"the gsplat renderer renders float32 Gaussians, got {means.dtype}")
     arguments = gsplat_arguments(means, quats, scales, opacities, features, viewmats, intrinsics, mask, config)

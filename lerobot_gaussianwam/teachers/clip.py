@@ -14,13 +14,19 @@ meaningful. Its hash goes into the cache fingerprint, and the cache keeps a copy
 
 from __future__ import annotations
 
+import functools
 import hashlib
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
 from ..image_frame import OF_ITS_IMAGES
+from .interface import TeacherBatch, TeacherDefaults
+
+if TYPE_CHECKING:
+    from .choice import TeacherArgs
 
 CLIP_MODEL_ID = "openai/clip-vit-base-patch16"
 MAP_FRAME = OF_ITS_IMAGES  # its feature maps are on the grid of the images it is given (the dataset's)
@@ -43,21 +49,39 @@ def tensor_hash(tensor: Tensor) -> str:
     return hashlib.sha256(tensor.contiguous().numpy().tobytes()).hexdigest()[:16]
 
 
-class ClipSemanticTeacher:
-    """images [B, V, 3, H, W] in [0, 1] -> features [B, V, feature_dim, g, g]."""
+class ClipSemanticTeacher(TeacherDefaults):
+    """images [B, V, 3, H, W] in [0, 1] -> features [B, V, feature_dim, g, g] (``interface.Teacher``;
+    the model loads at the first batch, its config at construction)."""
+
+    name = "clip"
+    map_frame = MAP_FRAME
+    reads = "images"
 
     def __init__(self, model_id_or_path: str = CLIP_MODEL_ID, feature_dim: int = 64, device: str = "cpu", projection_seed: int = 0):
-        from transformers import CLIPVisionModel
+        from transformers import CLIPVisionConfig
 
         self.model_id = str(model_id_or_path)
-        self.model = CLIPVisionModel.from_pretrained(self.model_id).eval().to(device)
-        self.model.requires_grad_(False)
-        config = self.model.config
+        config = CLIPVisionConfig.from_pretrained(self.model_id)
         self.image_size, self.patch_size = int(config.image_size), int(config.patch_size)
         self.device = device
+        self.projection_seed = projection_seed
         self.projection = orthogonal_projection(int(config.hidden_size), feature_dim, projection_seed)
         self.mean = torch.tensor(CLIP_MEAN).view(1, 3, 1, 1)
         self.std = torch.tensor(CLIP_STD).view(1, 3, 1, 1)
+
+    @classmethod
+    def from_choice(cls, choice: TeacherArgs, device: str) -> ClipSemanticTeacher:
+        teacher = cls(choice.clip_model, choice.fit.feature_dim, device, choice.projection_seed)
+        if teacher.grid_size != choice.fit.grid_size:
+            raise ValueError(f"CLIP gives a {teacher.grid_size}x{teacher.grid_size} token grid, the teacher grid is "
+                             f"{choice.fit.grid_size}")
+        return teacher
+
+    @functools.cached_property
+    def model(self):
+        from transformers import CLIPVisionModel
+
+        return CLIPVisionModel.from_pretrained(self.model_id).eval().to(self.device).requires_grad_(False)
 
     @property
     def grid_size(self) -> int:
@@ -67,8 +91,20 @@ class ClipSemanticTeacher:
     def projection_hash(self) -> str:
         return tensor_hash(self.projection)
 
+    def fingerprint(self) -> dict:
+        return {"clip_model": self.model_id, "projection_seed": self.projection_seed,
+                "projection_hash": self.projection_hash}
+
+    def files(self) -> dict[str, bytes]:
+        from safetensors.torch import save
+
+        return {"projection.safetensors": save({"projection": self.projection})}
+
+    def __call__(self, batch: TeacherBatch) -> dict[str, Tensor]:
+        return {"features": self.encode(batch.images)}
+
     @torch.no_grad()
-    def __call__(self, images: Tensor) -> Tensor:
+    def encode(self, images: Tensor) -> Tensor:  # [B, V, 3, H, W] in [0, 1] -> [B, V, feature_dim, g, g]
         if images.ndim != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be [B, V, 3, H, W], got {list(images.shape)}")
         batch, views = images.shape[:2]

@@ -15,9 +15,11 @@ import torch
 from torch import Tensor
 
 from ..image_frame import CAMERA
+from .interface import TeacherBatch, TeacherDefaults
 
 if TYPE_CHECKING:
     from ..sim.mujoco_cameras import CameraViews
+    from .choice import TeacherArgs
 
 # Its maps are the simulator's physical cameras' views, which a dataset's stored images may
 # mirror (the channels' ``image_flip``: LIBERO's policy images are the cameras' mirror).
@@ -59,25 +61,30 @@ def pooled_segmentation_codes(
     return torch.einsum("nuij,uc->ncij", histogram, table).unflatten(0, ids.shape[:2])
 
 
+def sim_geometry(channels: dict[str, Tensor]) -> dict[str, Tensor]:
+    """Depth, confidence (1 on geometry, 0 elsewhere) [B, V, H, W] and the cameras of a
+    batch of simulator channels."""
+    depth = channels["depth"].float()
+    return {
+        "depth": depth,
+        "confidence": (torch.isfinite(depth) & (channels["segmentation"] >= 0)).float(),
+        "intrinsics": channels["intrinsics"].float(),
+        "extrinsics": channels["extrinsics"].float(),
+    }
+
+
 def sim_teacher_batch(
     channels: dict[str, Tensor], feature_dim: int = 64, seed: int = 0, grid_size: int | None = None
 ) -> dict[str, Tensor]:
     """``GaussianTeacher`` inputs from a batch of simulator channels: depth,
     segmentation [B, V, H, W], intrinsics [B, V, 3, 3], extrinsics [B, V, 3, 4].
     With ``grid_size`` the semantic features come already pooled onto the teacher grid."""
-    depth = channels["depth"].float()
     segmentation = channels["segmentation"].long()
     if grid_size is None:
         features = segmentation_codes(segmentation, feature_dim, seed).permute(0, 1, 4, 2, 3)
     else:
         features = pooled_segmentation_codes(segmentation, grid_size, feature_dim, seed)
-    return {
-        "depth": depth,
-        "confidence": (torch.isfinite(depth) & (segmentation >= 0)).float(),
-        "intrinsics": channels["intrinsics"].float(),
-        "extrinsics": channels["extrinsics"].float(),
-        "features": features,
-    }
+    return sim_geometry(channels) | {"features": features}
 
 
 def sim_teacher_inputs(views: CameraViews, feature_dim: int = 64, seed: int = 0) -> dict[str, Tensor]:
@@ -89,3 +96,37 @@ def sim_teacher_inputs(views: CameraViews, feature_dim: int = 64, seed: int = 0)
         "extrinsics": torch.from_numpy(views.extrinsics),
     }
     return sim_teacher_batch({k: v[None] for k, v in channels.items()}, feature_dim, seed)
+
+
+class SimGeometryTeacher(TeacherDefaults):
+    """The simulator's exact depth and cameras (``interface.Teacher``)."""
+
+    name = "sim"
+    map_frame = MAP_FRAME
+    reads = "sim_channels"
+
+    @classmethod
+    def from_choice(cls, choice: TeacherArgs, device: str) -> SimGeometryTeacher:
+        return cls()
+
+    def __call__(self, batch: TeacherBatch) -> dict[str, Tensor]:
+        return sim_geometry(batch.channels)
+
+
+class SimSemanticTeacher(TeacherDefaults):
+    """A unit code per segmentation id, area-averaged onto the teacher grid (``interface.Teacher``)."""
+
+    name = "sim"
+    map_frame = MAP_FRAME
+    reads = "sim_channels"
+
+    def __init__(self, feature_dim: int = 64, grid_size: int = 14, seed: int = 0) -> None:
+        self.feature_dim, self.grid_size, self.seed = feature_dim, grid_size, seed
+
+    @classmethod
+    def from_choice(cls, choice: TeacherArgs, device: str) -> SimSemanticTeacher:
+        return cls(choice.fit.feature_dim, choice.fit.grid_size)
+
+    def __call__(self, batch: TeacherBatch) -> dict[str, Tensor]:
+        segmentation = batch.channels["segmentation"].long()
+        return {"features": pooled_segmentation_codes(segmentation, self.grid_size, self.feature_dim, self.seed)}

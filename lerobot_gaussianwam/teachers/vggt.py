@@ -16,10 +16,12 @@ per-view confidence quantile handle.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import asdict, fields
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
@@ -27,7 +29,11 @@ from torch import Tensor
 
 from ..files import atomic_write_bytes
 from ..image_frame import OF_ITS_IMAGES
+from .interface import TeacherBatch, TeacherDefaults
 from .vggt_model import VGGT, VGGTConfig, pose_encoding_to_cameras
+
+if TYPE_CHECKING:
+    from .choice import TeacherArgs
 
 VGGT_MODEL_ID = "facebook/VGGT-1B"
 MAP_FRAME = OF_ITS_IMAGES  # its depth and cameras are of the images it is given (the dataset's)
@@ -125,15 +131,41 @@ def preprocess_size(height: int, width: int, img_size: int, patch_size: int) -> 
     return resized_height, img_size, crop_top
 
 
-class VGGTGeometryTeacher:
+class VGGTGeometryTeacher(TeacherDefaults):
     """images [B, V, 3, H, W] in [0, 1] -> depth, confidence [B, V, H, W],
     intrinsics [B, V, 3, 3] (of the H x W images), extrinsics [B, V, 3, 4]
-    (OpenCV camera-from-world, world = camera 0)."""
+    (OpenCV camera-from-world, world = camera 0). ``interface.Teacher``; the model
+    loads at the first batch."""
+
+    name = "vggt"
+    map_frame = MAP_FRAME
+    reads = "images"
 
     def __init__(self, model_id_or_path: str = VGGT_MODEL_ID, device: str = "cpu") -> None:
         self.model_id = str(model_id_or_path)
-        self.model = load_vggt(self.model_id).to(device)
         self.device = torch.device(device)
+
+    @classmethod
+    def from_choice(cls, choice: TeacherArgs, device: str) -> VGGTGeometryTeacher:
+        return cls(choice.vggt_model, device)
+
+    @staticmethod
+    def check_choice(choice: TeacherArgs) -> None:
+        mask = choice.fit.geometry
+        if mask.mode == "absolute" and mask.threshold < 1.0:
+            # VGGT's confidences are 1 + exp(.) >= 1: an absolute threshold below 1 would keep every cell.
+            raise ValueError(f"--teacher.fit.geometry.threshold={mask.threshold} keeps every VGGT cell (its confidences "
+                             "are >= 1); use --teacher.fit.geometry.mode=quantile or a threshold above 1")
+
+    @functools.cached_property
+    def model(self) -> VGGT:
+        return load_vggt(self.model_id).to(self.device)
+
+    def fingerprint(self) -> dict:
+        return {"vggt_model": self.model_id, "vggt_preprocess": "crop"}
+
+    def __call__(self, batch: TeacherBatch) -> dict[str, Tensor]:
+        return self.predict(batch.images)
 
     @property
     def config(self) -> VGGTConfig:
@@ -155,7 +187,7 @@ class VGGTGeometryTeacher:
         return torch.autocast("cuda", dtype=dtype)
 
     @torch.no_grad()
-    def __call__(self, images: Tensor) -> dict[str, Tensor]:
+    def predict(self, images: Tensor) -> dict[str, Tensor]:
         if images.ndim != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be [B, V, 3, H, W], got {list(images.shape)}")
         height, width = images.shape[-2:]
@@ -202,7 +234,7 @@ def to_camera_intrinsics(
 
     VGGT puts pixel j at coordinate j (it unprojects at integer pixel coordinates, with
     the principal point at W/2); the project's cameras put pixel j's centre at j + 0.5
-    (``teacher/cameras.py``), the convention in which a resize is a plain scale. So
+    (``gaussian_field/cameras.py``), the convention in which a resize is a plain scale. So
     the principal point moves by half a pixel first, once, here where VGGT's K enters.
     """
     resized_height, resized_width, crop_top = resized

@@ -1,0 +1,55 @@
+"""Which teachers the pass runs (``--teacher.geometry``, ``--teacher.semantic``) and their settings.
+
+Each teacher is a class of ``teachers/`` implementing ``interface.Teacher``; the two
+tables below name them. Adding one is a class, a row here and, if it takes settings,
+a field of ``TeacherArgs``: the pass does not change.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from ..config_errors import reported_config_errors
+from ..gaussian_field.config import TeacherConfig
+from .clip import CLIP_MODEL_ID, ClipSemanticTeacher
+from .interface import Teacher
+from .sim import SimGeometryTeacher, SimSemanticTeacher
+from .vggt import VGGT_MODEL_ID, VGGTGeometryTeacher
+
+GEOMETRY_TEACHERS: dict[str, type] = {
+    "sim": SimGeometryTeacher,
+    "vggt": VGGTGeometryTeacher,
+}
+SEMANTIC_TEACHERS: dict[str, type] = {"sim": SimSemanticTeacher, "clip": ClipSemanticTeacher}
+
+
+@dataclass
+class TeacherArgs:
+    geometry: str = "sim"
+    semantic: str = "sim"
+    vggt_model: str = VGGT_MODEL_ID  # a Hub id or a local directory (geometry=vggt)
+    clip_model: str = CLIP_MODEL_ID  # a Hub id or a local directory (semantic=clip)
+    projection_seed: int = 0  # seeds the orthogonal CLIP-to-64-D map
+    fit: TeacherConfig = field(default_factory=TeacherConfig)
+
+    def __post_init__(self) -> None:
+        with reported_config_errors():
+            self.check()
+
+    def check(self) -> None:
+        for role, name, table in (("geometry", self.geometry, GEOMETRY_TEACHERS),
+                                  ("semantic", self.semantic, SEMANTIC_TEACHERS)):
+            if name not in table:
+                raise ValueError(f"{role} teacher {name!r} is not available; choose one of {list(table)}")
+            table[name].check_choice(self)
+
+    def geometry_teacher(self) -> type:
+        return GEOMETRY_TEACHERS[self.geometry]
+
+    def semantic_teacher(self) -> type:
+        return SEMANTIC_TEACHERS[self.semantic]
+
+
+def make_teachers(choice: TeacherArgs, device: str) -> tuple[Teacher, Teacher]:
+    """The geometry and the semantic teacher of ``choice``, their models not loaded yet."""
+    return choice.geometry_teacher().from_choice(choice, device), choice.semantic_teacher().from_choice(choice, device)
