@@ -1,3 +1,4 @@
+import json
 import math
 import os
 
@@ -98,6 +99,28 @@ def tiny_vggt_dir(tmp_path_factory):
         model.camera_head.pose_branch.fc2.weight[7:] *= 0.01
         model.camera_head.pose_branch.fc2.bias[7:] = 0.25  # four refinement steps add up to ~1
     return save_vggt(model, tmp_path_factory.mktemp("vggt-tiny"))
+
+
+@pytest.fixture(scope="session")
+def tiny_da3_dir(tmp_path_factory):
+    """Depth Anything 3's smallest network (da3-small, the package's own classes) with random
+    weights, saved as the published checkpoints are: config.json naming the model, and the
+    DepthAnything3 wrapper's tensors (the network under ``model.``, shared ones once) in
+    model.safetensors."""
+    from safetensors.torch import save_model
+
+    from lerobot_gaussianwam.teachers.depth_anything import build_network
+
+    torch.manual_seed(0)
+    wrapper = torch.nn.Module()  # where DepthAnything3 holds its network
+    wrapper.model = build_network("da3-small")
+    with torch.no_grad():  # fields of view of ~1 rad, as a trained camera decoder's are
+        wrapper.model.cam_dec.fc_fov[0].weight.mul_(0.01)
+        wrapper.model.cam_dec.fc_fov[0].bias.fill_(1.0)
+    directory = tmp_path_factory.mktemp("da3-small")
+    (directory / "config.json").write_text(json.dumps({"model_name": "da3-small"}))
+    save_model(wrapper, str(directory / "model.safetensors"))  # as huggingface_hub's mixin saves it
+    return directory
 
 
 @pytest.fixture

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from geometry_teachers import assert_cameras_and_maps_on_the_camera_grid, assert_reloads_alike_and_views_attend
 
 from lerobot_gaussianwam.gaussian_field.cameras import project
 from lerobot_gaussianwam.teachers.vggt import (
@@ -83,24 +84,13 @@ def test_teacher_outputs_on_each_cameras_own_grid(tiny_dir):
     teacher = VGGTGeometryTeacher(str(tiny_dir))
     images = torch.rand(2, 2, 3, 96, 128, generator=torch.Generator().manual_seed(1))
     out = teacher.predict(images)
-    assert out["depth"].shape == out["confidence"].shape == (2, 2, 96, 128)
-    assert out["intrinsics"].shape == (2, 2, 3, 3) and out["extrinsics"].shape == (2, 2, 3, 4)
-    assert (out["depth"] > 0).all() and (out["confidence"] >= 1).all()
-    rotation = out["extrinsics"][..., :3]
-    torch.testing.assert_close(rotation @ rotation.transpose(-1, -2), torch.eye(3).expand(2, 2, 3, 3), atol=1e-5, rtol=0)
-    assert torch.allclose(torch.linalg.det(rotation), torch.ones(2, 2), atol=1e-5)
+    assert_cameras_and_maps_on_the_camera_grid(out, (2, 2, 96, 128))
     # VGGT's principal point is pixel (28, 21) of the 56 x 42 input, in integer pixel coordinates;
     # pixel centres at +0.5 and scaled to 128 x 96, it is (28.5 * 128 / 56, 21.5 * 96 / 42)
     torch.testing.assert_close(out["intrinsics"][..., 0, 2], torch.full((2, 2), 28.5 * 128 / 56))
     torch.testing.assert_close(out["intrinsics"][..., 1, 2], torch.full((2, 2), 21.5 * 96 / 42))
-    # deterministic, and the same from a second load of the same weights
-    again = VGGTGeometryTeacher(str(tiny_dir)).predict(images)
-    for key in out:
-        assert torch.equal(out[key], again[key]), key
-    # views attend to each other: changing view 1 changes view 0's depth
-    other = images.clone()
-    other[:, 1] = torch.rand_like(other[:, 1])
-    assert not torch.equal(teacher.predict(other)["depth"][:, 0], out["depth"][:, 0])
+    # deterministic, the same from a second load of the same weights, and the views attend to each other
+    assert_reloads_alike_and_views_attend(lambda: VGGTGeometryTeacher(str(tiny_dir)), images, out)
 
 
 def test_intrinsics_follow_the_resize_and_crop(tiny_dir):

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from ..config_errors import reported_config_errors
 from ..gaussian_field.config import TeacherConfig
 from .clip import CLIP_MODEL_ID, ClipSemanticTeacher
+from .depth_anything import DA3_MODEL_ID, PROCESS_RES, DepthAnything3GeometryTeacher
 from .interface import Teacher
 from .sim import SimGeometryTeacher, SimSemanticTeacher
 from .vggt import VGGT_MODEL_ID, VGGTGeometryTeacher
@@ -19,6 +20,7 @@ from .vggt import VGGT_MODEL_ID, VGGTGeometryTeacher
 GEOMETRY_TEACHERS: dict[str, type] = {
     "sim": SimGeometryTeacher,
     "vggt": VGGTGeometryTeacher,
+    "depth_anything_3": DepthAnything3GeometryTeacher,
 }
 SEMANTIC_TEACHERS: dict[str, type] = {"sim": SimSemanticTeacher, "clip": ClipSemanticTeacher}
 
@@ -28,6 +30,8 @@ class TeacherArgs:
     geometry: str = "sim"
     semantic: str = "sim"
     vggt_model: str = VGGT_MODEL_ID  # a Hub id or a local directory (geometry=vggt)
+    da3_model: str = DA3_MODEL_ID  # a Hub id or a local directory (geometry=depth_anything_3)
+    da3_process_res: int = PROCESS_RES  # the longer side of the images it sees (geometry=depth_anything_3)
     clip_model: str = CLIP_MODEL_ID  # a Hub id or a local directory (semantic=clip)
     projection_seed: int = 0  # seeds the orthogonal CLIP-to-64-D map
     fit: TeacherConfig = field(default_factory=TeacherConfig)

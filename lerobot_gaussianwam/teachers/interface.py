@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal, Protocol
 
+import torch
 from torch import Tensor
 
 from ..image_frame import ImageFrame
@@ -80,6 +81,24 @@ class TeacherDefaults:
 
     def files(self) -> dict[str, bytes]:
         return {}
+
+
+def refuse_confidence_threshold_below_one(choice, teacher: str) -> None:
+    """Teachers whose confidences are 1 + exp(.) (VGGT, Depth Anything 3) need a mask that
+    an absolute threshold below 1 would not give: it keeps every cell."""
+    mask = choice.fit.geometry
+    if mask.mode == "absolute" and mask.threshold < 1.0:
+        raise ValueError(f"--teacher.fit.geometry.threshold={mask.threshold} keeps every {teacher} cell (its "
+                         "confidences are >= 1); use --teacher.fit.geometry.mode=quantile or a threshold above 1")
+
+
+def inference_autocast(device: torch.device):
+    """How a frozen model runs: in bfloat16 on CUDA GPUs that have it (float16 before
+    them), in float32 elsewhere."""
+    if device.type != "cuda":
+        return torch.autocast("cpu", enabled=False)
+    dtype = torch.bfloat16 if torch.cuda.get_device_capability(device)[0] >= 8 else torch.float16
+    return torch.autocast("cuda", dtype=dtype)
 
 
 def checked_inputs(teacher: Teacher, batch: TeacherBatch, keys: tuple[str, ...]) -> dict[str, Tensor]:

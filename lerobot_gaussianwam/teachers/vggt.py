@@ -29,7 +29,8 @@ from torch import Tensor
 
 from ..files import atomic_write_bytes
 from ..image_frame import OF_ITS_IMAGES
-from .interface import TeacherBatch, TeacherDefaults
+from .interface import TeacherBatch, TeacherDefaults, inference_autocast, refuse_confidence_threshold_below_one
+from .resampling import to_camera_grid, to_camera_intrinsics
 from .vggt_model import VGGT, VGGTConfig, pose_encoding_to_cameras
 
 if TYPE_CHECKING:
@@ -151,11 +152,7 @@ class VGGTGeometryTeacher(TeacherDefaults):
 
     @staticmethod
     def check_choice(choice: TeacherArgs) -> None:
-        mask = choice.fit.geometry
-        if mask.mode == "absolute" and mask.threshold < 1.0:
-            # VGGT's confidences are 1 + exp(.) >= 1: an absolute threshold below 1 would keep every cell.
-            raise ValueError(f"--teacher.fit.geometry.threshold={mask.threshold} keeps every VGGT cell (its confidences "
-                             "are >= 1); use --teacher.fit.geometry.mode=quantile or a threshold above 1")
+        refuse_confidence_threshold_below_one(choice, "VGGT")  # its confidences are 1 + exp(.)
 
     @functools.cached_property
     def model(self) -> VGGT:
@@ -180,19 +177,13 @@ class VGGTGeometryTeacher(TeacherDefaults):
         x = x[:, :, crop_top:crop_top + crop_height]
         return x.unflatten(0, images.shape[:2]), crop_top
 
-    def _autocast(self):
-        if self.device.type != "cuda":
-            return torch.autocast("cpu", enabled=False)
-        dtype = torch.bfloat16 if torch.cuda.get_device_capability(self.device)[0] >= 8 else torch.float16
-        return torch.autocast("cuda", dtype=dtype)
-
     @torch.no_grad()
     def predict(self, images: Tensor) -> dict[str, Tensor]:
         if images.ndim != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be [B, V, 3, H, W], got {list(images.shape)}")
         height, width = images.shape[-2:]
         x, _ = self.preprocess(images)
-        with self._autocast():
+        with inference_autocast(self.device):
             out = self.model(x.to(self.device))
         pose_enc = out["pose_enc"].float().cpu()
         fov = pose_enc[..., 7:]
@@ -209,38 +200,3 @@ class VGGTGeometryTeacher(TeacherDefaults):
             "intrinsics": to_camera_intrinsics(intrinsics, resized, (height, width)),
             "extrinsics": extrinsics,
         }
-
-
-def to_camera_grid(
-    maps: Tensor,  # [B, V, h, w] on the (cropped) preprocessed grid
-    resized: tuple[int, int, int],  # preprocess_size(...): resized height, width, rows cropped from the top
-    image_size: tuple[int, int],  # (H, W) of the camera
-    fill: float,  # the value of rows cut by the crop
-) -> Tensor:  # [B, V, H, W]
-    resized_height, resized_width, crop_top = resized
-    full = maps.new_full((*maps.shape[:2], resized_height, resized_width), fill)
-    full[:, :, crop_top:crop_top + maps.shape[2]] = maps
-    out = F.interpolate(full.flatten(0, 1)[:, None], size=image_size, mode="bilinear", align_corners=False)[:, 0]
-    return out.unflatten(0, maps.shape[:2])
-
-
-def to_camera_intrinsics(
-    intrinsics: Tensor,  # [B, V, 3, 3] of the (cropped) preprocessed image
-    resized: tuple[int, int, int],  # preprocess_size(...)
-    image_size: tuple[int, int],  # (H, W) of the camera
-) -> Tensor:  # [B, V, 3, 3] of the camera image
-    """VGGT's K in the project's pixel convention, then the crop undone (a shift of the
-    principal point) and the resize (a scale).
-
-    VGGT puts pixel j at coordinate j (it unprojects at integer pixel coordinates, with
-    the principal point at W/2); the project's cameras put pixel j's centre at j + 0.5
-    (``gaussian_field/cameras.py``), the convention in which a resize is a plain scale. So
-    the principal point moves by half a pixel first, once, here where VGGT's K enters.
-    """
-    resized_height, resized_width, crop_top = resized
-    height, width = image_size
-    k = intrinsics.clone()
-    k[..., 0, 2] += 0.5
-    k[..., 1, 2] += 0.5 + crop_top
-    scale = torch.tensor([width / resized_width, height / resized_height, 1.0], dtype=k.dtype)
-    return k * scale[:, None]
