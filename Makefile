@@ -8,7 +8,7 @@ DEPTH_ANYTHING_3 := depth-anything-3==0.1.1
 FFMPEG_LIBS := libavutil57 libavcodec59 libavformat59 libavdevice59 libavfilter8 libswscale6 libswresample4
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: demo test bench study clean
+.PHONY: demo test lint bench study clean
 
 $(STAMP): pyproject.toml
 	@test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
@@ -45,6 +45,11 @@ study: $(STAMP)
 TEST_WORKERS ?= auto
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest tests -n $(TEST_WORKERS) --dist loadscope --durations=25
+
+# ruff's checks and its formatter (settings in pyproject.toml); .ci/run runs this before the tests.
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 bench: $(STAMP)
 	$(VENV)/bin/python bench/teacher_throughput.py --compile

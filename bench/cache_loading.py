@@ -54,8 +54,9 @@ def dataset_batch_seconds(batch_size: int, batches: int, root: Path, video_backe
     steps = [i / fps for i in range(0, 33, 4)]
     delta = {camera: steps for camera in CAMERAS} | {"observation.state": steps, "action": [i / fps for i in range(32)]}
     dataset = LeRobotDataset("local/tabletop", root=root, delta_timestamps=delta, video_backend=video_backend)
-    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=True, num_workers=0,
-                                         generator=torch.Generator().manual_seed(0))
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=batch_size, shuffle=True, num_workers=0, generator=torch.Generator().manual_seed(0)
+    )
     seconds, batch_iter = [], iter(loader)
     for _ in range(batches):
         start = time.perf_counter()
@@ -80,8 +81,9 @@ def lookup_seconds(cache_dir: Path, frames: int, batch_size: int, batches: int) 
     for _ in range(2):
         seconds = []
         for index in indices:
-            transition = create_transition(observation={"observation.state": torch.zeros(batch_size, 8)},
-                                           complementary_data={"index": index})
+            transition = create_transition(
+                observation={"observation.state": torch.zeros(batch_size, 8)}, complementary_data={"index": index}
+            )
             start = time.perf_counter()
             out = step(transition)  # the very first call also opens the cache (manifest and checks)
             seconds.append(time.perf_counter() - start)
@@ -91,10 +93,14 @@ def lookup_seconds(cache_dir: Path, frames: int, batch_size: int, batches: int) 
 
 
 def print_lookup(args, size: int, cold: list[float], warm: list[float]) -> None:
-    print(f"cache: {args.frames} frames in {-(-args.frames // args.shard_size)} shards, {size / 1e9:.2f} GB, started cold")
-    print(f"targets step, {args.batches} random batches of {args.batch_size} from disk: first {cold[0] * 1e3:.2f} ms "
-          f"(opening the cache included), 90th percentile {sorted(cold)[int(0.9 * len(cold))] * 1e3:.2f} ms, "
-          f"max {max(cold) * 1e3:.2f} ms")
+    print(
+        f"cache: {args.frames} frames in {-(-args.frames // args.shard_size)} shards, {size / 1e9:.2f} GB, started cold"
+    )
+    print(
+        f"targets step, {args.batches} random batches of {args.batch_size} from disk: first {cold[0] * 1e3:.2f} ms "
+        f"(opening the cache included), 90th percentile {sorted(cold)[int(0.9 * len(cold))] * 1e3:.2f} ms, "
+        f"max {max(cold) * 1e3:.2f} ms"
+    )
     print(f"median targets lookup per batch, from disk: {statistics.median(cold) * 1e3:.3f} ms")
     print(f"median targets lookup per batch, from the page cache: {statistics.median(warm) * 1e3:.3f} ms")
 
@@ -110,7 +116,9 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         cache_dir = Path(tmp) / "gaussian_cache"
-        write_synthetic_cache(cache_dir, fastwam_layout(CAMERAS), args.frames, args.shard_size, on_shard=evict_from_page_cache)
+        write_synthetic_cache(
+            cache_dir, fastwam_layout(CAMERAS), args.frames, args.shard_size, on_shard=evict_from_page_cache
+        )
         size = sum(p.stat().st_size for p in cache_dir.glob("shard-*.safetensors"))
         cold, warm = lookup_seconds(cache_dir, args.frames, args.batch_size, args.batches)
         if not args.dataset_batches:
@@ -121,17 +129,28 @@ def main() -> None:
         images, videos = Path(tmp) / "tabletop_png", Path(tmp) / "tabletop_mp4"
         record_tabletop_dataset(images, num_episodes=2, episode_length=48)
         record_tabletop_dataset(videos, num_episodes=2, episode_length=48, videos=True)
-        load = {name: statistics.median(dataset_batch_seconds(args.batch_size, args.dataset_batches, root, backend))
-                for name, root, backend in (("PNG frames", images, None), ("MP4, torchcodec", videos, "torchcodec"),
-                                            ("MP4, pyav", videos, "pyav"))}
+        load = {
+            name: statistics.median(dataset_batch_seconds(args.batch_size, args.dataset_batches, root, backend))
+            for name, root, backend in (
+                ("PNG frames", images, None),
+                ("MP4, torchcodec", videos, "torchcodec"),
+                ("MP4, pyav", videos, "pyav"),
+            )
+        }
     load_s, cold_s = load["PNG frames"], statistics.median(cold)
     print_lookup(args, size, cold, warm)
     for name, seconds in load.items():
-        print(f"LeRobotDataset, {args.dataset_batches} batches of {args.batch_size}, {name}: median {seconds * 1e3:.1f} ms")
-    print(f"video decoding, torchcodec / pyav (pyav is lerobot's fallback when torchcodec's FFmpeg libraries "
-          f"are missing): {load['MP4, torchcodec'] / load['MP4, pyav']:.2f}")
-    print(f"target loading (from disk) / dataset loading: {cold_s / load_s:.4f} (PNG), "
-          f"{cold_s / load['MP4, torchcodec']:.4f} (MP4, torchcodec)")
+        print(
+            f"LeRobotDataset, {args.dataset_batches} batches of {args.batch_size}, {name}: median {seconds * 1e3:.1f} ms"
+        )
+    print(
+        f"video decoding, torchcodec / pyav (pyav is lerobot's fallback when torchcodec's FFmpeg libraries "
+        f"are missing): {load['MP4, torchcodec'] / load['MP4, pyav']:.2f}"
+    )
+    print(
+        f"target loading (from disk) / dataset loading: {cold_s / load_s:.4f} (PNG), "
+        f"{cold_s / load['MP4, torchcodec']:.4f} (MP4, torchcodec)"
+    )
 
 
 if __name__ == "__main__":

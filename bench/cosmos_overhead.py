@@ -79,16 +79,21 @@ def main() -> None:
     base = CosmosPolicy(config.plain_config())
     base.load_state_dict({k: v for k, v in ours.state_dict().items() if not k.startswith("distill_heads.")})
     ours.train(), base.train()
-    optimizers = {name: torch.optim.AdamW(p.get_optim_params(), lr=1e-4) for name, p in (("ours", ours), ("base", base))}
+    optimizers = {
+        name: torch.optim.AdamW(p.get_optim_params(), lr=1e-4) for name, p in (("ours", ours), ("base", base))
+    }
     batch = training_batch(args.batch_size)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; tiny Cosmos Policy, batch {args.batch_size}")
 
     # The first steps build the frozen VAE and T5 and open the cache, as a run's first step does.
     with synthetic_targets_step(config.token_layout, CACHE_FRAMES) as targets:
-        train = interleaved_medians({
-            "ours": lambda: train_step(ours, optimizers["ours"], batch, targets),
-            "base": lambda: train_step(base, optimizers["base"], batch),
-        }, args.repeats)
+        train = interleaved_medians(
+            {
+                "ours": lambda: train_step(ours, optimizers["ours"], batch, targets),
+                "base": lambda: train_step(base, optimizers["base"], batch),
+            },
+            args.repeats,
+        )
 
     with tempfile.TemporaryDirectory() as tmp:
         ours.save_pretrained(Path(tmp) / "trained")
@@ -96,13 +101,19 @@ def main() -> None:
     base.load_state_dict({k: v for k, v in ours.state_dict().items() if not k.startswith("distill_heads.")})
     obs = observation()
     equal = torch.equal(exported.predict_action_chunk(obs), base.predict_action_chunk(obs))
-    infer = interleaved_medians({
-        "exported": lambda: exported.predict_action_chunk(obs),
-        "plain": lambda: base.predict_action_chunk(obs),
-    }, args.repeats, warm_up=False)  # the equality check above was both policies' first chunk
+    infer = interleaved_medians(
+        {
+            "exported": lambda: exported.predict_action_chunk(obs),
+            "plain": lambda: base.predict_action_chunk(obs),
+        },
+        args.repeats,
+        warm_up=False,
+    )  # the equality check above was both policies' first chunk
     medians = {**train, **infer}
     print(f"median train step: gaussianwam_cosmos {medians['ours']:.3f} s, cosmos_policy {medians['base']:.3f} s")
-    print(f"median predict_action_chunk: exported {medians['exported']:.3f} s, plain cosmos_policy {medians['plain']:.3f} s")
+    print(
+        f"median predict_action_chunk: exported {medians['exported']:.3f} s, plain cosmos_policy {medians['plain']:.3f} s"
+    )
     print(f"actions of the export and the plain policy bitwise equal: {equal}")
     print(f"CPU seconds per 16-action chunk (tiny, exported): {medians['exported']:.3f}")
     print(f"train step ratio: {medians['ours'] / medians['base']:.2f}")

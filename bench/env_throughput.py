@@ -45,8 +45,15 @@ def main() -> None:
 
     from lerobot_gaussianwam.lerobot_internals import libero_suite
 
-    env = LiberoEnv(libero_suite("libero_object"), 0, "libero_object", obs_type="pixels_agent_pos",
-                    observation_width=args.size, observation_height=args.size, hard_reset=False)
+    env = LiberoEnv(
+        libero_suite("libero_object"),
+        0,
+        "libero_object",
+        obs_type="pixels_agent_pos",
+        observation_width=args.size,
+        observation_height=args.size,
+        hard_reset=False,
+    )
     clean = steps_per_second(env, args.steps)
     print(f"clean        {clean:6.2f} steps/s  (two {args.size}x{args.size} cameras)")
     for name in PERTURBATIONS:
@@ -58,9 +65,15 @@ def main() -> None:
 
         for name in OFFICIAL_DIMENSIONS:
             task_id = libero_plus.official_task_ids("libero_object", name)[0]
-            official = libero_plus.LiberoPlusEnv(libero_plus.suite("libero_object"), task_id, "libero_object",
-                                                 obs_type="pixels_agent_pos", observation_width=args.size,
-                                                 observation_height=args.size, hard_reset=False)
+            official = libero_plus.LiberoPlusEnv(
+                libero_plus.suite("libero_object"),
+                task_id,
+                "libero_object",
+                obs_type="pixels_agent_pos",
+                observation_width=args.size,
+                observation_height=args.size,
+                hard_reset=False,
+            )
             rate = steps_per_second(official, args.steps)
             print(f"{name:<12} {rate:6.2f} steps/s  ratio to clean {rate / clean:.2f}  (official: {official.task})")
             official.close()

@@ -91,17 +91,24 @@ def main() -> None:
     share = composite_seconds / fit_seconds
 
     num = captured[0].shape[-1]
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch {args.batch_size} x 2 views, "
-          f"{grid} x {grid} pixels a view, up to {num} Gaussians a view, cut log alpha > {args.log_alpha_cut}")
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch {args.batch_size} x 2 views, "
+        f"{grid} x {grid} pixels a view, up to {num} Gaussians a view, cut log alpha > {args.log_alpha_cut}"
+    )
     for step, row in zip(range(0, 10 * len(fractions), 10), fractions):
-        cells = ", ".join(f"{name} {mean:.2f} (longest {longest:.2f})" for name, (mean, longest) in row.items()
-                          if name != "pairs")
+        cells = ", ".join(
+            f"{name} {mean:.2f} (longest {longest:.2f})" for name, (mean, longest) in row.items() if name != "pairs"
+        )
         print(f"step {step:2d}: pairs kept {row['pairs'][0]:.3f}; list length / N: {cells}")
-    print(f"fit of {len(step_inputs)} renders: {fit_seconds:.2f} s; its compositing, forward and backward, "
-          f"{composite_seconds:.2f} s: {share:.0%} of the fit")
+    print(
+        f"fit of {len(step_inputs)} renders: {fit_seconds:.2f} s; its compositing, forward and backward, "
+        f"{composite_seconds:.2f} s: {share:.0%} of the fit"
+    )
     kept = max(row["pairs"][0] for row in fractions)
-    print(f"ragged per-pixel lists (no padding, no gather cost): at most {1.0 / ((1.0 - share) + share * kept):.2f}x "
-          "on the whole fit")
+    print(
+        f"ragged per-pixel lists (no padding, no gather cost): at most {1.0 / ((1.0 - share) + share * kept):.2f}x "
+        "on the whole fit"
+    )
     for name in TILES:
         padded = max(row[name][1] for row in fractions)
         bound = 1.0 / ((1.0 - share) + share * padded)

@@ -51,30 +51,60 @@ def run(command: list[str], cwd: Path) -> tuple[str, float]:
 
 
 def precompute(policy: str, dataset: Path, cache: Path, device: str, backend: str, fit_steps: int, work: Path) -> str:
-    _, seconds = run([installed_command("lerobot-gaussianwam-precompute"), f"--dataset.repo_id={REPO_ID}",
-                      f"--dataset.root={dataset}", f"--policy.type={policy}", "--policy.preset=tiny",
-                      f"--device={device}", f"--teacher.fit.render.backend={backend}",
-                      f"--teacher.fit.optim.steps={fit_steps}", "--batch_size=8",
-                      f"--output_dir={cache}"], work)
+    _, seconds = run(
+        [
+            installed_command("lerobot-gaussianwam-precompute"),
+            f"--dataset.repo_id={REPO_ID}",
+            f"--dataset.root={dataset}",
+            f"--policy.type={policy}",
+            "--policy.preset=tiny",
+            f"--device={device}",
+            f"--teacher.fit.render.backend={backend}",
+            f"--teacher.fit.optim.steps={fit_steps}",
+            "--batch_size=8",
+            f"--output_dir={cache}",
+        ],
+        work,
+    )
     from lerobot_gaussianwam.cache import GaussianCache
 
     frames = GaussianCache(cache).manifest.num_frames
     return f"{frames} frames in {seconds:.1f} s ({frames / seconds:.2f} frames/s, {fit_steps} fit steps, render backend {backend})"
 
 
-def train(policy: str, dataset: Path, cache: Path, device: str, steps: int, batch_size: int, output: Path, work: Path) -> str:
-    log, seconds = run([installed_command("lerobot-train"), f"--policy.type={policy}", "--policy.preset=tiny",
-                        *POLICIES[policy], f"--policy.device={device}", f"--policy.gaussian_cache={cache}",
-                        "--policy.push_to_hub=false", f"--dataset.repo_id={REPO_ID}", f"--dataset.root={dataset}",
-                        f"--steps={steps}", f"--batch_size={batch_size}", f"--log_freq={steps}", f"--save_freq={steps}",
-                        "--num_workers=2", "--wandb.enable=false", f"--output_dir={output}"], work)
+def train(
+    policy: str, dataset: Path, cache: Path, device: str, steps: int, batch_size: int, output: Path, work: Path
+) -> str:
+    log, seconds = run(
+        [
+            installed_command("lerobot-train"),
+            f"--policy.type={policy}",
+            "--policy.preset=tiny",
+            *POLICIES[policy],
+            f"--policy.device={device}",
+            f"--policy.gaussian_cache={cache}",
+            "--policy.push_to_hub=false",
+            f"--dataset.repo_id={REPO_ID}",
+            f"--dataset.root={dataset}",
+            f"--steps={steps}",
+            f"--batch_size={batch_size}",
+            f"--log_freq={steps}",
+            f"--save_freq={steps}",
+            "--num_workers=2",
+            "--wandb.enable=false",
+            f"--output_dir={output}",
+        ],
+        work,
+    )
     line = next(line for line in reversed(log.splitlines()) if f"step:{steps} " in line and " loss:" in line)
     values = dict(re.findall(r"(\w+):(-?[\d.]+(?:e-?\d+)?)", line))
     loss = float(values["loss"])
     if not math.isfinite(loss):
         raise SystemExit(f"{policy}: the loss at step {steps} is {loss}")
-    return (f"{steps} steps at batch {batch_size} in {seconds:.0f} s, {float(values['updt_s']):.3f} s an update "
-            f"(lerobot's mean over the run), loss {loss:.3f}, L_G {float(values['loss_gaussian']):.4f}")
+    return (
+        f"{steps} steps at batch {batch_size} in {seconds:.0f} s, {float(values['updt_s']):.3f} s an update "
+        f"(lerobot's mean over the run), loss {loss:.3f}, L_G {float(values['loss_gaussian']):.4f}"
+    )
 
 
 def export_acts_bitwise(checkpoint: Path, output: Path, dataset: Path, device: str) -> bool:
@@ -122,10 +152,15 @@ def main(argv: list[str] | None = None) -> None:
     print(f"device: {device_name(args.device)}; torch {torch.__version__}", flush=True)
     for policy in POLICIES:
         cache = work / f"{policy}_cache"
-        print(f"pass ({policy} layout): {precompute(policy, dataset, cache, args.device, backend, args.fit_steps, work)}", flush=True)
+        print(
+            f"pass ({policy} layout): {precompute(policy, dataset, cache, args.device, backend, args.fit_steps, work)}",
+            flush=True,
+        )
         run_dir = work / f"{policy}_train"
-        print(f"train {policy} (bf16): {train(policy, dataset, cache, args.device, args.steps, args.batch_size, run_dir, work)}",
-              flush=True)
+        print(
+            f"train {policy} (bf16): {train(policy, dataset, cache, args.device, args.steps, args.batch_size, run_dir, work)}",
+            flush=True,
+        )
         checkpoint = run_dir / "checkpoints" / "last" / "pretrained_model"
         bitwise = export_acts_bitwise(checkpoint, work / f"{policy}_export", dataset, args.device)
         print(f"export {policy}: the plain policy's actions equal the checkpoint's bitwise: {bitwise}", flush=True)

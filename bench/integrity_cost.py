@@ -33,7 +33,10 @@ BENCH = Path(__file__).resolve().parent
 ROOT = BENCH.parent
 FIGURES = {
     "lookup from disk (ms)": ("cache_loading", r"median targets lookup per batch, from disk: ([0-9.]+) ms"),
-    "lookup from the page cache (ms)": ("cache_loading", r"median targets lookup per batch, from the page cache: ([0-9.]+) ms"),
+    "lookup from the page cache (ms)": (
+        "cache_loading",
+        r"median targets lookup per batch, from the page cache: ([0-9.]+) ms",
+    ),
     "first batch, opening included (ms)": ("cache_loading", r"from disk: first ([0-9.]+) ms"),
     "pass (frames/s)": ("precompute_throughput", r"^frames/s: ([0-9.]+)"),
 }
@@ -42,14 +45,23 @@ FIGURES = {
 def environment(package_root: Path, extensions: Path) -> dict[str, str]:
     # Each tree builds the CPU kernels in its own directory: torch rebuilds an extension whose
     # source path changes, and the two trees' paths alternate.
-    return {**os.environ, "PYTHONPATH": str(package_root), "HF_HUB_OFFLINE": "1",
-            "TORCH_EXTENSIONS_DIR": str(extensions / package_root.name)}
+    return {
+        **os.environ,
+        "PYTHONPATH": str(package_root),
+        "HF_HUB_OFFLINE": "1",
+        "TORCH_EXTENSIONS_DIR": str(extensions / package_root.name),
+    }
 
 
 def run_bench(package_root: Path, extensions: Path, script: str, args: list[str]) -> str:
     """One bench script of this tree, with the package imported from ``package_root``."""
-    result = subprocess.run([sys.executable, str(BENCH / f"{script}.py"), *args], env=environment(package_root, extensions),
-                            capture_output=True, text=True, cwd=package_root)
+    result = subprocess.run(
+        [sys.executable, str(BENCH / f"{script}.py"), *args],
+        env=environment(package_root, extensions),
+        capture_output=True,
+        text=True,
+        cwd=package_root,
+    )
     if result.returncode:
         raise SystemExit(f"{script} failed under {package_root}:\n{result.stdout[-2000:]}{result.stderr[-2000:]}")
     return result.stdout
@@ -58,13 +70,17 @@ def run_bench(package_root: Path, extensions: Path, script: str, args: list[str]
 def build_kernels(package_root: Path, extensions: Path) -> None:
     """Build (or find built) the tree's CPU kernels, so that no timed run includes their build."""
     code = "from lerobot_gaussianwam.gaussian_field.cpu_splatting import _kernels; _kernels()"
-    subprocess.run([sys.executable, "-c", code], env=environment(package_root, extensions), check=True, cwd=package_root)
+    subprocess.run(
+        [sys.executable, "-c", code], env=environment(package_root, extensions), check=True, cwd=package_root
+    )
 
 
 def figures(package_root: Path, extensions: Path, frames: int, batches: int, pass_frames: int) -> dict[str, float]:
     run = functools.partial(run_bench, package_root, extensions)
-    outputs = {"cache_loading": run("cache_loading", [f"--frames={frames}", f"--batches={batches}", "--dataset_batches=0"]),
-               "precompute_throughput": run("precompute_throughput", [f"--frames={pass_frames}"])}
+    outputs = {
+        "cache_loading": run("cache_loading", [f"--frames={frames}", f"--batches={batches}", "--dataset_batches=0"]),
+        "precompute_throughput": run("precompute_throughput", [f"--frames={pass_frames}"]),
+    }
     found = {}
     for name, (script, pattern) in FIGURES.items():
         match = re.search(pattern, outputs[script], flags=re.MULTILINE)
@@ -83,7 +99,9 @@ def verification_seconds(frames: int) -> tuple[float, int]:
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "gaussian_cache"
-        write_synthetic_cache(root, fastwam_layout(["observation.images.front", "observation.images.side"]), frames, 256)
+        write_synthetic_cache(
+            root, fastwam_layout(["observation.images.front", "observation.images.side"]), frames, 256
+        )
         manifest = CacheManifest.read(root)
         start = time.perf_counter()
         problems = [shard_problem(root, manifest, k) for k in range(manifest.num_shards)]
@@ -102,8 +120,11 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         before = Path(tmp) / "before"
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(before), args.before], check=True,
-                       capture_output=True)
+        subprocess.run(
+            ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(before), args.before],
+            check=True,
+            capture_output=True,
+        )
         extensions = Path(tmp) / "torch_extensions"
         try:
             for tree in (before, ROOT):
@@ -115,12 +136,16 @@ def main() -> None:
                 print(f"{name}: {runs[name][-1]}", flush=True)
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(before)], check=True)
-    print(f"\nbefore = {args.before}, after = this tree; {args.frames} frames in the cache, {args.pass_frames} in the pass")
+    print(
+        f"\nbefore = {args.before}, after = this tree; {args.frames} frames in the cache, {args.pass_frames} in the pass"
+    )
     for name in FIGURES:
         old, new = (statistics.mean(run[name] for run in runs[key]) for key in ("before", "after"))
         print(f"{name:<36} before {old:9.3f}   after {new:9.3f}   after / before {new / old:.3f}")
     seconds, shards = verification_seconds(args.frames)
-    print(f"a rerun of the pass verifies the {shards} finished shards in {seconds:.1f} s ({seconds / shards * 1e3:.1f} ms a shard)")
+    print(
+        f"a rerun of the pass verifies the {shards} finished shards in {seconds:.1f} s ({seconds / shards * 1e3:.1f} ms a shard)"
+    )
 
 
 if __name__ == "__main__":

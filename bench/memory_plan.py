@@ -39,9 +39,14 @@ GB = 1e9
 def libero_features() -> dict:
     """lerobot's LIBERO features at the paper's 224 px: two cameras, the 8-D state, 7-D actions."""
     image = PolicyFeature(FeatureType.VISUAL, (3, 224, 224))
-    return {"input_features": {"observation.images.image": image, "observation.images.image2": image,
-                               "observation.state": PolicyFeature(FeatureType.STATE, (8,))},
-            "output_features": {"action": PolicyFeature(FeatureType.ACTION, (7,))}}
+    return {
+        "input_features": {
+            "observation.images.image": image,
+            "observation.images.image2": image,
+            "observation.state": PolicyFeature(FeatureType.STATE, (8,)),
+        },
+        "output_features": {"action": PolicyFeature(FeatureType.ACTION, (7,))},
+    }
 
 
 def recipe_batch(name: str) -> int:
@@ -119,16 +124,27 @@ def cosmos_activations(policy: GaussianWamCosmosPolicy, batch: int) -> dict[str,
     last.register_forward_hook(lambda _m, _i, output: captured.update(tokens=policy.distill_hidden_tokens(output)))
     meta = {"device": "meta", "dtype": torch.bfloat16}
     with saved.hooks(), fused_attention():
-        x0 = policy.denoise(torch.empty(batch, 16, 9, 28, 28, **meta), torch.empty(batch, 9, **meta),
-                            torch.empty(batch, 512, 1024, **meta))
+        x0 = policy.denoise(
+            torch.empty(batch, 16, 9, 28, 28, **meta),
+            torch.empty(batch, 9, **meta),
+            torch.empty(batch, 512, 1024, **meta),
+        )
         predictions = policy.distill_heads(policy.current_observation_tokens(captured["tokens"]))
         grid = (batch, 2, 14, 14)
-        targets = {"semantic": torch.empty(*grid, 64, device="meta"), "depth": torch.empty(grid, device="meta"),
-                   "alpha": torch.empty(grid, device="meta"), "valid": torch.empty(grid, dtype=torch.bool, device="meta")}
+        targets = {
+            "semantic": torch.empty(*grid, 64, device="meta"),
+            "depth": torch.empty(grid, device="meta"),
+            "alpha": torch.empty(grid, device="meta"),
+            "valid": torch.empty(grid, dtype=torch.bool, device="meta"),
+        }
         ((x0.float() ** 2).mean() + distillation_losses(predictions, targets, policy.config.distillation_weights)[0])
     tokens = captured["tokens"]
-    return {"all": saved.total, "block": saved.inside, "block_input": tokens.numel() * tokens.element_size(),
-            "blocks": len(blocks)}
+    return {
+        "all": saved.total,
+        "block": saved.inside,
+        "block_input": tokens.numel() * tokens.element_size(),
+        "blocks": len(blocks),
+    }
 
 
 def fastwam_activations(config: GaussianWamFastWamConfig, layers: int) -> dict[str, float]:
@@ -141,7 +157,9 @@ def fastwam_activations(config: GaussianWamFastWamConfig, layers: int) -> dict[s
     from lerobot_gaussianwam.policies.tiny_wan import tiny_wan_components
 
     sized = GaussianWamFastWamConfig(
-        base_model_id=None, base_weights=None, device="cpu",
+        base_model_id=None,
+        base_weights=None,
+        device="cpu",
         video_dit_config={**config.video_dit_config, "num_layers": layers},
         action_dit_config={**config.action_dit_config, "num_layers": layers},
     )
@@ -154,33 +172,51 @@ def fastwam_activations(config: GaussianWamFastWamConfig, layers: int) -> dict[s
     first.register_forward_hook(lambda _module, _inputs, output: tokens.update(output))
     grid = (1, 1, 7, 14)
     batch = {
-        "observation.images.image": torch.rand(1, 9, 3, 224, 448), "observation.state": torch.zeros(1, 8),
-        "action": torch.zeros(1, sized.action_horizon, 7), "context": torch.zeros(1, sized.context_len, 4096, dtype=torch.bfloat16),
+        "observation.images.image": torch.rand(1, 9, 3, 224, 448),
+        "observation.state": torch.zeros(1, 8),
+        "action": torch.zeros(1, sized.action_horizon, 7),
+        "context": torch.zeros(1, sized.context_len, 4096, dtype=torch.bfloat16),
         "context_mask": torch.ones(1, sized.context_len, dtype=torch.bool),
-        TARGET_KEYS["semantic"]: torch.zeros(*grid, 64), TARGET_KEYS["depth"]: torch.ones(grid),
-        TARGET_KEYS["alpha"]: torch.zeros(grid), TARGET_KEYS["valid"]: torch.ones(grid, dtype=torch.bool),
+        TARGET_KEYS["semantic"]: torch.zeros(*grid, 64),
+        TARGET_KEYS["depth"]: torch.ones(grid),
+        TARGET_KEYS["alpha"]: torch.zeros(grid),
+        TARGET_KEYS["valid"]: torch.ones(grid, dtype=torch.bool),
     }
     saved = SavedBytes(policy, inside=first)
     with saved.hooks():
         policy.losses(batch)
-    return {"all": saved.total, "block": saved.inside,
-            "block_input": sum(t.numel() * t.element_size() for t in tokens.values())}
+    return {
+        "all": saved.total,
+        "block": saved.inside,
+        "block_input": sum(t.numel() * t.element_size() for t in tokens.values()),
+    }
 
 
 def plan(name: str, trained: int, frozen: dict[str, int], batch: int, activations: dict) -> None:
     states = 3 * trained  # gradients and AdamW's two moments, each in the parameters' dtype
     held = trained + sum(frozen.values()) + states
     print(f"\n{name}: batch {batch} per process ({GPUS} processes in the recipe)")
-    rows = {"trained weights": trained, **{f"frozen {part}": size for part, size in frozen.items()},
-            "gradients": trained, "AdamW states": 2 * trained, "weights and states": held}
+    rows = {
+        "trained weights": trained,
+        **{f"frozen {part}": size for part, size in frozen.items()},
+        "gradients": trained,
+        "AdamW states": 2 * trained,
+        "weights and states": held,
+    }
     for label, size in rows.items():
         print(f"  {label:<24s}{size / GB:8.1f} GB")
     per_sample = activations["all"]
-    checkpointed = (per_sample - activations["blocks"] * activations["block"]
-                    + activations["blocks"] * activations["block_input"] + activations["block"])
+    checkpointed = (
+        per_sample
+        - activations["blocks"] * activations["block"]
+        + activations["blocks"] * activations["block_input"]
+        + activations["block"]
+    )
     full, kept = held + batch * per_sample, held + batch * checkpointed
     print(f"  {'activations':<24s}{batch * per_sample / GB:8.1f} GB ({per_sample / GB:.2f} GB a sample)")
-    print(f"  {'with checkpointing':<24s}{batch * checkpointed / GB:8.1f} GB (each block's input kept, one block recomputed)")
+    print(
+        f"  {'with checkpointing':<24s}{batch * checkpointed / GB:8.1f} GB (each block's input kept, one block recomputed)"
+    )
     print(f"  {'per GPU':<24s}{full / GB:8.1f} GB, {kept / GB:.1f} GB with gradient checkpointing")
 
     def verdict(samples: int) -> str:
@@ -199,21 +235,37 @@ def main() -> None:
     one, two = fastwam_activations(fastwam_config, 1), fastwam_activations(fastwam_config, 2)
     layers = fastwam_config.num_distill_layers
     per_layer = two["all"] - one["all"]
-    activations = {"all": one["all"] - per_layer + layers * per_layer, "block": per_layer,
-                   "block_input": one["block_input"], "blocks": layers}
-    plan("FastWAM+G (Wan2.2-TI2V-5B video expert, torch_dtype bfloat16)", optimized_bytes(fastwam), frozen,
-         recipe_batch("fastwam_g_libero.yaml"), activations)
-    print(f"  note: activations measured at 1 and 2 layers of the paper's width ({per_layer / GB:.2f} GB a layer\n"
-          f"  and sample) and taken to {layers}: FastWAM's Wan RoPE reads its grid sizes out of a tensor, so its\n"
-          "  forward does not run on the meta device.")
+    activations = {
+        "all": one["all"] - per_layer + layers * per_layer,
+        "block": per_layer,
+        "block_input": one["block_input"],
+        "blocks": layers,
+    }
+    plan(
+        "FastWAM+G (Wan2.2-TI2V-5B video expert, torch_dtype bfloat16)",
+        optimized_bytes(fastwam),
+        frozen,
+        recipe_batch("fastwam_g_libero.yaml"),
+        activations,
+    )
+    print(
+        f"  note: activations measured at 1 and 2 layers of the paper's width ({per_layer / GB:.2f} GB a layer\n"
+        f"  and sample) and taken to {layers}: FastWAM's Wan RoPE reads its grid sizes out of a tensor, so its\n"
+        "  forward does not run on the meta device."
+    )
 
     cosmos_config = GaussianWamCosmosConfig(device="cpu", **libero_features())
     cosmos = build_without_weights(GaussianWamCosmosPolicy, cosmos_config)
     frozen = {name: parameter_bytes(net) for name, net in frozen_networks_without_weights(cosmos_config).items()}
     trained = optimized_bytes(cosmos)
     activations = cosmos_activations(cosmos.to(torch.bfloat16), batch=1)
-    plan("Cosmos+G (Predict2 2B DiT, float32 weights, bf16 autocast)", trained, frozen,
-         recipe_batch("cosmos_g_libero.yaml"), activations)
+    plan(
+        "Cosmos+G (Predict2 2B DiT, float32 weights, bf16 autocast)",
+        trained,
+        frozen,
+        recipe_batch("cosmos_g_libero.yaml"),
+        activations,
+    )
     print("  note: with --policy.text_embeddings (lerobot-gaussianwam-cosmos-embed) no T5-11B is loaded.")
 
 

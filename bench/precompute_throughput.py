@@ -32,11 +32,24 @@ from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
 def timed_cli_pass(root: Path, output: Path, batch_size: int, processes: int, threads: int | None) -> float:
     """Wall seconds of ``lerobot-gaussianwam-precompute`` over ``root``, under torchrun if ``processes`` > 1,
     with ``threads`` intra-op threads a process (None: torch's default, every core)."""
-    command = [installed_command("lerobot-gaussianwam-precompute"), "--dataset.repo_id=local/tabletop",
-               f"--dataset.root={root}", "--policy.type=gaussianwam_fastwam", "--policy.preset=tiny",
-               f"--output_dir={output}", f"--batch_size={batch_size}", f"--shard_size={batch_size * 2}"]
+    command = [
+        installed_command("lerobot-gaussianwam-precompute"),
+        "--dataset.repo_id=local/tabletop",
+        f"--dataset.root={root}",
+        "--policy.type=gaussianwam_fastwam",
+        "--policy.preset=tiny",
+        f"--output_dir={output}",
+        f"--batch_size={batch_size}",
+        f"--shard_size={batch_size * 2}",
+    ]
     if processes > 1:
-        command = [installed_command("torchrun"), "--standalone", f"--nproc_per_node={processes}", "--no-python", *command]
+        command = [
+            installed_command("torchrun"),
+            "--standalone",
+            f"--nproc_per_node={processes}",
+            "--no-python",
+            *command,
+        ]
     env = {key: value for key, value in offline_environment().items() if key != "OMP_NUM_THREADS"}
     if threads is not None:
         env["OMP_NUM_THREADS"] = str(threads)
@@ -48,7 +61,8 @@ def timed_cli_pass(root: Path, output: Path, batch_size: int, processes: int, th
 def same_bytes(first: Path, second: Path) -> bool:
     files = sorted(p.name for p in first.iterdir() if p.is_file())
     return files == sorted(p.name for p in second.iterdir() if p.is_file()) and all(
-        (first / name).read_bytes() == (second / name).read_bytes() for name in files)
+        (first / name).read_bytes() == (second / name).read_bytes() for name in files
+    )
 
 
 def main() -> None:
@@ -62,9 +76,12 @@ def main() -> None:
         root = Path(tmp) / "tabletop"
         record_tabletop_dataset(root, num_episodes=2, episode_length=args.frames // 2, with_targets=False)
         config = PrecomputeConfig(
-            dataset=DatasetArgs(repo_id="local/tabletop", root=root), batch_size=args.batch_size,
-            policy=GaussianWamFastWamConfig(preset="tiny", device="cpu"), output_dir=Path(tmp) / "in_process",
-            shard_size=args.batch_size * 2, teacher=TeacherArgs(fit=TeacherConfig(compile=args.compile)),
+            dataset=DatasetArgs(repo_id="local/tabletop", root=root),
+            batch_size=args.batch_size,
+            policy=GaussianWamFastWamConfig(preset="tiny", device="cpu"),
+            output_dir=Path(tmp) / "in_process",
+            shard_size=args.batch_size * 2,
+            teacher=TeacherArgs(fit=TeacherConfig(compile=args.compile)),
         )
         summary = run_precompute(config)
         print_summary(summary)
@@ -75,11 +92,17 @@ def main() -> None:
             alone = timed_cli_pass(root, out / "alone", args.batch_size, 1, None)
             one = timed_cli_pass(root, out / "one", args.batch_size, 1, 1)
             many = timed_cli_pass(root, out / "many", args.batch_size, args.processes, 1)
-            print(f"command line, {args.frames} frames: 1 process with every core {alone:.1f} s; 1 process of 1 thread "
-                  f"{one:.1f} s; {args.processes} processes of 1 thread under torchrun {many:.1f} s")
-            print(f"{args.processes} processes / 1 process, 1 thread each: {many / one:.2f}; "
-                  f"/ 1 process with every core: {many / alone:.2f}")
-            print(f"caches identical byte for byte: {same_bytes(out / 'one', out / 'many') and same_bytes(out / 'alone', out / 'many')}")
+            print(
+                f"command line, {args.frames} frames: 1 process with every core {alone:.1f} s; 1 process of 1 thread "
+                f"{one:.1f} s; {args.processes} processes of 1 thread under torchrun {many:.1f} s"
+            )
+            print(
+                f"{args.processes} processes / 1 process, 1 thread each: {many / one:.2f}; "
+                f"/ 1 process with every core: {many / alone:.2f}"
+            )
+            print(
+                f"caches identical byte for byte: {same_bytes(out / 'one', out / 'many') and same_bytes(out / 'alone', out / 'many')}"
+            )
 
 
 if __name__ == "__main__":

@@ -24,11 +24,18 @@ def write_synthetic_cache(
     root: Path, layout: TokenLayout, frames: int, shard_size: int, on_shard: Callable[[Path], None] | None = None
 ) -> None:
     grid = layout.token_grid
-    manifest = CacheManifest(fingerprint={"dataset": {}, "synthetic": True}, shard_size=shard_size, num_frames=frames,
-                             layout=layout_dict(layout), feature_dim=64)
+    manifest = CacheManifest(
+        fingerprint={"dataset": {}, "synthetic": True},
+        shard_size=shard_size,
+        num_frames=frames,
+        layout=layout_dict(layout),
+        feature_dim=64,
+    )
     save_manifest(root, manifest)
     g = torch.Generator().manual_seed(0)
-    for shard in tqdm(range(manifest.num_shards), desc="synthetic cache", unit="shard", disable=manifest.num_shards < 10):
+    for shard in tqdm(
+        range(manifest.num_shards), desc="synthetic cache", unit="shard", disable=manifest.num_shards < 10
+    ):
         start, stop = manifest.shard_range(shard)
         n = stop - start
         targets = TargetMaps(
@@ -54,7 +61,9 @@ def join_targets(step: GaussianTargetsStep, batch: dict) -> dict:
 
 
 @contextlib.contextmanager
-def synthetic_targets_step(layout: TokenLayout, frames: int = 4096, shard_size: int = 256) -> Iterator[GaussianTargetsStep]:
+def synthetic_targets_step(
+    layout: TokenLayout, frames: int = 4096, shard_size: int = 256
+) -> Iterator[GaussianTargetsStep]:
     """A targets step over a synthetic cache of ``frames`` frames in a temporary directory (removed after)."""
     root = Path(tempfile.mkdtemp())
     try:

@@ -77,15 +77,31 @@ def fit_seconds(teacher: GaussianTeacher, obs, batches: int, backends: list[str]
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch_size", type=int, default=16)
-    parser.add_argument("--batches", type=int, default=3, help="timed batches a backend (after one warm-up batch each; 0: none, with --save_inputs)")
+    parser.add_argument(
+        "--batches",
+        type=int,
+        default=3,
+        help="timed batches a backend (after one warm-up batch each; 0: none, with --save_inputs)",
+    )
     parser.add_argument("--image_size", type=int, default=224)
     parser.add_argument("--steps", type=int, default=50)
-    parser.add_argument("--compile", action="store_true", help="also time each with --teacher.compile (the loss; dense: also the projection)")
+    parser.add_argument(
+        "--compile",
+        action="store_true",
+        help="also time each with --teacher.compile (the loss; dense: also the projection)",
+    )
     parser.add_argument("--device", default="cpu", help="where the fit runs: cpu or cuda")
-    parser.add_argument("--backends", help="comma-separated render backends, the first the reference of the ratios "
-                        "(default: dense,sparse on the CPU, dense,gsplat on CUDA)")
-    parser.add_argument("--inputs", type=Path, help="fit this batch (written by --save_inputs) instead of rendering the tabletop")
-    parser.add_argument("--save_inputs", type=Path, help="write the batch, on the teacher grid, here (safetensors) before timing")
+    parser.add_argument(
+        "--backends",
+        help="comma-separated render backends, the first the reference of the ratios "
+        "(default: dense,sparse on the CPU, dense,gsplat on CUDA)",
+    )
+    parser.add_argument(
+        "--inputs", type=Path, help="fit this batch (written by --save_inputs) instead of rendering the tabletop"
+    )
+    parser.add_argument(
+        "--save_inputs", type=Path, help="write the batch, on the teacher grid, here (safetensors) before timing"
+    )
     args = parser.parse_args()
 
     device = torch.device(args.device)
@@ -102,9 +118,11 @@ def main() -> None:
     obs = on_device(obs, device)
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"{torch.get_num_threads()} CPU threads"
     print(f"torch {torch.__version__}, {card}")
-    print(f"batch {args.batch_size} samples x {obs.depth.shape[1]} views, grid {config.grid_size}, "
-          f"{config.feature_dim}-D features, {args.steps} steps, "
-          f"{obs.geo_valid.sum(dim=(1, 2, 3)).float().mean():.0f} Gaussians per sample on average")
+    print(
+        f"batch {args.batch_size} samples x {obs.depth.shape[1]} views, grid {config.grid_size}, "
+        f"{config.feature_dim}-D features, {args.steps} steps, "
+        f"{obs.geo_valid.sum(dim=(1, 2, 3)).float().mean():.0f} Gaussians per sample on average"
+    )
     if args.batches == 0:
         return
     for compiled in [False, True] if args.compile else [False]:
@@ -120,8 +138,10 @@ def main() -> None:
         for backend in backends:
             median = sorted(times[backend])[len(times[backend]) // 2]
             rates[backend] = args.batch_size / median
-            print(f"{mode} {backend}: median {median:.3f} s a batch, best {min(times[backend]):.3f} over "
-                  f"{args.batches} batches, {rates[backend]:.2f} samples/s, final fit loss {losses[backend][-1]:.4f}")
+            print(
+                f"{mode} {backend}: median {median:.3f} s a batch, best {min(times[backend]):.3f} over "
+                f"{args.batches} batches, {rates[backend]:.2f} samples/s, final fit loss {losses[backend][-1]:.4f}"
+            )
         for backend in backends[1:]:
             print(f"{mode} {backend} / {backends[0]} samples/s: {rates[backend] / rates[backends[0]]:.2f}")
 

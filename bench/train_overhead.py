@@ -76,10 +76,13 @@ def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; tiny FastWAM, batch {args.batch_size}")
 
     with synthetic_targets_step(config.token_layout, CACHE_FRAMES) as targets:  # the first join also opens the cache
-        train = interleaved_medians({
-            "ours": lambda: train_step(ours, optimizers["ours"], batch, targets),
-            "base": lambda: train_step(base, optimizers["base"], batch),
-        }, args.repeats)
+        train = interleaved_medians(
+            {
+                "ours": lambda: train_step(ours, optimizers["ours"], batch, targets),
+                "base": lambda: train_step(base, optimizers["base"], batch),
+            },
+            args.repeats,
+        )
 
     with tempfile.TemporaryDirectory() as tmp:
         ours.save_pretrained(Path(tmp) / "trained")
@@ -88,11 +91,14 @@ def main() -> None:
             exported = FastWAMPolicy.from_pretrained(exported_dir)
     # `base` is a plain fastwam built directly, holding the same weights.
     obs = observation()
-    infer = interleaved_medians({
-        "exported": lambda: exported.predict_action_chunk(obs),
-        "plain": lambda: base.predict_action_chunk(obs),
-        "plugin": lambda: ours.predict_action_chunk(obs),
-    }, args.repeats)
+    infer = interleaved_medians(
+        {
+            "exported": lambda: exported.predict_action_chunk(obs),
+            "plain": lambda: base.predict_action_chunk(obs),
+            "plugin": lambda: ours.predict_action_chunk(obs),
+        },
+        args.repeats,
+    )
     medians = {**train, **infer}
     print(f"median train step: gaussianwam_fastwam {medians['ours']:.3f} s, fastwam {medians['base']:.3f} s")
     print(

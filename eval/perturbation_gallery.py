@@ -37,8 +37,15 @@ def main() -> None:
 
     from lerobot_gaussianwam.lerobot_internals import libero_suite
 
-    env = LiberoEnv(libero_suite(args.suite), args.task_id, args.suite, obs_type="pixels_agent_pos",
-                    observation_width=args.size, observation_height=args.size, hard_reset=False)
+    env = LiberoEnv(
+        libero_suite(args.suite),
+        args.task_id,
+        args.suite,
+        obs_type="pixels_agent_pos",
+        observation_width=args.size,
+        observation_height=args.size,
+        hard_reset=False,
+    )
     env.reset(seed=args.seed)  # the first soft reset settles differently from later ones
     panels = []
     for name in ("clean", *PERTURBATIONS):
@@ -54,8 +61,15 @@ def main() -> None:
         ax.imshow(image)
         ax.set_title(name if name == "clean" else f"{name}, level {args.level}", fontsize=10)
         if text:
-            ax.text(0.5, -0.04, "\n".join(textwrap.wrap(f'"{text}"', 38)), transform=ax.transAxes,
-                    ha="center", va="top", fontsize=7)
+            ax.text(
+                0.5,
+                -0.04,
+                "\n".join(textwrap.wrap(f'"{text}"', 38)),
+                transform=ax.transAxes,
+                ha="center",
+                va="top",
+                fontsize=7,
+            )
         ax.axis("off")
     figure.tight_layout()
     save_figure(figure, args.output)

@@ -93,11 +93,20 @@ class RecordField:
 def record_fields(token_grid: tuple[int, int, int], feature_dim: int, direct_2d: bool) -> tuple[RecordField, ...]:
     """The fields of a frame's record, in order, with their byte offsets."""
     grid = tuple(token_grid)
-    specs = [("depth", "<f4", grid), ("semantic", "<f2", (*grid, feature_dim)), ("alpha", "<f2", grid), ("valid", "|u1", grid),
-             ("checksum", CHECKSUM, ())]
+    specs = [
+        ("depth", "<f4", grid),
+        ("semantic", "<f2", (*grid, feature_dim)),
+        ("alpha", "<f2", grid),
+        ("valid", "|u1", grid),
+        ("checksum", CHECKSUM, ()),
+    ]
     if direct_2d:
-        specs += [("direct_depth", "<f4", grid), ("direct_semantic", "<f2", (*grid, feature_dim)), ("direct_valid", "|u1", grid),
-                  ("direct_checksum", CHECKSUM, ())]
+        specs += [
+            ("direct_depth", "<f4", grid),
+            ("direct_semantic", "<f2", (*grid, feature_dim)),
+            ("direct_valid", "|u1", grid),
+            ("direct_checksum", CHECKSUM, ()),
+        ]
     fields, offset = [], 0
     for name, dtype, shape in specs:
         field = RecordField(name, np.dtype(dtype), shape, offset)
@@ -134,8 +143,10 @@ def finite_rows(values: np.ndarray) -> np.ndarray:  # [n, ...] float16 or float3
 def _check_finite(name: str, values: np.ndarray, indices: Tensor) -> None:  # as stored: float16 overflows too
     bad = ~finite_rows(values)
     if bad.any():
-        raise ValueError(f"the {name} targets of frame {int(indices[bad.nonzero()[0][0]])} are not finite "
-                         "(as stored): nothing was written")
+        raise ValueError(
+            f"the {name} targets of frame {int(indices[bad.nonzero()[0][0]])} are not finite "
+            "(as stored): nothing was written"
+        )
 
 
 def shard_tensors(indices: Tensor, gaussian: TargetMaps, direct: TargetMaps | None = None) -> dict[str, Tensor]:
@@ -143,7 +154,10 @@ def shard_tensors(indices: Tensor, gaussian: TargetMaps, direct: TargetMaps | No
     non-finite targets are refused, naming the frame."""
     grid, feature_dim = tuple(gaussian.valid.shape[1:]), gaussian.semantic.shape[-1]
     maps = {
-        "depth": gaussian.depth, "semantic": gaussian.semantic, "alpha": gaussian.alpha, "valid": gaussian.valid,
+        "depth": gaussian.depth,
+        "semantic": gaussian.semantic,
+        "alpha": gaussian.alpha,
+        "valid": gaussian.valid,
     }
     if direct is not None:
         maps |= {"direct_depth": direct.depth, "direct_semantic": direct.semantic, "direct_valid": direct.valid}
@@ -160,7 +174,9 @@ def shard_tensors(indices: Tensor, gaussian: TargetMaps, direct: TargetMaps | No
         if field.dtype.kind == "f":
             _check_finite(field.name, values, rows)
         if values.shape[1:] != field.shape:
-            raise ValueError(f"{field.name} targets have shape {list(values.shape[1:])}, the record holds {list(field.shape)}")
+            raise ValueError(
+                f"{field.name} targets have shape {list(values.shape[1:])}, the record holds {list(field.shape)}"
+            )
         part.append(np.ascontiguousarray(values).view(np.uint8).reshape(len(values), field.nbytes))
     return {"index": rows, "records": torch.from_numpy(np.concatenate(columns, axis=1))}
 
@@ -203,9 +219,15 @@ class CacheManifest:
         return start, min(start + self.shard_size, self.num_frames)
 
     def _content(self) -> dict:
-        return {"version": self.version, "fingerprint": self.fingerprint, "shard_size": self.shard_size,
-                "num_frames": self.num_frames, "layout": self.layout, "feature_dim": self.feature_dim,
-                "direct_2d": self.direct_2d}
+        return {
+            "version": self.version,
+            "fingerprint": self.fingerprint,
+            "shard_size": self.shard_size,
+            "num_frames": self.num_frames,
+            "layout": self.layout,
+            "feature_dim": self.feature_dim,
+            "direct_2d": self.direct_2d,
+        }
 
     def to_json(self) -> str:
         content = self._content()
@@ -222,20 +244,28 @@ class CacheManifest:
         except (ValueError, KeyError, TypeError) as error:
             raise CacheError(f"{path} is not a valid cache manifest: {error}") from None
         if version != CACHE_VERSION:
-            raise CacheError(f"{path} is a version {version} cache; this package reads version "
-                             f"{CACHE_VERSION}: rerun lerobot-gaussianwam-precompute into a new --output_dir")
+            raise CacheError(
+                f"{path} is a version {version} cache; this package reads version "
+                f"{CACHE_VERSION}: rerun lerobot-gaussianwam-precompute into a new --output_dir"
+            )
         try:
             manifest = cls(
-                fingerprint=data["fingerprint"], shard_size=int(data["shard_size"]), num_frames=int(data["num_frames"]),
-                layout=data["layout"], feature_dim=int(data["feature_dim"]), direct_2d=bool(data["direct_2d"]),
+                fingerprint=data["fingerprint"],
+                shard_size=int(data["shard_size"]),
+                num_frames=int(data["num_frames"]),
+                layout=data["layout"],
+                feature_dim=int(data["feature_dim"]),
+                direct_2d=bool(data["direct_2d"]),
                 version=version,
             )
         except (ValueError, KeyError, TypeError) as error:
             raise CacheError(f"{path} is not a valid cache manifest: {error}") from None
         if data.get("checksum") != _checksum_of({k: v for k, v in data.items() if k != "checksum"}):
-            raise CacheError(f"{path} was changed after the pass wrote it (its checksum no longer matches its "
-                             "content), so its shards cannot be trusted to match it: rerun lerobot-gaussianwam-precompute "
-                             "into a new --output_dir")
+            raise CacheError(
+                f"{path} was changed after the pass wrote it (its checksum no longer matches its "
+                "content), so its shards cannot be trusted to match it: rerun lerobot-gaussianwam-precompute "
+                "into a new --output_dir"
+            )
         return manifest
 
 
@@ -271,13 +301,23 @@ class _Shard:
             records, index = header["records"], header["index"]
             begin, end = records["data_offsets"]
         except (OSError, ValueError, KeyError, TypeError) as error:
-            raise CacheError(f"Gaussian cache shard {path} is corrupt ({error}); delete it and rerun the pass") from None
+            raise CacheError(
+                f"Gaussian cache shard {path} is corrupt ({error}); delete it and rerun the pass"
+            ) from None
         if stamp != {"fingerprint": digest, "shard": shard} or index["shape"] != [frames]:
-            raise CacheError(f"Gaussian cache shard {path} is not shard {shard} of this cache ({frames} frames); "
-                             "delete it and rerun the pass")
-        if records["dtype"] != "U8" or records["shape"] != [frames, record_bytes] or end - begin != frames * record_bytes:
-            raise CacheError(f"Gaussian cache shard {path} holds records of shape {records['shape']}, the manifest "
-                             f"says [{frames}, {record_bytes}]; delete it and rerun the pass")
+            raise CacheError(
+                f"Gaussian cache shard {path} is not shard {shard} of this cache ({frames} frames); "
+                "delete it and rerun the pass"
+            )
+        if (
+            records["dtype"] != "U8"
+            or records["shape"] != [frames, record_bytes]
+            or end - begin != frames * record_bytes
+        ):
+            raise CacheError(
+                f"Gaussian cache shard {path} holds records of shape {records['shape']}, the manifest "
+                f"says [{frames}, {record_bytes}]; delete it and rerun the pass"
+            )
         if path.stat().st_size < data_start + end:
             raise CacheError(f"Gaussian cache shard {path} is corrupt (truncated); delete it and rerun the pass")
         self.path, self.start, self.record_bytes = path, data_start + begin, record_bytes
@@ -295,7 +335,9 @@ class _Shard:
     def read(self, f, buffer: np.ndarray) -> None:
         with f:
             if f.readinto(memoryview(buffer)) != len(buffer):
-                raise CacheError(f"Gaussian cache shard {self.path} is corrupt (truncated); delete it and rerun the pass")
+                raise CacheError(
+                    f"Gaussian cache shard {self.path} is corrupt (truncated); delete it and rerun the pass"
+                )
 
 
 class GaussianCache:
@@ -309,8 +351,10 @@ class GaussianCache:
         self._record_bytes = sum(f.nbytes for f in self._record)
         self._shards: dict[int, _Shard] = {}
         # Per record part: whether this reader has verified it already.
-        self._verified = {False: np.zeros(self.manifest.num_frames, dtype=bool),
-                          True: np.zeros(self.manifest.num_frames if self.manifest.direct_2d else 0, dtype=bool)}
+        self._verified = {
+            False: np.zeros(self.manifest.num_frames, dtype=bool),
+            True: np.zeros(self.manifest.num_frames if self.manifest.direct_2d else 0, dtype=bool),
+        }
 
     @property
     def cameras(self) -> list[str]:
@@ -325,8 +369,14 @@ class GaussianCache:
         differing = sorted(k for k in expected if found.get(k) != expected[k])
         if differing:
             details = ", ".join(f"{k}: cache {found.get(k)!r} vs dataset {expected[k]!r}" for k in differing)
-            hint = ("; the dataset's content differs from what the targets were made from (re-recorded or edited "
-                    "since): rerun lerobot-gaussianwam-precompute on it") if "content" in differing else ""
+            hint = (
+                (
+                    "; the dataset's content differs from what the targets were made from (re-recorded or edited "
+                    "since): rerun lerobot-gaussianwam-precompute on it"
+                )
+                if "content" in differing
+                else ""
+            )
             raise CacheError(f"Gaussian cache {self.root} does not match the dataset ({details}){hint}")
 
     def check_layout(self, layout: TokenLayout | dict) -> None:
@@ -362,7 +412,9 @@ class GaussianCache:
         if opened is None:
             path = self.root / shard_name(shard)
             if not path.is_file():
-                raise CacheError(f"Gaussian cache {self.root} has no {path.name}: run the preprocessing pass to completion")
+                raise CacheError(
+                    f"Gaussian cache {self.root} has no {path.name}: run the preprocessing pass to completion"
+                )
             start, stop = self.manifest.shard_range(shard)
             opened = self._shards[shard] = _Shard(path, shard, stop - start, self.manifest.digest, self._record_bytes)
         return opened
@@ -395,7 +447,9 @@ class GaussianCache:
         for first in range(0, len(indices), READ_AHEAD):
             pending = []
             try:
-                for shard, offset in zip(shards[first : first + READ_AHEAD].tolist(), offsets[first : first + READ_AHEAD].tolist()):
+                for shard, offset in zip(
+                    shards[first : first + READ_AHEAD].tolist(), offsets[first : first + READ_AHEAD].tolist()
+                ):
                     opened = self._shard(shard)
                     pending.append((opened, opened.open_record(offset, span)))
                 for row, (opened, f) in enumerate(pending, start=first):
@@ -416,22 +470,28 @@ class GaussianCache:
             self._verified[direct][rows[fresh]] = True
         return out
 
-    def _verify(self, records: np.ndarray, columns: dict, fresh: np.ndarray, indices: np.ndarray, shards: np.ndarray) -> None:
+    def _verify(
+        self, records: np.ndarray, columns: dict, fresh: np.ndarray, indices: np.ndarray, shards: np.ndarray
+    ) -> None:
         """Records [n, bytes] of one part end with the checksum of the rest; their float
         ``columns`` (rows ``fresh``) must be finite (a record written by another program may
         pass its checksum and still hold NaN)."""
         bad = failed_checksums(records, indices)
         if len(bad):
-            raise CacheError(f"Gaussian cache shard {self.root / shard_name(int(shards[bad[0]]))} is corrupt: the record "
-                             f"of frame {int(indices[bad[0]])} fails its checksum; delete the shard and rerun the pass")
+            raise CacheError(
+                f"Gaussian cache shard {self.root / shard_name(int(shards[bad[0]]))} is corrupt: the record "
+                f"of frame {int(indices[bad[0]])} fails its checksum; delete the shard and rerun the pass"
+            )
         for field, column in columns.items():
             if field.dtype.kind != "f":
                 continue
             bad = np.flatnonzero(~finite_rows(column if len(fresh) == len(column) else column[fresh]))
             if len(bad):
-                raise CacheError(f"Gaussian cache shard {self.root / shard_name(int(shards[bad[0]]))} holds non-finite "
-                                 f"{field.name.removeprefix('direct_')} targets for frame {int(indices[bad[0]])}; "
-                                 "delete the shard and rerun the pass")
+                raise CacheError(
+                    f"Gaussian cache shard {self.root / shard_name(int(shards[bad[0]]))} holds non-finite "
+                    f"{field.name.removeprefix('direct_')} targets for frame {int(indices[bad[0]])}; "
+                    "delete the shard and rerun the pass"
+                )
 
 
 def shard_problem(root: Path, manifest: CacheManifest, shard: int) -> str | None:

@@ -26,8 +26,16 @@ def reported_config_errors() -> Iterator[None]:
         raise ConfigError(str(error)) from error
 
 
-def check_number(name: str, value, low: float | None = None, high: float | None = None, *,
-                 low_open: bool = False, high_open: bool = False, integer: bool = False) -> None:
+def check_number(
+    name: str,
+    value,
+    low: float | None = None,
+    high: float | None = None,
+    *,
+    low_open: bool = False,
+    high_open: bool = False,
+    integer: bool = False,
+) -> None:
     """Raise a ValueError naming ``name`` unless ``value`` is a finite number within
     ``[low, high]`` (``low_open`` / ``high_open`` exclude the ends; None leaves a side open),
     and an integer where ``integer`` says so. NaN passes no comparison, so a plain
@@ -37,7 +45,9 @@ def check_number(name: str, value, low: float | None = None, high: float | None 
         bounds.append(f"{'>' if low_open else '>='} {low:g}")
     if high is not None:
         bounds.append(f"{'<' if high_open else '<='} {high:g}")
-    wanted = f"{name} must be {'an integer' if integer else 'a finite number'}" + (f" {' and '.join(bounds)}" if bounds else "")
+    wanted = f"{name} must be {'an integer' if integer else 'a finite number'}" + (
+        f" {' and '.join(bounds)}" if bounds else ""
+    )
     if isinstance(value, bool) or not isinstance(value, int | float) or (integer and not isinstance(value, int)):
         raise ValueError(f"{wanted}, got {value!r}")
     if not math.isfinite(value):

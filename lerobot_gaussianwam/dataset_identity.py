@@ -40,7 +40,9 @@ def dataset_identity(meta) -> dict:
 
 def content_digest(meta) -> str:
     digest = hashlib.sha256()
-    tasks = [] if meta.tasks is None else sorted((int(row.task_index), str(task)) for task, row in meta.tasks.iterrows())
+    tasks = (
+        [] if meta.tasks is None else sorted((int(row.task_index), str(task)) for task, row in meta.tasks.iterrows())
+    )
     _feed(digest, {"tasks": tasks, "stats": _stored_stats(meta)})
     if meta.episodes is not None:
         columns = [c for c in meta.episodes.column_names if not c.startswith(LOCATION_PREFIXES)]

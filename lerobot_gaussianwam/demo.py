@@ -75,8 +75,15 @@ class DemoConfig:
         if unknown:
             raise ConfigError(f"unknown demo stages {unknown}; choose from {list(STAGES)}")
         with reported_config_errors():
-            for name in ("image_size", "episodes", "episode_length", "camera_size", "train_steps", "batch_size",
-                         "eval_episode_length"):
+            for name in (
+                "image_size",
+                "episodes",
+                "episode_length",
+                "camera_size",
+                "train_steps",
+                "batch_size",
+                "eval_episode_length",
+            ):
                 check_number(f"--{name}", getattr(self, name), low=1, integer=True)
             check_number("--fit_steps", self.fit_steps, low=0, integer=True)
             check_number("--seed", self.seed, low=0, integer=True)
@@ -84,9 +91,13 @@ class DemoConfig:
 
 # What the figure's run prints of its QualityStats summary, and how it labels it.
 FIT_STATISTICS = {
-    "fit_loss_initial": "L_fit initial", "fit_loss_final": "L_fit final", "geometry_fraction": "M_geo fraction",
-    "valid_fraction": "T_valid fraction", "coverage_on_geometry": "coverage on M_geo",
-    "coverage_off_geometry": "coverage off M_geo", "depth_rel_error_median": "depth rel. error (median)",
+    "fit_loss_initial": "L_fit initial",
+    "fit_loss_final": "L_fit final",
+    "geometry_fraction": "M_geo fraction",
+    "valid_fraction": "T_valid fraction",
+    "coverage_on_geometry": "coverage on M_geo",
+    "coverage_off_geometry": "coverage off M_geo",
+    "depth_rel_error_median": "depth rel. error (median)",
     "semantic_cosine_mean": "semantic cosine (mean)",
 }
 
@@ -166,27 +177,80 @@ def pass_teacher_flags(config: DemoConfig) -> list[str]:
 def stage_commands(config: DemoConfig, paths: Paths) -> dict[str, list[list[str]]]:
     """Each stage's command lines, as a user would type them."""
     policy = ["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"]
-    env = [f"--env.task={SUITE}", "--env.task_ids=[0]", f"--env.episode_length={config.eval_episode_length}",
-           f"--env.observation_height={config.camera_size}", f"--env.observation_width={config.camera_size}"]
-    evaluate = [installed_command("lerobot-eval"), f"--policy.path={paths.checkpoint}", "--policy.device=cpu", *env,
-                "--eval.n_episodes=1", "--eval.batch_size=1", f"--seed={config.seed}"]
+    env = [
+        f"--env.task={SUITE}",
+        "--env.task_ids=[0]",
+        f"--env.episode_length={config.eval_episode_length}",
+        f"--env.observation_height={config.camera_size}",
+        f"--env.observation_width={config.camera_size}",
+    ]
+    evaluate = [
+        installed_command("lerobot-eval"),
+        f"--policy.path={paths.checkpoint}",
+        "--policy.device=cpu",
+        *env,
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        f"--seed={config.seed}",
+    ]
     return {
-        "record": [[installed_command("lerobot-gaussianwam-record"), f"--env.task={SUITE}", "--env.task_ids=[0]",
-                    f"--num_episodes={config.episodes}", f"--episode_length={config.episode_length}",
-                    f"--image_size={config.camera_size}", f"--repo_id={REPO_ID}", f"--seed={config.seed}",
-                    f"--output_dir={paths.dataset}"]],
-        "precompute": [[installed_command("lerobot-gaussianwam-precompute"), f"--dataset.repo_id={REPO_ID}",
-                        f"--dataset.root={paths.dataset}", *policy, *pass_teacher_flags(config),
-                        "--batch_size=8"]],
-        "train": [[installed_command("lerobot-train"), *policy, f"--dataset.repo_id={REPO_ID}", f"--dataset.root={paths.dataset}",
-                   f"--steps={config.train_steps}", f"--batch_size={config.batch_size}", "--policy.device=cpu",
-                   "--policy.push_to_hub=false", f"--output_dir={paths.train}", f"--log_freq={max(1, config.train_steps // 10)}",
-                   f"--save_freq={config.train_steps}", "--num_workers=0", "--wandb.enable=false", f"--seed={config.seed}"]],
-        "export": [[installed_command("lerobot-gaussianwam-export"), f"--policy.path={paths.checkpoint}", f"--output_dir={paths.export}"]],
+        "record": [
+            [
+                installed_command("lerobot-gaussianwam-record"),
+                f"--env.task={SUITE}",
+                "--env.task_ids=[0]",
+                f"--num_episodes={config.episodes}",
+                f"--episode_length={config.episode_length}",
+                f"--image_size={config.camera_size}",
+                f"--repo_id={REPO_ID}",
+                f"--seed={config.seed}",
+                f"--output_dir={paths.dataset}",
+            ]
+        ],
+        "precompute": [
+            [
+                installed_command("lerobot-gaussianwam-precompute"),
+                f"--dataset.repo_id={REPO_ID}",
+                f"--dataset.root={paths.dataset}",
+                *policy,
+                *pass_teacher_flags(config),
+                "--batch_size=8",
+            ]
+        ],
+        "train": [
+            [
+                installed_command("lerobot-train"),
+                *policy,
+                f"--dataset.repo_id={REPO_ID}",
+                f"--dataset.root={paths.dataset}",
+                f"--steps={config.train_steps}",
+                f"--batch_size={config.batch_size}",
+                "--policy.device=cpu",
+                "--policy.push_to_hub=false",
+                f"--output_dir={paths.train}",
+                f"--log_freq={max(1, config.train_steps // 10)}",
+                f"--save_freq={config.train_steps}",
+                "--num_workers=0",
+                "--wandb.enable=false",
+                f"--seed={config.seed}",
+            ]
+        ],
+        "export": [
+            [
+                installed_command("lerobot-gaussianwam-export"),
+                f"--policy.path={paths.checkpoint}",
+                f"--output_dir={paths.export}",
+            ]
+        ],
         "evaluate": [
             [*evaluate, "--env.type=libero", f"--output_dir={paths.eval / 'clean'}"],
-            [*evaluate, "--env.type=libero_perturbed", f"--env.perturbation={config.perturbation}",
-             f"--env.level={config.level}", f"--output_dir={paths.eval / config.perturbation}"],
+            [
+                *evaluate,
+                "--env.type=libero_perturbed",
+                f"--env.perturbation={config.perturbation}",
+                f"--env.level={config.level}",
+                f"--output_dir={paths.eval / config.perturbation}",
+            ],
         ],
     }
 

@@ -119,13 +119,17 @@ def check_output_directory(destination: Path, kind: str, flag: str = "--output_d
     if marker is None or marker.get("kind") != kind:
         what = f"a {marker['kind']}" if marker and "kind" in marker else "not written by this package as a " + kind
         example = ", ".join(present[:3]) + (", ..." if len(present) > 3 else "")
-        raise OutputRefused(f"{flag}={destination} already exists and is {what} ({len(present)} files: {example}); "
-                            "pass a new directory, or remove it yourself")
+        raise OutputRefused(
+            f"{flag}={destination} already exists and is {what} ({len(present)} files: {example}); "
+            "pass a new directory, or remove it yourself"
+        )
     foreign = sorted(set(present) - set(marker.get("files", [])))
     if foreign:
-        raise OutputRefused(f"{flag}={destination} is an earlier {kind} but also holds files it did not write "
-                            f"({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); pass a new directory, "
-                            "or move them out")
+        raise OutputRefused(
+            f"{flag}={destination} is an earlier {kind} but also holds files it did not write "
+            f"({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); pass a new directory, "
+            "or move them out"
+        )
 
 
 @contextlib.contextmanager

@@ -68,8 +68,12 @@ MIRROR = ImageFrame(mirrored=True)
 # A teacher's MAP_FRAME when its maps are of the images it is given, whatever their frame.
 OF_ITS_IMAGES = "of its images"
 
-_NAMES = {"none": CAMERA, "horizontal": MIRROR, "vertical": ImageFrame(upside_down=True),
-          "both": ImageFrame(mirrored=True, upside_down=True)}
+_NAMES = {
+    "none": CAMERA,
+    "horizontal": MIRROR,
+    "vertical": ImageFrame(upside_down=True),
+    "both": ImageFrame(mirrored=True, upside_down=True),
+}
 
 
 def frame_named(name: str) -> ImageFrame:
@@ -88,7 +92,8 @@ def teacher_frame(declared: ImageFrame | str, images: ImageFrame) -> ImageFrame:
     return declared
 
 
-def convert(x: Tensor | np.ndarray, source: ImageFrame, target: ImageFrame,
-            dims: tuple[int, int] = MAPS) -> Tensor | np.ndarray:
+def convert(
+    x: Tensor | np.ndarray, source: ImageFrame, target: ImageFrame, dims: tuple[int, int] = MAPS
+) -> Tensor | np.ndarray:
     """``x``, a map or picture in ``source``'s frame, in ``target``'s (rows, columns along ``dims``)."""
     return source.change_to(target).apply(x, dims)

@@ -50,10 +50,14 @@ def run_inspection(cfg: InspectConfig) -> dict:
     cfg.output_dir = None  # lerobot-train's checks refuse an existing run directory: the pictures go elsewhere
     cfg.validate()  # --policy.path, presets: as lerobot-train reads them
     if not isinstance(cfg.policy, DistillationConfig):
-        raise ValueError(f"policy type {cfg.policy.type!r} has no Gaussian targets to picture; use a GaussianWAM policy type")
+        raise ValueError(
+            f"policy type {cfg.policy.type!r} has no Gaussian targets to picture; use a GaussianWAM policy type"
+        )
     if not cfg.policy.distillation_enabled:
-        raise ValueError("distillation is off for this policy (every distillation loss is switched off or lambda_g is 0): "
-                         "there are no targets to picture")
+        raise ValueError(
+            "distillation is off for this policy (every distillation loss is switched off or lambda_g is 0): "
+            "there are no targets to picture"
+        )
     dataset = make_dataset(cfg)  # with --dataset.image_transforms, as lerobot-train applies them
     policy = make_policy(cfg.policy, ds_meta=dataset.meta, rename_map=cfg.rename_map).train()
     preprocessor = _preprocessor(cfg, policy, dataset)
@@ -71,11 +75,21 @@ def run_inspection(cfg: InspectConfig) -> dict:
             pictures = uint8_pictures(images[row])  # [V, H, W, 3]
             maps = {name: tensor.cpu() for name, tensor in view_targets(targets, layout, row).items()}
             name = f"frame_{index:06d}.png"
-            save_target_overlay(staging / name, pictures, **maps, view_names=names,
-                                title=f"frame {index}: {cfg.policy.type} as trained (seed {cfg.seed})")
+            save_target_overlay(
+                staging / name,
+                pictures,
+                **maps,
+                view_names=names,
+                title=f"frame {index}: {cfg.policy.type} as trained (seed {cfg.seed})",
+            )
             written.append(name)
-        summary = {"policy": cfg.policy.type, "dataset": str(dataset.root), "frames": frames, "seed": cfg.seed,
-                   "pictures": written}
+        summary = {
+            "policy": cfg.policy.type,
+            "dataset": str(dataset.root),
+            "frames": frames,
+            "seed": cfg.seed,
+            "pictures": written,
+        }
         atomic_write_bytes(staging / "inspection.json", json.dumps(summary, indent=2).encode())
     return {"output_dir": str(output), **summary}
 
@@ -87,14 +101,20 @@ def _preprocessor(cfg: InspectConfig, policy, dataset):
 
     kwargs: dict = {"dataset_stats": dataset.meta.stats}
     if cfg.policy.pretrained_path is not None:
-        kwargs = {"preprocessor_overrides": {
-            "device_processor": {"device": policy.config.device},
-            "normalizer_processor": {"stats": dataset.meta.stats,
-                                     "features": {**policy.config.input_features, **policy.config.output_features},
-                                     "norm_map": policy.config.normalization_mapping},
-            "rename_observations_processor": {"rename_map": cfg.rename_map},
-        }}
-    preprocessor, _ = make_pre_post_processors(policy_cfg=cfg.policy, pretrained_path=cfg.policy.pretrained_path, **kwargs)
+        kwargs = {
+            "preprocessor_overrides": {
+                "device_processor": {"device": policy.config.device},
+                "normalizer_processor": {
+                    "stats": dataset.meta.stats,
+                    "features": {**policy.config.input_features, **policy.config.output_features},
+                    "norm_map": policy.config.normalization_mapping,
+                },
+                "rename_observations_processor": {"rename_map": cfg.rename_map},
+            }
+        }
+    preprocessor, _ = make_pre_post_processors(
+        policy_cfg=cfg.policy, pretrained_path=cfg.policy.pretrained_path, **kwargs
+    )
     return preprocessor
 
 

@@ -98,8 +98,9 @@ class PrecomputeConfig:
             root = Path(self.dataset.root)
             if not (root / "meta" / "info.json").is_file():
                 # Checked here: LeRobotDataset would try the Hub for it, and leave an empty directory behind.
-                raise ValueError(f"there is no dataset at --dataset.root={root} (no meta/info.json): record one, "
-                                 "or fix the path")
+                raise ValueError(
+                    f"there is no dataset at --dataset.root={root} (no meta/info.json): record one, or fix the path"
+                )
         if self.output_dir is not None:
             check_cache_directory(Path(self.output_dir))
 
@@ -109,16 +110,20 @@ def check_cache_directory(output: Path) -> None:
     if output.exists() and not output.is_dir():
         raise OutputRefused(f"--output_dir={output} is a file, not a directory: pass a new directory for the cache")
     if output.is_dir() and not (output / MANIFEST).is_file() and any(output.iterdir()):
-        raise OutputRefused(f"--output_dir={output} holds files and is not a Gaussian cache (it has no {MANIFEST}): "
-                            "pass a new or empty directory, or the cache to resume")
+        raise OutputRefused(
+            f"--output_dir={output} holds files and is not a Gaussian cache (it has no {MANIFEST}): "
+            "pass a new or empty directory, or the cache to resume"
+        )
 
 
 def policy_layout(policy: PreTrainedConfig | None, meta) -> TokenLayout:
     """The token layout (camera order included) of the policy the targets are for,
     with the dataset's cameras, exactly as the policy will see them in training."""
     if policy is None:
-        raise ValueError("the pass composes its targets for a policy: pass --policy.type=gaussianwam_fastwam (with the "
-                         "--policy.* flags you will train with) or --policy.path=CHECKPOINT")
+        raise ValueError(
+            "the pass composes its targets for a policy: pass --policy.type=gaussianwam_fastwam (with the "
+            "--policy.* flags you will train with) or --policy.path=CHECKPOINT"
+        )
     if not isinstance(policy, DistillationConfig):
         raise ValueError(f"policy type {policy.type!r} has no Gaussian token layout; use a GaussianWAM policy type")
     return configured_for_dataset(policy, meta).token_layout
@@ -147,8 +152,10 @@ def open_dataset(args: DatasetArgs):
         return LeRobotDataset(args.repo_id, root=args.root)
     except (HfHubHTTPError, LocalEntryNotFoundError, OfflineModeIsEnabled) as error:
         reason = str(error).splitlines()[0]
-        raise ValueError(f"dataset {args.repo_id!r} is not on this machine and could not be fetched from the Hub "
-                         f"({reason}): pass --dataset.root=<the dataset's directory>, or go online") from None
+        raise ValueError(
+            f"dataset {args.repo_id!r} is not on this machine and could not be fetched from the Hub "
+            f"({reason}): pass --dataset.root=<the dataset's directory>, or go online"
+        ) from None
 
 
 def with_resolved_backend(config: PrecomputeConfig) -> PrecomputeConfig:
@@ -171,8 +178,11 @@ def run_precompute(config: PrecomputeConfig) -> dict:
     check_cache_directory(output)
     geometry, semantic = make_teachers(config.teacher, config.device)
     manifest = CacheManifest(
-        fingerprint=_fingerprint(config, meta, layout, geometry, semantic), shard_size=config.shard_size,
-        num_frames=meta.total_frames, layout=layout_dict(layout), feature_dim=config.teacher.fit.feature_dim,
+        fingerprint=_fingerprint(config, meta, layout, geometry, semantic),
+        shard_size=config.shard_size,
+        num_frames=meta.total_frames,
+        layout=layout_dict(layout),
+        feature_dim=config.teacher.fit.feature_dim,
         direct_2d=config.direct_2d,
     )
     _claim_cache(output, manifest)
@@ -189,14 +199,19 @@ def run_precompute(config: PrecomputeConfig) -> dict:
         teachers = PassTeachers(geometry, semantic)
         channels = SimChannels(meta.root) if "sim_channels" in teachers.reads and todo else None
         image_frames = pass_frames(geometry, semantic, channels)
-        stats, pictures = _compute_shards(config, dataset, manifest, layout, output, todo, teachers, channels,
-                                          image_frames)
+        stats, pictures = _compute_shards(
+            config, dataset, manifest, layout, output, todo, teachers, channels, image_frames
+        )
         # the reporting process waits here for the others: the time is the whole pass's
         gathered = gather_on_first(share, (stats, len(todo), len(mine)))
         seconds = time.perf_counter() - start_time
     if not share.reports:
-        return {"cache": str(output), "process": f"{share.index + 1} of {share.count}", "shards": mine,
-                "shards_written": len(todo)}
+        return {
+            "cache": str(output),
+            "process": f"{share.index + 1} of {share.count}",
+            "shards": mine,
+            "shards_written": len(todo),
+        }
     stats = QualityStats.merged([part[0] for part in gathered])
     written, taken = sum(part[1] for part in gathered), sum(part[2] for part in gathered)
     summary = {
@@ -229,8 +244,10 @@ def _claim_cache(output: Path, manifest: CacheManifest) -> None:
         if same:
             return
         if any(output.glob("shard-*.safetensors")):
-            raise CacheError(f"{output} holds a cache made differently (another dataset, teacher or setting); "
-                             "pass another --output_dir or delete it")
+            raise CacheError(
+                f"{output} holds a cache made differently (another dataset, teacher or setting); "
+                "pass another --output_dir or delete it"
+            )
     save_manifest(output, manifest)
 
 
@@ -278,14 +295,24 @@ class PassTeachers:
 
     def inputs(self, batch: TeacherBatch, frames: PassFrames) -> dict[str, torch.Tensor]:
         """The fit's inputs of ``batch``, the semantic features brought into the fit's frame."""
-        inputs = checked_inputs(self.geometry, batch, GEOMETRY_KEYS) | checked_inputs(self.semantic, batch, SEMANTIC_KEYS)
+        inputs = checked_inputs(self.geometry, batch, GEOMETRY_KEYS) | checked_inputs(
+            self.semantic, batch, SEMANTIC_KEYS
+        )
         inputs["features"] = convert(inputs["features"], frames.semantic, frames.fit)  # [B, V, C, G, G]
         return inputs
 
 
-def _compute_shards(config: PrecomputeConfig, dataset, manifest: CacheManifest, layout: TokenLayout, output: Path,
-                    todo: list[int], teachers: PassTeachers, channels: SimChannels | None,
-                    image_frames: PassFrames) -> tuple[QualityStats, list]:
+def _compute_shards(
+    config: PrecomputeConfig,
+    dataset,
+    manifest: CacheManifest,
+    layout: TokenLayout,
+    output: Path,
+    todo: list[int],
+    teachers: PassTeachers,
+    channels: SimChannels | None,
+    image_frames: PassFrames,
+) -> tuple[QualityStats, list]:
     """Fit and write the shards ``todo``: their quality statistics and the first frames' pictures."""
     cameras = list(layout.cameras)
     teacher = GaussianTeacher(config.teacher.fit)
@@ -300,7 +327,8 @@ def _compute_shards(config: PrecomputeConfig, dataset, manifest: CacheManifest, 
                 end = min(begin + config.batch_size, stop)
                 frames = [dataset[i] for i in range(begin, end)] if "images" in teachers.reads else None
                 batch = TeacherBatch(
-                    frames=range(begin, end), cameras=tuple(cameras),
+                    frames=range(begin, end),
+                    cameras=tuple(cameras),
                     images=torch.stack([torch.stack([f[c] for c in cameras]) for f in frames]) if frames else None,
                     channels=channels.batch(list(range(begin, end)), cameras) if channels is not None else None,
                 )
@@ -309,8 +337,9 @@ def _compute_shards(config: PrecomputeConfig, dataset, manifest: CacheManifest, 
                     result = teacher(**{key: inputs[key].to(config.device) for key in (*GEOMETRY_KEYS, "features")})
                 except TeacherInputError as error:
                     sample, view = error.where[:2]
-                    raise ValueError(f"frame {begin + sample}, camera {cameras[view]}: {error}; "
-                                     f"no target was written for shard {k}") from None
+                    raise ValueError(
+                        f"frame {begin + sample}, camera {cameras[view]}: {error}; no target was written for shard {k}"
+                    ) from None
                 stats.add(result)
                 gaussian, direct = result.token_targets(layout, image_frames.fit, image_frames.images)
                 gaussian_parts.append(gaussian)
@@ -330,12 +359,20 @@ def _compute_shards(config: PrecomputeConfig, dataset, manifest: CacheManifest, 
 
 def _on_cpu(result: TeacherResult) -> TeacherResult:
     """A batch's result with its maps on the CPU, where the report draws them (the fit may run on a GPU)."""
-    def moved(part):
-        return dataclasses.replace(part, **{f.name: getattr(part, f.name).cpu() for f in dataclasses.fields(part)
-                                            if isinstance(getattr(part, f.name), torch.Tensor)})
 
-    return dataclasses.replace(result, observation=moved(result.observation), rendered=moved(result.rendered),
-                               targets=moved(result.targets))
+    def moved(part):
+        return dataclasses.replace(
+            part,
+            **{
+                f.name: getattr(part, f.name).cpu()
+                for f in dataclasses.fields(part)
+                if isinstance(getattr(part, f.name), torch.Tensor)
+            },
+        )
+
+    return dataclasses.replace(
+        result, observation=moved(result.observation), rendered=moved(result.rendered), targets=moved(result.targets)
+    )
 
 
 def _cat(parts: list[TargetMaps]) -> TargetMaps:
@@ -358,23 +395,35 @@ def _write_report(output: Path, summary: dict, pictures, layout: TokenLayout, im
         stored = torch.stack([frame[c] for c in layout.cameras])  # [V, 3, H, W], the dataset's images
         images = uint8_pictures(convert(stored, image_frames.images, image_frames.fit))  # shown as the fit's maps are
         save_teacher_figure(
-            report / f"frame_{index:06d}.png", images,
-            torch.where(obs.geo_valid, obs.depth, torch.nan)[row], result.rendered.depth[row],
-            result.rendered.alpha[row], result.targets.valid[row], result.rendered.features[row],
-            view_names=names, title=f"frame {index}",
+            report / f"frame_{index:06d}.png",
+            images,
+            torch.where(obs.geo_valid, obs.depth, torch.nan)[row],
+            result.rendered.depth[row],
+            result.rendered.alpha[row],
+            result.targets.valid[row],
+            result.rendered.features[row],
+            view_names=names,
+            title=f"frame {index}",
         )
         tokens, _ = result.token_targets(layout, image_frames.fit, image_frames.images)
         cached = view_targets(dataclasses.asdict(tokens), layout, row)
-        save_target_overlay(report / f"frame_{index:06d}_targets.png", uint8_pictures(stored), **cached,
-                            view_names=names, title=f"frame {index}: the cached targets on the dataset's images")
+        save_target_overlay(
+            report / f"frame_{index:06d}_targets.png",
+            uint8_pictures(stored),
+            **cached,
+            view_names=names,
+            title=f"frame {index}: the cached targets on the dataset's images",
+        )
     atomic_write_bytes(report / "quality.json", json.dumps(summary, indent=2).encode())
 
 
 def print_summary(summary: dict) -> None:
     if "quality" not in summary:  # a process that is not the distributed world's rank 0
         shards = ", ".join(map(str, summary["shards"])) or "none"
-        print(f"process {summary['process']}: shards {shards} ({summary['shards_written']} written); "
-              "rank 0 reports on the whole pass")
+        print(
+            f"process {summary['process']}: shards {shards} ({summary['shards_written']} written); "
+            "rank 0 reports on the whole pass"
+        )
         return
     q = summary["quality"]
     fps = summary["frames_per_second"]
@@ -383,7 +432,9 @@ def print_summary(summary: dict) -> None:
         f"frames             {summary['frames']} in {summary['shards_total']} shards "
         f"({summary['shards_written']} written, {summary['shards_skipped']} already done"
         + (f", by {summary['processes']} processes)" if summary["processes"] > 1 else ")"),
-        f"throughput         {fps:.2f} frames/s over {summary['seconds']:.1f} s" if fps else "throughput         nothing to do",
+        f"throughput         {fps:.2f} frames/s over {summary['seconds']:.1f} s"
+        if fps
+        else "throughput         nothing to do",
         f"size per frame     {summary['bytes_per_frame_gaussian'] / 1024:.1f} KB of Gaussian targets, "
         f"{summary['bytes_per_frame_on_disk'] / 1024:.1f} KB on disk"
         + (" with the direct 2D maps" if summary["direct_2d"] else ""),
@@ -404,7 +455,9 @@ def parse_cli(args: list[str]) -> PrecomputeConfig:
     policy_path = parser.get_path_arg("policy", args)
     config = draccus.parse(PrecomputeConfig, args=parser.filter_path_args(["policy"], args))
     if policy_path:
-        config.policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=parser.get_cli_overrides("policy", args))
+        config.policy = PreTrainedConfig.from_pretrained(
+            policy_path, cli_overrides=parser.get_cli_overrides("policy", args)
+        )
     return config
 
 

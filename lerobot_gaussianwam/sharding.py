@@ -68,13 +68,16 @@ def process_share(num_shards: int = 1, shard_index: int = 0) -> Iterator[Share]:
     ``--num_shards`` / ``--shard_index``."""
     if not (dist.is_available() and (dist.is_initialized() or launched_world_size() > 1)):
         if num_shards < 1 or not 0 <= shard_index < num_shards:
-            raise ConfigError(f"--shard_index must be in 0..{num_shards - 1} for --num_shards={num_shards}, "
-                              f"got {shard_index}")
+            raise ConfigError(
+                f"--shard_index must be in 0..{num_shards - 1} for --num_shards={num_shards}, got {shard_index}"
+            )
         yield Share(num_shards, shard_index, distributed=False)
         return
     if (num_shards, shard_index) != (1, 0):
-        raise ConfigError(f"--num_shards/--shard_index split the pass by hand, but a launcher started "
-                          f"{launched_world_size()} processes, which split it already: pass neither")
+        raise ConfigError(
+            f"--num_shards/--shard_index split the pass by hand, but a launcher started "
+            f"{launched_world_size()} processes, which split it already: pass neither"
+        )
     joined = not dist.is_initialized()
     if joined:
         dist.init_process_group(backend="gloo", timeout=MEETING_TIMEOUT)

@@ -99,7 +99,9 @@ class SimChannels:
         self.root = Path(dataset_root) / SIM_CHANNELS_DIR
         self._files = sorted(self.root.glob("episode_*.safetensors"))
         if not self._files:
-            raise ValueError(f"{Path(dataset_root)} has no simulator channels ({SIM_CHANNELS_DIR}/): the sim teacher needs them")
+            raise ValueError(
+                f"{Path(dataset_root)} has no simulator channels ({SIM_CHANNELS_DIR}/): the sim teacher needs them"
+            )
         infos = [_episode_info(f) for f in self._files]
         order = np.argsort([first for _, first, _ in infos])
         self._files = [self._files[i] for i in order]

@@ -45,7 +45,10 @@ def plane_two_views():
     grid = 14
     intrinsics = torch.stack([pinhole(grid), pinhole(grid)])
     extrinsics = torch.stack(
-        [look_at_extrinsics((0.0, -0.3, 1.0), (0, 0, 0), up=(0, 1, 0)), look_at_extrinsics((0.4, 0.0, 1.0), (0, 0, 0), up=(0, 1, 0))]
+        [
+            look_at_extrinsics((0.0, -0.3, 1.0), (0, 0, 0), up=(0, 1, 0)),
+            look_at_extrinsics((0.4, 0.0, 1.0), (0, 0, 0), up=(0, 1, 0)),
+        ]
     )
     depth = torch.stack([plane_depth(intrinsics[v], extrinsics[v], grid) for v in range(2)])
     return depth[None], intrinsics[None], extrinsics[None]

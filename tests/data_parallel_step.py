@@ -35,8 +35,12 @@ def rows(batch: dict, start: int, stop: int) -> dict:
 
 
 def joined(*batches: dict) -> dict:
-    return {key: torch.cat([b[key] for b in batches]) if torch.is_tensor(batches[0][key]) else
-            sum((list(b[key]) for b in batches), []) for key in batches[0]}
+    return {
+        key: torch.cat([b[key] for b in batches])
+        if torch.is_tensor(batches[0][key])
+        else sum((list(b[key]) for b in batches), [])
+        for key in batches[0]
+    }
 
 
 def fastwam():
@@ -53,7 +57,9 @@ def cosmos():
 
     from lerobot_gaussianwam.policies.gaussianwam_cosmos.modeling_gaussianwam_cosmos import GaussianWamCosmosPolicy
 
-    return GaussianWamCosmosPolicy(tiny_config()), joined(batch_with_targets(0.9, seed=0), batch_with_targets(0.2, seed=1))
+    return GaussianWamCosmosPolicy(tiny_config()), joined(
+        batch_with_targets(0.9, seed=0), batch_with_targets(0.2, seed=1)
+    )
 
 
 @contextlib.contextmanager
@@ -99,7 +105,12 @@ def one_step(accelerator: Accelerator, make) -> dict[str, dict]:
     batch = rows(batch, rank * local_batch, (rank + 1) * local_batch)
     results = {}
     for name, switches in ABLATIONS.items():
-        for field, value in {"use_semantic_loss": True, "use_depth_loss": True, "use_alpha_loss": True, **switches}.items():
+        for field, value in {
+            "use_semantic_loss": True,
+            "use_depth_loss": True,
+            "use_alpha_loss": True,
+            **switches,
+        }.items():
             setattr(policy.config, field, value)
         torch.manual_seed(1)
         with global_draws(rank, processes, local_batch), accelerator.autocast():
@@ -108,8 +119,11 @@ def one_step(accelerator: Accelerator, make) -> dict[str, dict]:
         results[name] = {
             "loss": accelerator.reduce(loss.detach(), reduction="mean").item(),  # as lerobot-train logs it
             "metrics": metrics,
-            "grads": {key: None if p.grad is None else p.grad.clone() for key, p in policy.named_parameters()
-                      if p.requires_grad},
+            "grads": {
+                key: None if p.grad is None else p.grad.clone()
+                for key, p in policy.named_parameters()
+                if p.requires_grad
+            },
         }
         policy.zero_grad(set_to_none=True)
     return results
@@ -118,8 +132,11 @@ def one_step(accelerator: Accelerator, make) -> dict[str, dict]:
 def main(output: str) -> None:
     torch.set_num_threads(1)
     accelerator = Accelerator(cpu=True, kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)])
-    results = {"processes": accelerator.num_processes, "fastwam": one_step(accelerator, fastwam),
-               "cosmos": one_step(accelerator, cosmos)}
+    results = {
+        "processes": accelerator.num_processes,
+        "fastwam": one_step(accelerator, fastwam),
+        "cosmos": one_step(accelerator, cosmos),
+    }
     if accelerator.is_main_process:
         torch.save(results, output)
     accelerator.end_training()

@@ -14,6 +14,8 @@ def precompute_config(root: Path, output: Path, steps: int = 5, **kwargs) -> Pre
     kwargs.setdefault("policy", GaussianWamFastWamConfig(preset="tiny", device="cpu"))
     kwargs = {"batch_size": 2, "shard_size": 4} | kwargs
     return PrecomputeConfig(
-        dataset=DatasetArgs(repo_id="local/tabletop", root=root), output_dir=output,
-        teacher=TeacherArgs(fit=TeacherConfig(optim=FitOptimConfig(steps=steps))), **kwargs,
+        dataset=DatasetArgs(repo_id="local/tabletop", root=root),
+        output_dir=output,
+        teacher=TeacherArgs(fit=TeacherConfig(optim=FitOptimConfig(steps=steps))),
+        **kwargs,
     )

@@ -26,7 +26,9 @@ def checkpoint(tmp_path_factory) -> Path:
     from lerobot.envs.configs import LiberoEnv
     from lerobot.policies import make_policy, make_pre_post_processors
 
-    from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
+    from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import (
+        GaussianWamFastWamConfig,
+    )
 
     path = tmp_path_factory.mktemp("policy") / "pretrained_model"
     config = GaussianWamFastWamConfig(preset="tiny", device="cpu")
@@ -39,8 +41,16 @@ def checkpoint(tmp_path_factory) -> Path:
 
 def test_runner_logs_each_episode_survives_a_crash_and_resumes(checkpoint, tmp_path, monkeypatch):
     config = BenchmarkConfig(
-        policy_path=checkpoint, suites=["libero_object"], dimensions=["clean", "noise"], levels=[2], task_ids=[0],
-        n_episodes=2, episode_length=3, observation_size=64, output_dir=tmp_path / "run", method="tiny",
+        policy_path=checkpoint,
+        suites=["libero_object"],
+        dimensions=["clean", "noise"],
+        levels=[2],
+        task_ids=[0],
+        n_episodes=2,
+        episode_length=3,
+        observation_size=64,
+        output_dir=tmp_path / "run",
+        method="tiny",
     )
     original = PolicyRunner.episode
     seeds = []
@@ -75,24 +85,41 @@ def test_runner_logs_each_episode_survives_a_crash_and_resumes(checkpoint, tmp_p
     assert "| tiny |" in (tmp_path / "run" / "table.md").read_text()
     assert (tmp_path / "run" / "bars.png").stat().st_size > 0
     assert json.loads((tmp_path / "run" / "sources.json").read_text()) == {
-        "LIBERO": {"LIBERO": 2}, "Noise": {"procedural wrappers": 2}}
+        "LIBERO": {"LIBERO": 2},
+        "Noise": {"procedural wrappers": 2},
+    }
     assert run_benchmark(config)["episodes_run"] == 0  # all logged: nothing reruns
-    assert (f"Checkpoints:\n- tiny: `{checkpoint.resolve()}` (files "
-            f"{checkpoint_digest(checkpoint)[:12]}, seed 1000)\n") in (tmp_path / "run" / "table.md").read_text()
+    assert (
+        f"Checkpoints:\n- tiny: `{checkpoint.resolve()}` (files {checkpoint_digest(checkpoint)[:12]}, seed 1000)\n"
+    ) in (tmp_path / "run" / "table.md").read_text()
 
 
 def test_a_rerun_with_another_seed_or_checkpoint_is_refused_before_any_episode(checkpoint, tmp_path):
-    config = BenchmarkConfig(policy_path=checkpoint, suites=["libero_object"], dimensions=["clean"], task_ids=[0],
-                             n_episodes=1, observation_size=64, output_dir=tmp_path / "run", method="tiny")
+    config = BenchmarkConfig(
+        policy_path=checkpoint,
+        suites=["libero_object"],
+        dimensions=["clean"],
+        task_ids=[0],
+        n_episodes=1,
+        observation_size=64,
+        output_dir=tmp_path / "run",
+        method="tiny",
+    )
     claim_output(config.output_dir, run_record(config))
-    with pytest.raises(ValueError, match=rf"^--output_dir={tmp_path / 'run'} holds the episodes of another run \(of "
-                                         rf"{checkpoint.resolve()}: seed 1000 there, 7 now\); pass a new --output_dir$"):
+    with pytest.raises(
+        ValueError,
+        match=rf"^--output_dir={tmp_path / 'run'} holds the episodes of another run \(of "
+        rf"{checkpoint.resolve()}: seed 1000 there, 7 now\); pass a new --output_dir$",
+    ):
         run_benchmark(dataclasses.replace(config, seed=7))
     other = tmp_path / "other"
     shutil.copytree(checkpoint, other)
     (other / "config.json").write_text((other / "config.json").read_text() + "\n")  # another checkpoint's files
-    with pytest.raises(ValueError, match=r"holds the episodes of another run \(of .*: checkpoint_digest '[0-9a-f]+' there, "
-                                         r"'[0-9a-f]+' now\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"holds the episodes of another run \(of .*: checkpoint_digest '[0-9a-f]+' there, "
+        r"'[0-9a-f]+' now\)",
+    ):
         run_benchmark(dataclasses.replace(config, policy_path=other))
     moved = tmp_path / "moved"
     shutil.copytree(checkpoint, moved)  # the same checkpoint elsewhere: its episodes are still its own
@@ -103,8 +130,11 @@ def test_a_log_of_unknown_origin_is_not_extended(checkpoint, tmp_path):
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "episodes.jsonl").write_text('{"suite": "libero_object"}\n')
     config = BenchmarkConfig(policy_path=checkpoint, output_dir=tmp_path / "run")
-    with pytest.raises(ValueError, match=r"holds an episode log without run.json, so whose episodes they are is unknown; "
-                                         r"pass a new --output_dir$"):
+    with pytest.raises(
+        ValueError,
+        match=r"holds an episode log without run.json, so whose episodes they are is unknown; "
+        r"pass a new --output_dir$",
+    ):
         run_benchmark(config)
 
 
@@ -112,9 +142,18 @@ def test_runner_runs_official_liberoplus_tasks_and_says_so(checkpoint, tmp_path)
     from lerobot_gaussianwam.envs.libero_plus import official_task_name
 
     config = BenchmarkConfig(
-        policy_path=checkpoint, suites=["libero_object"], dimensions=["camera", "light"], levels=[1],
-        task_ids=[0], official_tasks=True, official_task_ids=[5], n_episodes=1, episode_length=2,
-        observation_size=64, output_dir=tmp_path / "run", method="tiny",
+        policy_path=checkpoint,
+        suites=["libero_object"],
+        dimensions=["camera", "light"],
+        levels=[1],
+        task_ids=[0],
+        official_tasks=True,
+        official_task_ids=[5],
+        n_episodes=1,
+        episode_length=2,
+        observation_size=64,
+        output_dir=tmp_path / "run",
+        method="tiny",
     )
     assert config.cells() == [("libero_object", "camera", None), ("libero_object", "light", 1)]
     assert run_benchmark(config)["episodes_run"] == 2

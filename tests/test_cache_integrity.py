@@ -17,7 +17,14 @@ from passes import precompute_config
 from safetensors import safe_open
 from safetensors.torch import load_file, save
 
-from lerobot_gaussianwam.cache import CacheError, CacheManifest, GaussianCache, record_checksums, shard_name, shard_tensors
+from lerobot_gaussianwam.cache import (
+    CacheError,
+    CacheManifest,
+    GaussianCache,
+    record_checksums,
+    shard_name,
+    shard_tensors,
+)
 from lerobot_gaussianwam.config_errors import ConfigError
 from lerobot_gaussianwam.dataset_identity import dataset_identity
 from lerobot_gaussianwam.distillation.processor import GaussianTargetsStep, targets_step_for
@@ -70,8 +77,11 @@ def test_flipped_bytes_in_a_record_are_named_by_shard_and_frame(cache_dir, tmp_p
     rewrite_shard(cache / shard_name(1), flip)
     found = GaussianCache(cache).lookup(torch.tensor([4, 5, 7]))  # the other frames of the shard still read
     assert found["semantic"].shape == (3, 1, 7, 14, 64)
-    with pytest.raises(CacheError, match=rf"^Gaussian cache shard {cache / shard_name(1)} is corrupt: the record of "
-                                         r"frame 6 fails its checksum; delete the shard and rerun the pass$"):
+    with pytest.raises(
+        CacheError,
+        match=rf"^Gaussian cache shard {cache / shard_name(1)} is corrupt: the record of "
+        r"frame 6 fails its checksum; delete the shard and rerun the pass$",
+    ):
         GaussianCache(cache).lookup(torch.tensor([0, 6]))
 
 
@@ -97,8 +107,11 @@ def test_nan_in_a_shards_depth_is_named_by_shard_and_frame(cache_dir, tmp_path):
     record = {f.name: f for f in GaussianCache(cache).manifest.record}
     rewrite_shard(cache / shard_name(0), lambda records: nan_depth(records, record, 3))
     assert GaussianCache(cache).lookup(torch.tensor([0, 1, 2]))["depth"].isfinite().all()
-    with pytest.raises(CacheError, match=rf"^Gaussian cache shard {cache / shard_name(0)} is corrupt: the record of "
-                                         r"frame 3 fails its checksum; delete the shard and rerun the pass$"):
+    with pytest.raises(
+        CacheError,
+        match=rf"^Gaussian cache shard {cache / shard_name(0)} is corrupt: the record of "
+        r"frame 3 fails its checksum; delete the shard and rerun the pass$",
+    ):
         GaussianCache(cache).lookup(torch.tensor([2, 3]))
 
 
@@ -116,28 +129,41 @@ def test_non_finite_targets_behind_valid_checksums_are_named_when_read(cache_dir
     cache = copy_of(cache_dir, tmp_path)
     record = {f.name: f for f in GaussianCache(cache).manifest.record}
     rewrite_shard(cache / shard_name(0), lambda records: nan_depth(records, record, 3, np.arange(4)))
-    with pytest.raises(CacheError, match=rf"^Gaussian cache shard {cache / shard_name(0)} holds non-finite depth "
-                                         r"targets for frame 3; delete the shard and rerun the pass$"):
+    with pytest.raises(
+        CacheError,
+        match=rf"^Gaussian cache shard {cache / shard_name(0)} holds non-finite depth "
+        r"targets for frame 3; delete the shard and rerun the pass$",
+    ):
         GaussianCache(cache).lookup(torch.tensor([1, 3]))
 
 
-def test_non_finite_targets_behind_valid_checksums_are_recomputed_by_the_pass(cache_dir, tabletop_root, tmp_path, capsys):
+def test_non_finite_targets_behind_valid_checksums_are_recomputed_by_the_pass(
+    cache_dir, tabletop_root, tmp_path, capsys
+):
     cache = copy_of(cache_dir, tmp_path)
     record = {f.name: f for f in GaussianCache(cache).manifest.record}
     rewrite_shard(cache / shard_name(0), lambda records: nan_depth(records, record, 3, np.arange(4)))
     summary = run_precompute(precompute_config(tabletop_root, cache))
-    assert f"{cache / shard_name(0)} is damaged (the depth targets of frame 3 are not finite): computing it again" in \
-        capsys.readouterr().out
+    assert (
+        f"{cache / shard_name(0)} is damaged (the depth targets of frame 3 are not finite): computing it again"
+        in capsys.readouterr().out
+    )
     assert (summary["shards_written"], summary["shards_skipped"]) == (1, 2)
     assert (cache / shard_name(0)).read_bytes() == (cache_dir / shard_name(0)).read_bytes()
 
 
 def test_the_pass_refuses_non_finite_targets_before_writing_them():
     grid = (1, 2, 2)
-    targets = TargetMaps(semantic=torch.zeros(2, *grid, 4), depth=torch.ones(2, *grid), alpha=torch.zeros(2, *grid),
-                         valid=torch.ones(2, *grid, dtype=torch.bool))
+    targets = TargetMaps(
+        semantic=torch.zeros(2, *grid, 4),
+        depth=torch.ones(2, *grid),
+        alpha=torch.zeros(2, *grid),
+        valid=torch.ones(2, *grid, dtype=torch.bool),
+    )
     targets.semantic[1, 0, 0, 0, 0] = float("inf")
-    with pytest.raises(ValueError, match=r"^the semantic targets of frame 11 are not finite \(as stored\): nothing was written$"):
+    with pytest.raises(
+        ValueError, match=r"^the semantic targets of frame 11 are not finite \(as stored\): nothing was written$"
+    ):
         shard_tensors(torch.tensor([10, 11]), targets)
     targets.semantic[1, 0, 0, 0, 0] = 7e4  # finite in float32, inf once stored as float16
     with pytest.raises(ValueError, match="the semantic targets of frame 11 are not finite"):
@@ -149,18 +175,26 @@ def test_an_edited_manifest_is_named_rather_than_its_good_shards(cache_dir, tmp_
     manifest = json.loads((cache / "manifest.json").read_text())
     manifest["fingerprint"]["teacher_config"]["tau_alpha"] = 0.5
     (cache / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(CacheError, match=rf"^{cache / 'manifest.json'} was changed after the pass wrote it \(its checksum "
-                                         r"no longer matches its content\), so its shards cannot be trusted to match it: "
-                                         r"rerun lerobot-gaussianwam-precompute into a new --output_dir$"):
+    with pytest.raises(
+        CacheError,
+        match=rf"^{cache / 'manifest.json'} was changed after the pass wrote it \(its checksum "
+        r"no longer matches its content\), so its shards cannot be trusted to match it: "
+        r"rerun lerobot-gaussianwam-precompute into a new --output_dir$",
+    ):
         GaussianCache(cache)
 
 
-def test_a_truncated_shard_is_named_before_training_and_a_rerun_of_the_pass_repairs_it(cache_dir, tabletop_root, tmp_path):
+def test_a_truncated_shard_is_named_before_training_and_a_rerun_of_the_pass_repairs_it(
+    cache_dir, tabletop_root, tmp_path
+):
     cache = copy_of(cache_dir, tmp_path)
     good = (cache / shard_name(2)).read_bytes()
     (cache / shard_name(2)).write_bytes(good[:-100])
-    with pytest.raises(CacheError, match=rf"^Gaussian cache shard {cache / shard_name(2)} is corrupt \(truncated\); "
-                                         r"delete it and rerun the pass$"):
+    with pytest.raises(
+        CacheError,
+        match=rf"^Gaussian cache shard {cache / shard_name(2)} is corrupt \(truncated\); "
+        r"delete it and rerun the pass$",
+    ):
         step_for(cache, tabletop_root).open()  # when the preprocessor is made: before the first step
     rewrite_shard(cache / shard_name(0), lambda records: records.__setitem__((0, 5), records[0, 5] ^ 1))
     summary = run_precompute(precompute_config(tabletop_root, cache))
@@ -184,7 +218,9 @@ def re_recorded(tabletop_root: Path, tmp_path: Path, change_tasks: bool) -> Path
         states = table.column("observation.state").to_pylist()
         states[0] = [value + 0.1 for value in states[0]]
         column = pa.array(states, type=table.schema.field("observation.state").type)
-        pq.write_table(table.set_column(table.schema.get_field_index("observation.state"), "observation.state", column), path)
+        pq.write_table(
+            table.set_column(table.schema.get_field_index("observation.state"), "observation.state", column), path
+        )
     return copy
 
 
@@ -196,9 +232,12 @@ def test_a_re_recorded_dataset_with_the_same_counts_is_refused(cache_dir, tablet
     original = LeRobotDatasetMetadata("local/tabletop", root=tabletop_root)
     assert (other.total_episodes, other.total_frames) == (original.total_episodes, original.total_frames)
     assert dataset_identity(LeRobotDatasetMetadata("local/tabletop", root=tabletop_root)) == dataset_identity(original)
-    with pytest.raises(CacheError, match=r"does not match the dataset \(content: cache '[0-9a-f]{16}' vs dataset "
-                                         r"'[0-9a-f]{16}'\); the dataset's content differs from what the targets were "
-                                         r"made from \(re-recorded or edited since\): rerun lerobot-gaussianwam-precompute"):
+    with pytest.raises(
+        CacheError,
+        match=r"does not match the dataset \(content: cache '[0-9a-f]{16}' vs dataset "
+        r"'[0-9a-f]{16}'\); the dataset's content differs from what the targets were "
+        r"made from \(re-recorded or edited since\): rerun lerobot-gaussianwam-precompute",
+    ):
         GaussianCache(cache_dir).check_dataset(other)
 
 
@@ -212,8 +251,11 @@ def test_a_pass_stopped_by_bad_cameras_names_them_and_does_not_block_a_corrected
     tensors["extrinsics"][2, 1, 0, 3] = float("nan")
     channels.write_bytes(save(tensors, metadata=metadata))
     output = tmp_path / "cache"
-    with pytest.raises(ValueError, match=r"^frame 2, camera observation.images.side: extrinsics contain NaN or inf; "
-                                         r"no target was written for shard 0$"):
+    with pytest.raises(
+        ValueError,
+        match=r"^frame 2, camera observation.images.side: extrinsics contain NaN or inf; "
+        r"no target was written for shard 0$",
+    ):
         run_precompute(precompute_config(broken, output))
     assert (output / "manifest.json").is_file() and not list(output.glob("shard-*"))
     summary = run_precompute(precompute_config(tabletop_root, output, steps=4))  # another setting, the right data
@@ -227,12 +269,16 @@ def test_zero_focal_lengths_and_negative_depth_are_refused_naming_the_view(plane
     teacher = GaussianTeacher()
     flat = intrinsics.clone()
     flat[0, 1, 1, 1] = 0.0
-    with pytest.raises(TeacherInputError, match=r"^intrinsics have focal lengths that are not positive \(fx, fy must be > 0\)$") as error:
+    with pytest.raises(
+        TeacherInputError, match=r"^intrinsics have focal lengths that are not positive \(fx, fy must be > 0\)$"
+    ) as error:
         teacher.prepare(depth, torch.ones_like(depth), flat, extrinsics, features)
     assert error.value.where == (0, 1)
     negative = depth.clone()
     negative[0, 0, 3, 3] = -0.5
-    with pytest.raises(TeacherInputError, match=r"^depth has negative values \(missing geometry is NaN, inf or 0\)$") as error:
+    with pytest.raises(
+        TeacherInputError, match=r"^depth has negative values \(missing geometry is NaN, inf or 0\)$"
+    ) as error:
         teacher.prepare(negative, torch.ones_like(depth), intrinsics, extrinsics, features)
     assert error.value.where == (0, 0)
 
@@ -241,23 +287,32 @@ def test_the_pass_output_must_be_new_empty_or_a_cache(tabletop_root, tmp_path):
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "notes.txt").write_text("keep me")
-    with pytest.raises(OutputRefused, match=rf"^--output_dir={mine} holds files and is not a Gaussian cache \(it has no "
-                                            r"manifest.json\): pass a new or empty directory, or the cache to resume$"):
+    with pytest.raises(
+        OutputRefused,
+        match=rf"^--output_dir={mine} holds files and is not a Gaussian cache \(it has no "
+        r"manifest.json\): pass a new or empty directory, or the cache to resume$",
+    ):
         precompute_config(tabletop_root, mine)
     (tmp_path / "file").write_text("")
     with pytest.raises(OutputRefused, match=r"is a file, not a directory: pass a new directory for the cache"):
         precompute_config(tabletop_root, tmp_path / "file")
-    assert (mine / "notes.txt").read_text() == "keep me" and sorted(p.name for p in tmp_path.iterdir()) == ["file", "mine"]
+    assert (mine / "notes.txt").read_text() == "keep me" and sorted(p.name for p in tmp_path.iterdir()) == [
+        "file",
+        "mine",
+    ]
 
 
-@pytest.mark.parametrize("setting, message", [
-    ({"shard_size": -4}, r"--shard_size must be an integer >= 1, got -4"),
-    ({"batch_size": 0}, r"--batch_size must be an integer >= 1, got 0"),
-    ({"report_frames": -1}, r"--report_frames must be an integer >= 0, got -1"),
-    ({"num_shards": 2, "shard_index": 2}, r"--shard_index must be an integer >= 0 and <= 1, got 2"),
-    ({"device": "cuda"}, r"--device=cuda, but this machine has no CUDA GPU that torch can use: pass --device=cpu"),
-    ({"device": "tpu"}, r"--device='tpu' is not a torch device"),
-])
+@pytest.mark.parametrize(
+    "setting, message",
+    [
+        ({"shard_size": -4}, r"--shard_size must be an integer >= 1, got -4"),
+        ({"batch_size": 0}, r"--batch_size must be an integer >= 1, got 0"),
+        ({"report_frames": -1}, r"--report_frames must be an integer >= 0, got -1"),
+        ({"num_shards": 2, "shard_index": 2}, r"--shard_index must be an integer >= 0 and <= 1, got 2"),
+        ({"device": "cuda"}, r"--device=cuda, but this machine has no CUDA GPU that torch can use: pass --device=cpu"),
+        ({"device": "tpu"}, r"--device='tpu' is not a torch device"),
+    ],
+)
 def test_pass_settings_are_refused_where_they_are_parsed(tabletop_root, tmp_path, setting, message):
     if "cuda" in setting.values() and torch.cuda.is_available():
         pytest.skip("this machine has a GPU")
@@ -267,7 +322,9 @@ def test_pass_settings_are_refused_where_they_are_parsed(tabletop_root, tmp_path
 
 
 def test_a_policy_image_without_a_token_is_refused(tabletop_root, tmp_path):
-    with pytest.raises(ConfigError, match=r"image size 0x0 gives no token: 1 views of 32-px tokens need at least 32x32"):
+    with pytest.raises(
+        ConfigError, match=r"image size 0x0 gives no token: 1 views of 32-px tokens need at least 32x32"
+    ):
         GaussianWamFastWamConfig(preset="tiny", device="cpu", image_size=(0, 0))
 
 
@@ -281,15 +338,22 @@ def test_a_file_given_as_the_cache_is_named_as_a_file(tmp_path):
     file = tmp_path / "gaussian_cache"
     file.write_text("")
     config = GaussianWamFastWamConfig(preset="tiny", device="cpu", gaussian_cache=str(file))
-    with pytest.raises(CacheError, match=rf"^--policy.gaussian_cache={file} is a file; a Gaussian cache is the directory "
-                                         r"lerobot-gaussianwam-precompute writes \(with manifest.json and its shards\)$"):
+    with pytest.raises(
+        CacheError,
+        match=rf"^--policy.gaussian_cache={file} is a file; a Gaussian cache is the directory "
+        r"lerobot-gaussianwam-precompute writes \(with manifest.json and its shards\)$",
+    ):
         targets_step_for(config)
 
 
 def test_cache_files_are_written_with_the_users_umask(cache_dir):
     mode = 0o666 & ~_umask()
-    for path in [cache_dir / "manifest.json", cache_dir / shard_name(0), cache_dir / "report" / "quality.json",
-                 *cache_dir.glob("report/*.png")]:
+    for path in [
+        cache_dir / "manifest.json",
+        cache_dir / shard_name(0),
+        cache_dir / "report" / "quality.json",
+        *cache_dir.glob("report/*.png"),
+    ]:
         assert stat.S_IMODE(path.stat().st_mode) == mode, path
 
 
@@ -318,6 +382,11 @@ def test_the_pass_without_arguments_says_what_it_needs_in_one_line(tmp_path, mon
     assert exit_info.value.code == 2
     out, err = capsys.readouterr()
     lines = err.strip().splitlines()
-    assert out == "" and len(lines) == 1 and lines[0].startswith(
-        "lerobot-gaussianwam-precompute: dataset 'local/tabletop' is not on this machine and could not be fetched from the Hub")
+    assert (
+        out == ""
+        and len(lines) == 1
+        and lines[0].startswith(
+            "lerobot-gaussianwam-precompute: dataset 'local/tabletop' is not on this machine and could not be fetched from the Hub"
+        )
+    )
     assert lines[0].endswith("pass --dataset.root=<the dataset's directory>, or go online")

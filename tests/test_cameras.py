@@ -23,7 +23,9 @@ def test_backproject_then_project_returns_cell_centres():
     points = backproject_depth(depth, intrinsics, extrinsics)
     camera_points = world_to_camera(points, extrinsics)
     torch.testing.assert_close(camera_points[:, 2], depth.flatten(), atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(project(camera_points, intrinsics), pixel_centers(14, 14).reshape(-1, 2), atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        project(camera_points, intrinsics), pixel_centers(14, 14).reshape(-1, 2), atol=1e-4, rtol=0
+    )
 
 
 def test_extrinsics_are_opencv_camera_from_world():

@@ -37,7 +37,10 @@ def test_bad_values_are_refused(kwargs, message):
         (lambda: FitOptimConfig(steps=-1), r"^optim.steps must be an integer >= 0, got -1$"),
         (lambda: FitOptimConfig(lr_center=float("nan")), r"^optim.lr_center must be a finite number >= 0, got nan$"),
         (lambda: FitLossConfig(lambda_cov=float("inf")), r"^loss.lambda_cov must be a finite number >= 0, got inf$"),
-        (lambda: GeometryMaskConfig(quantile=1.5), r"^geometry.quantile must be a finite number >= 0 and <= 1, got 1.5$"),
+        (
+            lambda: GeometryMaskConfig(quantile=1.5),
+            r"^geometry.quantile must be a finite number >= 0 and <= 1, got 1.5$",
+        ),
         (lambda: GeometryMaskConfig(mode="median"), r"^geometry.mode must be 'absolute' or 'quantile', got 'median'$"),
         (lambda: RenderConfig(alpha_max=1.0), r"^render.alpha_max must be a finite number > 0 and < 1, got 1.0$"),
         (lambda: RenderConfig(near_plane=0.0), r"^render.near_plane must be a finite number > 0, got 0.0$"),

@@ -19,11 +19,30 @@ EPISODE_LENGTH = 20  # longer than one action chunk (16), so frames have a futur
 @pytest.fixture(scope="module")
 def dataset_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("libero") / "libero_object_sim"
-    run_cli([str(BIN / "lerobot-gaussianwam-record"), "--env.task=libero_object", "--env.task_ids=[0]", "--num_episodes=2",
-         f"--episode_length={EPISODE_LENGTH}", "--image_size=64", f"--output_dir={root}"], cwd=root.parent)
-    run_cli([str(BIN / "lerobot-gaussianwam-precompute"), "--dataset.repo_id=local/libero", f"--dataset.root={root}",
-         "--policy.type=gaussianwam_cosmos", "--policy.preset=tiny", "--teacher.fit.optim.steps=5", "--batch_size=8"],
-        cwd=root.parent)
+    run_cli(
+        [
+            str(BIN / "lerobot-gaussianwam-record"),
+            "--env.task=libero_object",
+            "--env.task_ids=[0]",
+            "--num_episodes=2",
+            f"--episode_length={EPISODE_LENGTH}",
+            "--image_size=64",
+            f"--output_dir={root}",
+        ],
+        cwd=root.parent,
+    )
+    run_cli(
+        [
+            str(BIN / "lerobot-gaussianwam-precompute"),
+            "--dataset.repo_id=local/libero",
+            f"--dataset.root={root}",
+            "--policy.type=gaussianwam_cosmos",
+            "--policy.preset=tiny",
+            "--teacher.fit.optim.steps=5",
+            "--batch_size=8",
+        ],
+        cwd=root.parent,
+    )
     return root
 
 
@@ -32,8 +51,15 @@ def trained(dataset_root, tmp_path_factory) -> tuple[Path, str]:
     """Trained in bf16 autocast, as on a GPU by default (lerobot-train reads --policy.dtype), on
     2 CPU processes under torchrun as on a machine's GPUs, each running the targets step on its batch."""
     output = tmp_path_factory.mktemp("train") / "run"
-    result = lerobot_train(["--policy.type=gaussianwam_cosmos", "--policy.preset=tiny", "--policy.dtype=bfloat16"],
-                           "local/libero", dataset_root, output, steps=2, cwd=dataset_root.parent, processes=2)
+    result = lerobot_train(
+        ["--policy.type=gaussianwam_cosmos", "--policy.preset=tiny", "--policy.dtype=bfloat16"],
+        "local/libero",
+        dataset_root,
+        output,
+        steps=2,
+        cwd=dataset_root.parent,
+        processes=2,
+    )
     return output, result.stdout + result.stderr
 
 
@@ -58,9 +84,19 @@ def test_inspect_pictures_the_augmented_views_of_cosmos_g_with_their_targets(dat
     from test_training_and_export import inspect_main
 
     output = tmp_path / "inspect"
-    code, out = inspect_main(["--policy.type=gaussianwam_cosmos", "--policy.preset=tiny", "--policy.device=cpu",
-                              "--policy.push_to_hub=false", "--dataset.repo_id=local/libero",
-                              f"--dataset.root={dataset_root}", f"--output_dir={output}", "--samples=1"], capsys)
+    code, out = inspect_main(
+        [
+            "--policy.type=gaussianwam_cosmos",
+            "--policy.preset=tiny",
+            "--policy.device=cpu",
+            "--policy.push_to_hub=false",
+            "--dataset.repo_id=local/libero",
+            f"--dataset.root={dataset_root}",
+            f"--output_dir={output}",
+            "--samples=1",
+        ],
+        capsys,
+    )
     assert code == 0, out
     summary = json.loads((output / "inspection.json").read_text())
     assert summary["policy"] == "gaussianwam_cosmos" and len(summary["frames"]) == 1
@@ -69,8 +105,9 @@ def test_inspect_pictures_the_augmented_views_of_cosmos_g_with_their_targets(dat
     assert width > 1000 and height > 400  # two views (wrist, agentview) of five panels
 
 
-def test_rollouts_of_the_trained_policy_are_recorded_with_its_actions_and_their_success_flags(trained, dataset_root,
-                                                                                             tmp_path):
+def test_rollouts_of_the_trained_policy_are_recorded_with_its_actions_and_their_success_flags(
+    trained, dataset_root, tmp_path
+):
     from lerobot.datasets.dataset_tools import merge_datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies import make_pre_post_processors
@@ -80,9 +117,22 @@ def test_rollouts_of_the_trained_policy_are_recorded_with_its_actions_and_their_
     from lerobot_gaussianwam.policies.gaussianwam_cosmos.modeling_gaussianwam_cosmos import GaussianWamCosmosPolicy
 
     checkpoint, output = checkpoint_of(trained), tmp_path / "rollouts"
-    run_cli([str(BIN / "lerobot-gaussianwam-record"), "--env.task=libero_object", "--env.task_ids=[0]", "--num_episodes=1",
-             "--episode_length=3", "--image_size=64", "--controller=policy", f"--policy.path={checkpoint}",
-             "--policy.device=cpu", "--sim_channels=false", f"--output_dir={output}"], cwd=tmp_path)
+    run_cli(
+        [
+            str(BIN / "lerobot-gaussianwam-record"),
+            "--env.task=libero_object",
+            "--env.task_ids=[0]",
+            "--num_episodes=1",
+            "--episode_length=3",
+            "--image_size=64",
+            "--controller=policy",
+            f"--policy.path={checkpoint}",
+            "--policy.device=cpu",
+            "--sim_channels=false",
+            f"--output_dir={output}",
+        ],
+        cwd=tmp_path,
+    )
     dataset = LeRobotDataset("local/libero", root=output)
     assert dataset.meta.total_frames == 3
     frame = dataset[0]
@@ -90,8 +140,9 @@ def test_rollouts_of_the_trained_policy_are_recorded_with_its_actions_and_their_
     # the stored action is the policy's own on the stored observation (the first of its chunk)
     policy = GaussianWamCosmosPolicy.from_pretrained(checkpoint).eval()
     preprocessor, postprocessor = make_pre_post_processors(policy.config, pretrained_path=checkpoint)
-    observation = {key: frame[key][None] for key in ("observation.images.image", "observation.images.image2",
-                                                      "observation.state")} | {"task": [frame["task"]]}
+    observation = {
+        key: frame[key][None] for key in ("observation.images.image", "observation.images.image2", "observation.state")
+    } | {"task": [frame["task"]]}
     with torch.inference_mode():
         action = postprocessor(policy.select_action(preprocessor(observation)))
     torch.testing.assert_close(action[0], frame["action"], rtol=1e-4, atol=1e-4)
@@ -124,8 +175,10 @@ def test_lerobot_train_logs_the_distillation_losses_and_saves_a_checkpoint(train
 
 def test_resume_continues_from_the_checkpoint(trained, dataset_root):
     config = checkpoint_of(trained) / "train_config.json"
-    result = run_cli([*on_processes(2), str(BIN / "lerobot-train"), f"--config_path={config}", "--resume=true",
-                      "--steps=3"], cwd=dataset_root.parent)
+    result = run_cli(
+        [*on_processes(2), str(BIN / "lerobot-train"), f"--config_path={config}", "--resume=true", "--steps=3"],
+        cwd=dataset_root.parent,
+    )
     log = result.stdout + result.stderr
     assert "step:3 smpl:12 " in log and "step:1 " not in log
 
@@ -161,10 +214,18 @@ def test_the_export_is_a_plain_cosmos_policy_that_acts_bitwise_like_the_checkpoi
 
 def eval_args(policy: Path, output: Path, env: list[str]) -> list[str]:
     return [
-        str(BIN / "lerobot-eval"), f"--policy.path={policy}", "--policy.device=cpu", *env,
-        "--env.task=libero_object", "--env.task_ids=[0]", f"--env.episode_length={EPISODE_LENGTH}",
-        "--env.observation_height=64", "--env.observation_width=64",
-        "--eval.n_episodes=1", "--eval.batch_size=1", f"--output_dir={output}",
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={policy}",
+        "--policy.device=cpu",
+        *env,
+        "--env.task=libero_object",
+        "--env.task_ids=[0]",
+        f"--env.episode_length={EPISODE_LENGTH}",
+        "--env.observation_height=64",
+        "--env.observation_width=64",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        f"--output_dir={output}",
     ]
 
 
@@ -183,10 +244,20 @@ def test_lerobot_eval_runs_the_export_on_a_perturbed_libero(exported, tmp_path):
 
 def test_the_benchmark_runner_takes_the_export(exported, tmp_path):
     result = run_cli(
-        [sys.executable, "eval/run_benchmark.py", f"--policy_path={exported}", "--suites=[libero_object]",
-         "--dimensions=[clean,noise]", "--levels=[1]", "--task_ids=[0]", "--n_episodes=1",
-         f"--episode_length={EPISODE_LENGTH}", "--observation_size=64", f"--output_dir={tmp_path / 'bench'}",
-         "--method=Cosmos Policy + GaussianWAM"],
+        [
+            sys.executable,
+            "eval/run_benchmark.py",
+            f"--policy_path={exported}",
+            "--suites=[libero_object]",
+            "--dimensions=[clean,noise]",
+            "--levels=[1]",
+            "--task_ids=[0]",
+            "--n_episodes=1",
+            f"--episode_length={EPISODE_LENGTH}",
+            "--observation_size=64",
+            f"--output_dir={tmp_path / 'bench'}",
+            "--method=Cosmos Policy + GaussianWAM",
+        ],
         cwd=Path(__file__).parents[1],
     )
     assert "2 episodes run, 2 logged" in result.stdout
@@ -210,8 +281,14 @@ def test_hub_push_carries_the_card_section(trained, offline_hub):
 
 
 def test_plain_cosmos_policy_trains_with_lerobot_train_with_its_augmentation(dataset_root, tmp_path):
-    result = lerobot_train(["--policy.type=cosmos_policy", "--policy.preset=tiny"], "local/libero", dataset_root,
-                           tmp_path / "run", steps=1, cwd=tmp_path)
+    result = lerobot_train(
+        ["--policy.type=cosmos_policy", "--policy.preset=tiny"],
+        "local/libero",
+        dataset_root,
+        tmp_path / "run",
+        steps=1,
+        cwd=tmp_path,
+    )
     log = result.stdout + result.stderr
     assert "loss_action:" in log and "loss_sem:" not in log
     config = json.loads((tmp_path / "run" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
@@ -225,8 +302,16 @@ def test_the_datasets_instructions_are_embedded_once_for_the_policy_to_read(data
     from lerobot_gaussianwam.policies.cosmos_policy.components import TINY_DIT, tiny_text_encoder
 
     output = tmp_path / "embeddings.safetensors"
-    result = run_cli([str(BIN / "lerobot-gaussianwam-cosmos-embed"), "--dataset.repo_id=local/libero",
-                      f"--dataset.root={dataset_root}", "--preset=tiny", f"--output={output}"], cwd=tmp_path)
+    result = run_cli(
+        [
+            str(BIN / "lerobot-gaussianwam-cosmos-embed"),
+            "--dataset.repo_id=local/libero",
+            f"--dataset.root={dataset_root}",
+            "--preset=tiny",
+            f"--output={output}",
+        ],
+        cwd=tmp_path,
+    )
     assert f"wrote the embeddings of local/libero's instructions to {output}" in result.stdout
     embeddings = load_file(output)
     tasks = list(LeRobotDatasetMetadata("local/libero", root=dataset_root).tasks.index)
@@ -235,25 +320,50 @@ def test_the_datasets_instructions_are_embedded_once_for_the_policy_to_read(data
     from lerobot_gaussianwam.policies.cosmos_policy.embed_instructions import main
 
     with pytest.raises(SystemExit) as exit_info:
-        main(["--dataset.repo_id=local/libero", f"--dataset.root={tmp_path / 'nowhere'}", "--preset=tiny",
-              f"--output={output}"])
+        main(
+            [
+                "--dataset.repo_id=local/libero",
+                f"--dataset.root={tmp_path / 'nowhere'}",
+                "--preset=tiny",
+                f"--output={output}",
+            ]
+        )
     assert exit_info.value.code == 2
-    assert capsys.readouterr().err == f"lerobot-gaussianwam-cosmos-embed: there is no dataset at {tmp_path / 'nowhere'}\n"
+    assert (
+        capsys.readouterr().err == f"lerobot-gaussianwam-cosmos-embed: there is no dataset at {tmp_path / 'nowhere'}\n"
+    )
 
 
 def test_the_gpu_check_runs_the_pass_bf16_training_and_the_export_of_both_policies(dataset_root, tmp_path):
     """bench/gpu_check.py as bench/gpu_check.sh runs it on a GPU, here on the CPU at one step."""
     output = tmp_path / "check"
-    result = run_cli([sys.executable, "bench/gpu_check.py", f"--dataset_root={dataset_root}", "--device=cpu", "--steps=1",
-                      "--batch_size=2", "--fit_steps=1", f"--output_dir={output}"], cwd=Path(__file__).parents[1])
+    result = run_cli(
+        [
+            sys.executable,
+            "bench/gpu_check.py",
+            f"--dataset_root={dataset_root}",
+            "--device=cpu",
+            "--steps=1",
+            "--batch_size=2",
+            "--fit_steps=1",
+            f"--output_dir={output}",
+        ],
+        cwd=Path(__file__).parents[1],
+    )
     lines = [line for line in result.stdout.splitlines() if line.startswith(("device:", "pass", "train", "export"))]
     assert lines[0].startswith("device: ") and len(lines) == 7
     frames = 2 * EPISODE_LENGTH
-    for policy, (pass_line, train_line, export_line) in zip(("gaussianwam_fastwam", "gaussianwam_cosmos"),
-                                                            (lines[1:4], lines[4:7])):
-        assert pass_line.startswith(f"pass ({policy} layout): {frames} frames in ") and "render backend auto" in pass_line
+    for policy, (pass_line, train_line, export_line) in zip(
+        ("gaussianwam_fastwam", "gaussianwam_cosmos"), (lines[1:4], lines[4:7])
+    ):
+        assert (
+            pass_line.startswith(f"pass ({policy} layout): {frames} frames in ") and "render backend auto" in pass_line
+        )
         assert train_line.startswith(f"train {policy} (bf16): 1 steps at batch 2 in ") and " L_G " in train_line
         assert export_line == f"export {policy}: the plain policy's actions equal the checkpoint's bitwise: True"
-    again = run_cli([sys.executable, "bench/gpu_check.py", f"--dataset_root={dataset_root}", f"--output_dir={output}"],
-                    cwd=Path(__file__).parents[1], check=False)
+    again = run_cli(
+        [sys.executable, "bench/gpu_check.py", f"--dataset_root={dataset_root}", f"--output_dir={output}"],
+        cwd=Path(__file__).parents[1],
+        check=False,
+    )
     assert again.returncode == 2 and f"--output_dir={output} exists: give a new directory" in again.stderr

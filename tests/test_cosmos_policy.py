@@ -54,7 +54,11 @@ def training_batch(batch_size: int = 2, seed: int = 0) -> dict:
 
 
 def observation(batch: dict) -> dict:
-    return {k: (v[:, 0] if k.startswith("observation.") else v) for k, v in batch.items() if k not in ("action", L.VALUE_KEY)}
+    return {
+        k: (v[:, 0] if k.startswith("observation.") else v)
+        for k, v in batch.items()
+        if k not in ("action", L.VALUE_KEY)
+    }
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +102,9 @@ def test_the_pixel_video_holds_each_item_as_four_frames_after_one_blank():
 
 
 def test_the_karras_grid_is_the_originals():
-    torch.testing.assert_close(karras_sigmas(80, 4, 5), torch.tensor([80.0, 42.2911, 20.9724, 9.6183, 4.0]), atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        karras_sigmas(80, 4, 5), torch.tensor([80.0, 42.2911, 20.9724, 9.6183, 4.0]), atol=1e-4, rtol=0
+    )
 
 
 def test_preconditioning_is_rectified_flow_and_the_identity_at_sigma_zero():
@@ -157,7 +163,10 @@ def test_the_value_step_passes_environment_observations_and_round_trips_its_epis
     from lerobot.processor import TransitionKey
 
     step = CosmosValueStep(offset=16, gamma=0.99, episode_ends=torch.tensor([20]))
-    observation_only = {TransitionKey.OBSERVATION: {"observation.state": torch.zeros(1, 8)}, TransitionKey.COMPLEMENTARY_DATA: {}}
+    observation_only = {
+        TransitionKey.OBSERVATION: {"observation.state": torch.zeros(1, 8)},
+        TransitionKey.COMPLEMENTARY_DATA: {},
+    }
     assert step(observation_only) is observation_only
     out = step({TransitionKey.COMPLEMENTARY_DATA: {"index": torch.tensor([2]), "episode_index": torch.tensor([0])}})
     torch.testing.assert_close(out[TransitionKey.COMPLEMENTARY_DATA][L.VALUE_KEY], torch.tensor([2 * 0.99**1 - 1]))
@@ -174,11 +183,15 @@ def robosuite_quat2axisangle(quat):  # robosuite.utils.transform_utils.quat2axis
     return [q * 2.0 * math.acos(w) / den for q in quat[:3]]
 
 
-@pytest.mark.parametrize("quat", [[0.0, 0.0, 0.0, 1.0], [0.999, 0.02, -0.03, 0.02], [0.3, -0.5, 0.1, -0.8], [0.6, 0.0, 0.8, 0.0]])
+@pytest.mark.parametrize(
+    "quat", [[0.0, 0.0, 0.0, 1.0], [0.999, 0.02, -0.03, 0.02], [0.3, -0.5, 0.1, -0.8], [0.6, 0.0, 0.8, 0.0]]
+)
 def test_lerobots_axis_angle_turns_back_into_the_released_quaternion(quat):
     quat = (torch.tensor(quat, dtype=torch.float64) / torch.tensor(quat, dtype=torch.float64).norm()).tolist()
     axis_angle = torch.tensor(robosuite_quat2axisangle(quat), dtype=torch.float64)
-    torch.testing.assert_close(axis_angle_to_quaternion(axis_angle), torch.tensor(quat, dtype=torch.float64), atol=1e-9, rtol=0)
+    torch.testing.assert_close(
+        axis_angle_to_quaternion(axis_angle), torch.tensor(quat, dtype=torch.float64), atol=1e-9, rtol=0
+    )
 
 
 def test_the_released_proprio_is_gripper_position_quaternion():
@@ -197,7 +210,10 @@ def test_the_config_defaults_are_the_originals_and_bad_values_are_refused():
     config = CosmosConfig(**features())
     assert config.type == "cosmos_policy"
     assert (config.chunk_size, config.n_action_steps, config.image_size) == (16, 16, 224)
-    assert config.dit_config["num_layers"] == 28 and config.dit_config["num_attention_heads"] * config.dit_config["attention_head_dim"] == 2048
+    assert (
+        config.dit_config["num_layers"] == 28
+        and config.dit_config["num_attention_heads"] * config.dit_config["attention_head_dim"] == 2048
+    )
     assert config.observation_delta_indices == [0, 16] and config.action_delta_indices == list(range(16))
     optimizer = config.get_optimizer_preset()
     assert (optimizer.lr, optimizer.betas, optimizer.weight_decay) == (1e-4, (0.9, 0.99), 0.1)
@@ -308,10 +324,17 @@ def test_the_augmentation_draws_the_originals_ranges():
     augmentation = ImageAugmentation()
     assert augmentation.crop_side(224) == 213  # torchvision's RandomResizedCrop rounds sqrt(0.9) * 224
     draws = draw_augmentation(4000, 224, augmentation, generator=torch.Generator().manual_seed(0))
-    for name, low, high in (("brightness", 0.7, 1.3), ("contrast", 0.6, 1.4), ("saturation", 0.5, 1.5),
-                            ("hue", -0.05, 0.05), ("degrees", -5.0, 5.0)):
+    for name, low, high in (
+        ("brightness", 0.7, 1.3),
+        ("contrast", 0.6, 1.4),
+        ("saturation", 0.5, 1.5),
+        ("hue", -0.05, 0.05),
+        ("degrees", -5.0, 5.0),
+    ):
         values = getattr(draws, name)
-        assert low <= values.min() < low + 0.01 * (high - low) and high - 0.01 * (high - low) < values.max() <= high, name
+        assert low <= values.min() < low + 0.01 * (high - low) and high - 0.01 * (high - low) < values.max() <= high, (
+            name
+        )
     assert set(draws.top.tolist()) == set(range(12)) and set(draws.left.tolist()) == set(range(12))
 
 
@@ -326,7 +349,10 @@ def test_inference_images_are_mirrored_jpeg_compressed_and_centre_cropped_as_the
     assert (jpeg_roundtrip(flat, 95) - 0.5).abs().max() < 2 / 255
     config = CosmosConfig(preset="tiny", flip_images=True, jpeg_quality=95, **features())
     policy = CosmosPolicy(config)
-    batch = {"observation.images.image": ramp[:, :, :64, :64].contiguous(), "observation.images.image2": ramp[:, :, :64, :64].contiguous()}
+    batch = {
+        "observation.images.image": ramp[:, :, :64, :64].contiguous(),
+        "observation.images.image2": ramp[:, :, :64, :64].contiguous(),
+    }
     prepared = policy.camera_images(batch, step=None, training=False)[L.AGENTVIEW]
     assert prepared[0, 0, 100, 0] > prepared[0, 0, 100, -1]  # mirrored: the bright side is now on the left
 
@@ -335,7 +361,12 @@ def test_a_value_step_without_episodes_or_for_another_dataset_says_so():
     from lerobot.processor import TransitionKey
 
     batch = {TransitionKey.COMPLEMENTARY_DATA: {"index": torch.tensor([25]), "episode_index": torch.tensor([0])}}
-    with pytest.raises(ValueError, match="the cosmos_value step knows no episodes: make the processors with the dataset's metadata"):
+    with pytest.raises(
+        ValueError, match="the cosmos_value step knows no episodes: make the processors with the dataset's metadata"
+    ):
         CosmosValueStep()(batch)
-    with pytest.raises(ValueError, match="a frame index lies past its episode's end: the cosmos_value step was made for another dataset"):
+    with pytest.raises(
+        ValueError,
+        match="a frame index lies past its episode's end: the cosmos_value step was made for another dataset",
+    ):
         CosmosValueStep(episode_ends=torch.tensor([20]))(batch)

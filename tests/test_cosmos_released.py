@@ -26,7 +26,12 @@ def original_state_dict(dit: dict, seed: int = 0) -> dict[str, torch.Tensor]:
     with the bookkeeping buffers the original checkpoint carries."""
     g = torch.Generator().manual_seed(seed)
     d = dit["num_attention_heads"] * dit["attention_head_dim"]
-    head, text, lora, layers = dit["attention_head_dim"], dit["text_embed_dim"], dit["adaln_lora_dim"], dit["num_layers"]
+    head, text, lora, layers = (
+        dit["attention_head_dim"],
+        dit["text_embed_dim"],
+        dit["adaln_lora_dim"],
+        dit["num_layers"],
+    )
     patch_values = 2 * 2
     shapes = {
         "x_embedder.proj.1.weight": (d, (dit["in_channels"] + 1) * patch_values),  # + the padding mask channel
@@ -50,7 +55,10 @@ def original_state_dict(dit: dict, seed: int = 0) -> dict[str, torch.Tensor]:
             }
         shapes |= {f"{block}mlp.layer1.weight": (4 * d, d), f"{block}mlp.layer2.weight": (d, 4 * d)}
         for name in ("self_attn", "cross_attn", "mlp"):
-            shapes |= {f"{block}adaln_modulation_{name}.1.weight": (lora, d), f"{block}adaln_modulation_{name}.2.weight": (3 * d, lora)}
+            shapes |= {
+                f"{block}adaln_modulation_{name}.1.weight": (lora, d),
+                f"{block}adaln_modulation_{name}.2.weight": (3 * d, lora),
+            }
     state = {f"net.{k}": torch.randn(shape, generator=g) for k, shape in shapes.items()}
     state |= {
         "net.pos_embedder.seq": torch.arange(256.0),
@@ -101,8 +109,14 @@ def test_a_checkpoint_of_another_size_or_kind_is_refused():
 
 def released_statistics() -> dict:
     return {
-        **{f"actions_{s}": [float(i) + o for i in range(7)] for s, o in (("min", -1.0), ("max", 1.0), ("mean", 0.0), ("std", 0.5), ("median", 0.0))},
-        **{f"proprio_{s}": [float(i) + o for i in range(9)] for s, o in (("min", -2.0), ("max", 2.0), ("mean", 0.0), ("std", 1.0), ("median", 0.0))},
+        **{
+            f"actions_{s}": [float(i) + o for i in range(7)]
+            for s, o in (("min", -1.0), ("max", 1.0), ("mean", 0.0), ("std", 0.5), ("median", 0.0))
+        },
+        **{
+            f"proprio_{s}": [float(i) + o for i in range(9)]
+            for s, o in (("min", -2.0), ("max", 2.0), ("mean", 0.0), ("std", 1.0), ("median", 0.0))
+        },
     }
 
 
@@ -114,12 +128,18 @@ def test_the_released_statistics_become_lerobots_normalisation_stats(tmp_path):
     torch.testing.assert_close(stats["action"]["min"], torch.arange(7.0) - 1)
     torch.testing.assert_close(stats["observation.state"]["max"], torch.arange(9.0) + 2)
     path.write_text(json.dumps({"actions_min": [0.0]}))
-    with pytest.raises(ValueError, match=r"has no \['actions_max', 'proprio_min', 'proprio_max'\]: not a Cosmos Policy dataset statistics file"):
+    with pytest.raises(
+        ValueError,
+        match=r"has no \['actions_max', 'proprio_min', 'proprio_max'\]: not a Cosmos Policy dataset statistics file",
+    ):
         read_dataset_statistics(path)
 
 
 def test_the_pickled_t5_embeddings_are_read_as_tensors_and_nothing_else(tmp_path):
-    embeddings = {"put the bowl on the plate": torch.randn(1, 512, 1024).bfloat16(), "open the drawer": torch.randn(1, 512, 1024).bfloat16()}
+    embeddings = {
+        "put the bowl on the plate": torch.randn(1, 512, 1024).bfloat16(),
+        "open the drawer": torch.randn(1, 512, 1024).bfloat16(),
+    }
     path = tmp_path / "libero_t5_embeddings.pkl"
     with open(path, "wb") as handle:
         pickle.dump(embeddings, handle)  # as the original writes them
@@ -150,17 +170,27 @@ def test_a_converted_release_loads_with_lerobot_and_acts_from_lerobots_libero_ob
     with open(release / "libero_t5_embeddings.pkl", "wb") as handle:
         pickle.dump({instruction: torch.randn(1, 32, 32).bfloat16()}, handle)
     output = convert_released_checkpoint(str(release), tmp_path / "converted", config=released_config(preset="tiny"))
-    assert (output / CONVERTED_EMBEDDINGS).is_file() and json.loads((output / "config.json").read_text())["type"] == "cosmos_policy"
-    with pytest.raises(OutputRefused, match=rf"^--output_dir={release} already exists and is not written by this package "
-                                            "as a converted Cosmos Policy checkpoint"):
+    assert (output / CONVERTED_EMBEDDINGS).is_file() and json.loads((output / "config.json").read_text())[
+        "type"
+    ] == "cosmos_policy"
+    with pytest.raises(
+        OutputRefused,
+        match=rf"^--output_dir={release} already exists and is not written by this package "
+        "as a converted Cosmos Policy checkpoint",
+    ):
         convert_released_checkpoint(str(release), release, config=released_config(preset="tiny"))
     assert sorted(p.name for p in release.iterdir()) == [
-        "Cosmos-Policy-LIBERO-Predict2-2B.pt", "libero_dataset_statistics.json", "libero_t5_embeddings.pkl"]
+        "Cosmos-Policy-LIBERO-Predict2-2B.pt",
+        "libero_dataset_statistics.json",
+        "libero_t5_embeddings.pkl",
+    ]
 
     policy = get_policy_class("cosmos_policy").from_pretrained(output)
     preprocessor, postprocessor = make_pre_post_processors(policy.config, pretrained_path=str(output))
     original = original_state_dict(TINY_DIT)
-    assert torch.equal(policy.transformer.transformer_blocks[0].attn1.to_q.weight, original["net.blocks.0.self_attn.q_proj.weight"])
+    assert torch.equal(
+        policy.transformer.transformer_blocks[0].attn1.to_q.weight, original["net.blocks.0.self_attn.q_proj.weight"]
+    )
     lerobot_state = torch.tensor([[0.0, 1.0, 2.0, 0.0, 0.0, 0.0, 3.0, 4.0]])  # eef_pos, axis-angle 0, gripper
     batch = preprocessor(
         {

@@ -48,8 +48,9 @@ def frames(length: int, seed: int) -> np.ndarray:  # [T, SIZE, SIZE, 3]: the lef
 
 def proprio(length: int) -> np.ndarray:  # [T, 9]: gripper (2), eef pos (3), eef quat (4)
     t = np.arange(length, dtype=np.float32)[:, None]
-    return np.concatenate([np.full((length, 2), 0.04), 0.01 * t + [0.1, 0.2, 0.3], np.tile(QUARTER_TURN, (length, 1))],
-                          axis=1).astype(np.float32)
+    return np.concatenate(
+        [np.full((length, 2), 0.04), 0.01 * t + [0.1, 0.2, 0.3], np.tile(QUARTER_TURN, (length, 1))], axis=1
+    ).astype(np.float32)
 
 
 def jpeg_frames(images: np.ndarray) -> list[np.ndarray]:
@@ -133,8 +134,9 @@ def test_every_episode_is_converted_with_lerobots_libero_features_and_its_flags(
     decoded = np.asarray(Image.open(io.BytesIO(jpeg_frames(frames(18, 2))[0].tobytes())).convert("RGB"))
     np.testing.assert_array_equal(jpeg, decoded[:, ::-1])  # decoded from JPEG, then mirrored
     # lerobot's 8-D state: eef position, axis-angle, gripper qpos
-    torch.testing.assert_close(first["observation.state"],
-                               torch.tensor([0.1, 0.2, 0.3, 0.0, 0.0, math.pi / 2, 0.04, 0.04]), rtol=0, atol=1e-5)
+    torch.testing.assert_close(
+        first["observation.state"], torch.tensor([0.1, 0.2, 0.3, 0.0, 0.0, math.pi / 2, 0.04, 0.04]), rtol=0, atol=1e-5
+    )
     torch.testing.assert_close(dataset[21]["action"], torch.full((7,), 0.2))
 
 
@@ -158,16 +160,29 @@ def test_a_failed_rollouts_value_is_minus_one_throughout_and_each_kind_is_weight
     assert counts.tolist() == [38, 0, 20, 20]
     weights = kind_weights(counts, demonstration_prob=0.5, success_rollout_prob=0.5)
     torch.testing.assert_close(weights, torch.tensor([0.5 * 78 / 38, 0.5 * 78 / 38, 0.25 * 78 / 20, 0.25 * 78 / 20]))
-    step = CosmosValueStep(offset=16, gamma=0.99, episode_ends=episode_ends(meta), episode_kinds=kinds, kind_weights=weights)
+    step = CosmosValueStep(
+        offset=16, gamma=0.99, episode_ends=episode_ends(meta), episode_kinds=kinds, kind_weights=weights
+    )
     unread = CosmosValueStep(episode_ends=episode_ends(meta), episode_kinds=torch.tensor([0, 0, 2, UNKNOWN]))
-    with pytest.raises(ValueError, match=r"^episodes \[3\] were not in the dataset's data files when the processors "
-                                         r"were made: their rollout and success flags are unknown$"):
+    with pytest.raises(
+        ValueError,
+        match=r"^episodes \[3\] were not in the dataset's data files when the processors "
+        r"were made: their rollout and success flags are unknown$",
+    ):
         unread({TransitionKey.COMPLEMENTARY_DATA: {"index": torch.tensor([60]), "episode_index": torch.tensor([3])}})
     index = torch.tensor([0, 19, 38, 58, 77])
     episode = torch.tensor([0, 0, 2, 3, 3])
-    out = step({TransitionKey.COMPLEMENTARY_DATA: {"index": index, "episode_index": episode}})[TransitionKey.COMPLEMENTARY_DATA]
+    out = step({TransitionKey.COMPLEMENTARY_DATA: {"index": index, "episode_index": episode}})[
+        TransitionKey.COMPLEMENTARY_DATA
+    ]
     torch.testing.assert_close(out[L.VALUE_KEY], torch.tensor([2 * 0.99**3 - 1, 1.0, 2 * 0.99**3 - 1, -1.0, -1.0]))
-    assert out[SAMPLE_KIND_KEY].tolist() == [DEMONSTRATION, DEMONSTRATION, SUCCESS_ROLLOUT, FAILURE_ROLLOUT, FAILURE_ROLLOUT]
+    assert out[SAMPLE_KIND_KEY].tolist() == [
+        DEMONSTRATION,
+        DEMONSTRATION,
+        SUCCESS_ROLLOUT,
+        FAILURE_ROLLOUT,
+        FAILURE_ROLLOUT,
+    ]
     torch.testing.assert_close(out[SAMPLE_WEIGHT_KEY], weights[out[SAMPLE_KIND_KEY]])
     restored = CosmosValueStep(**step.get_config())
     restored.load_state_dict(step.state_dict())
@@ -177,8 +192,11 @@ def test_a_failed_rollouts_value_is_minus_one_throughout_and_each_kind_is_weight
 def test_failed_demonstrations_train_as_demonstrations_and_a_mix_that_excludes_all_data_is_refused(caplog):
     # a scripted recording that missed its goal: value -1, but weighted and sampled as a demonstration
     torch.testing.assert_close(kind_weights(torch.tensor([9, 1, 0, 0]), 0.5, 0.5), torch.tensor([1.0, 1.0, 0.0, 0.0]))
-    with pytest.raises(ValueError, match=r"^the sampling probabilities give no weight to what this dataset holds "
-                                         r"\(demonstrations\)$"):
+    with pytest.raises(
+        ValueError,
+        match=r"^the sampling probabilities give no weight to what this dataset holds "
+        r"\(demonstrations\)$",
+    ):
         kind_weights(torch.tensor([10, 0, 0, 0]), 0.0, 0.5)
     # no successful rollouts: the recipe's 0.5 and 0.25 renormalised to 2/3 and 1/3, on a few failed rollouts
     weights = kind_weights(torch.tensor([990, 0, 0, 10]), 0.5, 0.5)
@@ -190,8 +208,9 @@ def test_failed_demonstrations_train_as_demonstrations_and_a_mix_that_excludes_a
 def policy():
     torch.manual_seed(0)
     # 64 px: the sample kinds do not depend on the image size, and it keeps each forward short
-    return CosmosPolicy(CosmosConfig(preset="tiny", device="cpu", image_size=64, image_augmentation=False,
-                                     **features())).train()
+    return CosmosPolicy(
+        CosmosConfig(preset="tiny", device="cpu", image_size=64, image_augmentation=False, **features())
+    ).train()
 
 
 def losses(policy, kind: int, weight: float = 1.0) -> tuple[float, dict]:
@@ -220,8 +239,9 @@ def test_a_source_without_demonstrations_is_refused_in_one_line(tmp_path, capsys
     with pytest.raises(SystemExit) as exit_info:
         main([f"--source={tmp_path}", f"--output_dir={tmp_path / 'out'}"])
     assert exit_info.value.code == 2
-    assert capsys.readouterr().err.strip() == (f"lerobot-gaussianwam-cosmos-data: {tmp_path} has no success_only/ "
-                                               "directory of demonstrations")
+    assert capsys.readouterr().err.strip() == (
+        f"lerobot-gaussianwam-cosmos-data: {tmp_path} has no success_only/ directory of demonstrations"
+    )
     assert not (tmp_path / "out").exists()
     mine = tmp_path / "mine"
     mine.mkdir()

@@ -13,11 +13,27 @@ from lerobot_gaussianwam.study.stages import Layout, log_stage_time, stage_times
 ROOT = Path(__file__).resolve().parents[1]
 STUDY = [sys.executable, str(ROOT / "eval" / "cpu_study.py")]
 
-SMALL = ["--task_ids=[0]", "--train_episodes=2", "--heldout_episodes=1", "--heldout_first_init_state=10",
-         "--episode_length=24", "--dimensions=[noise]", "--levels=[5]", "--arms=[fastwam,gaussianwam]", "--seeds=[0]",
-         "--steps=2", "--batch_size=2", "--tsne_tokens=60", "--probe_train_stride=2", "--open_loop_stride=8",
-         "--closed_loop_dimensions=[clean]", "--closed_loop_episode_length=4", "--closed_loop_task_ids=[0]",
-         "--fit_steps=5", "--image_size=64"]
+SMALL = [
+    "--task_ids=[0]",
+    "--train_episodes=2",
+    "--heldout_episodes=1",
+    "--heldout_first_init_state=10",
+    "--episode_length=24",
+    "--dimensions=[noise]",
+    "--levels=[5]",
+    "--arms=[fastwam,gaussianwam]",
+    "--seeds=[0]",
+    "--steps=2",
+    "--batch_size=2",
+    "--tsne_tokens=60",
+    "--probe_train_stride=2",
+    "--open_loop_stride=8",
+    "--closed_loop_dimensions=[clean]",
+    "--closed_loop_episode_length=4",
+    "--closed_loop_task_ids=[0]",
+    "--fit_steps=5",
+    "--image_size=64",
+]
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +47,14 @@ def study(tmp_path_factory):
 def test_every_stage_runs_and_the_report_holds_each_arms_measurements(study):
     root, _, run = study
     report = (root / "doc" / "study.md").read_text()
-    for section in ("## Training", "## Depth probe", "## Open-loop action error", "## Closed loop", "## Reading",
-                    "## Wall time"):
+    for section in (
+        "## Training",
+        "## Depth probe",
+        "## Open-loop action error",
+        "## Closed loop",
+        "## Reading",
+        "## Wall time",
+    ):
         assert section in report
     assert "| closed_loop | " in report.split("## Wall time")[1]
     assert "- FastWAM + GaussianWAM - FastWAM, layer 2 depth-probe R^2: " in report  # paired by seed
@@ -40,8 +62,10 @@ def test_every_stage_runs_and_the_report_holds_each_arms_measurements(study):
         assert report.count(arm) == 3  # training, probe and open-loop tables
     assert (root / "doc" / "study" / "tsne.png").stat().st_size > 10_000
     assert (root / "doc" / "study" / "open_loop.png").stat().st_size > 10_000
-    assert f"python eval/cpu_study.py --output_dir={root / 'out'} --report={root / 'doc' / 'study.md'} '--task_ids=[0]' " \
-        "--train_episodes=2" in report  # the command that reruns it
+    assert (
+        f"python eval/cpu_study.py --output_dir={root / 'out'} --report={root / 'doc' / 'study.md'} '--task_ids=[0]' "
+        "--train_episodes=2" in report
+    )  # the command that reruns it
 
 
 def test_the_measurements_are_finite_and_in_their_ranges(study):
@@ -65,7 +89,9 @@ def test_a_rerun_skips_every_finished_stage(study):
     root, command, _ = study
     run = run_cli(command, cwd=root, timeout=600)
     assert run.stdout.count("done in an earlier run") == 6
-    logged = [json.loads(line)["stage"] for line in (root / "out" / "logs" / "stage_times.jsonl").read_text().splitlines()]
+    logged = [
+        json.loads(line)["stage"] for line in (root / "out" / "logs" / "stage_times.jsonl").read_text().splitlines()
+    ]
     assert logged == ["record", "precompute", "train", "probe", "open_loop", "closed_loop"]  # the rerun logged nothing
 
 
@@ -90,9 +116,10 @@ def test_a_rerun_with_other_settings_is_refused_before_anything_runs(study, caps
 def test_unknown_arms_and_sizes_are_refused_with_the_choices(capsys):
     from lerobot_gaussianwam.study.stages import main
 
-    for argv, message in ((["--arms=[fastwam,bigger]"], "unknown arms ['bigger']; choose from ['fastwam', 'gaussianwam', "
-                                                          "'direct_2d'"),
-                          (["--steps=0"], "--steps must be an integer >= 1, got 0")):
+    for argv, message in (
+        (["--arms=[fastwam,bigger]"], "unknown arms ['bigger']; choose from ['fastwam', 'gaussianwam', 'direct_2d'"),
+        (["--steps=0"], "--steps must be an integer >= 1, got 0"),
+    ):
         with pytest.raises(SystemExit) as exit_info:
             main(argv)
         assert exit_info.value.code == 2

@@ -23,7 +23,12 @@ def masked_means_on(rank: int, folder: Path) -> None:
         sums = {"loss_depth": torch.tensor([3.0, 5.0][rank], requires_grad=True)}
         trained, reported = global_masked_means(sums, torch.tensor([3, 1][rank]), 4)
         trained["loss_depth"].backward()
-        values = (trained["loss_depth"], sums["loss_depth"].grad, reported["loss_depth"], reported["gaussian_valid_fraction"])
+        values = (
+            trained["loss_depth"],
+            sums["loss_depth"].grad,
+            reported["loss_depth"],
+            reported["gaussian_valid_fraction"],
+        )
         torch.save([value.item() for value in values], folder / f"{rank}.pt")
     finally:
         distributed.destroy_process_group()
@@ -51,7 +56,11 @@ def steps(tmp_path_factory) -> tuple[dict, dict]:
 
 BASES = ("fastwam", "cosmos")
 ABLATIONS = ("all terms", "no semantic", "no depth", "no alpha")
-HEADS = {"no semantic": "distill_heads.semantic.", "no depth": "distill_heads.depth.", "no alpha": "distill_heads.alpha."}
+HEADS = {
+    "no semantic": "distill_heads.semantic.",
+    "no depth": "distill_heads.depth.",
+    "no alpha": "distill_heads.alpha.",
+}
 
 
 @pytest.mark.parametrize("base", BASES)

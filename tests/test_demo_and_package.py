@@ -36,8 +36,16 @@ def test_lerobot_discovers_the_installed_plugin_distribution():
 
 def test_the_demo_runs_record_precompute_train_export_and_evaluate_at_a_small_size(tmp_path, capsys):
     config = DemoConfig(
-        output_dir=tmp_path / "demo", image_size=112, teacher=TeacherConfig(optim=FitOptimConfig(steps=5)),
-        episodes=2, episode_length=6, camera_size=64, fit_steps=5, train_steps=2, batch_size=2, eval_episode_length=3,
+        output_dir=tmp_path / "demo",
+        image_size=112,
+        teacher=TeacherConfig(optim=FitOptimConfig(steps=5)),
+        episodes=2,
+        episode_length=6,
+        camera_size=64,
+        fit_steps=5,
+        train_steps=2,
+        batch_size=2,
+        eval_episode_length=3,
     )
     outputs = run_pipeline(config)
     out = capsys.readouterr().out
@@ -73,11 +81,22 @@ def test_demo_refuses_unknown_stages(capsys):
 
 
 def test_every_command_line_is_installed_and_runs_its_main():
-    scripts = {e.name: e for e in importlib.metadata.entry_points(group="console_scripts") if e.name.startswith("lerobot-gaussianwam")}
-    assert sorted(scripts) == ["lerobot-gaussianwam-cosmos-convert", "lerobot-gaussianwam-cosmos-data",
-                               "lerobot-gaussianwam-cosmos-embed", "lerobot-gaussianwam-demo", "lerobot-gaussianwam-export",
-                               "lerobot-gaussianwam-inspect", "lerobot-gaussianwam-precompute", "lerobot-gaussianwam-record",
-                               "lerobot-gaussianwam-tabletop"]
+    scripts = {
+        e.name: e
+        for e in importlib.metadata.entry_points(group="console_scripts")
+        if e.name.startswith("lerobot-gaussianwam")
+    }
+    assert sorted(scripts) == [
+        "lerobot-gaussianwam-cosmos-convert",
+        "lerobot-gaussianwam-cosmos-data",
+        "lerobot-gaussianwam-cosmos-embed",
+        "lerobot-gaussianwam-demo",
+        "lerobot-gaussianwam-export",
+        "lerobot-gaussianwam-inspect",
+        "lerobot-gaussianwam-precompute",
+        "lerobot-gaussianwam-record",
+        "lerobot-gaussianwam-tabletop",
+    ]
     for name, entry in scripts.items():
         main = entry.load()
         assert main.__name__ == "main" and (Path(sys.executable).parent / name).is_file(), name
@@ -98,8 +117,14 @@ def test_the_demo_hands_its_teacher_settings_to_its_pass(tmp_path):
     from lerobot_gaussianwam.demo import Paths, stage_commands
     from lerobot_gaussianwam.precompute import parse_cli
 
-    flags = ["--teacher.tau_alpha=0.001", "--teacher.render.backend=reference", "--teacher.render.eps2d=0.5",
-             "--teacher.optim.optimize_features=true", "--teacher.geometry.mode=quantile", "--fit_steps=9"]
+    flags = [
+        "--teacher.tau_alpha=0.001",
+        "--teacher.render.backend=reference",
+        "--teacher.render.eps2d=0.5",
+        "--teacher.optim.optimize_features=true",
+        "--teacher.geometry.mode=quantile",
+        "--fit_steps=9",
+    ]
     config = draccus.parse(DemoConfig, args=flags)
     paths = Paths(tmp_path)
     (paths.dataset / "meta").mkdir(parents=True)
@@ -107,7 +132,12 @@ def test_the_demo_hands_its_teacher_settings_to_its_pass(tmp_path):
     (command,) = stage_commands(config, paths)["precompute"]
     fit = parse_cli(command[1:]).teacher.fit
     assert fit == dataclasses.replace(config.teacher, optim=dataclasses.replace(config.teacher.optim, steps=9))
-    assert (fit.render.backend, fit.render.eps2d, fit.tau_alpha, fit.optim.optimize_features) == ("reference", 0.5, 0.001, True)
+    assert (fit.render.backend, fit.render.eps2d, fit.tau_alpha, fit.optim.optimize_features) == (
+        "reference",
+        0.5,
+        0.001,
+        True,
+    )
 
 
 def test_shipped_demo_config_is_the_defaults():
@@ -134,10 +164,14 @@ def test_a_video_dataset_decodes_alike_with_torchcodec_and_pyav_close_to_its_fra
     record_tabletop_dataset(tmp_path / "png", num_episodes=1, episode_length=4, image_size=64)
     record_tabletop_dataset(tmp_path / "mp4", num_episodes=1, episode_length=4, image_size=64, videos=True)
     assert sorted(p.name for p in (tmp_path / "mp4" / "videos").iterdir()) == [
-        "observation.images.front", "observation.images.side"]
+        "observation.images.front",
+        "observation.images.side",
+    ]
     frames = LeRobotDataset("local/tabletop", root=tmp_path / "png")[2]
-    decoded = {backend: LeRobotDataset("local/tabletop", root=tmp_path / "mp4", video_backend=backend)[2]
-               for backend in ("torchcodec", "pyav")}
+    decoded = {
+        backend: LeRobotDataset("local/tabletop", root=tmp_path / "mp4", video_backend=backend)[2]
+        for backend in ("torchcodec", "pyav")
+    }
     for camera in ("observation.images.front", "observation.images.side"):
         torchcodec, pyav = decoded["torchcodec"][camera], decoded["pyav"][camera]
         assert torchcodec.shape == pyav.shape == frames[camera].shape == (3, 64, 64)
@@ -156,12 +190,27 @@ def test_the_teacher_bench_runs_where_lerobot_and_mujoco_are_absent(tmp_path, pl
         "import runpy, sys; sys.modules.update(lerobot=None, mujoco=None); sys.argv = sys.argv[1:];"
         "runpy.run_path(sys.argv[0], run_name='__main__')"
     )
-    bench = ["bench/core_only.py", "bench/teacher_throughput.py", f"--inputs={saved}", "--batch_size=3", "--batches=1",
-             "--steps=2", "--backends=reference"]
-    result = subprocess.run([sys.executable, "-c", without, *bench], cwd=Path(__file__).parents[1],
-                            capture_output=True, text=True, timeout=600)
+    bench = [
+        "bench/core_only.py",
+        "bench/teacher_throughput.py",
+        f"--inputs={saved}",
+        "--batch_size=3",
+        "--batches=1",
+        "--steps=2",
+        "--backends=reference",
+    ]
+    result = subprocess.run(
+        [sys.executable, "-c", without, *bench],
+        cwd=Path(__file__).parents[1],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert result.returncode == 0, result.stderr
     assert f"1 distinct samples of {saved} repeated to a batch of 3" in result.stdout
     assert "batch 3 samples x 2 views, grid 14, 64-D features, 2 steps" in result.stdout
-    assert re.search(r"eager reference: median [\d.]+ s a batch, best [\d.]+ over 1 batches, [\d.]+ samples/s, "
-                     r"final fit loss \d\.\d{4}", result.stdout), result.stdout
+    assert re.search(
+        r"eager reference: median [\d.]+ s a batch, best [\d.]+ over 1 batches, [\d.]+ samples/s, "
+        r"final fit loss \d\.\d{4}",
+        result.stdout,
+    ), result.stdout

@@ -26,8 +26,10 @@ from lerobot_gaussianwam.teachers.depth_anything import (
 )
 
 
-@pytest.mark.parametrize(("size", "expected"), [((224, 224), (504, 504)), ((96, 128), (378, 504)),
-                                                ((128, 64), (504, 252)), ((37, 200), (98, 504))])
+@pytest.mark.parametrize(
+    ("size", "expected"),
+    [((224, 224), (504, 504)), ((96, 128), (378, 504)), ((128, 64), (504, 252)), ((37, 200), (98, 504))],
+)
 def test_processed_size_follows_the_packages_upper_bound_resize(size, expected):
     assert processed_size(*size) == expected
 
@@ -35,8 +37,11 @@ def test_processed_size_follows_the_packages_upper_bound_resize(size, expected):
 def test_the_processing_resolution_is_a_setting():
     assert processed_size(96, 128, process_res=252) == (196, 252)  # 189 rows round up to 196
     with pytest.raises(ConfigError, match=r"^--teacher.da3_process_res must be an integer >= 14, got 10$"):
-        TeacherArgs(geometry="depth_anything_3", da3_process_res=10,
-                    fit=TeacherConfig(geometry=GeometryMaskConfig(mode="quantile")))
+        TeacherArgs(
+            geometry="depth_anything_3",
+            da3_process_res=10,
+            fit=TeacherConfig(geometry=GeometryMaskConfig(mode="quantile")),
+        )
 
 
 def test_an_image_too_narrow_to_process_is_refused():
@@ -54,7 +59,9 @@ def test_teacher_outputs_on_each_cameras_own_grid(tiny_da3_dir):
     torch.testing.assert_close(out["intrinsics"][..., 0, 2], torch.full((2, 2), 126.5 * 128 / 252))
     torch.testing.assert_close(out["intrinsics"][..., 1, 2], torch.full((2, 2), 98.5 * 96 / 196))
     # deterministic, the same from a second load of the same weights, and the views attend to each other
-    assert_reloads_alike_and_views_attend(lambda: DepthAnything3GeometryTeacher(str(tiny_da3_dir), process_res=252), images, out)
+    assert_reloads_alike_and_views_attend(
+        lambda: DepthAnything3GeometryTeacher(str(tiny_da3_dir), process_res=252), images, out
+    )
 
 
 def test_intrinsics_follow_the_resize(tiny_da3_dir):
@@ -89,26 +96,39 @@ def test_loading_names_what_is_wrong_with_a_checkpoint(tiny_da3_dir, tmp_path):
     (bad / "config.json").write_text(json.dumps({"model_name": "da3-small"}))
     del state["model.cam_dec.fc_t.weight"]
     save_file(state, bad / "model.safetensors")
-    with pytest.raises(DepthAnything3LoadError, match=r"is not a da3-small checkpoint: 1 missing \(e\.g\. \['model\.cam_dec\.fc_t\.weight'\]\)$"):
+    with pytest.raises(
+        DepthAnything3LoadError,
+        match=r"is not a da3-small checkpoint: 1 missing \(e\.g\. \['model\.cam_dec\.fc_t\.weight'\]\)$",
+    ):
         load_depth_anything_3(str(bad))
     (bad / "config.json").write_text(json.dumps({"model_name": "da3-tiny"}))
-    with pytest.raises(DepthAnything3LoadError, match=r"^Depth Anything 3 has no model 'da3-tiny'; it has \['da3-base', "):
+    with pytest.raises(
+        DepthAnything3LoadError, match=r"^Depth Anything 3 has no model 'da3-tiny'; it has \['da3-base', "
+    ):
         load_depth_anything_3(str(bad))
     (bad / "config.json").write_text("{}")
     with pytest.raises(DepthAnything3LoadError, match=r"config.json names no model_name \(e.g. 'da3-large'\)$"):
         load_depth_anything_3(str(bad))
-    with pytest.raises(DepthAnything3LoadError, match=r"is not a Depth Anything 3 checkpoint: it has no \['config.json', 'model.safetensors'\]$"):
+    with pytest.raises(
+        DepthAnything3LoadError,
+        match=r"is not a Depth Anything 3 checkpoint: it has no \['config.json', 'model.safetensors'\]$",
+    ):
         load_depth_anything_3(str(tmp_path))
 
 
 def test_without_the_package_the_error_says_how_to_install_it(monkeypatch):
     monkeypatch.setitem(sys.modules, "depth_anything_3.cfg", None)  # what an environment without it imports
-    with pytest.raises(ImportError, match=r"pip install 'lerobot_policy_gaussianwam\[depth_anything_3\]' && pip install --no-deps depth-anything-3==0\.1\.1"):
+    with pytest.raises(
+        ImportError,
+        match=r"pip install 'lerobot_policy_gaussianwam\[depth_anything_3\]' && pip install --no-deps depth-anything-3==0\.1\.1",
+    ):
         build_network("da3-small")
 
 
 def test_an_absolute_threshold_that_keeps_every_cell_is_refused():
-    with pytest.raises(ConfigError, match=r"threshold=0.5 keeps every Depth Anything 3 cell \(its confidences are >= 1\)"):
+    with pytest.raises(
+        ConfigError, match=r"threshold=0.5 keeps every Depth Anything 3 cell \(its confidences are >= 1\)"
+    ):
         TeacherArgs(geometry="depth_anything_3")
 
 
@@ -121,7 +141,9 @@ def test_the_pass_runs_depth_anything_3_through_the_teacher_interface(tabletop_r
     summary = run_precompute(config)
     cache = GaussianCache(tmp_path / "cache")
     assert cache.manifest.fingerprint["teachers"] == {
-        "geometry": "depth_anything_3", "semantic": "sim", "da3_model": str(tiny_da3_dir),
+        "geometry": "depth_anything_3",
+        "semantic": "sim",
+        "da3_model": str(tiny_da3_dir),
         "da3_preprocess": "upper_bound_resize 252",
     }
     assert summary["frames"] == 10 and summary["quality"]["frames"] == 10

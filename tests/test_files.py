@@ -51,9 +51,12 @@ def test_a_users_directory_a_file_a_link_and_another_kind_are_refused_untouched(
     user = tmp_path / "mine"
     user.mkdir()
     (user / "notes.txt").write_text("keep me")
-    with pytest.raises(OutputRefused, match=rf"^--output_dir={user} already exists and is not written by this package "
-                                            r"as a test output \(1 files: notes.txt\); pass a new directory, or remove it "
-                                            r"yourself$"):
+    with pytest.raises(
+        OutputRefused,
+        match=rf"^--output_dir={user} already exists and is not written by this package "
+        r"as a test output \(1 files: notes.txt\); pass a new directory, or remove it "
+        r"yourself$",
+    ):
         write_output(user)
     assert (user / "notes.txt").read_text() == "keep me"
     file = tmp_path / "file"
@@ -77,8 +80,11 @@ def test_an_earlier_output_holding_a_users_file_is_refused(tmp_path):
     write_output(tmp_path / "out")
     (tmp_path / "out" / "sub").mkdir()
     (tmp_path / "out" / "sub" / "results.csv").write_text("mine")
-    with pytest.raises(OutputRefused, match=r"is an earlier test output but also holds files it did not write "
-                                            r"\(sub/results.csv\); pass a new directory, or move them out"):
+    with pytest.raises(
+        OutputRefused,
+        match=r"is an earlier test output but also holds files it did not write "
+        r"\(sub/results.csv\); pass a new directory, or move them out",
+    ):
         write_output(tmp_path / "out")
     assert (tmp_path / "out" / "sub" / "results.csv").read_text() == "mine"
 
@@ -110,7 +116,8 @@ def test_a_full_disk_names_the_file_and_ends_the_command_in_one_line(tmp_path, m
     shard = tmp_path / "cache" / "shard-00000.safetensors"
     assert reported("lerobot-gaussianwam-precompute", shard, capsys) == (
         f"lerobot-gaussianwam-precompute: cannot use {shard}: no space is left on its device: free some, or write "
-        "elsewhere (No space left on device)\n")
+        "elsewhere (No space left on device)\n"
+    )
     assert list((tmp_path / "cache").iterdir()) == []  # the temporary file is gone too
 
 
@@ -121,11 +128,13 @@ def test_a_read_only_directory_and_a_file_in_the_path_end_in_one_line(tmp_path, 
     (tmp_path / "file").write_text("")
     assert reported("lerobot-gaussianwam-export", tmp_path / "file" / "config.json", capsys) == (
         f"lerobot-gaussianwam-export: cannot use {tmp_path / 'file'}: a part of the path is a file, not a directory: "
-        "check the path (File exists)\n")
+        "check the path (File exists)\n"
+    )
     monkeypatch.setattr(files.tempfile, "mkstemp", read_only)
     assert reported("lerobot-gaussianwam-export", tmp_path / "out" / "config.json", capsys) == (
         f"lerobot-gaussianwam-export: cannot use {tmp_path / 'out'}: it is on a read-only file system: pass a writable "
-        "path (Read-only file system)\n")
+        "path (Read-only file system)\n"
+    )
 
 
 def test_a_bug_is_not_reported_as_a_users_error():
@@ -134,13 +143,16 @@ def test_a_bug_is_not_reported_as_a_users_error():
             raise KeyError("bug")
 
 
-@pytest.mark.parametrize("value, message", [
-    (float("nan"), "lambda must be a finite number >= 0, got nan"),
-    (float("inf"), "lambda must be a finite number >= 0, got inf"),
-    (-0.5, "lambda must be a finite number >= 0, got -0.5"),
-    ("1", "lambda must be a finite number >= 0, got '1'"),
-    (True, "lambda must be a finite number >= 0, got True"),
-])
+@pytest.mark.parametrize(
+    "value, message",
+    [
+        (float("nan"), "lambda must be a finite number >= 0, got nan"),
+        (float("inf"), "lambda must be a finite number >= 0, got inf"),
+        (-0.5, "lambda must be a finite number >= 0, got -0.5"),
+        ("1", "lambda must be a finite number >= 0, got '1'"),
+        (True, "lambda must be a finite number >= 0, got True"),
+    ],
+)
 def test_numbers_are_checked_finite_and_in_range(value, message):
     with pytest.raises(ValueError, match=f"^{message}$"):
         check_number("lambda", value, low=0)

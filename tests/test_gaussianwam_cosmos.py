@@ -63,8 +63,10 @@ def test_cosmos_policy_and_cosmos_g_draw_the_same_augmentation():
     expected = plain.with_augmentation_draws(batch)[AUGMENTATION_DRAWS]
     torch.manual_seed(3)
     drawn, warps = ours.training_image_warps(batch)
-    assert all(torch.equal(getattr(drawn[AUGMENTATION_DRAWS], f.name), getattr(expected, f.name))
-               for f in dataclasses.fields(expected))
+    assert all(
+        torch.equal(getattr(drawn[AUGMENTATION_DRAWS], f.name), getattr(expected, f.name))
+        for f in dataclasses.fields(expected)
+    )
     assert [stage.shape for stage in warps] == [(BATCH, 2, 2, 3)] * 2  # the crop and the rotation
     assert all(torch.equal(stage[:, 0], stage[:, 1]) for stage in warps)  # both views alike
     unchanged, no_warps = ours.eval().training_image_warps(batch)  # evaluation: no augmentation
@@ -73,15 +75,24 @@ def test_cosmos_policy_and_cosmos_g_draw_the_same_augmentation():
 
 @pytest.mark.parametrize("flip_images", [False, True])
 def test_after_the_augmentation_every_valid_target_names_the_pixel_its_token_sees(flip_images):
-    from test_image_warp import assert_targets_name_the_pixels_seen, augmentation_without_colour, coordinate_images, coordinate_targets
+    from test_image_warp import (
+        assert_targets_name_the_pixels_seen,
+        augmentation_without_colour,
+        coordinate_images,
+        coordinate_targets,
+    )
 
     policy = GaussianWamCosmosPolicy(tiny_config(flip_images=flip_images)).train()
     policy.augmentation = augmentation_without_colour(crop_area=0.7, rotation_degrees=30.0)
     images = coordinate_images(BATCH * 2, 64, 64).unflatten(0, (BATCH, 2))  # [B, T, 3, H, W]: each pixel its place
     targets = coordinate_targets(BATCH, policy.config.token_layout)
     targets["semantic"] = torch.nn.functional.pad(targets["semantic"], (0, 62))  # (x, y), then zeros to 64 channels
-    batch = {**training_batch(BATCH), "observation.images.image": images, "observation.images.image2": images.clone(),
-             **{TARGET_KEYS[name]: value for name, value in targets.items()}}
+    batch = {
+        **training_batch(BATCH),
+        "observation.images.image": images,
+        "observation.images.image2": images.clone(),
+        **{TARGET_KEYS[name]: value for name, value in targets.items()},
+    }
     torch.manual_seed(0)
     seen, moved = policy.training_views(batch)  # what the DiT receives, in the dataset's frame; the targets moved
     torch.manual_seed(0)

@@ -103,7 +103,9 @@ def test_the_training_views_are_the_current_frame_fastwam_builds_with_targets_on
     assert seen.shape == (BATCH, 1, 3, 224, 448)
     torch.testing.assert_close(seen[:, 0], images[:, 0], rtol=0, atol=1e-6)  # FastWAM moves no pixel
     assert torch.equal(moved["semantic"], targets["semantic"]) and torch.equal(moved["valid"], targets["valid"])
-    assert_targets_name_the_pixels_seen({**moved, "semantic": moved["semantic"][..., :2]}, seen[:, 0], layout.view_tokens)
+    assert_targets_name_the_pixels_seen(
+        {**moved, "semantic": moved["semantic"][..., :2]}, seen[:, 0], layout.view_tokens
+    )
 
 
 def test_a_batch_without_valid_cells_adds_exactly_zero(policy):
@@ -158,8 +160,14 @@ def _distillation_gradients(config: GaussianWamFastWamConfig) -> dict[str, bool]
 
 def test_distill_layer_and_switches_decide_what_the_distillation_trains():
     last = _distillation_gradients(tiny_config())
-    assert last == {"layer1_video": True, "layer2_video": True, "action_expert": False,
-                    "head_sem": True, "head_depth": True, "head_alpha": True}
+    assert last == {
+        "layer1_video": True,
+        "layer2_video": True,
+        "action_expert": False,
+        "head_sem": True,
+        "head_depth": True,
+        "head_alpha": True,
+    }
     first = _distillation_gradients(tiny_config(distill_layer=1))
     assert first["layer1_video"] and not first["layer2_video"]
     no_depth = _distillation_gradients(tiny_config(use_depth_loss=False))
@@ -171,9 +179,13 @@ def test_distill_layer_and_switches_decide_what_the_distillation_trains():
 def test_inference_is_plain_fastwam(policy):
     """A plain FastWAM holding the same weights (without the heads) acts bitwise identically."""
     fastwam_config = FastWAMConfig(
-        base_model_id=None, device="cpu", torch_dtype="float32",
-        video_dit_config=policy.config.video_dit_config, action_dit_config=policy.config.action_dit_config,
-        tokenizer_max_len=policy.config.tokenizer_max_len, context_len=policy.config.context_len,
+        base_model_id=None,
+        device="cpu",
+        torch_dtype="float32",
+        video_dit_config=policy.config.video_dit_config,
+        action_dit_config=policy.config.action_dit_config,
+        tokenizer_max_len=policy.config.tokenizer_max_len,
+        context_len=policy.config.context_len,
     )
     with tiny_wan_components():
         plain = FastWAMPolicy(fastwam_config)
@@ -263,16 +275,24 @@ def test_an_image_size_that_does_not_split_into_tokens_is_refused_when_the_confi
     with pytest.raises(ConfigError, match="image size 200x448 does not split into 1 views of 32-px tokens"):
         tiny_config(image_size=(200, 448))
     # without distillation the policy is FastWAM, which takes the size as it is
-    assert tiny_config(image_size=(200, 448), use_semantic_loss=False, use_depth_loss=False,
-                       use_alpha_loss=False).image_size == (200, 448)
+    assert tiny_config(
+        image_size=(200, 448), use_semantic_loss=False, use_depth_loss=False, use_alpha_loss=False
+    ).image_size == (200, 448)
     config = tiny_config(image_size=(224, 480))  # one camera of 15 tokens: fine
-    two_cameras = {f"observation.images.{name}": {"dtype": "image", "shape": (240, 320, 3)} for name in ("front", "side")}
+    two_cameras = {
+        f"observation.images.{name}": {"dtype": "image", "shape": (240, 320, 3)} for name in ("front", "side")
+    }
     two_cameras["observation.state"] = {"dtype": "float32", "shape": (8,)}
-    with pytest.raises(ConfigError, match="image size 224x480 does not split into 2 views of 32-px tokens: the height "
-                                         "must be a multiple of 32 and the width of 64"):
+    with pytest.raises(
+        ConfigError,
+        match="image size 224x480 does not split into 2 views of 32-px tokens: the height "
+        "must be a multiple of 32 and the width of 64",
+    ):
         config.set_dataset_feature_metadata(two_cameras)  # as make_policy does with the dataset's cameras
-    three_cameras = {f"observation.images.{name}": {"dtype": "image", "shape": (240, 320, 3)}
-                     for name in ("head_camera", "left_camera", "right_camera")}
+    three_cameras = {
+        f"observation.images.{name}": {"dtype": "image", "shape": (240, 320, 3)}
+        for name in ("head_camera", "left_camera", "right_camera")
+    }
     three_cameras["observation.state"] = {"dtype": "float32", "shape": (8,)}
     wide = tiny_config(image_size=(224, 672))
     wide.set_dataset_feature_metadata(three_cameras)

@@ -27,7 +27,9 @@ def plane_field(plane_observation):
     """The initial field of two views of a plane, with random 64-D features; Gaussian 0 is
     moved far off every image (where the projection's clamps act) and Gaussian 1 masked out."""
     obs = plane_observation
-    field, _ = init_gaussian_field(obs.depth, obs.geo_valid, obs.intrinsics, obs.extrinsics, obs.features, TeacherConfig())
+    field, _ = init_gaussian_field(
+        obs.depth, obs.geo_valid, obs.intrinsics, obs.extrinsics, obs.features, TeacherConfig()
+    )
     field.means[0, 0] += torch.tensor([0.0, 2.0, 0.0])
     field.mask[0, 1] = False
     return field, obs
@@ -36,8 +38,12 @@ def plane_field(plane_observation):
 def render(field, obs, backend, device="cpu", **settings):
     return render_gaussians(
         *(getattr(field, name).to(device) for name in ("means", "quats", "scales", "opacities", "features")),
-        obs.extrinsics.to(device), obs.intrinsics.to(device), obs.grid_size, obs.grid_size,
-        mask=field.mask.to(device), config=RenderConfig(backend=backend, **settings),
+        obs.extrinsics.to(device),
+        obs.intrinsics.to(device),
+        obs.grid_size,
+        obs.grid_size,
+        mask=field.mask.to(device),
+        config=RenderConfig(backend=backend, **settings),
     )
 
 
@@ -49,8 +55,14 @@ def test_gsplat_projects_the_handed_gaussians_as_the_renderer_does(plane_field):
     arguments = gsplat_arguments(*tensors, *cameras, field.mask, config)
     covariances, _ = _quat_scale_to_covar_preci(arguments["quats"], arguments["scales"], compute_preci=False)
     radii, means2d, depth, conics, _ = _fully_fused_projection(
-        arguments["means"], covariances, arguments["viewmats"], arguments["Ks"], obs.grid_size, obs.grid_size,
-        eps2d=arguments["eps2d"], near_plane=arguments["near_plane"],
+        arguments["means"],
+        covariances,
+        arguments["viewmats"],
+        arguments["Ks"],
+        obs.grid_size,
+        obs.grid_size,
+        eps2d=arguments["eps2d"],
+        near_plane=arguments["near_plane"],
     )
     ours = project_gaussians(*tensors[:3], *cameras, obs.grid_size, obs.grid_size, config)
     in_front = ours[3]
@@ -69,8 +81,15 @@ def test_gsplat_gets_peaks_cameras_and_channels_in_its_terms(plane_field):
     field, obs = plane_field
     config = RenderConfig(alpha_max=0.99)
     arguments = gsplat_arguments(
-        field.means, field.quats, field.scales, field.opacities, field.features, obs.extrinsics, obs.intrinsics,
-        field.mask, config,
+        field.means,
+        field.quats,
+        field.scales,
+        field.opacities,
+        field.features,
+        obs.extrinsics,
+        obs.intrinsics,
+        field.mask,
+        config,
     )
     expected_peaks = torch.where(field.mask, field.opacities * 0.99, torch.zeros_like(field.opacities))
     torch.testing.assert_close(arguments["opacities"], expected_peaks, atol=0, rtol=0)
@@ -83,14 +102,20 @@ def test_gsplat_gets_peaks_cameras_and_channels_in_its_terms(plane_field):
 
 def test_gsplat_backend_refuses_cpu_tensors(plane_field):
     field, obs = plane_field
-    with pytest.raises(ValueError, match=r"^render.backend='gsplat' runs on CUDA, the tensors are on cpu: use render.backend=cpu or reference there$"):
+    with pytest.raises(
+        ValueError,
+        match=r"^render.backend='gsplat' runs on CUDA, the tensors are on cpu: use render.backend=cpu or reference there$",
+    ):
         render(field, obs, "gsplat")
 
 
 def test_gsplat_backend_names_the_missing_package(plane_field, monkeypatch):
     field, obs = plane_field
     monkeypatch.setitem(sys.modules, "gsplat", None)  # what an environment without gsplat imports
-    with pytest.raises(ImportError, match=r"render.backend='gsplat' needs the gsplat package \(pip install 'lerobot_policy_gaussianwam\[gsplat\]'\)"):
+    with pytest.raises(
+        ImportError,
+        match=r"render.backend='gsplat' needs the gsplat package \(pip install 'lerobot_policy_gaussianwam\[gsplat\]'\)",
+    ):
         render(field, obs, "gsplat")
 
 
@@ -122,15 +147,25 @@ def test_gsplat_gradients_follow_the_sparse_renderer_s(plane_field):
     def gradients(backend, device):
         leaves = [getattr(field, name).to(device).clone().requires_grad_() for name in ("means", "scales", "opacities")]
         rendered = render_gaussians(
-            leaves[0], field.quats.to(device), leaves[1], leaves[2], field.features.to(device),
-            obs.extrinsics.to(device), obs.intrinsics.to(device), obs.grid_size, obs.grid_size,
-            mask=field.mask.to(device), config=RenderConfig(backend=backend, sparse_log_alpha_cut=math.log(1 / 255)),
+            leaves[0],
+            field.quats.to(device),
+            leaves[1],
+            leaves[2],
+            field.features.to(device),
+            obs.extrinsics.to(device),
+            obs.intrinsics.to(device),
+            obs.grid_size,
+            obs.grid_size,
+            mask=field.mask.to(device),
+            config=RenderConfig(backend=backend, sparse_log_alpha_cut=math.log(1 / 255)),
         )
         outputs = (rendered.features * rendered.alpha[..., None], rendered.depth * rendered.alpha, rendered.alpha)
         loss = sum((output * weight.to(device)).sum() for output, weight in zip(outputs, weights))
         return [gradient.cpu() for gradient in torch.autograd.grad(loss, leaves)]
 
-    for name, rasterized, sparse in zip(("means", "scales", "opacities"), gradients("gsplat", "cuda"), gradients("cpu", "cpu")):
+    for name, rasterized, sparse in zip(
+        ("means", "scales", "opacities"), gradients("gsplat", "cuda"), gradients("cpu", "cpu")
+    ):
         assert (rasterized - sparse).norm() <= 2e-2 * sparse.norm(), name
 
 

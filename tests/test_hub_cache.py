@@ -38,33 +38,62 @@ def hub(tmp_path_factory, tiny_vggt_dir) -> Path:
     cache_repository(cache, "facebook/VGGT-1B", {"config.json": tiny_vggt_dir / "config.json", "model.pt": vggt})
     torch.manual_seed(0)
     clip = tmp_path_factory.mktemp("clip")
-    CLIPModel(CLIPConfig(
-        vision_config={"image_size": 224, "patch_size": 16, "hidden_size": 96, "intermediate_size": 128,
-                       "num_hidden_layers": 1, "num_attention_heads": 2},
-        text_config={"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2},
-        projection_dim=32,
-    )).save_pretrained(clip)
+    CLIPModel(
+        CLIPConfig(
+            vision_config={
+                "image_size": 224,
+                "patch_size": 16,
+                "hidden_size": 96,
+                "intermediate_size": 128,
+                "num_hidden_layers": 1,
+                "num_attention_heads": 2,
+            },
+            text_config={"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2},
+            projection_dim=32,
+        )
+    ).save_pretrained(clip)
     cache_repository(cache, "openai/clip-vit-base-patch16", folder_files(clip))
     return cache
 
 
 def test_the_pass_runs_vggt_and_clip_by_their_hub_ids_from_the_cache(hub, tabletop_root, tmp_path):
     output = tmp_path / "cache"
-    run_offline([str(BIN / "lerobot-gaussianwam-precompute"), "--dataset.repo_id=local/tabletop",
-                 f"--dataset.root={tabletop_root}", "--policy.type=gaussianwam_fastwam", "--policy.preset=tiny",
-                 "--teacher.geometry=vggt", "--teacher.semantic=clip", "--teacher.fit.geometry.mode=quantile",
-                 "--teacher.fit.optim.steps=3", "--batch_size=5", f"--output_dir={output}"], hub, tmp_path)
+    run_offline(
+        [
+            str(BIN / "lerobot-gaussianwam-precompute"),
+            "--dataset.repo_id=local/tabletop",
+            f"--dataset.root={tabletop_root}",
+            "--policy.type=gaussianwam_fastwam",
+            "--policy.preset=tiny",
+            "--teacher.geometry=vggt",
+            "--teacher.semantic=clip",
+            "--teacher.fit.geometry.mode=quantile",
+            "--teacher.fit.optim.steps=3",
+            "--batch_size=5",
+            f"--output_dir={output}",
+        ],
+        hub,
+        tmp_path,
+    )
     teachers = GaussianCache(output).manifest.fingerprint["teachers"]
-    assert teachers == {"geometry": "vggt", "semantic": "clip", "vggt_model": "facebook/VGGT-1B", "vggt_preprocess": "crop",
-                        "clip_model": "openai/clip-vit-base-patch16", "projection_seed": 0,
-                        "projection_hash": tensor_hash(orthogonal_projection(96, 64, seed=0))}
+    assert teachers == {
+        "geometry": "vggt",
+        "semantic": "clip",
+        "vggt_model": "facebook/VGGT-1B",
+        "vggt_preprocess": "crop",
+        "clip_model": "openai/clip-vit-base-patch16",
+        "projection_seed": 0,
+        "projection_hash": tensor_hash(orthogonal_projection(96, 64, seed=0)),
+    }
     # CLIP's vision tower is read out of the whole published CLIPModel: the teacher's weights are its weights
-    code = ("import torch; from safetensors.torch import load_file; from huggingface_hub import hf_hub_download; "
-            "from lerobot_gaussianwam.teachers.clip import ClipSemanticTeacher; "
-            "t = ClipSemanticTeacher('openai/clip-vit-base-patch16'); "
-            "w = load_file(hf_hub_download('openai/clip-vit-base-patch16', 'model.safetensors')); "
-            "print(torch.equal(t.model.vision_model.encoder.layers[0].mlp.fc1.weight, "
-            "w['vision_model.encoder.layers.0.mlp.fc1.weight']), t.grid_size)")
+    code = (
+        "import torch; from safetensors.torch import load_file; from huggingface_hub import hf_hub_download; "
+        "from lerobot_gaussianwam.teachers.clip import ClipSemanticTeacher; "
+        "t = ClipSemanticTeacher('openai/clip-vit-base-patch16'); "
+        "w = load_file(hf_hub_download('openai/clip-vit-base-patch16', 'model.safetensors')); "
+        "print(torch.equal(t.model.vision_model.encoder.layers[0].mlp.fc1.weight, "
+        "w['vision_model.encoder.layers.0.mlp.fc1.weight']), t.grid_size)"
+    )
     assert python_offline(code, hub, tmp_path).split() == ["True", "14"]
 
 
@@ -84,15 +113,19 @@ def test_the_cosmos_release_converts_from_its_hub_id(tmp_path):
     cache = tmp_path / "hub"
     cache_repository(cache, "nvidia/Cosmos-Policy-LIBERO-Predict2-2B", folder_files(release))
     output = tmp_path / "converted"
-    code = ("from lerobot_gaussianwam.policies.cosmos_policy.released import convert_released_checkpoint, released_config; "
-            f"convert_released_checkpoint('nvidia/Cosmos-Policy-LIBERO-Predict2-2B', '{output}', "
-            "config=released_config(preset='tiny'))")
+    code = (
+        "from lerobot_gaussianwam.policies.cosmos_policy.released import convert_released_checkpoint, released_config; "
+        f"convert_released_checkpoint('nvidia/Cosmos-Policy-LIBERO-Predict2-2B', '{output}', "
+        "config=released_config(preset='tiny'))"
+    )
     python_offline(code, cache, tmp_path)
     from lerobot_gaussianwam.policies.cosmos_policy.modeling_cosmos_policy import CosmosPolicy
 
     policy = CosmosPolicy.from_pretrained(output)
     original = original_state_dict(TINY_DIT)
-    assert torch.equal(policy.transformer.transformer_blocks[0].attn1.to_q.weight, original["net.blocks.0.self_attn.q_proj.weight"])
+    assert torch.equal(
+        policy.transformer.transformer_blocks[0].attn1.to_q.weight, original["net.blocks.0.self_attn.q_proj.weight"]
+    )
     assert json.loads((output / "config.json").read_text())["type"] == "cosmos_policy"
 
 
@@ -107,7 +140,9 @@ def t5_tokenizer(folder: Path, model_config) -> Path:
     backend = Tokenizer(models.Unigram([(piece, -1.0) for piece in pieces], unk_id=2))
     backend.pre_tokenizer = pre_tokenizers.Metaspace()
     backend.decoder = decoders.Metaspace()
-    tokenizer = T5Tokenizer(tokenizer_object=backend, eos_token="</s>", pad_token="<pad>", unk_token="<unk>", extra_ids=0)
+    tokenizer = T5Tokenizer(
+        tokenizer_object=backend, eos_token="</s>", pad_token="<pad>", unk_token="<unk>", extra_ids=0
+    )
     tokenizer.save_pretrained(folder)
     model_config.save_pretrained(folder)
     return folder
@@ -166,8 +201,15 @@ print(json.dumps({{
 }}))
 """
     result = json.loads(python_offline(code, cache, Path(__file__).parent).strip().splitlines()[-1])
-    assert result == {"base_weights": "lerobot/fastwam_base", "vae": True, "text_encoder": True, "base": True,
-                      "tokens": 7, "loss_finite": True, "loss_sem": True}
+    assert result == {
+        "base_weights": "lerobot/fastwam_base",
+        "vae": True,
+        "text_encoder": True,
+        "base": True,
+        "tokens": 7,
+        "loss_finite": True,
+        "loss_sem": True,
+    }
 
 
 def test_cosmos_policys_frozen_vae_and_t5_load_by_their_hub_ids(tmp_path):

@@ -45,12 +45,17 @@ def test_channels_last_maps_and_pictures_flip_along_their_own_columns():
 def test_a_frames_warp_moves_the_targets_as_its_flips_move_the_maps(frame):
     layout = TokenLayout("one", ((0,),), (4, 4))
     generator = torch.Generator().manual_seed(0)
-    targets = {"semantic": torch.randn(2, 1, 4, 4, 3, generator=generator), "depth": torch.rand(2, 1, 4, 4, generator=generator),
-               "alpha": torch.rand(2, 1, 4, 4, generator=generator), "valid": torch.rand(2, 1, 4, 4, generator=generator) > 0.3}
+    targets = {
+        "semantic": torch.randn(2, 1, 4, 4, 3, generator=generator),
+        "depth": torch.rand(2, 1, 4, 4, generator=generator),
+        "alpha": torch.rand(2, 1, 4, 4, generator=generator),
+        "valid": torch.rand(2, 1, 4, 4, generator=generator) > 0.3,
+    }
     moved = warp_targets(targets, [frame.warp(2)[:, None]], layout)
     assert torch.equal(moved["valid"], frame.apply(targets["valid"]))
-    torch.testing.assert_close(moved["depth"], torch.where(moved["valid"], frame.apply(targets["depth"]), 0.0),
-                               rtol=0, atol=1e-6)
+    torch.testing.assert_close(
+        moved["depth"], torch.where(moved["valid"], frame.apply(targets["depth"]), 0.0), rtol=0, atol=1e-6
+    )
     semantic = frame.apply(targets["semantic"], CHANNELS_LAST)
     torch.testing.assert_close(moved["semantic"][moved["valid"]], semantic[moved["valid"]], rtol=0, atol=1e-6)
 
@@ -61,7 +66,9 @@ def test_a_teacher_of_images_takes_their_frame_and_a_camera_teacher_keeps_its_ow
 
 
 def test_an_unknown_flip_name_is_refused():
-    with pytest.raises(ValueError, match=r"an image flip is one of \['none', 'horizontal', 'vertical', 'both'\], got 'diagonal'"):
+    with pytest.raises(
+        ValueError, match=r"an image flip is one of \['none', 'horizontal', 'vertical', 'both'\], got 'diagonal'"
+    ):
         frame_named("diagonal")
 
 

@@ -25,8 +25,11 @@ def coordinate_images(batch: int, height: int, width: int) -> torch.Tensor:  # [
     and a third channel of 1 that a transform's black fill sets to 0."""
     x = (torch.arange(width) + 0.5) / width
     y = (torch.arange(height) + 0.5) / height
-    return torch.stack([x.expand(height, width), y[:, None].expand(height, width), torch.ones(height, width)])[None].expand(
-        batch, 3, height, width).clone()
+    return (
+        torch.stack([x.expand(height, width), y[:, None].expand(height, width), torch.ones(height, width)])[None]
+        .expand(batch, 3, height, width)
+        .clone()
+    )
 
 
 def coordinate_targets(batch: int, layout: TokenLayout) -> dict[str, torch.Tensor]:
@@ -35,8 +38,12 @@ def coordinate_targets(batch: int, layout: TokenLayout) -> dict[str, torch.Tenso
     view_h, view_w = layout.view_tokens
     centres = coordinate_images(1, view_h, view_w)[0, :2] * 2 - 1  # [2, h, w]
     semantic = centres.permute(1, 2, 0).repeat(1, w // view_w, 1)  # [h, w, 2], every view alike
-    return {"semantic": semantic.expand(batch, frames, h, w, 2).clone(), "depth": torch.ones(batch, frames, h, w),
-            "alpha": torch.ones(batch, frames, h, w), "valid": torch.ones(batch, frames, h, w, dtype=torch.bool)}
+    return {
+        "semantic": semantic.expand(batch, frames, h, w, 2).clone(),
+        "depth": torch.ones(batch, frames, h, w),
+        "alpha": torch.ones(batch, frames, h, w),
+        "valid": torch.ones(batch, frames, h, w, dtype=torch.bool),
+    }
 
 
 def seen_by_cells(images: torch.Tensor, cells: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -61,15 +68,22 @@ def augmentation_without_colour(**kwargs) -> ImageAugmentation:
     return ImageAugmentation(brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0, **kwargs)
 
 
-@pytest.mark.parametrize("augmentation", [augmentation_without_colour(rotation_degrees=0.0),
-                                          augmentation_without_colour(crop_area=1.0, rotation_degrees=30.0),
-                                          augmentation_without_colour(crop_area=0.7, rotation_degrees=30.0)],
-                         ids=["crop", "rotation", "crop and rotation"])
+@pytest.mark.parametrize(
+    "augmentation",
+    [
+        augmentation_without_colour(rotation_degrees=0.0),
+        augmentation_without_colour(crop_area=1.0, rotation_degrees=30.0),
+        augmentation_without_colour(crop_area=0.7, rotation_degrees=30.0),
+    ],
+    ids=["crop", "rotation", "crop and rotation"],
+)
 def test_after_the_cosmos_augmentation_every_valid_target_names_the_pixel_it_sits_on(augmentation):
     images = coordinate_images(6, 224, 224)
     draws = draw_augmentation(6, 224, augmentation, generator=torch.Generator().manual_seed(0))
     augmented = augment(images[:, None], draws, augmentation)[:, 0]
-    moved = warp_targets(coordinate_targets(6, ONE_VIEW), [w[:, None] for w in draws.warp_stages(augmentation, 224)], ONE_VIEW)
+    moved = warp_targets(
+        coordinate_targets(6, ONE_VIEW), [w[:, None] for w in draws.warp_stages(augmentation, 224)], ONE_VIEW
+    )
     assert_targets_name_the_pixels_seen(moved, augmented, (14, 14))
 
 
@@ -84,7 +98,9 @@ def test_a_flip_mirrors_the_targets_exactly():
 def test_a_rotation_of_a_wide_image_is_a_rotation_in_pixels():
     images = coordinate_images(2, 112, 224)
     degrees = torch.tensor([25.0, -40.0])
-    rotated = torch.stack([TF.rotate(images[b], float(degrees[b]), interpolation=TF.InterpolationMode.NEAREST) for b in range(2)])
+    rotated = torch.stack(
+        [TF.rotate(images[b], float(degrees[b]), interpolation=TF.InterpolationMode.NEAREST) for b in range(2)]
+    )
     layout = TokenLayout("wide", ((0,),), (7, 14))
     moved = warp_targets(coordinate_targets(2, layout), [rotation_warp(degrees, (112, 224))[:, None]], layout)
     assert_targets_name_the_pixels_seen(moved, rotated, (7, 14))
@@ -98,8 +114,12 @@ def test_a_crop_shows_its_own_corner_at_the_output_corner():
 
 def test_the_identity_keeps_targets_bit_for_bit_and_each_view_moves_on_its_own():
     g = torch.Generator().manual_seed(0)
-    targets = {"semantic": torch.randn(2, 1, 7, 14, 4, generator=g), "depth": torch.rand(2, 1, 7, 14, generator=g),
-               "alpha": torch.rand(2, 1, 7, 14, generator=g), "valid": torch.rand(2, 1, 7, 14, generator=g) < 0.7}
+    targets = {
+        "semantic": torch.randn(2, 1, 7, 14, 4, generator=g),
+        "depth": torch.rand(2, 1, 7, 14, generator=g),
+        "alpha": torch.rand(2, 1, 7, 14, generator=g),
+        "valid": torch.rand(2, 1, 7, 14, generator=g) < 0.7,
+    }
     warps = torch.stack([identity_warp(2), MIRROR.warp(2)], dim=1)  # view 0 kept, view 1 mirrored
     moved = warp_targets(targets, [warps], TWO_VIEWS)
     left, right = slice(0, 7), slice(7, 14)
@@ -108,8 +128,12 @@ def test_the_identity_keeps_targets_bit_for_bit_and_each_view_moves_on_its_own()
     torch.testing.assert_close(moved["depth"][..., left][kept], targets["depth"][..., left][kept], rtol=0, atol=1e-6)
     assert torch.equal(moved["valid"][..., right], targets["valid"][..., right].flip(-1))
     mirrored = targets["valid"][..., right].flip(-1)
-    torch.testing.assert_close(moved["semantic"][..., right, :][mirrored],
-                               targets["semantic"][..., right, :].flip(-2)[mirrored], rtol=0, atol=1e-5)
+    torch.testing.assert_close(
+        moved["semantic"][..., right, :][mirrored],
+        targets["semantic"][..., right, :].flip(-2)[mirrored],
+        rtol=0,
+        atol=1e-5,
+    )
     assert (moved["depth"][~moved["valid"]] == 0).all()
 
 
@@ -124,6 +148,9 @@ def test_a_cell_is_never_interpolated_into_validity():
 
 
 def test_warps_must_give_one_per_sample_and_view():
-    with pytest.raises(ValueError, match=r"^image warps have shape \[2, 1, 2, 3\], expected \[2, 2, 2, 3\] "
-                                         r"\(one per sample and view of layout 'two'\)$"):
+    with pytest.raises(
+        ValueError,
+        match=r"^image warps have shape \[2, 1, 2, 3\], expected \[2, 2, 2, 3\] "
+        r"\(one per sample and view of layout 'two'\)$",
+    ):
         warp_targets(coordinate_targets(2, TWO_VIEWS), [identity_warp(2)[:, None]], TWO_VIEWS)

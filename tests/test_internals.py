@@ -25,11 +25,19 @@ def test_a_libero_env_has_the_attributes_the_wrappers_reach_and_robosuite_its_ra
     from lerobot_gaussianwam.envs.robosuite_internals import fresh_observations, mujoco_data, mujoco_model
     from lerobot_gaussianwam.lerobot_internals import build_libero_env, libero_task_env
 
-    env = LiberoEnv(libero_suite("libero_object"), 0, "libero_object", obs_type="pixels_agent_pos",
-                    observation_width=32, observation_height=32)
+    env = LiberoEnv(
+        libero_suite("libero_object"),
+        0,
+        "libero_object",
+        obs_type="pixels_agent_pos",
+        observation_width=32,
+        observation_height=32,
+    )
     try:
         missing = [a for a in LIBERO_ENV_PRIVATE_ATTRIBUTES if not hasattr(env, a)]
-        assert not missing, f"lerobot's LiberoEnv no longer has {missing}: mend lerobot_gaussianwam/lerobot_internals.py"
+        assert not missing, (
+            f"lerobot's LiberoEnv no longer has {missing}: mend lerobot_gaussianwam/lerobot_internals.py"
+        )
         build_libero_env(env)
         sim = libero_task_env(env).sim
         assert isinstance(mujoco_model(sim), mujoco.MjModel) and isinstance(mujoco_data(sim), mujoco.MjData)

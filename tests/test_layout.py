@@ -31,13 +31,19 @@ def test_fastwam_layout_puts_two_views_side_by_side_on_7_by_14_tokens():
 def test_fastwam_layout_tiles_the_cameras_in_sorted_key_order_at_any_count():
     layout = fastwam_layout(["observation.images.image2", "observation.images.image"])
     assert layout.cameras == ("observation.images.image", "observation.images.image2")
-    three = fastwam_layout(["observation.images.head_camera", "observation.images.left_camera",
-                            "observation.images.right_camera"], image_size=(224, 672))
+    three = fastwam_layout(
+        ["observation.images.head_camera", "observation.images.left_camera", "observation.images.right_camera"],
+        image_size=(224, 672),
+    )
     assert three.token_grid == (1, 7, 21) and three.view_tokens == (7, 7)
     tokens = three.compose(maps_with_view_values(views=3))
     assert [tokens.depth[0, 0, 0, 7 * v].item() for v in range(3)] == [1.0, 2.0, 3.0]
-    assert layout_dict(three) == {"name": "fastwam", "frames": [[0, 1, 2]], "view_tokens": [7, 7],
-                                  "cameras": list(three.cameras)}
+    assert layout_dict(three) == {
+        "name": "fastwam",
+        "frames": [[0, 1, 2]],
+        "view_tokens": [7, 7],
+        "cameras": list(three.cameras),
+    }
 
 
 def test_a_layout_of_one_frame_per_view_keeps_each_view_whole():

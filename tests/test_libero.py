@@ -22,9 +22,16 @@ def test_opencv_imports_consistently_beside_two_wheels():
     """lerobot wants opencv-python-headless, hf-libero opencv-python; both write cv2/."""
     from importlib.metadata import version
 
-    out = subprocess.run([sys.executable, "-c", "import cv2, numpy as np; "
-                          "print(cv2.__version__, cv2.resize(np.zeros((4, 4, 3), np.uint8), (2, 2)).shape)"],
-                         capture_output=True, text=True, check=True).stdout.split()
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import cv2, numpy as np; print(cv2.__version__, cv2.resize(np.zeros((4, 4, 3), np.uint8), (2, 2)).shape)",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
     assert out[0] == version("opencv-python-headless").split(".post")[0][: len(out[0])]
     assert out[1:] == ["(2,", "2,", "3)"]
 
@@ -49,7 +56,9 @@ def test_importing_the_plugin_sets_nothing_up_until_libero_is_imported(tmp_path)
     )
     env = {**os.environ, "HOME": str(tmp_path), "XDG_CACHE_HOME": str(tmp_path / "cache")}
     env.pop("LIBERO_CONFIG_PATH", None)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env).stdout.split("\n")
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
+    ).stdout.split("\n")
     assert out[0] == "None False False"
     assert out[1] == f"True {installed_assets_dir()}"
     written = list((tmp_path / "cache" / "lerobot_gaussianwam" / "libero").glob("*/config.yaml"))
@@ -61,8 +70,15 @@ def make_libero(hard_reset: bool):
 
     from lerobot_gaussianwam.lerobot_internals import libero_suite
 
-    return LiberoEnv(libero_suite("libero_object"), 0, "libero_object", obs_type="pixels_agent_pos",
-                     observation_width=96, observation_height=96, hard_reset=hard_reset)
+    return LiberoEnv(
+        libero_suite("libero_object"),
+        0,
+        "libero_object",
+        obs_type="pixels_agent_pos",
+        observation_width=96,
+        observation_height=96,
+        hard_reset=hard_reset,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -197,17 +213,30 @@ def test_perturbations_are_reapplied_after_hard_resets(name):
 
 def eval_args(name: str, output: Path) -> list[str]:
     return [
-        "--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--policy.device=cpu",
-        "--env.type=libero_perturbed", "--env.task=libero_object", "--env.task_ids=[0]",
-        f"--env.perturbation={name}", "--env.level=2", "--env.episode_length=3",
-        "--env.observation_height=64", "--env.observation_width=64",
-        "--eval.n_episodes=1", "--eval.batch_size=1", f"--output_dir={output}",
+        "--policy.type=gaussianwam_fastwam",
+        "--policy.preset=tiny",
+        "--policy.device=cpu",
+        "--env.type=libero_perturbed",
+        "--env.task=libero_object",
+        "--env.task_ids=[0]",
+        f"--env.perturbation={name}",
+        "--env.level=2",
+        "--env.episode_length=3",
+        "--env.observation_height=64",
+        "--env.observation_width=64",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        f"--output_dir={output}",
     ]
 
 
 def test_lerobot_eval_cli_runs_a_perturbed_episode(tmp_path):
-    run = subprocess.run([str(BIN / "lerobot-eval"), *eval_args("camera", tmp_path / "camera")],
-                         capture_output=True, text=True, timeout=600)
+    run = subprocess.run(
+        [str(BIN / "lerobot-eval"), *eval_args("camera", tmp_path / "camera")],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     info = json.loads((tmp_path / "camera" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1
@@ -226,8 +255,14 @@ def test_lerobot_eval_runs_every_dimension(tmp_path, monkeypatch):
 
 
 def test_lerobot_eval_names_a_bad_perturbation_flag():
-    run = subprocess.run([str(BIN / "lerobot-eval"), "--policy.path=unused", "--env.type=libero_perturbed",
-                          "--env.perturbation=wind"], capture_output=True, text=True, timeout=300)
+    run = subprocess.run(
+        [str(BIN / "lerobot-eval"), "--policy.path=unused", "--env.type=libero_perturbed", "--env.perturbation=wind"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert run.returncode != 0
-    assert ("ConfigError: --env.perturbation='wind' is not one of ['background', 'camera', 'language', 'layout', "
-            "'light', 'noise', 'robot']") in run.stdout + run.stderr
+    assert (
+        "ConfigError: --env.perturbation='wind' is not one of ['background', 'camera', 'language', 'layout', "
+        "'light', 'noise', 'robot']"
+    ) in run.stdout + run.stderr

@@ -48,18 +48,32 @@ def clean():
 
 @pytest.fixture(scope="module")
 def official(clean):
-    return {dimension: first_observation(LiberoPlusOfficialEnv(task=SUITE, perturbation=dimension, task_ids=[0], **SIZE))[0]
-            for dimension in OFFICIAL_DIMENSIONS}
+    return {
+        dimension: first_observation(LiberoPlusOfficialEnv(task=SUITE, perturbation=dimension, task_ids=[0], **SIZE))[0]
+        for dimension in OFFICIAL_DIMENSIONS
+    }
 
 
 def test_the_task_map_splits_into_the_published_dimensions():
-    counts = Counter(libero_plus.task_dimension(task.name)
-                     for name in libero_plus.SUITES for task in libero_plus.suite(name).tasks)
-    assert counts == {"noise": 1601, "camera": 1599, "robot": 1550, "language": 1537, "light": 1142,
-                      "background": 1076, "layout_added": 829, "layout": 696}
+    counts = Counter(
+        libero_plus.task_dimension(task.name) for name in libero_plus.SUITES for task in libero_plus.suite(name).tasks
+    )
+    assert counts == {
+        "noise": 1601,
+        "camera": 1599,
+        "robot": 1550,
+        "language": 1537,
+        "light": 1142,
+        "background": 1076,
+        "layout_added": 829,
+        "layout": 696,
+    }
     assert sum(counts.values()) == 10030
     assert sum(counts[d] for d in OFFICIAL_DIMENSIONS) == 6983  # the ones that run on LIBERO's assets
-    assert sum(len(libero_plus.official_task_ids(name, d)) for name in libero_plus.SUITES for d in OFFICIAL_DIMENSIONS) == 6983
+    assert (
+        sum(len(libero_plus.official_task_ids(name, d)) for name in libero_plus.SUITES for d in OFFICIAL_DIMENSIONS)
+        == 6983
+    )
     with pytest.raises(ValueError, match="names no perturbation"):
         libero_plus.task_dimension(BASE_TASK + "_view_0_0_100_0_0_initstate_0")
     with pytest.raises(ValueError, match="not a LIBERO-Plus task name"):
@@ -173,7 +187,10 @@ def test_hf_libero_is_unchanged_after_liberoplus_runs(clean, official):
 def test_bad_official_settings_are_refused():
     with pytest.raises(ConfigError, match="need its own assets.*libero_perturbed --env.perturbation=light"):
         LiberoPlusOfficialEnv(perturbation="light")
-    with pytest.raises(ConfigError, match=r"--env.perturbation='weather' is not one of \['camera', 'robot', 'language', 'noise', 'layout'\]"):
+    with pytest.raises(
+        ConfigError,
+        match=r"--env.perturbation='weather' is not one of \['camera', 'robot', 'language', 'noise', 'layout'\]",
+    ):
         LiberoPlusOfficialEnv(perturbation="weather")
     with pytest.raises(ConfigError, match="takes one suite"):
         LiberoPlusOfficialEnv(task="libero_object,libero_goal")
@@ -187,12 +204,26 @@ def test_lerobot_eval_runs_official_tasks(tmp_path, monkeypatch):
     from lerobot.scripts.lerobot_eval import eval_main
 
     output = tmp_path / "eval"
-    monkeypatch.setattr(sys, "argv", [
-        "lerobot-eval", "--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--policy.device=cpu",
-        "--env.type=libero_plus_official", f"--env.task={SUITE}", "--env.perturbation=camera", "--env.task_ids=[3]",
-        "--env.episode_length=3", "--env.observation_height=64", "--env.observation_width=64",
-        "--eval.n_episodes=1", "--eval.batch_size=1", f"--output_dir={output}",
-    ])
+    monkeypatch.setattr(
+        sys,
+        "argv",
+        [
+            "lerobot-eval",
+            "--policy.type=gaussianwam_fastwam",
+            "--policy.preset=tiny",
+            "--policy.device=cpu",
+            "--env.type=libero_plus_official",
+            f"--env.task={SUITE}",
+            "--env.perturbation=camera",
+            "--env.task_ids=[3]",
+            "--env.episode_length=3",
+            "--env.observation_height=64",
+            "--env.observation_width=64",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            f"--output_dir={output}",
+        ],
+    )
     eval_main()
     info = json.loads((output / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1

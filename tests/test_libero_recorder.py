@@ -21,9 +21,18 @@ CAMERAS = ["observation.images.image", "observation.images.image2"]
 def recorded(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("libero") / "libero_object_sim"
     run = subprocess.run(
-        [str(BIN / "lerobot-gaussianwam-record"), "--env.task=libero_object", "--env.task_ids=[0]",
-         "--num_episodes=2", "--episode_length=6", "--image_size=64", f"--output_dir={root}"],
-        capture_output=True, text=True, timeout=600,
+        [
+            str(BIN / "lerobot-gaussianwam-record"),
+            "--env.task=libero_object",
+            "--env.task_ids=[0]",
+            "--num_episodes=2",
+            "--episode_length=6",
+            "--image_size=64",
+            f"--output_dir={root}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert run.returncode == 0, run.stderr[-3000:]
     assert "recorded 2 episodes, 12 frames" in run.stdout
@@ -74,7 +83,7 @@ def test_depth_and_cameras_reproject_between_the_two_cameras(recorded):
         wrist_depth = depth[1].double()[rows, cols]
         predicted = in_wrist[inside, 2]
         seen = torch.isfinite(wrist_depth)
-        relative = ((wrist_depth[seen] - predicted[seen]).abs() / predicted[seen])
+        relative = (wrist_depth[seen] - predicted[seen]).abs() / predicted[seen]
         assert seen.sum() > 50
         # most agentview points the wrist camera sees land on its depth (the rest are occluded)
         assert (relative < 0.05).float().mean() > 0.5, relative.median()
@@ -94,8 +103,11 @@ def test_the_pass_runs_on_the_recorded_dataset(recorded, tmp_path):
     from lerobot_gaussianwam.teachers.sim import sim_teacher_batch
 
     config = PrecomputeConfig(
-        dataset=DatasetArgs(repo_id="local/libero", root=recorded), output_dir=tmp_path / "cache", batch_size=6,
-        policy=GaussianWamFastWamConfig(preset="tiny", device="cpu"), direct_2d=True,
+        dataset=DatasetArgs(repo_id="local/libero", root=recorded),
+        output_dir=tmp_path / "cache",
+        batch_size=6,
+        policy=GaussianWamFastWamConfig(preset="tiny", device="cpu"),
+        direct_2d=True,
         teacher=TeacherArgs(fit=TeacherConfig(optim=FitOptimConfig(steps=5))),
     )
     summary = run_precompute(config)
@@ -121,8 +133,15 @@ def test_scripted_controller_reaches_the_object_and_closes_on_it():
 
     from lerobot_gaussianwam.sim.libero_recorder import GraspScript
 
-    env = LiberoEnv(libero_suite("libero_object"), 0, "libero_object", obs_type="pixels_agent_pos",
-                    observation_width=32, observation_height=32, hard_reset=False)
+    env = LiberoEnv(
+        libero_suite("libero_object"),
+        0,
+        "libero_object",
+        obs_type="pixels_agent_pos",
+        observation_width=32,
+        observation_height=32,
+        hard_reset=False,
+    )
     try:
         obs, _ = env.reset(seed=0)
         problem = libero_task_env(env)
@@ -145,14 +164,20 @@ def test_scripted_controller_reaches_the_object_and_closes_on_it():
 def test_recorder_refuses_unknown_tasks_and_controllers(tmp_path, capsys):
     from lerobot_gaussianwam.sim.libero_recorder import main
 
-    for argv, message in ((["--controller=teleop"], "--controller must be one of scripted, explore, policy, got 'teleop'"),
-                          (["--controller=policy"], "--controller=policy drives the episodes with --policy.path=CHECKPOINT, "
-                                                    "and only it does"),
-                          (["--env.task_ids=[99]"], "libero_object has tasks 0..9, not [99]")):
+    for argv, message in (
+        (["--controller=teleop"], "--controller must be one of scripted, explore, policy, got 'teleop'"),
+        (
+            ["--controller=policy"],
+            "--controller=policy drives the episodes with --policy.path=CHECKPOINT, and only it does",
+        ),
+        (["--env.task_ids=[99]"], "libero_object has tasks 0..9, not [99]"),
+    ):
         with pytest.raises(SystemExit) as exit_info:
             main([*argv, f"--output_dir={tmp_path / 'x'}"])
         assert exit_info.value.code == 2
-        assert capsys.readouterr().err.splitlines()[-1] == f"lerobot-gaussianwam-record: {message}"  # after robosuite's warnings
+        assert (
+            capsys.readouterr().err.splitlines()[-1] == f"lerobot-gaussianwam-record: {message}"
+        )  # after robosuite's warnings
     assert sorted(tmp_path.iterdir()) == []
 
 
@@ -161,7 +186,9 @@ def test_exploratory_actions_are_smooth_bounded_and_seeded():
 
     actions = exploratory_actions(40, seed=3)
     assert actions.shape == (40, 7) and np.abs(actions).max() <= 1.0
-    assert np.array_equal(actions, exploratory_actions(40, seed=3)) and not np.array_equal(actions, exploratory_actions(40, seed=4))
+    assert np.array_equal(actions, exploratory_actions(40, seed=3)) and not np.array_equal(
+        actions, exploratory_actions(40, seed=4)
+    )
     # smooth: two sines of amplitude 0.3 at <= 0.08 cycles a step change by <= 2 * 0.3 * 2 pi * 0.08 a step
     assert np.abs(np.diff(actions[:, :6], axis=0)).max() <= 2 * 0.3 * 2 * np.pi * 0.08
     assert set(actions[:20, 6]) == {-1.0} and set(actions[20:, 6]) == {1.0}  # the gripper closes halfway
@@ -183,12 +210,23 @@ def perturbed_recordings(tmp_path_factory) -> dict[str, Path]:
 
     base = tmp_path_factory.mktemp("perturbed")
     roots = {}
-    for name, kwargs in (("clean", {}), ("noise", {"perturbation": "noise", "level": 5, "sim_channels": False}),
-                         ("language", {"perturbation": "language", "level": 5, "sim_channels": False})):
+    for name, kwargs in (
+        ("clean", {}),
+        ("noise", {"perturbation": "noise", "level": 5, "sim_channels": False}),
+        ("language", {"perturbation": "language", "level": 5, "sim_channels": False}),
+    ):
         roots[name] = base / name
-        record_libero_dataset(LiberoRecordConfig(
-            env=RecordEnvArgs(task="libero_object", task_ids=[0]), num_episodes=1, episode_length=6, image_size=64,
-            output_dir=roots[name], first_init_state=1, **kwargs))
+        record_libero_dataset(
+            LiberoRecordConfig(
+                env=RecordEnvArgs(task="libero_object", task_ids=[0]),
+                num_episodes=1,
+                episode_length=6,
+                image_size=64,
+                output_dir=roots[name],
+                first_init_state=1,
+                **kwargs,
+            )
+        )
     return roots
 
 
@@ -224,13 +262,16 @@ def test_the_channels_name_the_body_of_every_geom(recorded):
     assert any(b.startswith("robot0_") for b in bodies) and any(b.startswith("alphabet_soup") for b in bodies)
 
 
-@pytest.mark.parametrize(("kwargs", "message"), [
-    ({"perturbation": "wind"}, r"--perturbation='wind' is not one of \['background', 'camera'"),
-    ({"perturbation": "camera", "level": 0}, r"--level must be in 1..5, got 0"),
-    ({"first_init_state": -1}, r"--first_init_state must be >= 0, got -1"),
-    ({"num_episodes": 0}, r"--num_episodes must be an integer >= 1, got 0"),
-    ({"image_size": -64}, r"--image_size must be an integer >= 1, got -64"),
-])
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"perturbation": "wind"}, r"--perturbation='wind' is not one of \['background', 'camera'"),
+        ({"perturbation": "camera", "level": 0}, r"--level must be in 1..5, got 0"),
+        ({"first_init_state": -1}, r"--first_init_state must be >= 0, got -1"),
+        ({"num_episodes": 0}, r"--num_episodes must be an integer >= 1, got 0"),
+        ({"image_size": -64}, r"--image_size must be an integer >= 1, got -64"),
+    ],
+)
 def test_the_recorder_refuses_bad_perturbation_settings(kwargs, message):
     from lerobot_gaussianwam.sim.libero_recorder import LiberoRecordConfig
 
@@ -247,9 +288,19 @@ def test_recording_over_a_dataset_that_holds_more_than_its_recording_is_refused(
     (copy / "gaussian_cache").mkdir()
     (copy / "gaussian_cache" / "manifest.json").write_text("{}")  # a pass's cache: not the recorder's to delete
     before = {str(p): p.read_bytes() for p in copy.rglob("*") if p.is_file()}
-    with pytest.raises(OutputRefused, match=rf"^--output_dir={copy} is an earlier recorded dataset but also holds files "
-                                            r"it did not write \(gaussian_cache/manifest.json\)"):
-        record_libero_dataset(LiberoRecordConfig(env=RecordEnvArgs(task="libero_object", task_ids=[0]), num_episodes=1,
-                                                 episode_length=2, image_size=64, output_dir=copy))
+    with pytest.raises(
+        OutputRefused,
+        match=rf"^--output_dir={copy} is an earlier recorded dataset but also holds files "
+        r"it did not write \(gaussian_cache/manifest.json\)",
+    ):
+        record_libero_dataset(
+            LiberoRecordConfig(
+                env=RecordEnvArgs(task="libero_object", task_ids=[0]),
+                num_episodes=1,
+                episode_length=2,
+                image_size=64,
+                output_dir=copy,
+            )
+        )
     assert {str(p): p.read_bytes() for p in copy.rglob("*") if p.is_file()} == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dataset"]

@@ -19,8 +19,12 @@ def test_the_heads_and_the_losses_compute_in_float32_inside_a_bf16_autocast():
     torch.manual_seed(0)
     heads = GaussianDistillationHeads(token_dim=32, feature_dim=8, hidden_dim=16)
     tokens = torch.randn(2, 1, 3, 4, 32).bfloat16()  # what a bf16 layer hands the heads
-    targets = {"semantic": torch.randn(2, 1, 3, 4, 8), "depth": torch.rand(2, 1, 3, 4) + 0.5,
-               "alpha": torch.rand(2, 1, 3, 4), "valid": torch.rand(2, 1, 3, 4) < 0.7}
+    targets = {
+        "semantic": torch.randn(2, 1, 3, 4, 8),
+        "depth": torch.rand(2, 1, 3, 4) + 0.5,
+        "alpha": torch.rand(2, 1, 3, 4),
+        "valid": torch.rand(2, 1, 3, 4) < 0.7,
+    }
     weights = DistillationWeights(0.01, 0.01, 0.005, True, True, True)
     expected = heads(tokens.float())
     expected_loss, expected_terms = distillation_losses(expected, targets, weights)
@@ -78,5 +82,7 @@ def test_cosmos_trains_in_bf16_on_cuda_and_float32_elsewhere_unless_told():
     config = GaussianWamCosmosConfig(preset="tiny", device="cpu")
     assert config.dtype == "float32" and config.plain_config().dtype == "float32"
     assert GaussianWamCosmosConfig(preset="tiny", device="cpu", dtype="bfloat16").plain_config().dtype == "bfloat16"
-    with pytest.raises(ConfigError, match=r"^unknown dtype 'bf16'; expected one of \['bfloat16', 'float16', 'float32'\]$"):
+    with pytest.raises(
+        ConfigError, match=r"^unknown dtype 'bf16'; expected one of \['bfloat16', 'float16', 'float32'\]$"
+    ):
         GaussianWamCosmosConfig(preset="tiny", device="cpu", dtype="bf16")

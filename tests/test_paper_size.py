@@ -27,22 +27,31 @@ def libero_features() -> dict:
 def test_cosmos_g_at_2b_reads_the_last_of_28_blocks_on_two_14x14_views():
     policy = build_without_weights(GaussianWamCosmosPolicy, GaussianWamCosmosConfig(device="cpu", **libero_features()))
     assert all(p.is_meta for p in policy.parameters())
-    assert count(policy.transformer) == 1_956_413_440 and round(count(policy.transformer) / 1e9, 1) == 2.0  # Predict2 2B
+    assert (
+        count(policy.transformer) == 1_956_413_440 and round(count(policy.transformer) / 1e9, 1) == 2.0
+    )  # Predict2 2B
     assert count(policy.distill_heads) == heads_count(2048) == 1_590_594
     assert policy.distill_layer_module(policy.config.distill_layer_index) is policy.transformer.transformer_blocks[27]
     captured = {}
     policy.distill_layer_module(27).register_forward_hook(
-        lambda _module, _inputs, output: captured.update(tokens=policy.distill_hidden_tokens(output)))
+        lambda _module, _inputs, output: captured.update(tokens=policy.distill_hidden_tokens(output))
+    )
     batch = 2  # the paper's LIBERO input: 9 latent frames of 28 x 28 (224 px), 512 T5 tokens of 1024
-    x0 = policy.denoise(torch.empty(batch, 16, 9, 28, 28, device="meta"), torch.empty(batch, 9, device="meta"),
-                        torch.empty(batch, 512, 1024, device="meta"))
+    x0 = policy.denoise(
+        torch.empty(batch, 16, 9, 28, 28, device="meta"),
+        torch.empty(batch, 9, device="meta"),
+        torch.empty(batch, 512, 1024, device="meta"),
+    )
     assert x0.shape == (batch, 16, 9, 28, 28)
     assert captured["tokens"].shape == (batch, 9 * 14 * 14, 2048)
     current = policy.current_observation_tokens(captured["tokens"])
     assert current.shape == (batch, 2, 14, 14, 2048)  # the wrist and agentview frames, 196 tokens each
     predictions = policy.distill_heads(current)
     assert {name: tuple(value.shape) for name, value in predictions.items()} == {
-        "semantic": (batch, 2, 14, 14, 64), "depth": (batch, 2, 14, 14), "alpha": (batch, 2, 14, 14)}
+        "semantic": (batch, 2, 14, 14, 64),
+        "depth": (batch, 2, 14, 14),
+        "alpha": (batch, 2, 14, 14),
+    }
 
 
 def test_fastwam_g_at_full_size_has_the_5b_video_expert_and_reads_layers_10_20_30():
@@ -70,15 +79,24 @@ def test_fastwam_g_at_the_papers_width_sees_7x14_tokens_of_3072_for_the_current_
 
     full = GaussianWamFastWamConfig(base_model_id=None, device="cpu")
     config = GaussianWamFastWamConfig(
-        base_model_id=None, base_weights=None, device="cpu", torch_dtype="float32",
-        video_dit_config={**full.video_dit_config, "num_layers": 1}, action_dit_config={**full.action_dit_config, "num_layers": 1})
+        base_model_id=None,
+        base_weights=None,
+        device="cpu",
+        torch_dtype="float32",
+        video_dit_config={**full.video_dit_config, "num_layers": 1},
+        action_dit_config={**full.action_dit_config, "num_layers": 1},
+    )
     with tiny_wan_components():  # the frozen VAE's latents have the Wan2.2 VAE's shape
         policy = GaussianWamFastWamPolicy(config).train()
     captured = {}
     policy.distill_layer_module(0).register_forward_hook(
-        lambda _module, _inputs, output: captured.update(tokens=policy.distill_hidden_tokens(output)))
+        lambda _module, _inputs, output: captured.update(tokens=policy.distill_hidden_tokens(output))
+    )
     batch = {key: value[:1] for key, value in training_batch().items()}  # 9 frames of 224 x 448, 32 actions
-    batch |= {"context": torch.zeros(1, full.context_len, 4096), "context_mask": torch.ones(1, full.context_len, dtype=torch.bool)}
+    batch |= {
+        "context": torch.zeros(1, full.context_len, 4096),
+        "context_mask": torch.ones(1, full.context_len, dtype=torch.bool),
+    }
     _, gaussian_loss, metrics = policy.losses(batch)
     assert captured["tokens"].shape == (1, 3 * 7 * 14, 3072)  # 3 latent frames (1 + 8 / 4) of 7 x 14
     assert policy.current_observation_tokens(captured["tokens"]).shape == (1, 1, 7, 14, 3072)
@@ -89,14 +107,23 @@ def test_the_frozen_networks_at_their_published_size_in_the_dtype_the_policies_l
     from lerobot_gaussianwam.policies.without_weights import frozen_networks_without_weights
 
     def counts(config) -> dict[str, tuple[int, set]]:
-        return {name: (count(net), {p.dtype for p in net.parameters()})
-                for name, net in frozen_networks_without_weights(config).items()}
+        return {
+            name: (count(net), {p.dtype for p in net.parameters()})
+            for name, net in frozen_networks_without_weights(config).items()
+        }
 
     assert counts(GaussianWamFastWamConfig(base_model_id=None, device="cpu")) == {
-        "Wan2.2 VAE": (704_688_668, {torch.bfloat16}), "UMT5-XXL encoder": (5_680_910_336, {torch.bfloat16})}
+        "Wan2.2 VAE": (704_688_668, {torch.bfloat16}),
+        "UMT5-XXL encoder": (5_680_910_336, {torch.bfloat16}),
+    }
     cosmos = GaussianWamCosmosConfig(device="cpu", **libero_features())
-    assert counts(cosmos) == {"Wan2.1 VAE": (126_892_531, {torch.float32}), "T5-11B encoder": (4_864_791_552, {torch.float32})}
-    with_embeddings = GaussianWamCosmosConfig(device="cpu", text_embeddings="embeddings.safetensors", **libero_features())
+    assert counts(cosmos) == {
+        "Wan2.1 VAE": (126_892_531, {torch.float32}),
+        "T5-11B encoder": (4_864_791_552, {torch.float32}),
+    }
+    with_embeddings = GaussianWamCosmosConfig(
+        device="cpu", text_embeddings="embeddings.safetensors", **libero_features()
+    )
     assert list(counts(with_embeddings)) == ["Wan2.1 VAE"]  # precomputed instructions: no T5 in training
 
 
@@ -106,7 +133,9 @@ def test_the_memory_plan_prints_each_policys_bytes_and_what_its_recipe_needs():
     from pathlib import Path
 
     root = Path(__file__).parents[1]
-    result = subprocess.run([sys.executable, "bench/memory_plan.py"], cwd=root, capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [sys.executable, "bench/memory_plan.py"], cwd=root, capture_output=True, text=True, timeout=300
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     fastwam, cosmos = result.stdout.split("\nCosmos+G")
     # FastWAM+G trains its 6.0 B parameters in bf16: weights, gradients and AdamW's two moments, 2 bytes each

@@ -68,26 +68,34 @@ def test_summary_size_and_report(cache_dir, dataset_root):
     assert summary["bytes_per_frame_on_disk"] <= 16 * 1024
     # the first frame of each of the first 3 batches: the fit, and the cached targets over the dataset's images
     assert sorted(p.name for p in (cache_dir / "report").glob("*.png")) == [
-        f"frame_{i:06d}{kind}.png" for i in (0, 2, 4) for kind in ("", "_targets")]
+        f"frame_{i:06d}{kind}.png" for i in (0, 2, 4) for kind in ("", "_targets")
+    ]
     assert (cache_dir / "report" / "quality.json").is_file()
 
 
 def test_the_direct_2d_maps_are_stored_only_when_asked_for(dataset_root, cache_dir, tmp_path):
-    with pytest.raises(CacheError, match="has no direct 2D maps, which distill_mode=direct_2d trains on: rerun "
-                                         "lerobot-gaussianwam-precompute with --direct_2d=true"):
+    with pytest.raises(
+        CacheError,
+        match="has no direct 2D maps, which distill_mode=direct_2d trains on: rerun "
+        "lerobot-gaussianwam-precompute with --direct_2d=true",
+    ):
         GaussianCache(cache_dir).lookup(torch.tensor([4]), direct=True)
     summary = run_precompute(precompute_config(dataset_root, tmp_path / "direct", direct_2d=True))
     assert summary["bytes_per_frame_on_disk"] > 1.8 * summary["bytes_per_frame_gaussian"]
     cache = GaussianCache(tmp_path / "direct")
     assert cache.manifest.direct_2d
     direct = cache.lookup(torch.tensor([4, 5]), direct=True)
-    obs = GaussianTeacher(TeacherConfig()).prepare(**sim_teacher_batch(SimChannels(dataset_root).batch([4, 5], CAMERAS)))
+    obs = GaussianTeacher(TeacherConfig()).prepare(
+        **sim_teacher_batch(SimChannels(dataset_root).batch([4, 5], CAMERAS))
+    )
     expected = fastwam_layout(CAMERAS).compose(targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid))
     assert set(direct) == {"semantic", "depth", "valid"}
     assert torch.equal(direct["valid"], expected.valid)
     torch.testing.assert_close(direct["depth"], expected.depth)
     # the Gaussian targets are the same with or without the direct maps beside them
-    assert torch.equal(cache.lookup(torch.arange(10))["semantic"], GaussianCache(cache_dir).lookup(torch.arange(10))["semantic"])
+    assert torch.equal(
+        cache.lookup(torch.arange(10))["semantic"], GaussianCache(cache_dir).lookup(torch.arange(10))["semantic"]
+    )
 
 
 def test_a_cache_from_another_dataset_or_layout_is_refused(cache_dir, dataset_root):
@@ -100,9 +108,12 @@ def test_a_cache_from_another_dataset_or_layout_is_refused(cache_dir, dataset_ro
         cache.check_dataset_identity(identity | {"num_frames": 11})
     with pytest.raises(CacheError, match="token layout"):
         cache.check_layout(TokenLayout("per_view", ((0,), (1,)), (14, 14), tuple(CAMERAS)))
-    with pytest.raises(CacheError, match=r"composed its views in the camera order \['observation.images.front', "
-                                         r"'observation.images.side'\], the policy tiles its cameras as "
-                                         r"\['observation.images.side', 'observation.images.front'\]"):
+    with pytest.raises(
+        CacheError,
+        match=r"composed its views in the camera order \['observation.images.front', "
+        r"'observation.images.side'\], the policy tiles its cameras as "
+        r"\['observation.images.side', 'observation.images.front'\]",
+    ):
         cache.check_layout(TokenLayout("fastwam", ((0, 1),), (7, 7), tuple(reversed(CAMERAS))))
     cache.check_layout(fastwam_layout(CAMERAS))
 
@@ -172,15 +183,25 @@ def _cache_bytes(root: Path) -> dict[str, bytes]:
 
 
 def _precompute_command(dataset_root: Path, output: Path) -> list[str]:
-    return [str(BIN / "lerobot-gaussianwam-precompute"), "--dataset.repo_id=local/tabletop", f"--dataset.root={dataset_root}",
-            "--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", f"--output_dir={output}", "--batch_size=2",
-            "--shard_size=4", "--teacher.fit.optim.steps=5"]
+    return [
+        str(BIN / "lerobot-gaussianwam-precompute"),
+        "--dataset.repo_id=local/tabletop",
+        f"--dataset.root={dataset_root}",
+        "--policy.type=gaussianwam_fastwam",
+        "--policy.preset=tiny",
+        f"--output_dir={output}",
+        "--batch_size=2",
+        "--shard_size=4",
+        "--teacher.fit.optim.steps=5",
+    ]
 
 
 def test_a_pass_killed_at_any_moment_resumes_to_the_same_bytes(dataset_root, cache_dir, tmp_path):
     output = tmp_path / "killed"
     for kill_when in ("shard-00000.safetensors", "shard-00001.safetensors", None):
-        process = subprocess.Popen(_precompute_command(dataset_root, output), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        process = subprocess.Popen(
+            _precompute_command(dataset_root, output), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
         if kill_when is not None:
             deadline = time.monotonic() + 300
             while not (output / kill_when).exists() and process.poll() is None and time.monotonic() < deadline:
@@ -193,7 +214,10 @@ def test_a_pass_killed_at_any_moment_resumes_to_the_same_bytes(dataset_root, cac
 
 def test_shared_passes_split_the_shards_and_give_the_same_cache(dataset_root, cache_dir, tmp_path):
     output = tmp_path / "shared"
-    written = [run_precompute(precompute_config(dataset_root, output, num_shards=2, shard_index=i))["shards_written"] for i in (0, 1)]
+    written = [
+        run_precompute(precompute_config(dataset_root, output, num_shards=2, shard_index=i))["shards_written"]
+        for i in (0, 1)
+    ]
     assert written == [2, 1]
     assert _cache_bytes(output) == _cache_bytes(cache_dir)
 
@@ -202,8 +226,16 @@ def test_two_processes_under_torchrun_split_the_shards_and_give_the_same_cache(d
     from cli import run_cli
 
     output = tmp_path / "torchrun"
-    run = run_cli([str(BIN / "torchrun"), "--standalone", "--nproc_per_node=2", "--no-python",
-                   *_precompute_command(dataset_root, output)], cwd=tmp_path)
+    run = run_cli(
+        [
+            str(BIN / "torchrun"),
+            "--standalone",
+            "--nproc_per_node=2",
+            "--no-python",
+            *_precompute_command(dataset_root, output),
+        ],
+        cwd=tmp_path,
+    )
     assert "process 2 of 2: shards 1 (1 written); rank 0 reports on the whole pass" in run.stdout
     assert "10 in 3 shards (3 written, 0 already done, by 2 processes)" in run.stdout
     assert _cache_bytes(output) == _cache_bytes(cache_dir)
@@ -213,20 +245,39 @@ def test_two_processes_under_torchrun_split_the_shards_and_give_the_same_cache(d
 
 def test_hand_split_shards_are_refused_under_a_launcher(dataset_root, tmp_path, monkeypatch):
     monkeypatch.setenv("WORLD_SIZE", "2")
-    with pytest.raises(ConfigError, match=r"--num_shards/--shard_index split the pass by hand, but a launcher "
-                                          r"started 2 processes, which split it already: pass neither"):
+    with pytest.raises(
+        ConfigError,
+        match=r"--num_shards/--shard_index split the pass by hand, but a launcher "
+        r"started 2 processes, which split it already: pass neither",
+    ):
         run_precompute(precompute_config(dataset_root, tmp_path / "cache", num_shards=2, shard_index=1))
 
 
 def test_lerobot_train_reads_the_targets_from_the_cache(dataset_root, cache_dir, tmp_path):
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
     result = subprocess.run(
-        [str(BIN / "lerobot-train"), "--policy.type=gaussianwam_fastwam", "--policy.preset=tiny",
-         "--dataset.repo_id=local/tabletop", f"--dataset.root={dataset_root}", f"--policy.gaussian_cache={cache_dir}",
-         "--steps=2", "--batch_size=2", "--policy.device=cpu", "--policy.push_to_hub=false",
-         f"--output_dir={tmp_path / 'run'}", "--log_freq=1", "--save_checkpoint=false", "--num_workers=0",
-         "--wandb.enable=false"],
-        env=env, capture_output=True, text=True, timeout=600, cwd=tmp_path,
+        [
+            str(BIN / "lerobot-train"),
+            "--policy.type=gaussianwam_fastwam",
+            "--policy.preset=tiny",
+            "--dataset.repo_id=local/tabletop",
+            f"--dataset.root={dataset_root}",
+            f"--policy.gaussian_cache={cache_dir}",
+            "--steps=2",
+            "--batch_size=2",
+            "--policy.device=cpu",
+            "--policy.push_to_hub=false",
+            f"--output_dir={tmp_path / 'run'}",
+            "--log_freq=1",
+            "--save_checkpoint=false",
+            "--num_workers=0",
+            "--wandb.enable=false",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=tmp_path,
     )
     log = result.stdout + result.stderr
     assert result.returncode == 0, log[-3000:]
@@ -246,8 +297,9 @@ def tiny_clip(tmp_path_factory) -> Path:
     from transformers import CLIPVisionConfig, CLIPVisionModel
 
     torch.manual_seed(0)
-    config = CLIPVisionConfig(image_size=224, patch_size=16, hidden_size=96, intermediate_size=128,
-                              num_hidden_layers=1, num_attention_heads=2)
+    config = CLIPVisionConfig(
+        image_size=224, patch_size=16, hidden_size=96, intermediate_size=128, num_hidden_layers=1, num_attention_heads=2
+    )
     path = tmp_path_factory.mktemp("clip") / "tiny-clip"
     CLIPVisionModel(config).save_pretrained(path)
     return path
@@ -279,8 +331,9 @@ def teachers_own_targets(dataset_root: Path, config: PrecomputeConfig, **teacher
     """Frame 0's teacher maps (the simulator's, replaced by ``teacher_maps``) on the token
     layout: what the pass's direct-2D targets of that frame must be."""
     inputs = sim_teacher_batch(SimChannels(dataset_root).batch([0], CAMERAS), 64, grid_size=14) | teacher_maps
-    obs = GaussianTeacher(config.teacher.fit).prepare(**{key: inputs[key] for key in
-                                                         ("depth", "confidence", "intrinsics", "extrinsics", "features")})
+    obs = GaussianTeacher(config.teacher.fit).prepare(
+        **{key: inputs[key] for key in ("depth", "confidence", "intrinsics", "extrinsics", "features")}
+    )
     maps = fastwam_layout(CAMERAS).compose(targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid))
     return {"semantic": maps.semantic.float(), "depth": maps.depth.float(), "valid": maps.valid}
 
@@ -318,7 +371,10 @@ def test_precompute_with_vggt_geometry(dataset_root, tiny_vggt_dir, tmp_path):
     summary = run_precompute(config)
     cache = GaussianCache(tmp_path / "vggt_cache")
     assert cache.manifest.fingerprint["teachers"] == {
-        "geometry": "vggt", "semantic": "sim", "vggt_model": str(tiny_vggt_dir), "vggt_preprocess": "crop",
+        "geometry": "vggt",
+        "semantic": "sim",
+        "vggt_model": str(tiny_vggt_dir),
+        "vggt_preprocess": "crop",
     }
     assert summary["frames"] == 10 and summary["quality"]["frames"] == 10
     targets = cache.lookup(torch.arange(10))
@@ -346,8 +402,15 @@ def precompute_main(argv: list[str], capsys) -> tuple[int, str]:
 
 
 def test_the_pass_says_there_is_no_dataset_at_a_wrong_root_and_creates_nothing(tmp_path, capsys):
-    code, err = precompute_main(["--dataset.repo_id=local/none", f"--dataset.root={tmp_path / 'none'}",
-                                 "--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"], capsys)
+    code, err = precompute_main(
+        [
+            "--dataset.repo_id=local/none",
+            f"--dataset.root={tmp_path / 'none'}",
+            "--policy.type=gaussianwam_fastwam",
+            "--policy.preset=tiny",
+        ],
+        capsys,
+    )
     assert code == 2
     assert err.strip().splitlines()[-1] == (
         f"lerobot-gaussianwam-precompute: there is no dataset at --dataset.root={tmp_path / 'none'} (no meta/info.json): "
@@ -357,19 +420,29 @@ def test_the_pass_says_there_is_no_dataset_at_a_wrong_root_and_creates_nothing(t
 
 
 def test_a_bad_policy_flag_of_the_pass_names_its_reason(tmp_path, capsys):
-    code, err = precompute_main(["--dataset.repo_id=local/none", f"--dataset.root={tmp_path}",
-                                 "--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--policy.distill_layer=99"],
-                                capsys)
+    code, err = precompute_main(
+        [
+            "--dataset.repo_id=local/none",
+            f"--dataset.root={tmp_path}",
+            "--policy.type=gaussianwam_fastwam",
+            "--policy.preset=tiny",
+            "--policy.distill_layer=99",
+        ],
+        capsys,
+    )
     assert code == 2
     assert "distill_layer must be in 1..2 (the video-expert layers), got 99" in err
 
 
-@pytest.mark.parametrize(("geometry", "semantic", "mirror_features", "mirror_targets"), [
-    ("sim", "sim", False, True),  # both in the cameras' frame: only the targets go to the images'
-    ("sim", "clip", True, True),  # CLIP saw the stored images: its features come into the cameras' frame
-    ("vggt", "sim", True, False),  # the fit is in the images' frame: the sim codes come into it
-    ("vggt", "clip", False, False),
-])
+@pytest.mark.parametrize(
+    ("geometry", "semantic", "mirror_features", "mirror_targets"),
+    [
+        ("sim", "sim", False, True),  # both in the cameras' frame: only the targets go to the images'
+        ("sim", "clip", True, True),  # CLIP saw the stored images: its features come into the cameras' frame
+        ("vggt", "sim", True, False),  # the fit is in the images' frame: the sim codes come into it
+        ("vggt", "clip", False, False),
+    ],
+)
 def test_on_a_mirrored_dataset_each_map_is_mirrored_once(geometry, semantic, mirror_features, mirror_targets):
     from types import SimpleNamespace
 
@@ -398,7 +471,8 @@ def declare_image_flip(dataset_root: Path, image_flip: str) -> None:
 
 
 def test_a_cache_of_mirrored_channels_is_the_cache_of_unmirrored_ones_mirrored_view_by_view(
-        dataset_root, cache_dir, tmp_path):
+    dataset_root, cache_dir, tmp_path
+):
     import shutil
 
     mirrored_root = tmp_path / "mirrored"
@@ -417,9 +491,15 @@ def test_a_cache_of_mirrored_channels_is_the_cache_of_unmirrored_ones_mirrored_v
         torch.testing.assert_close(mirrored[name], each_view_mirrored(straight[name], width_dim), rtol=1e-3, atol=1e-3)
 
 
-@pytest.mark.parametrize(("device", "world", "local_rank", "expected"), [
-    ("cuda", "2", "1", "cuda:1"), ("cuda", "1", None, "cuda"), ("cuda:0", "2", "1", "cuda:0"), ("cpu", "2", "1", "cpu"),
-])
+@pytest.mark.parametrize(
+    ("device", "world", "local_rank", "expected"),
+    [
+        ("cuda", "2", "1", "cuda:1"),
+        ("cuda", "1", None, "cuda"),
+        ("cuda:0", "2", "1", "cuda:0"),
+        ("cpu", "2", "1", "cpu"),
+    ],
+)
 def test_under_a_launcher_each_process_takes_its_own_gpu(monkeypatch, device, world, local_rank, expected):
     from lerobot_gaussianwam.sharding import process_device
 

@@ -123,17 +123,30 @@ def test_chunk_error_refuses_an_episode_with_no_actions_left():
 
 
 def test_a_dataset_frame_becomes_an_observation_batch_without_its_action():
-    item = {"observation.state": torch.ones(8), "observation.images.image": torch.zeros(3, 4, 4),
-            "action": torch.ones(7), "index": torch.tensor(5), "task": "pick"}
+    item = {
+        "observation.state": torch.ones(8),
+        "observation.images.image": torch.zeros(3, 4, 4),
+        "action": torch.ones(7),
+        "index": torch.tensor(5),
+        "task": "pick",
+    }
     batch = observation_batch(item)
     assert sorted(batch) == ["observation.images.image", "observation.state", "task"]
     assert batch["observation.state"].shape == (1, 8) and batch["task"] == ["pick"]
 
 
-@pytest.mark.parametrize(("body", "expected"), [
-    ("alphabet_soup_1_main", "alphabet_soup"), ("basket_1", "basket"), ("robot0_link3", "robot"),
-    ("gripper0_leftfinger", "robot"), ("main_table", "table"), ("world", "room"), ("floor", "room"),
-])
+@pytest.mark.parametrize(
+    ("body", "expected"),
+    [
+        ("alphabet_soup_1_main", "alphabet_soup"),
+        ("basket_1", "basket"),
+        ("robot0_link3", "robot"),
+        ("gripper0_leftfinger", "robot"),
+        ("main_table", "table"),
+        ("world", "room"),
+        ("floor", "room"),
+    ],
+)
 def test_bodies_group_into_object_classes(body, expected):
     assert body_class(body) == expected
 
@@ -143,11 +156,14 @@ def test_the_training_losses_are_read_from_lerobot_trains_log():
     assert logged_losses(log) == [2.462, 0.15]
 
 
-@pytest.mark.parametrize(("flags", "expected"), [
-    ({}, {"loss_sem": 0.01, "loss_depth": 0.01, "loss_alpha": 0.005}),
-    ({"lambda_g": 2.0, "use_depth_loss": False}, {"loss_sem": 0.02, "loss_depth": 0.0, "loss_alpha": 0.01}),
-    ({"distill_mode": "direct_2d"}, {"loss_sem": 0.01, "loss_depth": 0.01, "loss_alpha": 0.0}),
-])
+@pytest.mark.parametrize(
+    ("flags", "expected"),
+    [
+        ({}, {"loss_sem": 0.01, "loss_depth": 0.01, "loss_alpha": 0.005}),
+        ({"lambda_g": 2.0, "use_depth_loss": False}, {"loss_sem": 0.02, "loss_depth": 0.0, "loss_alpha": 0.01}),
+        ({"distill_mode": "direct_2d"}, {"loss_sem": 0.01, "loss_depth": 0.01, "loss_alpha": 0.0}),
+    ],
+)
 def test_the_report_weighs_each_term_as_the_trained_policy_did(tmp_path, flags, expected):
     from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import (
         GaussianWamFastWamConfig,

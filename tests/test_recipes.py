@@ -91,7 +91,13 @@ def test_the_cosmos_recipes_hold_the_papers_settings_and_build_at_the_tiny_prese
     assert hasattr(policy, "distill_heads") == distilled
 
 
-@pytest.mark.parametrize("name, dimensions", [("libero.yaml", ["clean"]), ("libero_plus.yaml", ["camera", "robot", "language", "light", "background", "noise", "layout"])])
+@pytest.mark.parametrize(
+    "name, dimensions",
+    [
+        ("libero.yaml", ["clean"]),
+        ("libero_plus.yaml", ["camera", "robot", "language", "light", "background", "noise", "layout"]),
+    ],
+)
 def test_the_evaluation_recipes_parse_for_the_benchmark_runner(name, dimensions):
     config = draccus.parse(BenchmarkConfig, config_path=str(CONFIGS / "eval" / name), args=["--policy_path=outputs/x"])
     assert config.suites == ["libero_spatial", "libero_object", "libero_goal", "libero_10"]

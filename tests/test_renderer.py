@@ -12,8 +12,17 @@ from lerobot_gaussianwam.gaussian_field.renderer import render_gaussians
 
 def render(field, extrinsics, intrinsics, grid=14, config=None):
     return render_gaussians(
-        field.means, field.quats, field.scales, field.opacities, field.features,
-        extrinsics, intrinsics, grid, grid, mask=field.mask, config=config,
+        field.means,
+        field.quats,
+        field.scales,
+        field.opacities,
+        field.features,
+        extrinsics,
+        intrinsics,
+        grid,
+        grid,
+        mask=field.mask,
+        config=config,
     )
 
 
@@ -22,8 +31,10 @@ def overhead_cameras(grid=14):
     fronto-parallel to both, at depth 1 everywhere."""
     intrinsics = torch.stack([pinhole(grid), pinhole(grid)])[None]
     extrinsics = torch.stack(
-        [look_at_extrinsics((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), up=(0, 1, 0)),
-         look_at_extrinsics((0.15, 0.0, 1.0), (0.15, 0.0, 0.0), up=(0, 1, 0))]
+        [
+            look_at_extrinsics((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), up=(0, 1, 0)),
+            look_at_extrinsics((0.15, 0.0, 1.0), (0.15, 0.0, 0.0), up=(0, 1, 0)),
+        ]
     )[None]
     return intrinsics, extrinsics
 
@@ -90,19 +101,41 @@ def test_masked_and_behind_camera_gaussians_do_not_render():
     features = torch.randn(1, 3, 4)
     mask = torch.tensor([[False, True, True]])
     out = render_gaussians(means, quats, scales, opacities, features, extrinsics, intrinsics, 8, 8, mask=mask)
-    only = render_gaussians(means[:, 2:], quats[:, 2:], scales[:, 2:], opacities[:, 2:], features[:, 2:], extrinsics, intrinsics, 8, 8)
+    only = render_gaussians(
+        means[:, 2:], quats[:, 2:], scales[:, 2:], opacities[:, 2:], features[:, 2:], extrinsics, intrinsics, 8, 8
+    )
     torch.testing.assert_close(out.alpha, only.alpha)
     torch.testing.assert_close(out.features, only.features)
-    nothing = render_gaussians(means, quats, scales, opacities, features, extrinsics, intrinsics, 8, 8, mask=torch.zeros(1, 3, dtype=torch.bool))
+    nothing = render_gaussians(
+        means,
+        quats,
+        scales,
+        opacities,
+        features,
+        extrinsics,
+        intrinsics,
+        8,
+        8,
+        mask=torch.zeros(1, 3, dtype=torch.bool),
+    )
     assert nothing.alpha.abs().max() == 0 and torch.isfinite(nothing.depth).all() and nothing.depth.abs().max() == 0
 
 
 def test_samples_render_the_same_alone_or_in_a_batch(plane_two_views, config):
     depth, intrinsics, extrinsics = plane_two_views
-    field, _ = init_gaussian_field(depth, torch.isfinite(depth), intrinsics, extrinsics, torch.randn(1, 2, 14, 14, 4), config)
-    other, _ = init_gaussian_field(depth * 0.8, torch.isfinite(depth), intrinsics, extrinsics, torch.randn(1, 2, 14, 14, 4), config)
-    batch = [torch.cat([getattr(field, k), getattr(other, k)]) for k in ("means", "quats", "scales", "opacities", "features", "mask")]
-    both = render_gaussians(*batch[:5], extrinsics.repeat(2, 1, 1, 1), intrinsics.repeat(2, 1, 1, 1), 14, 14, mask=batch[5])
+    field, _ = init_gaussian_field(
+        depth, torch.isfinite(depth), intrinsics, extrinsics, torch.randn(1, 2, 14, 14, 4), config
+    )
+    other, _ = init_gaussian_field(
+        depth * 0.8, torch.isfinite(depth), intrinsics, extrinsics, torch.randn(1, 2, 14, 14, 4), config
+    )
+    batch = [
+        torch.cat([getattr(field, k), getattr(other, k)])
+        for k in ("means", "quats", "scales", "opacities", "features", "mask")
+    ]
+    both = render_gaussians(
+        *batch[:5], extrinsics.repeat(2, 1, 1, 1), intrinsics.repeat(2, 1, 1, 1), 14, 14, mask=batch[5]
+    )
     alone = render(field, extrinsics, intrinsics)
     torch.testing.assert_close(both.features[:1], alone.features, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(both.alpha[:1], alone.alpha, atol=1e-6, rtol=1e-5)
@@ -112,7 +145,9 @@ def test_quaternion_round_trip():
     quats = torch.nn.functional.normalize(torch.randn(1000, 4, dtype=torch.float64), dim=-1)
     quats = torch.where(quats[:, :1] < 0, -quats, quats)
     rotmats = quat_to_rotmat(quats)
-    torch.testing.assert_close(rotmats @ rotmats.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand(1000, 3, 3))
+    torch.testing.assert_close(
+        rotmats @ rotmats.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand(1000, 3, 3)
+    )
     torch.testing.assert_close(rotmat_to_quat(rotmats), quats)
     # 180-degree rotations are where naive trace-based conversions fail.
     flips = torch.diag_embed(torch.tensor([[1.0, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=torch.float64))
@@ -122,11 +157,23 @@ def test_quaternion_round_trip():
 def _random_composite_inputs(dtype=torch.float64):
     generator = torch.Generator().manual_seed(0)
     u = torch.rand(12, 2, generator=generator, dtype=dtype) * 4 - 2
-    basis = torch.stack([u[:, 0] ** 2, u[:, 0] * u[:, 1], u[:, 1] ** 2, u[:, 0], u[:, 1], torch.ones(12, dtype=dtype)], -1)
+    basis = torch.stack(
+        [u[:, 0] ** 2, u[:, 0] * u[:, 1], u[:, 1] ** 2, u[:, 0], u[:, 1], torch.ones(12, dtype=dtype)], -1
+    )
     means = torch.rand(2, 9, 2, generator=generator, dtype=dtype) * 4 - 2
     a = torch.rand(2, 9, generator=generator, dtype=dtype) + 0.5
     log_o = torch.log(torch.rand(2, 9, generator=generator, dtype=dtype) * 0.8 + 0.1)
-    coeffs = torch.stack([-0.5 * a, torch.zeros_like(a), -0.5 * a, a * means[..., 0], a * means[..., 1], log_o - 0.5 * a * (means**2).sum(-1)], -2)
+    coeffs = torch.stack(
+        [
+            -0.5 * a,
+            torch.zeros_like(a),
+            -0.5 * a,
+            a * means[..., 0],
+            a * means[..., 1],
+            log_o - 0.5 * a * (means**2).sum(-1),
+        ],
+        -2,
+    )
     features = torch.randn(2, 9, 3, generator=generator, dtype=dtype)
     depth = torch.rand(2, 9, generator=generator, dtype=dtype)
     return basis, coeffs, features, depth
@@ -167,10 +214,15 @@ def test_renderer_gradients_reach_every_parameter_and_match_finite_differences()
         name: getattr(field, name).double().clone().requires_grad_()
         for name in ("means", "quats", "scales", "opacities", "features")
     }
-    targets = [torch.randn(1, 2, grid, grid, 3, dtype=torch.float64), torch.randn(1, 2, grid, grid, dtype=torch.float64)]
+    targets = [
+        torch.randn(1, 2, grid, grid, 3, dtype=torch.float64),
+        torch.randn(1, 2, grid, grid, dtype=torch.float64),
+    ]
 
     def loss(means, quats, scales, opacities, features):
-        out = render_gaussians(means, quats, scales, opacities, features, extrinsics.double(), intrinsics.double(), grid, grid)
+        out = render_gaussians(
+            means, quats, scales, opacities, features, extrinsics.double(), intrinsics.double(), grid, grid
+        )
         return (out.features * targets[0]).sum() + (out.depth * targets[1]).sum() + out.alpha.square().sum()
 
     value = loss(**params)
@@ -189,16 +241,39 @@ def test_renderer_gradients_reach_every_parameter_and_match_finite_differences()
             minus = loss(**bumped)
             numeric = (plus - minus) / (2 * eps)
             analytic = p.grad.view(-1)[index]
-            assert math.isclose(numeric.item(), analytic.item(), rel_tol=1e-4, abs_tol=1e-6), (name, index, numeric.item(), analytic.item())
+            assert math.isclose(numeric.item(), analytic.item(), rel_tol=1e-4, abs_tol=1e-6), (
+                name,
+                index,
+                numeric.item(),
+                analytic.item(),
+            )
 
 
 def test_renderer_checks_shapes():
     with pytest.raises(ValueError, match=r"quats must be \[1, 5, 4\]"):
-        render_gaussians(torch.zeros(1, 5, 3), torch.zeros(1, 5, 3), torch.ones(1, 5, 3), torch.ones(1, 5), torch.zeros(1, 5, 2),
-                         torch.zeros(1, 1, 3, 4), torch.zeros(1, 1, 3, 3), 4, 4)
+        render_gaussians(
+            torch.zeros(1, 5, 3),
+            torch.zeros(1, 5, 3),
+            torch.ones(1, 5, 3),
+            torch.ones(1, 5),
+            torch.zeros(1, 5, 2),
+            torch.zeros(1, 1, 3, 4),
+            torch.zeros(1, 1, 3, 3),
+            4,
+            4,
+        )
     with pytest.raises(ValueError, match=r"intrinsics must be \[1, 2, 3, 3\], got \[1, 1, 3, 3\]"):
-        render_gaussians(torch.zeros(1, 5, 3), torch.zeros(1, 5, 4), torch.ones(1, 5, 3), torch.ones(1, 5), torch.zeros(1, 5, 2),
-                         torch.zeros(1, 2, 3, 4), torch.zeros(1, 1, 3, 3), 4, 4)
+        render_gaussians(
+            torch.zeros(1, 5, 3),
+            torch.zeros(1, 5, 4),
+            torch.ones(1, 5, 3),
+            torch.ones(1, 5),
+            torch.zeros(1, 5, 2),
+            torch.zeros(1, 2, 3, 4),
+            torch.zeros(1, 1, 3, 3),
+            4,
+            4,
+        )
 
 
 def test_culling_far_gaussians_matches_the_dense_renderer(tabletop_views):

@@ -94,9 +94,17 @@ def test_the_tabletop_recorder_writes_a_new_dataset_or_nothing(tabletop_root, tm
 
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("keep me")
-    with pytest.raises(OutputRefused, match=r"--root=.*mine already exists and is not written by this package as a "
-                                            r"recorded dataset \(1 files: notes.txt\)"):
+    with pytest.raises(
+        OutputRefused,
+        match=r"--root=.*mine already exists and is not written by this package as a "
+        r"recorded dataset \(1 files: notes.txt\)",
+    ):
         record_tabletop_dataset(tmp_path / "mine", num_episodes=1, episode_length=1)
     assert sorted(p.name for p in tmp_path.rglob("*")) == ["mine", "notes.txt"]
     assert sorted(p.name for p in tabletop_root.iterdir()) == [
-        ".gaussianwam_output.json", "data", "images", "meta", "sim_channels"]
+        ".gaussianwam_output.json",
+        "data",
+        "images",
+        "meta",
+        "sim_channels",
+    ]

@@ -16,20 +16,30 @@ CAMERAS = ["observation.images.front", "observation.images.side"]
 
 def views(frames: int, offset: float) -> list:
     """``frames`` instants of two 4 x 5 cameras whose depth tells the frame apart."""
-    return [SimpleNamespace(
-        depth=np.full((2, 4, 5), offset + t, dtype=np.float32),
-        segmentation=np.full((2, 4, 5), t % 3, dtype=np.int32),
-        intrinsics=np.tile(np.eye(3, dtype=np.float32), (2, 1, 1)),
-        extrinsics=np.tile(np.eye(3, 4, dtype=np.float32), (2, 1, 1)),
-    ) for t in range(frames)]
+    return [
+        SimpleNamespace(
+            depth=np.full((2, 4, 5), offset + t, dtype=np.float32),
+            segmentation=np.full((2, 4, 5), t % 3, dtype=np.int32),
+            intrinsics=np.tile(np.eye(3, dtype=np.float32), (2, 1, 1)),
+            extrinsics=np.tile(np.eye(3, 4, dtype=np.float32), (2, 1, 1)),
+        )
+        for t in range(frames)
+    ]
 
 
 @pytest.fixture
 def three_episodes(tmp_path):
     first = 0
     for episode, frames in enumerate((3, 2, 4)):
-        write_sim_episode(tmp_path, episode, first, views(frames, 100.0 * episode), CAMERAS, image_flip="horizontal",
-                          geom_bodies=["world", "robot0_base", f"object_{episode}"])
+        write_sim_episode(
+            tmp_path,
+            episode,
+            first,
+            views(frames, 100.0 * episode),
+            CAMERAS,
+            image_flip="horizontal",
+            geom_bodies=["world", "robot0_base", f"object_{episode}"],
+        )
         first += frames
     return tmp_path
 
@@ -37,7 +47,9 @@ def three_episodes(tmp_path):
 def test_frames_of_any_episode_come_back_in_the_cameras_asked_for(three_episodes):
     channels = SimChannels(three_episodes)
     assert channels.cameras == CAMERAS and channels.image_flip == "horizontal"
-    batch = channels.batch([4, 0, 8], list(reversed(CAMERAS)))  # episode 1 frame 1, episode 0 frame 0, episode 2 frame 3
+    batch = channels.batch(
+        [4, 0, 8], list(reversed(CAMERAS))
+    )  # episode 1 frame 1, episode 0 frame 0, episode 2 frame 3
     assert batch["depth"].shape == (3, 2, 4, 5)
     assert batch["depth"][:, 0, 0, 0].tolist() == [101.0, 0.0, 203.0]
     assert batch["segmentation"][:, 1, 0, 0].tolist() == [1, 0, 0]
@@ -69,7 +81,9 @@ def test_an_unknown_image_flip_is_refused_before_anything_is_written(tmp_path):
 
 
 def test_reading_channels_and_the_pass_import_no_simulator():
-    code = ("import sys, lerobot_gaussianwam.sim_channels, lerobot_gaussianwam.teachers.sim, lerobot_gaussianwam.precompute; "
-            "print(sorted(m for m in ('mujoco', 'robosuite') if m in sys.modules))")
+    code = (
+        "import sys, lerobot_gaussianwam.sim_channels, lerobot_gaussianwam.teachers.sim, lerobot_gaussianwam.precompute; "
+        "print(sorted(m for m in ('mujoco', 'robosuite') if m in sys.modules))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"

@@ -8,6 +8,7 @@ from lerobot_gaussianwam.gaussian_field import cpu_splatting, renderer
 from lerobot_gaussianwam.gaussian_field.compositing import composite
 from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, RenderConfig, TeacherConfig
 from lerobot_gaussianwam.gaussian_field.gaussians import init_gaussian_field
+from lerobot_gaussianwam.gaussian_field.fitting import render_field
 from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
 from lerobot_gaussianwam.gaussian_field.renderer import (
     _pixel_basis,
@@ -149,10 +150,7 @@ def test_composite_sparse_names_a_wrong_shape():
 
 
 def render(field, obs, backend, **render_settings):
-    return render_gaussians(
-        field.means, field.quats, field.scales, field.opacities, field.features, obs.extrinsics, obs.intrinsics,
-        obs.grid_size, obs.grid_size, mask=field.mask, config=RenderConfig(backend=backend, **render_settings),
-    )
+    return render_field(field, obs, TeacherConfig(render=RenderConfig(backend=backend, **render_settings)))
 
 
 @pytest.fixture(scope="module")
@@ -208,15 +206,28 @@ def test_sparse_backend_gradients_match_the_dense_ones(tabletop_field, one_proje
     field, obs = tabletop_field
     grads = {}
     for backend in ("reference", "cpu"):
-        params = {name: getattr(field, name).double().clone().requires_grad_() for name in ("means", "quats", "scales", "opacities")}
+        params = {
+            name: getattr(field, name).double().clone().requires_grad_()
+            for name in ("means", "quats", "scales", "opacities")
+        }
         out = render_gaussians(
-            **params, features=field.features.double(), viewmats=obs.extrinsics.double(), intrinsics=obs.intrinsics.double(),
-            width=obs.grid_size, height=obs.grid_size, mask=field.mask, config=RenderConfig(backend=backend),
+            **params,
+            features=field.features.double(),
+            viewmats=obs.extrinsics.double(),
+            intrinsics=obs.intrinsics.double(),
+            width=obs.grid_size,
+            height=obs.grid_size,
+            mask=field.mask,
+            config=RenderConfig(backend=backend),
         )
         # Normalised maps on well-covered pixels: where the coverage is ~1e-4, the dropped
         # ~1e-7 is a 1e-3 change of the ratio, which the gradient of a ratio shows.
         covered = (out.alpha > 0.5).detach()
-        loss = ((out.features * obs.features.double()).sum(-1) * covered).sum() + (out.depth * covered).sum() + out.alpha.sum()
+        loss = (
+            ((out.features * obs.features.double()).sum(-1) * covered).sum()
+            + (out.depth * covered).sum()
+            + out.alpha.sum()
+        )
         grads[backend] = torch.autograd.grad(loss, list(params.values()))
     for name, s, d in zip(("means", "quats", "scales", "opacities"), grads["cpu"], grads["reference"]):
         torch.testing.assert_close(s, d, atol=1e-6 * d.abs().max().item(), rtol=0, msg=name)
@@ -283,12 +294,16 @@ def test_cpu_projection_gradcheck(tabletop_field):
 
 
 def test_render_settings_are_checked():
-    with pytest.raises(ConfigError, match="render.backend must be one of 'auto', 'reference', 'cpu', 'gsplat', got 'splat'"):
+    with pytest.raises(
+        ConfigError, match="render.backend must be one of 'auto', 'reference', 'cpu', 'gsplat', got 'splat'"
+    ):
         RenderConfig(backend="splat")
 
 
 def test_log_alpha_cut_is_checked():
-    with pytest.raises(ConfigError, match=r"^render.sparse_log_alpha_cut must be a finite number >= -80 and < 0, got -100.0$"):
+    with pytest.raises(
+        ConfigError, match=r"^render.sparse_log_alpha_cut must be a finite number >= -80 and < 0, got -100.0$"
+    ):
         RenderConfig(sparse_log_alpha_cut=-100.0)
 
 
@@ -296,15 +311,25 @@ def test_cpu_backend_refuses_tensors_off_the_cpu(tabletop_field):
     field, obs = tabletop_field
     on_meta = type(field)(**{name: getattr(field, name).to("meta") for name in vars(field)})
     meta_obs = type(obs)(**{name: getattr(obs, name).to("meta") for name in vars(obs)})
-    with pytest.raises(ValueError, match=r"^render.backend='sparse' runs on the CPU, the tensors are on meta: use render.backend=reference or gsplat there$"):
+    with pytest.raises(
+        ValueError,
+        match=r"^render.backend='sparse' runs on the CPU, the tensors are on meta: use render.backend=reference or gsplat there$",
+    ):
         render(on_meta, meta_obs, "sparse")
 
 
 @pytest.mark.parametrize(
     ("backend", "device", "resolved"),
-    [("auto", "cpu", "cpu"), ("auto", "cuda", "reference"), ("auto", "meta", "reference"), ("sparse", "cpu", "cpu"),
-     ("dense", "cpu", "reference"), ("dense", "cuda:1", "reference"), ("reference", "cpu", "reference"),
-     ("cpu", "cpu", "cpu")],
+    [
+        ("auto", "cpu", "cpu"),
+        ("auto", "cuda", "reference"),
+        ("auto", "meta", "reference"),
+        ("sparse", "cpu", "cpu"),
+        ("dense", "cpu", "reference"),
+        ("dense", "cuda:1", "reference"),
+        ("reference", "cpu", "reference"),
+        ("cpu", "cpu", "cpu"),
+    ],
 )
 def test_backends_resolve_to_the_kernels_that_run(backend, device, resolved):
     assert resolve_backend(backend, device) == resolved
@@ -323,7 +348,10 @@ def test_a_kernel_that_does_not_build_names_a_backend_that_renders_without_it(ta
 
     monkeypatch.setattr(cpp_extension, "load", no_compiler)
     monkeypatch.setattr(cpu_splatting, "_kernels", cpu_splatting._kernels.__wrapped__)  # build again, uncached
-    with pytest.raises(RuntimeError, match=r"did not build: c\+\+: command not found.*--teacher.fit.render.backend=reference in the pass"):
+    with pytest.raises(
+        RuntimeError,
+        match=r"did not build: c\+\+: command not found.*--teacher.fit.render.backend=reference in the pass",
+    ):
         render(field, obs, "cpu")
     rendered = render(field, obs, "reference")
     for name in ("features", "depth", "alpha"):

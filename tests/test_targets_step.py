@@ -13,7 +13,14 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 from lerobot.processor import DeviceProcessorStep, PolicyProcessorPipeline
 
-from lerobot_gaussianwam.cache import CacheError, CacheManifest, GaussianCache, save_manifest, shard_tensors, write_shard
+from lerobot_gaussianwam.cache import (
+    CacheError,
+    CacheManifest,
+    GaussianCache,
+    save_manifest,
+    shard_tensors,
+    write_shard,
+)
 from lerobot_gaussianwam.distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
 from lerobot_gaussianwam.distillation.export import export_plain_policy
 from lerobot_gaussianwam.distillation.processor import GaussianTargetsStep, insert_targets_step
@@ -31,18 +38,24 @@ def dataset_root(tmp_path_factory) -> Path:
     """A tabletop dataset with its cache where the policy looks by default: <root>/gaussian_cache."""
     root = tmp_path_factory.mktemp("data") / "tabletop"
     record_tabletop_dataset(root, num_episodes=2, episode_length=5)
-    run_precompute(PrecomputeConfig(
-        dataset=DatasetArgs(repo_id=REPO_ID, root=root), batch_size=5, shard_size=4,
-        policy=GaussianWamFastWamConfig(preset="tiny", device="cpu"),
-        teacher=TeacherArgs(fit=TeacherConfig(optim=FitOptimConfig(steps=3))),
-    ))
+    run_precompute(
+        PrecomputeConfig(
+            dataset=DatasetArgs(repo_id=REPO_ID, root=root),
+            batch_size=5,
+            shard_size=4,
+            policy=GaussianWamFastWamConfig(preset="tiny", device="cpu"),
+            teacher=TeacherArgs(fit=TeacherConfig(optim=FitOptimConfig(steps=3))),
+        )
+    )
     return root
 
 
 def first_batch(root: Path, batch_size: int = 3, action_steps: int | None = None) -> dict:
     delta = {"action": [i / 10 for i in range(action_steps)]} if action_steps else None
     dataset = LeRobotDataset(REPO_ID, root=root, delta_timestamps=delta)
-    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=True, generator=torch.Generator().manual_seed(0))
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=batch_size, shuffle=True, generator=torch.Generator().manual_seed(0)
+    )
     return next(iter(loader))
 
 
@@ -64,9 +77,13 @@ def test_lookup_returns_exactly_the_written_targets_across_many_shards(tmp_path)
         alpha=torch.rand(frames, *grid, generator=g).half().float(),
         valid=torch.rand(frames, *grid, generator=g) > 0.4,
     )
-    manifest = CacheManifest(fingerprint={"dataset": {}}, shard_size=shard_size, num_frames=frames,
-                             layout={"name": "toy", "frames": [[0], [1]], "view_tokens": [3, 4], "cameras": ["a", "b"]},
-                             feature_dim=8)
+    manifest = CacheManifest(
+        fingerprint={"dataset": {}},
+        shard_size=shard_size,
+        num_frames=frames,
+        layout={"name": "toy", "frames": [[0], [1]], "view_tokens": [3, 4], "cameras": ["a", "b"]},
+        feature_dim=8,
+    )
     save_manifest(tmp_path, manifest)
     for shard in range(manifest.num_shards):
         start, stop = manifest.shard_range(shard)
@@ -89,7 +106,9 @@ def test_the_training_preprocessor_joins_the_cached_targets_by_index(dataset_roo
     step = preprocessor.steps[steps.index(GaussianTargetsStep)]
     assert step.cache_dir == str((dataset_root / "gaussian_cache").resolve())
     assert step.dataset["repo_id"] == REPO_ID and step.layout["cameras"] == [
-        "observation.images.front", "observation.images.side"]
+        "observation.images.front",
+        "observation.images.side",
+    ]
     batch = first_batch(dataset_root)
     out = preprocessor(batch)
     cached = GaussianCache(dataset_root / "gaussian_cache").lookup(batch["index"])
@@ -118,7 +137,8 @@ def test_the_step_round_trips_through_a_saved_preprocessor_and_its_cache_path_ca
     moved = tmp_path / "elsewhere" / "gaussian_cache"
     shutil.copytree(dataset_root / "gaussian_cache", moved)
     overridden = PolicyProcessorPipeline.from_pretrained(
-        tmp_path / "saved", config_filename="policy_preprocessor.json",
+        tmp_path / "saved",
+        config_filename="policy_preprocessor.json",
         overrides={"gaussianwam_targets": {"cache_dir": str(moved)}},
     )
     step = next(s for s in overridden.steps if isinstance(s, GaussianTargetsStep))
@@ -132,8 +152,18 @@ def test_a_plain_lerobot_policy_gets_the_targets_in_its_batch(dataset_root):
     from lerobot.policies.act.configuration_act import ACTConfig
 
     meta = LeRobotDataset(REPO_ID, root=dataset_root).meta
-    config = ACTConfig(device="cpu", chunk_size=4, n_action_steps=4, dim_model=32, n_heads=2, dim_feedforward=64,
-                       n_encoder_layers=1, n_decoder_layers=1, use_vae=False, pretrained_backbone_weights=None)
+    config = ACTConfig(
+        device="cpu",
+        chunk_size=4,
+        n_action_steps=4,
+        dim_model=32,
+        n_heads=2,
+        dim_feedforward=64,
+        n_encoder_layers=1,
+        n_decoder_layers=1,
+        use_vae=False,
+        pretrained_backbone_weights=None,
+    )
     policy = make_policy(config, ds_meta=meta)
     preprocessor, _ = make_pre_post_processors(config, dataset_stats=meta.stats)
     insert_targets_step(preprocessor, GaussianTargetsStep(cache_dir=str(dataset_root / "gaussian_cache")))
@@ -165,9 +195,12 @@ def test_a_cache_that_does_not_fit_the_policy_or_the_dataset_is_refused(dataset_
         data["layout"]["cameras"] = data["layout"]["cameras"][::-1]
 
     swapped = _copy_with_manifest(cache, tmp_path / "swapped", swap_cameras)
-    with pytest.raises(CacheError, match=r"composed its views in the camera order \['observation.images.side', "
-                                         r"'observation.images.front'\], the policy tiles its cameras as "
-                                         r"\['observation.images.front', 'observation.images.side'\]"):
+    with pytest.raises(
+        CacheError,
+        match=r"composed its views in the camera order \['observation.images.side', "
+        r"'observation.images.front'\], the policy tiles its cameras as "
+        r"\['observation.images.front', 'observation.images.side'\]",
+    ):
         GaussianTargetsStep(**(config | {"cache_dir": str(swapped)})).open()
 
     def other_dataset(data):
@@ -192,8 +225,14 @@ def test_a_checkpoint_trained_from_a_cache_evaluates_and_exports_without_it(data
 
     data = tmp_path / "data"
     shutil.copytree(dataset_root, data)  # the cache inside is found by default and then taken away
-    result = lerobot_train(["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"], REPO_ID, data, tmp_path / "run",
-                           steps=2, cwd=tmp_path)
+    result = lerobot_train(
+        ["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"],
+        REPO_ID,
+        data,
+        tmp_path / "run",
+        steps=2,
+        cwd=tmp_path,
+    )
     assert "loss_sem:" in result.stdout + result.stderr
     checkpoint = tmp_path / "run" / "checkpoints" / "last" / "pretrained_model"
     shutil.rmtree(data / "gaussian_cache")
@@ -203,9 +242,12 @@ def test_a_checkpoint_trained_from_a_cache_evaluates_and_exports_without_it(data
     policy = GaussianWamFastWamPolicy.from_pretrained(checkpoint)
     preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=str(checkpoint))
     g = torch.Generator().manual_seed(0)
-    observation = {"observation.images.front": torch.rand(3, 224, 224, generator=g),
-                   "observation.images.side": torch.rand(3, 224, 224, generator=g),
-                   "observation.state": torch.randn(8, generator=g), "task": "push the red box"}
+    observation = {
+        "observation.images.front": torch.rand(3, 224, 224, generator=g),
+        "observation.images.side": torch.rand(3, 224, 224, generator=g),
+        "observation.state": torch.randn(8, generator=g),
+        "task": "push the red box",
+    }
     action = postprocessor(policy.select_action(preprocessor(observation)))
     assert action.shape == (1, 7) and torch.isfinite(action).all()
 
@@ -216,21 +258,37 @@ def test_a_checkpoint_trained_from_a_cache_evaluates_and_exports_without_it(data
     with tiny_wan_components():
         plain = FastWAMPolicy.from_pretrained(exported, strict=True)
     plain_pre, _ = make_pre_post_processors(PreTrainedConfig.from_pretrained(exported), pretrained_path=str(exported))
-    torch.testing.assert_close(plain.predict_action_chunk(plain_pre(observation)),
-                               policy.predict_action_chunk(preprocessor(observation)), rtol=0, atol=0)
+    torch.testing.assert_close(
+        plain.predict_action_chunk(plain_pre(observation)),
+        policy.predict_action_chunk(preprocessor(observation)),
+        rtol=0,
+        atol=0,
+    )
 
-    resumed = run_cli([str(BIN / "lerobot-train"), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true",
-                    "--steps=4"], cwd=tmp_path, check=False)
+    resumed = run_cli(
+        [str(BIN / "lerobot-train"), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true", "--steps=4"],
+        cwd=tmp_path,
+        check=False,
+    )
     assert resumed.returncode != 0
-    assert f"Gaussian cache {(data / 'gaussian_cache').resolve()} does not exist: training needs its targets" in resumed.stderr
+    assert (
+        f"Gaussian cache {(data / 'gaussian_cache').resolve()} does not exist: training needs its targets"
+        in resumed.stderr
+    )
 
 
 def test_the_direct_2d_baseline_reads_the_teachers_own_maps_through_the_step(dataset_root, tmp_path):
-    run_precompute(PrecomputeConfig(
-        dataset=DatasetArgs(repo_id=REPO_ID, root=dataset_root), batch_size=5, shard_size=4, output_dir=tmp_path / "direct",
-        policy=GaussianWamFastWamConfig(preset="tiny", device="cpu"), direct_2d=True,
-        teacher=TeacherArgs(fit=TeacherConfig(optim=FitOptimConfig(steps=3))),
-    ))
+    run_precompute(
+        PrecomputeConfig(
+            dataset=DatasetArgs(repo_id=REPO_ID, root=dataset_root),
+            batch_size=5,
+            shard_size=4,
+            output_dir=tmp_path / "direct",
+            policy=GaussianWamFastWamConfig(preset="tiny", device="cpu"),
+            direct_2d=True,
+            teacher=TeacherArgs(fit=TeacherConfig(optim=FitOptimConfig(steps=3))),
+        )
+    )
     preprocessor = training_preprocessor(dataset_root)
     position = next(i for i, s in enumerate(preprocessor.steps) if isinstance(s, GaussianTargetsStep))
     preprocessor.steps[position] = GaussianTargetsStep(cache_dir=str(tmp_path / "direct"), distill_mode="direct_2d")
@@ -250,10 +308,21 @@ def test_training_a_checkpoint_on_another_dataset_than_its_cache_is_refused(data
     training_preprocessor(dataset_root).save_pretrained(tmp_path / "checkpoint")
     same = LeRobotDataset(REPO_ID, root=dataset_root).meta
     check_checkpoint_step(tmp_path / "checkpoint", same)  # resuming on its own dataset
-    other = SimpleNamespace(repo_id="lerobot/libero_object_image", info={"codebase_version": "v3.0"}, total_frames=66984,
-                            total_episodes=454, fps=10, camera_keys=["observation.images.image", "observation.images.image2"],
-                            root=tmp_path, tasks=None, episodes=None)  # a dataset's metadata, without its files
-    with pytest.raises(CacheError, match=r"reads the Gaussian cache .* of dataset 'local/tabletop' \(10 frames\), not of "
-                                         r"'lerobot/libero_object_image' \(66984 frames\): to train on this dataset from "
-                                         r"its weights, export it"):
+    other = SimpleNamespace(
+        repo_id="lerobot/libero_object_image",
+        info={"codebase_version": "v3.0"},
+        total_frames=66984,
+        total_episodes=454,
+        fps=10,
+        camera_keys=["observation.images.image", "observation.images.image2"],
+        root=tmp_path,
+        tasks=None,
+        episodes=None,
+    )  # a dataset's metadata, without its files
+    with pytest.raises(
+        CacheError,
+        match=r"reads the Gaussian cache .* of dataset 'local/tabletop' \(10 frames\), not of "
+        r"'lerobot/libero_object_image' \(66984 frames\): to train on this dataset from "
+        r"its weights, export it",
+    ):
         check_checkpoint_step(tmp_path / "checkpoint", other)

@@ -13,8 +13,13 @@ from lerobot_gaussianwam.cache import GaussianCache
 
 REPO_ID = "local/robotwin_like"
 CAMERAS = {"head_camera": (0.0, -0.9, 1.1), "left_camera": (-0.7, -0.5, 0.9), "right_camera": (0.7, -0.5, 0.9)}
-POLICY_FLAGS = ["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--policy.image_size=[224,672]",
-                "--policy.proprio_dim=14", "--policy.action_dim=14"]
+POLICY_FLAGS = [
+    "--policy.type=gaussianwam_fastwam",
+    "--policy.preset=tiny",
+    "--policy.image_size=[224,672]",
+    "--policy.proprio_dim=14",
+    "--policy.action_dim=14",
+]
 
 
 def run(command: list[str], cwd: Path) -> str:
@@ -31,11 +36,14 @@ def record_three_camera_dataset(root: Path, episodes: int = 2, length: int = 6) 
     from lerobot_gaussianwam.sim_channels import write_sim_episode
 
     keys = [f"observation.images.{name}" for name in CAMERAS]
-    features = {key: {"dtype": "image", "shape": (240, 320, 3), "names": ["height", "width", "channels"]} for key in keys}
+    features = {
+        key: {"dtype": "image", "shape": (240, 320, 3), "names": ["height", "width", "channels"]} for key in keys
+    }
     features["observation.state"] = {"dtype": "float32", "shape": (14,), "names": None}
     features["action"] = {"dtype": "float32", "shape": (14,), "names": None}
-    dataset = LeRobotDataset.create(repo_id=REPO_ID, fps=25, root=root, robot_type="aloha-agilex", use_videos=False,
-                                    features=features)
+    dataset = LeRobotDataset.create(
+        repo_id=REPO_ID, fps=25, root=root, robot_type="aloha-agilex", use_videos=False, features=features
+    )
     for episode in range(episodes):
         model, data = make_tabletop(seed=episode, camera_positions=CAMERAS)
         rng = np.random.default_rng(episode)
@@ -46,8 +54,14 @@ def record_three_camera_dataset(root: Path, episodes: int = 2, length: int = 6) 
                 view = renderer.render(data, tuple(CAMERAS))
                 views.append(view)
                 action = (joints + rng.normal(0, 0.05, 14)).astype(np.float32)
-                dataset.add_frame({**{key: view.rgb[v] for v, key in enumerate(keys)}, "observation.state": joints,
-                                   "action": action, "task": "lift the red box"})
+                dataset.add_frame(
+                    {
+                        **{key: view.rgb[v] for v, key in enumerate(keys)},
+                        "observation.state": joints,
+                        "action": action,
+                        "task": "lift the red box",
+                    }
+                )
                 joints = action
                 for _ in range(5):
                     mujoco.mj_step(model, data)
@@ -60,15 +74,28 @@ def record_three_camera_dataset(root: Path, episodes: int = 2, length: int = 6) 
 def dataset_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("robotwin") / "data"
     record_three_camera_dataset(root)
-    run([str(BIN / "lerobot-gaussianwam-precompute"), f"--dataset.repo_id={REPO_ID}", f"--dataset.root={root}",
-         *POLICY_FLAGS, "--batch_size=6", "--teacher.fit.optim.steps=5"], cwd=root.parent)
+    run(
+        [
+            str(BIN / "lerobot-gaussianwam-precompute"),
+            f"--dataset.repo_id={REPO_ID}",
+            f"--dataset.root={root}",
+            *POLICY_FLAGS,
+            "--batch_size=6",
+            "--teacher.fit.optim.steps=5",
+        ],
+        cwd=root.parent,
+    )
     return root
 
 
 def test_the_pass_composes_three_views_side_by_side_in_sorted_camera_order(dataset_root):
     cache = GaussianCache(dataset_root / "gaussian_cache")
-    assert cache.manifest.layout == {"name": "fastwam", "frames": [[0, 1, 2]], "view_tokens": [7, 7],
-                                     "cameras": [f"observation.images.{n}" for n in sorted(CAMERAS)]}
+    assert cache.manifest.layout == {
+        "name": "fastwam",
+        "frames": [[0, 1, 2]],
+        "view_tokens": [7, 7],
+        "cameras": [f"observation.images.{n}" for n in sorted(CAMERAS)],
+    }
     targets = cache.lookup(torch.arange(12))
     assert targets["semantic"].shape == (12, 1, 7, 21, 64) and targets["valid"].shape == (12, 1, 7, 21)
     for view in range(3):
@@ -117,7 +144,8 @@ def test_three_camera_training_distills_and_exports_to_a_plain_fastwam(trained, 
         assert name in log, name
     config = json.loads((checkpoint / "config.json").read_text())
     assert config["image_size"] == [224, 672] and sorted(config["input_features"]) == sorted(
-        [f"observation.images.{n}" for n in CAMERAS] + ["observation.state"])
+        [f"observation.images.{n}" for n in CAMERAS] + ["observation.state"]
+    )
     exported = export_plain_policy(checkpoint, tmp_path / "plain")
     with tiny_wan_components():
         plain = FastWAMPolicy.from_pretrained(exported, strict=True)
@@ -132,9 +160,18 @@ def test_three_camera_training_distills_and_exports_to_a_plain_fastwam(trained, 
 
 def test_the_pass_from_the_checkpoint_gives_the_same_cache(dataset_root, trained, tmp_path):
     checkpoint, _ = trained
-    run([str(BIN / "lerobot-gaussianwam-precompute"), f"--dataset.repo_id={REPO_ID}", f"--dataset.root={dataset_root}",
-         f"--policy.path={checkpoint}", f"--output_dir={tmp_path / 'again'}", "--batch_size=6",
-         "--teacher.fit.optim.steps=5"], cwd=tmp_path)
+    run(
+        [
+            str(BIN / "lerobot-gaussianwam-precompute"),
+            f"--dataset.repo_id={REPO_ID}",
+            f"--dataset.root={dataset_root}",
+            f"--policy.path={checkpoint}",
+            f"--output_dir={tmp_path / 'again'}",
+            "--batch_size=6",
+            "--teacher.fit.optim.steps=5",
+        ],
+        cwd=tmp_path,
+    )
     first, again = dataset_root / "gaussian_cache", tmp_path / "again"
     assert sorted(p.name for p in again.glob("*.safetensors")) == sorted(p.name for p in first.glob("*.safetensors"))
     for shard in first.glob("*.safetensors"):

@@ -24,7 +24,11 @@ from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, TeacherCon
 def dataset_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("data") / "tabletop"
     record_tabletop_dataset(
-        root, num_episodes=2, episode_length=6, teacher_config=TeacherConfig(optim=FitOptimConfig(steps=10)), with_targets=True
+        root,
+        num_episodes=2,
+        episode_length=6,
+        teacher_config=TeacherConfig(optim=FitOptimConfig(steps=10)),
+        with_targets=True,
     )
     return root
 
@@ -34,8 +38,14 @@ def trained(dataset_root, tmp_path_factory) -> tuple[Path, str]:
     """Trained in bf16 autocast: FastWAM's config has no ``dtype``, so lerobot-train's mixed
     precision follows ``use_amp`` (bf16, torch's autocast type on a CPU)."""
     output = tmp_path_factory.mktemp("train") / "run"
-    result = lerobot_train(["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--policy.use_amp=true"],
-                           "local/tabletop", dataset_root, output, steps=4, cwd=dataset_root.parent)
+    result = lerobot_train(
+        ["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--policy.use_amp=true"],
+        "local/tabletop",
+        dataset_root,
+        output,
+        steps=4,
+        cwd=dataset_root.parent,
+    )
     return output, result.stdout + result.stderr
 
 
@@ -72,9 +82,20 @@ def test_inspect_pictures_sampled_frames_with_their_targets_as_training_sees_the
     from PIL import Image
 
     output = tmp_path / "inspect"
-    code, out = inspect_main(["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--policy.device=cpu",
-                              "--policy.push_to_hub=false", "--dataset.repo_id=local/tabletop",
-                              f"--dataset.root={dataset_root}", f"--output_dir={output}", "--samples=2", "--seed=3"], capsys)
+    code, out = inspect_main(
+        [
+            "--policy.type=gaussianwam_fastwam",
+            "--policy.preset=tiny",
+            "--policy.device=cpu",
+            "--policy.push_to_hub=false",
+            "--dataset.repo_id=local/tabletop",
+            f"--dataset.root={dataset_root}",
+            f"--output_dir={output}",
+            "--samples=2",
+            "--seed=3",
+        ],
+        capsys,
+    )
     assert code == 0
     summary = json.loads((output / "inspection.json").read_text())
     frames = summary["frames"]
@@ -95,8 +116,12 @@ def test_the_overlay_draws_the_direct_2d_maps_without_a_coverage_panel(tmp_path)
 
     layout = TokenLayout("two", ((0, 1),), (4, 4))
     g = torch.Generator().manual_seed(0)
-    targets = {"semantic": torch.randn(1, 1, 4, 8, 5, generator=g), "depth": torch.rand(1, 1, 4, 8, generator=g),
-               "alpha": torch.rand(1, 1, 4, 8, generator=g), "valid": torch.rand(1, 1, 4, 8, generator=g) > 0.3}
+    targets = {
+        "semantic": torch.randn(1, 1, 4, 8, 5, generator=g),
+        "depth": torch.rand(1, 1, 4, 8, generator=g),
+        "alpha": torch.rand(1, 1, 4, 8, generator=g),
+        "valid": torch.rand(1, 1, 4, 8, generator=g) > 0.3,
+    }
     maps = view_targets(targets, layout, 0)
     assert torch.equal(maps["depth"][1], targets["depth"][0, 0, :, 4:])  # view 1: the right half of the frame
     images = torch.zeros(2, 32, 32, 3, dtype=torch.uint8).numpy()
@@ -109,20 +134,40 @@ def test_the_overlay_draws_the_direct_2d_maps_without_a_coverage_panel(tmp_path)
 
 
 def test_inspect_refuses_a_policy_without_targets_before_reading_the_dataset(tmp_path, capsys):
-    code, err = inspect_main(["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--policy.lambda_g=0",
-                              "--policy.push_to_hub=false", "--dataset.repo_id=local/none",
-                              f"--dataset.root={tmp_path / 'none'}", f"--output_dir={tmp_path / 'inspect'}"], capsys)
+    code, err = inspect_main(
+        [
+            "--policy.type=gaussianwam_fastwam",
+            "--policy.preset=tiny",
+            "--policy.lambda_g=0",
+            "--policy.push_to_hub=false",
+            "--dataset.repo_id=local/none",
+            f"--dataset.root={tmp_path / 'none'}",
+            f"--output_dir={tmp_path / 'inspect'}",
+        ],
+        capsys,
+    )
     assert code == 2
-    assert err.strip() == ("lerobot-gaussianwam-inspect: distillation is off for this policy (every distillation loss is "
-                           "switched off or lambda_g is 0): there are no targets to picture")
+    assert err.strip() == (
+        "lerobot-gaussianwam-inspect: distillation is off for this policy (every distillation loss is "
+        "switched off or lambda_g is 0): there are no targets to picture"
+    )
     assert not (tmp_path / "inspect").exists() and not (tmp_path / "none").exists()
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "notes.txt").write_text("keep")
-    code, err = inspect_main(["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--dataset.repo_id=local/none",
-                              f"--dataset.root={tmp_path / 'none'}", f"--output_dir={mine}"], capsys)
-    assert code == 2 and err.startswith(f"lerobot-gaussianwam-inspect: --output_dir={mine} already exists and is not "
-                                        "written by this package")
+    code, err = inspect_main(
+        [
+            "--policy.type=gaussianwam_fastwam",
+            "--policy.preset=tiny",
+            "--dataset.repo_id=local/none",
+            f"--dataset.root={tmp_path / 'none'}",
+            f"--output_dir={mine}",
+        ],
+        capsys,
+    )
+    assert code == 2 and err.startswith(
+        f"lerobot-gaussianwam-inspect: --output_dir={mine} already exists and is not written by this package"
+    )
     assert (mine / "notes.txt").read_text() == "keep" and not (tmp_path / "none").exists()  # refused before any work
 
 
@@ -144,7 +189,9 @@ def test_lerobot_train_logs_the_distillation_losses_and_saves_a_checkpoint(train
 def test_resume_continues_from_the_checkpoint(trained, dataset_root):
     output, _ = trained
     config = output / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-    result = run_cli([str(BIN / "lerobot-train"), f"--config_path={config}", "--resume=true", "--steps=6"], cwd=dataset_root.parent)
+    result = run_cli(
+        [str(BIN / "lerobot-train"), f"--config_path={config}", "--resume=true", "--steps=6"], cwd=dataset_root.parent
+    )
     log = result.stdout + result.stderr
     assert "step:5 " in log and "step:6 " in log and "step:1 " not in log
 
@@ -155,12 +202,20 @@ def trained_on_two_processes(dataset_root, tmp_path_factory) -> tuple[Path, str,
     and 3, then a resume from step 2 to 3 (it writes step 3 again)."""
     output = tmp_path_factory.mktemp("ddp") / "run"
     flags = ["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny", "--policy.use_alpha_loss=false"]
-    whole = lerobot_train(flags, "local/tabletop", dataset_root, output, steps=3, cwd=dataset_root.parent, processes=2,
-                          save_freq=2)
+    whole = lerobot_train(
+        flags, "local/tabletop", dataset_root, output, steps=3, cwd=dataset_root.parent, processes=2, save_freq=2
+    )
     step_2 = output / "checkpoints" / "000002" / "pretrained_model"
     shutil.copytree(output / "checkpoints" / "000003", output.parent / "uninterrupted_000003")
-    resumed = run_cli([*on_processes(2), str(BIN / "lerobot-train"), f"--config_path={step_2 / 'train_config.json'}",
-                       "--resume=true"], cwd=dataset_root.parent)
+    resumed = run_cli(
+        [
+            *on_processes(2),
+            str(BIN / "lerobot-train"),
+            f"--config_path={step_2 / 'train_config.json'}",
+            "--resume=true",
+        ],
+        cwd=dataset_root.parent,
+    )
     return output, whole.stdout + whole.stderr, resumed.stdout + resumed.stderr
 
 
@@ -175,8 +230,10 @@ def test_two_processes_train_with_a_switched_off_term_save_and_resume(trained_on
     output, whole, resumed = trained_on_two_processes
     assert "Effective batch size: 2 x 2 = 4" in whole
     assert "step:3 smpl:12 " in whole and "step:3 smpl:12 " in resumed and "step:1 " not in resumed
-    weights = {2: load_file(output / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors"),
-               3: load_file(output.parent / "uninterrupted_000003" / "pretrained_model" / "model.safetensors")}
+    weights = {
+        2: load_file(output / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors"),
+        3: load_file(output.parent / "uninterrupted_000003" / "pretrained_model" / "model.safetensors"),
+    }
     alpha = [key for key in weights[2] if key.startswith("distill_heads.alpha.")]
     semantic = [key for key in weights[2] if key.startswith("distill_heads.semantic.")]
     assert alpha and semantic
@@ -238,10 +295,14 @@ def test_export_replaces_only_an_earlier_export_and_refuses_anything_else_untouc
         main([f"--policy.path={checkpoint}", f"--output_dir={trained[0]}"])
     assert exit_info.value.code == 2 and capsys.readouterr().err.startswith(
         f"lerobot-gaussianwam-export: --output_dir={trained[0]} already exists and is not written by this package as "
-        "a plain policy export (")
+        "a plain policy export ("
+    )
     for output, message in (
-        (mine, f"--output_dir={mine} already exists and is not written by this package as a plain policy export "
-               "(1 files: notes.txt); pass a new directory, or remove it yourself"),
+        (
+            mine,
+            f"--output_dir={mine} already exists and is not written by this package as a plain policy export "
+            "(1 files: notes.txt); pass a new directory, or remove it yourself",
+        ),
         (tmp_path / "file", f"--output_dir={tmp_path / 'file'} is a file, not a directory: pass a new directory"),
         (Path("."), "--output_dir=. already exists and is not written by this package as a plain policy export"),
     ):

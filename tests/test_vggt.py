@@ -63,10 +63,13 @@ def test_rope_scores_depend_only_on_relative_position():
 
 def test_pose_encoding_decodes_to_opencv_cameras():
     angle = math.pi / 2  # 90 degrees about the camera z axis, quaternion (x, y, z, w)
-    encoding = torch.tensor([[0.1, -0.2, 0.3, 0.0, 0.0, math.sin(angle / 2), math.cos(angle / 2),
-                              2 * math.atan(0.5), 2 * math.atan(1.0)]])
+    encoding = torch.tensor(
+        [[0.1, -0.2, 0.3, 0.0, 0.0, math.sin(angle / 2), math.cos(angle / 2), 2 * math.atan(0.5), 2 * math.atan(1.0)]]
+    )
     extrinsics, intrinsics = pose_encoding_to_cameras(encoding, (100, 200))
-    torch.testing.assert_close(extrinsics[0, :, :3], torch.tensor([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]), atol=1e-6, rtol=0)
+    torch.testing.assert_close(
+        extrinsics[0, :, :3], torch.tensor([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]), atol=1e-6, rtol=0
+    )
     torch.testing.assert_close(extrinsics[0, :, 3], torch.tensor([0.1, -0.2, 0.3]))
     # tan(fov_h / 2) = 0.5 -> fy = 50 / 0.5; tan(fov_w / 2) = 1 -> fx = 100
     torch.testing.assert_close(intrinsics[0], torch.tensor([[100.0, 0, 100], [0, 100, 50], [0, 0, 1]]))
@@ -75,7 +78,9 @@ def test_pose_encoding_decodes_to_opencv_cameras():
     torch.testing.assert_close(rotation @ rotation.T, torch.eye(3), atol=1e-6, rtol=0)
 
 
-@pytest.mark.parametrize(("size", "expected"), [((224, 224), (56, 56, 0)), ((96, 128), (42, 56, 0)), ((128, 64), (112, 56, 28))])
+@pytest.mark.parametrize(
+    ("size", "expected"), [((224, 224), (56, 56, 0)), ((96, 128), (42, 56, 0)), ((128, 64), (112, 56, 28))]
+)
 def test_preprocess_size_follows_the_crop_mode(size, expected):
     assert preprocess_size(*size, img_size=56, patch_size=14) == expected
 
@@ -119,7 +124,9 @@ def test_teacher_drives_the_gaussian_teacher(tiny_dir, config):
     from lerobot_gaussianwam.gaussian_field.config import GeometryMaskConfig
     from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
 
-    geometry = VGGTGeometryTeacher(str(tiny_dir)).predict(torch.rand(1, 2, 3, 112, 112, generator=torch.Generator().manual_seed(3)))
+    geometry = VGGTGeometryTeacher(str(tiny_dir)).predict(
+        torch.rand(1, 2, 3, 112, 112, generator=torch.Generator().manual_seed(3))
+    )
     config.geometry = GeometryMaskConfig(mode="quantile", quantile=0.2)
     config.optim.steps = 3
     features = torch.randn(1, 2, config.feature_dim, 14, 14)
@@ -132,7 +139,11 @@ def test_teacher_drives_the_gaussian_teacher(tiny_dir, config):
 def test_loading_refuses_a_checkpoint_of_another_model(tiny_dir, tmp_path):
     state = load_vggt(str(tiny_dir)).state_dict()
     # a weights-only model.pt with the published extra heads loads; the extras are skipped
-    full = {**{f"module.{k}": v for k, v in state.items()}, "track_head.tracker.x": torch.zeros(1), "point_head.norm.weight": torch.ones(2)}
+    full = {
+        **{f"module.{k}": v for k, v in state.items()},
+        "track_head.tracker.x": torch.zeros(1),
+        "point_head.norm.weight": torch.ones(2),
+    }
     (tmp_path / "ok").mkdir()
     torch.save(full, tmp_path / "ok" / "model.pt")
     (tmp_path / "ok" / "config.json").write_text((tiny_dir / "config.json").read_text())
@@ -158,20 +169,29 @@ def test_backbone_matches_transformers_dinov2_with_registers():
 
     config = tiny_vggt_config()
     torch.manual_seed(0)
-    reference = Dinov2WithRegistersModel(Dinov2WithRegistersConfig(
-        hidden_size=config.embed_dim, num_hidden_layers=config.backbone_depth, num_attention_heads=config.backbone_num_heads,
-        image_size=config.img_size, patch_size=config.patch_size, num_register_tokens=config.num_register_tokens,
-        layerscale_value=0.5,
-    )).eval()
+    reference = Dinov2WithRegistersModel(
+        Dinov2WithRegistersConfig(
+            hidden_size=config.embed_dim,
+            num_hidden_layers=config.backbone_depth,
+            num_attention_heads=config.backbone_num_heads,
+            image_size=config.img_size,
+            patch_size=config.patch_size,
+            num_register_tokens=config.num_register_tokens,
+            layerscale_value=0.5,
+        )
+    ).eval()
     for p in reference.parameters():  # non-trivial values everywhere, including the zero-initialised tokens
         torch.nn.init.normal_(p, std=0.2) if p.ndim > 1 else torch.nn.init.uniform_(p, 0.5, 1.5)
     ref = reference.state_dict()
     ours = {
-        "cls_token": ref["embeddings.cls_token"], "pos_embed": ref["embeddings.position_embeddings"],
-        "register_tokens": ref["embeddings.register_tokens"], "mask_token": ref["embeddings.mask_token"],
+        "cls_token": ref["embeddings.cls_token"],
+        "pos_embed": ref["embeddings.position_embeddings"],
+        "register_tokens": ref["embeddings.register_tokens"],
+        "mask_token": ref["embeddings.mask_token"],
         "patch_embed.proj.weight": ref["embeddings.patch_embeddings.projection.weight"],
         "patch_embed.proj.bias": ref["embeddings.patch_embeddings.projection.bias"],
-        "norm.weight": ref["layernorm.weight"], "norm.bias": ref["layernorm.bias"],
+        "norm.weight": ref["layernorm.weight"],
+        "norm.bias": ref["layernorm.bias"],
     }
     for i in range(config.backbone_depth):
         r, o = f"encoder.layer.{i}.", f"blocks.{i}."
@@ -179,16 +199,29 @@ def test_backbone_matches_transformers_dinov2_with_registers():
         ours |= {
             o + "attn.qkv.weight": torch.cat([ref[attention + n + ".weight"] for n in ("query", "key", "value")]),
             o + "attn.qkv.bias": torch.cat([ref[attention + n + ".bias"] for n in ("query", "key", "value")]),
-            o + "attn.proj.weight": ref[r + "attention.output.dense.weight"], o + "attn.proj.bias": ref[r + "attention.output.dense.bias"],
-            o + "ls1.gamma": ref[r + "layer_scale1.lambda1"], o + "ls2.gamma": ref[r + "layer_scale2.lambda1"],
-        } | {o + n: ref[r + n] for n in ("norm1.weight", "norm1.bias", "norm2.weight", "norm2.bias",
-                                          "mlp.fc1.weight", "mlp.fc1.bias", "mlp.fc2.weight", "mlp.fc2.bias")}
+            o + "attn.proj.weight": ref[r + "attention.output.dense.weight"],
+            o + "attn.proj.bias": ref[r + "attention.output.dense.bias"],
+            o + "ls1.gamma": ref[r + "layer_scale1.lambda1"],
+            o + "ls2.gamma": ref[r + "layer_scale2.lambda1"],
+        } | {
+            o + n: ref[r + n]
+            for n in (
+                "norm1.weight",
+                "norm1.bias",
+                "norm2.weight",
+                "norm2.bias",
+                "mlp.fc1.weight",
+                "mlp.fc1.bias",
+                "mlp.fc2.weight",
+                "mlp.fc2.bias",
+            )
+        }
     backbone = DinoBackbone(config).eval()
     backbone.load_state_dict(ours)
     for height, width in ((56, 56), (42, 70)):
         images = torch.randn(2, 3, height, width)
         with torch.no_grad():
-            expected = reference(pixel_values=images).last_hidden_state[:, 1 + config.num_register_tokens:]
+            expected = reference(pixel_values=images).last_hidden_state[:, 1 + config.num_register_tokens :]
             torch.testing.assert_close(backbone(images), expected, atol=2e-5, rtol=1e-4)
 
 

@@ -170,14 +170,19 @@ def checkpoints_note(checkpoints: dict[str, dict | None]) -> str:
         if record is None:
             lines.append(f"- {method}: checkpoint not recorded\n")
         else:
-            lines.append(f"- {method}: `{record['checkpoint']}` (files {record['checkpoint_digest'][:12]}, "
-                         f"seed {record['seed']})\n")
+            lines.append(
+                f"- {method}: `{record['checkpoint']}` (files {record['checkpoint_digest'][:12]}, "
+                f"seed {record['seed']})\n"
+            )
     return "".join(lines)
 
 
-def write_tables(output_dir: str | Path, rows: dict[str, dict[str, float | None]],
-                 sources: dict[str, dict[str, int]] | None = None,
-                 checkpoints: dict[str, dict | None] | None = None) -> None:
+def write_tables(
+    output_dir: str | Path,
+    rows: dict[str, dict[str, float | None]],
+    sources: dict[str, dict[str, int]] | None = None,
+    checkpoints: dict[str, dict | None] | None = None,
+) -> None:
     """table.md (with the sources and the rows' checkpoints under it), table.json and
     bars.png of the given rows, and sources.json when ``sources`` is given, each written atomically."""
     output_dir = Path(output_dir)

@@ -78,7 +78,9 @@ class BenchmarkConfig:
         if unknown:
             raise ValueError(f"unknown dimensions {unknown}; choose from {list(DIMENSIONS)}")
         if any(not 1 <= level <= MAX_LEVEL for level in self.levels):
-            raise ValueError(f"perturbation levels are 1..{MAX_LEVEL}, got {self.levels} (level 0 is the clean dimension)")
+            raise ValueError(
+                f"perturbation levels are 1..{MAX_LEVEL}, got {self.levels} (level 0 is the clean dimension)"
+            )
         if self.official_task_ids is not None and not self.official_tasks:
             raise ValueError("--official_task_ids picks among LIBERO-Plus's official tasks: add --official_tasks=true")
 
@@ -90,8 +92,12 @@ class BenchmarkConfig:
         return list(self.levels)
 
     def cells(self) -> list[tuple[str, str, int | None]]:
-        return [(suite, dimension, level) for suite in self.suites for dimension in self.dimensions
-                for level in self.levels_of(dimension)]
+        return [
+            (suite, dimension, level)
+            for suite in self.suites
+            for dimension in self.dimensions
+            for level in self.levels_of(dimension)
+        ]
 
 
 def env_config(config: BenchmarkConfig, suite: str, dimension: str, level: int | None):
@@ -99,14 +105,23 @@ def env_config(config: BenchmarkConfig, suite: str, dimension: str, level: int |
 
     from ..envs.configs import LiberoPerturbedEnv, LiberoPlusOfficialEnv
 
-    common = dict(task=suite, episode_length=config.episode_length,
-                  observation_height=config.observation_size, observation_width=config.observation_size)
+    common = dict(
+        task=suite,
+        episode_length=config.episode_length,
+        observation_height=config.observation_size,
+        observation_width=config.observation_size,
+    )
     if level is None:
         return LiberoPlusOfficialEnv(**common, task_ids=config.official_task_ids, perturbation=dimension)
     if dimension == "clean":
         return LiberoEnv(**common, task_ids=config.task_ids)
-    return LiberoPerturbedEnv(**common, task_ids=config.task_ids, perturbation=dimension, level=level,
-                              perturbation_seed=config.perturbation_seed)
+    return LiberoPerturbedEnv(
+        **common,
+        task_ids=config.task_ids,
+        perturbation=dimension,
+        level=level,
+        perturbation_seed=config.perturbation_seed,
+    )
 
 
 class PolicyRunner:
@@ -121,7 +136,8 @@ class PolicyRunner:
         self.policy_cfg.device = device
         self.policy = make_policy(cfg=self.policy_cfg, env_cfg=env_cfg).eval()
         self.preprocessor, self.postprocessor = make_pre_post_processors(
-            policy_cfg=self.policy_cfg, pretrained_path=str(path),
+            policy_cfg=self.policy_cfg,
+            pretrained_path=str(path),
             preprocessor_overrides={"device_processor": {"device": device}},
         )
 
@@ -131,8 +147,16 @@ class PolicyRunner:
 
         env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=self.policy_cfg)
         with torch.no_grad():
-            info = eval_policy(env, self.policy, env_pre, env_post, self.preprocessor, self.postprocessor,
-                               n_episodes=1, start_seed=seed)
+            info = eval_policy(
+                env,
+                self.policy,
+                env_pre,
+                env_post,
+                self.preprocessor,
+                self.postprocessor,
+                n_episodes=1,
+                start_seed=seed,
+            )
         return bool(info["per_episode"][0]["success"])
 
 
@@ -174,9 +198,15 @@ def run_record(config: BenchmarkConfig) -> dict:
     path = Path(config.policy_path).resolve()
     if not (path / "config.json").is_file():
         raise ValueError(f"--policy_path={config.policy_path} is not a policy checkpoint (it has no config.json)")
-    return {"checkpoint": str(path), "checkpoint_digest": checkpoint_digest(path), "seed": config.seed,
-            "perturbation_seed": config.perturbation_seed, "episode_length": config.episode_length,
-            "observation_size": config.observation_size, "method": config.method}
+    return {
+        "checkpoint": str(path),
+        "checkpoint_digest": checkpoint_digest(path),
+        "seed": config.seed,
+        "perturbation_seed": config.perturbation_seed,
+        "episode_length": config.episode_length,
+        "observation_size": config.observation_size,
+        "method": config.method,
+    }
 
 
 def claim_output(output_dir: Path, record: dict) -> None:
@@ -187,11 +217,15 @@ def claim_output(output_dir: Path, record: dict) -> None:
         differing = [key for key in RUN_IDENTITY if saved.get(key) != record[key]]
         if differing:
             details = ", ".join(f"{key} {saved.get(key)!r} there, {record[key]!r} now" for key in differing)
-            raise ValueError(f"--output_dir={output_dir} holds the episodes of another run (of {saved.get('checkpoint')}: "
-                             f"{details}); pass a new --output_dir")
+            raise ValueError(
+                f"--output_dir={output_dir} holds the episodes of another run (of {saved.get('checkpoint')}: "
+                f"{details}); pass a new --output_dir"
+            )
     elif log.is_file() and log.stat().st_size:
-        raise ValueError(f"--output_dir={output_dir} holds an episode log without {RUN_RECORD}, so whose episodes "
-                         "they are is unknown; pass a new --output_dir")
+        raise ValueError(
+            f"--output_dir={output_dir} holds an episode log without {RUN_RECORD}, so whose episodes "
+            "they are is unknown; pass a new --output_dir"
+        )
     atomic_write_bytes(path, json.dumps(record, indent=1).encode())
 
 
@@ -205,8 +239,11 @@ def run_benchmark(config: BenchmarkConfig, runner: PolicyRunner | None = None) -
     done = log.done()
     ran = 0
     for suite, dimension, level in config.cells():
-        wanted = {(suite, dimension, level, task, k) for task in task_ids(config, suite, dimension, level)
-                  for k in range(config.n_episodes)}
+        wanted = {
+            (suite, dimension, level, task, k)
+            for task in task_ids(config, suite, dimension, level)
+            for k in range(config.n_episodes)
+        }
         if wanted <= done:
             continue  # the whole cell is logged: do not even build its env
         env_cfg = env_config(config, suite, dimension, level)
@@ -220,11 +257,19 @@ def run_benchmark(config: BenchmarkConfig, runner: PolicyRunner | None = None) -
                 for k in todo:
                     position_episode(env, k)
                     success = runner.episode(env, env_cfg, config.seed + k)
-                    log.append(EpisodeResult(suite, dimension, level, task, k, success,
-                                             task_name=env.envs[0].unwrapped.task))
+                    log.append(
+                        EpisodeResult(suite, dimension, level, task, k, success, task_name=env.envs[0].unwrapped.task)
+                    )
                     ran += 1
-                    logging.info("%s %s level %s task %d episode %d: %s", suite, dimension,
-                                 "official" if level is None else level, task, k, "success" if success else "failure")
+                    logging.info(
+                        "%s %s level %s task %d episode %d: %s",
+                        suite,
+                        dimension,
+                        "official" if level is None else level,
+                        task,
+                        k,
+                        "success" if success else "failure",
+                    )
         finally:
             for env in (envs or {}).values():
                 env.close()

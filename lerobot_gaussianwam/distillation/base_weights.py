@@ -49,5 +49,7 @@ def load_matching_weights(module: nn.Module, weights: Path) -> list[str]:
     module.load_state_dict(matching, strict=False)
     skipped = sorted(set(state) - set(matching))
     if skipped:
-        logging.warning("base weights %s: %d tensors of another name or shape left out: %s", weights, len(skipped), skipped)
+        logging.warning(
+            "base weights %s: %d tensors of another name or shape left out: %s", weights, len(skipped), skipped
+        )
     return skipped

@@ -132,7 +132,9 @@ class DistillationConfig:
         check_number("head_hidden_dim", self.head_hidden_dim, low=0, integer=True)
         layers = self.num_distill_layers
         if self.distill_layer is not None and not 1 <= self.distill_layer <= layers:
-            raise ValueError(f"distill_layer must be in 1..{layers} (the {self.distill_site}s), got {self.distill_layer}")
+            raise ValueError(
+                f"distill_layer must be in 1..{layers} (the {self.distill_site}s), got {self.distill_layer}"
+            )
         if self.distillation_enabled:
             self.token_layout  # noqa: B018  (builds the layout: an image size that does not split is refused here)
 

@@ -35,7 +35,9 @@ def summed_over_processes(values: Tensor) -> Tensor:  # [N] -> [N], detached
     return summed
 
 
-def global_masked_means(sums: dict[str, Tensor], count: Tensor, cells: int) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+def global_masked_means(
+    sums: dict[str, Tensor], count: Tensor, cells: int
+) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
     """Masked means over the global batch from this process's ``sums`` over its valid cells,
     its valid ``count`` and its number of ``cells``.
 

@@ -22,12 +22,15 @@ def check_dataset_image_transforms(image_transforms: Any | None) -> None:
     draws any transform that is not photometric."""
     if image_transforms is None or not image_transforms.enable:
         return
-    moving = [f"{name} ({transform.type})" for name, transform in image_transforms.tfs.items()
-              if transform.weight > 0 and transform.type not in PHOTOMETRIC_TRANSFORMS]
+    moving = [
+        f"{name} ({transform.type})"
+        for name, transform in image_transforms.tfs.items()
+        if transform.weight > 0 and transform.type not in PHOTOMETRIC_TRANSFORMS
+    ]
     if moving:
         raise ConfigError(
             f"--dataset.image_transforms would move the images inside the dataset, where their Gaussian targets "
             f"cannot follow: {', '.join(moving)}. Keep only {' and '.join(PHOTOMETRIC_TRANSFORMS)} (they leave every "
-            "pixel in place), e.g. --dataset.image_transforms.tfs='{\"brightness\": {\"type\": \"ColorJitter\", "
-            "\"kwargs\": {\"brightness\": [0.8, 1.2]}}}', or switch distillation off"
+            'pixel in place), e.g. --dataset.image_transforms.tfs=\'{"brightness": {"type": "ColorJitter", '
+            '"kwargs": {"brightness": [0.8, 1.2]}}}\', or switch distillation off'
         )

@@ -45,7 +45,9 @@ def gaussianwam_policy_types() -> list[str]:
     import lerobot_gaussianwam  # noqa: F401  (registers the plugin's policy types)
     from lerobot.configs import PreTrainedConfig
 
-    return sorted(name for name, cls in PreTrainedConfig.get_known_choices().items() if issubclass(cls, DistillationConfig))
+    return sorted(
+        name for name, cls in PreTrainedConfig.get_known_choices().items() if issubclass(cls, DistillationConfig)
+    )
 
 
 def _read_config(checkpoint: Path) -> DistillationConfig:
@@ -57,7 +59,9 @@ def _read_config(checkpoint: Path) -> DistillationConfig:
     policy_type = json.loads(config_file.read_text()).get("type")
     known = gaussianwam_policy_types()
     if policy_type not in known:
-        raise ValueError(f"{checkpoint} is a {policy_type!r} checkpoint, not a {' or '.join(known)} one: nothing to export")
+        raise ValueError(
+            f"{checkpoint} is a {policy_type!r} checkpoint, not a {' or '.join(known)} one: nothing to export"
+        )
     return PreTrainedConfig.from_pretrained(checkpoint)
 
 
@@ -93,8 +97,7 @@ def _exported_card(checkpoint: Path, config: DistillationConfig, plain_type: str
         f"# {config.base_name} (trained with GaussianWAM)\n\n"
         f"Inference-only export of the `{config.type}` checkpoint `{checkpoint}`: a plain "
         f"`{plain_type}` policy (no distillation heads, no targets step in the preprocessor). "
-        "Load it with plain lerobot (`lerobot-eval --policy.path=...`)."
-        + (f"\n\n{note}\n" if note else "\n")
+        "Load it with plain lerobot (`lerobot-eval --policy.path=...`)." + (f"\n\n{note}\n" if note else "\n")
     )
 
 

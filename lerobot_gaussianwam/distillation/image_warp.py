@@ -105,8 +105,10 @@ def warp_targets(
     batch = targets["valid"].shape[0]
     for stage in stages:
         if stage.shape != (batch, layout.num_views, 2, 3):
-            raise ValueError(f"image warps have shape {list(stage.shape)}, expected {[batch, layout.num_views, 2, 3]} "
-                             f"(one per sample and view of layout {layout.name!r})")
+            raise ValueError(
+                f"image warps have shape {list(stage.shape)}, expected {[batch, layout.num_views, 2, 3]} "
+                f"(one per sample and view of layout {layout.name!r})"
+            )
     names = [name for name in ("semantic", "depth", "alpha") if name in targets]
     out = {name: torch.zeros_like(targets[name], dtype=torch.float32) for name in names}
     out["valid"] = torch.zeros_like(targets["valid"], dtype=torch.bool)
@@ -121,7 +123,8 @@ def warp_targets(
             part = values[:, start : start + count]
             part = part.permute(0, 2, 3, 1) if name == "semantic" else part[:, 0]
             out[name][:, frame, :, columns] = torch.where(
-                moved_valid[..., None] if name == "semantic" else moved_valid, part, 0.0)
+                moved_valid[..., None] if name == "semantic" else moved_valid, part, 0.0
+            )
             start += count
         out["valid"][:, frame, :, columns] = moved_valid
     return out

@@ -37,7 +37,9 @@ class GaussianDistillationPolicy:
 
     config: DistillationConfig
 
-    def __init__(self, config: DistillationConfig, dataset_stats: dict[str, dict[str, Tensor]] | None = None, **kwargs: Any):
+    def __init__(
+        self, config: DistillationConfig, dataset_stats: dict[str, dict[str, Tensor]] | None = None, **kwargs: Any
+    ):
         if config.distillation_enabled:  # before the base is built: a refused run wastes no time
             check_dataset_image_transforms(training_image_transforms())
         super().__init__(config, dataset_stats, **kwargs)
@@ -128,7 +130,9 @@ class GaussianDistillationPolicy:
         finally:
             handle.remove()
         if "tokens" not in captured:
-            raise RuntimeError(f"{config.distill_site} {config.distill_layer_index + 1} did not run in the training forward")
+            raise RuntimeError(
+                f"{config.distill_site} {config.distill_layer_index + 1} did not run in the training forward"
+            )
         predictions = self.distill_heads(self.current_observation_tokens(captured["tokens"]))
         gaussian_loss, terms = distillation_losses(predictions, targets, config.distillation_weights)
         metrics = dict(metrics)

@@ -100,7 +100,8 @@ class GaussianTargetsStep(ProcessorStep):
         targets = self.open().lookup(index, direct=self.distill_mode == "direct_2d")
         transition = dict(transition)
         transition[TransitionKey.OBSERVATION] = {
-            **observation, **{keys[name]: value.to(index.device) for name, value in targets.items()}
+            **observation,
+            **{keys[name]: value.to(index.device) for name, value in targets.items()},
         }
         return transition
 
@@ -122,14 +123,18 @@ class GaussianTargetsStep(ProcessorStep):
 
 def _refuse_file(root: Path, what: str) -> None:
     if root.exists() and not root.is_dir():
-        raise CacheError(f"{what}={root} is a file; a Gaussian cache is the directory lerobot-gaussianwam-precompute "
-                         "writes (with manifest.json and its shards)")
+        raise CacheError(
+            f"{what}={root} is a file; a Gaussian cache is the directory lerobot-gaussianwam-precompute "
+            "writes (with manifest.json and its shards)"
+        )
 
 
 def insert_targets_step(pipeline, step: GaussianTargetsStep):
     """Put ``step`` into a preprocessor before its first device step (so the targets
     travel to the policy's device with the rest of the batch), or last if it has none."""
-    position = next((i for i, s in enumerate(pipeline.steps) if isinstance(s, DeviceProcessorStep)), len(pipeline.steps))
+    position = next(
+        (i for i, s in enumerate(pipeline.steps) if isinstance(s, DeviceProcessorStep)), len(pipeline.steps)
+    )
     pipeline.steps.insert(position, step)
     return pipeline
 
@@ -148,8 +153,10 @@ def targets_step_for(config: DistillationConfig, dataset_meta=None) -> GaussianT
         root = Path(config.gaussian_cache)
         _refuse_file(root, "--policy.gaussian_cache")
         if not root.is_dir():
-            raise CacheError(f"--policy.gaussian_cache={root} does not exist: run lerobot-gaussianwam-precompute "
-                             "into it, or pass the directory it wrote")
+            raise CacheError(
+                f"--policy.gaussian_cache={root} does not exist: run lerobot-gaussianwam-precompute "
+                "into it, or pass the directory it wrote"
+            )
     elif dataset_meta is not None and (Path(dataset_meta.root) / DEFAULT_CACHE_DIR).is_dir():
         root = Path(dataset_meta.root) / DEFAULT_CACHE_DIR
     else:

@@ -62,13 +62,21 @@ class LiberoPerturbedEnv(LiberoEnv):
         kwargs = {"kind": self.noise_kind} if self.perturbation == "noise" else {}
 
         def vectorise(factories):
-            wrapped = [partial(_wrapped, f, self.perturbation, self.level, self.perturbation_seed, kwargs) for f in factories]
+            wrapped = [
+                partial(_wrapped, f, self.perturbation, self.level, self.perturbation_seed, kwargs) for f in factories
+            ]
             return vector_env(wrapped, use_async_envs)
 
         return create_libero_envs(
-            task=self.task, n_envs=n_envs, camera_name=self.camera_name, init_states=self.init_states,
-            gym_kwargs=self.gym_kwargs, env_cls=vectorise, control_mode=self.control_mode,
-            episode_length=self.episode_length, camera_name_mapping=self.camera_name_mapping,
+            task=self.task,
+            n_envs=n_envs,
+            camera_name=self.camera_name,
+            init_states=self.init_states,
+            gym_kwargs=self.gym_kwargs,
+            env_cls=vectorise,
+            control_mode=self.control_mode,
+            episode_length=self.episode_length,
+            camera_name_mapping=self.camera_name_mapping,
             is_libero_plus=self.is_libero_plus,
         )
 
@@ -91,6 +99,11 @@ class LiberoPlusOfficialEnv(LiberoEnv):
         from .libero_plus import create_libero_plus_envs
 
         env_kwargs = {key: value for key, value in self.gym_kwargs.items() if key != "task_ids"}
-        env_kwargs.update(camera_name=self.camera_name, init_states=self.init_states, episode_length=self.episode_length,
-                          control_mode=self.control_mode, camera_name_mapping=self.camera_name_mapping)
+        env_kwargs.update(
+            camera_name=self.camera_name,
+            init_states=self.init_states,
+            episode_length=self.episode_length,
+            control_mode=self.control_mode,
+            camera_name_mapping=self.camera_name_mapping,
+        )
         return create_libero_plus_envs(self.task, self.perturbation, n_envs, self.task_ids, env_kwargs, use_async_envs)

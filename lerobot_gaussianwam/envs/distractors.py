@@ -21,8 +21,19 @@ import numpy as np
 
 # Small graspable LIBERO objects (HOPE groceries), all in the LIBERO asset tree.
 DISTRACTOR_CATEGORIES = (
-    "alphabet_soup", "bbq_sauce", "butter", "chocolate_pudding", "cookies", "cream_cheese", "ketchup",
-    "macaroni_and_cheese", "milk", "orange_juice", "popcorn", "salad_dressing", "tomato_sauce",
+    "alphabet_soup",
+    "bbq_sauce",
+    "butter",
+    "chocolate_pudding",
+    "cookies",
+    "cream_cheese",
+    "ketchup",
+    "macaroni_and_cheese",
+    "milk",
+    "orange_juice",
+    "popcorn",
+    "salad_dressing",
+    "tomato_sauce",
 )
 DISTRACTOR_RADIUS = 0.045  # m: the footprint radius of the largest of them, with a margin
 DEFAULT_RADIUS = 0.08  # m: a placed thing whose footprint is not known
@@ -56,8 +67,9 @@ def placements(problem: dict) -> list[Placement]:
         if not region or not region["ranges"]:
             continue
         x0, y0, x1, y1 = np.asarray(region["ranges"], dtype=float).reshape(-1, 4).T
-        found.append(Placement(predicate[1], region["target"], float(np.mean((x0 + x1) / 2)),
-                               float(np.mean((y0 + y1) / 2))))
+        found.append(
+            Placement(predicate[1], region["target"], float(np.mean((x0 + x1) / 2)), float(np.mean((y0 + y1) / 2)))
+        )
     return found
 
 
@@ -77,27 +89,41 @@ def footprint_radii(model, data) -> dict[str, float]:  # mujoco.MjModel, mujoco.
     return radii
 
 
-def object_positions(placed: list[Placement], joints: JointLayout,
-                     state: np.ndarray,  # [1 + nq + nv]: a flat MuJoCo state of the clean model
-                     ) -> dict[str, np.ndarray]:  # name -> [2], in the regions' frame
+def object_positions(
+    placed: list[Placement],
+    joints: JointLayout,
+    state: np.ndarray,  # [1 + nq + nv]: a flat MuJoCo state of the clean model
+) -> dict[str, np.ndarray]:  # name -> [2], in the regions' frame
     """Where the free-jointed placed things really are in ``state`` (LIBERO's init states put
     them some centimetres off their region's centre), in the frame of the region ranges:
     world x, y less the median offset of things from their region centres."""
     world = {}
     for p in placed:
-        joint = next((name for name, (start, end) in joints.qpos.items()
-                      if name.startswith(f"{p.name}_joint") and end - start == 7), None)
+        joint = next(
+            (
+                name
+                for name, (start, end) in joints.qpos.items()
+                if name.startswith(f"{p.name}_joint") and end - start == 7
+            ),
+            None,
+        )
         if joint is not None:
             start = joints.qpos[joint][0]
-            world[p.name] = np.asarray(state[1 + start:1 + start + 2], dtype=float)
+            world[p.name] = np.asarray(state[1 + start : 1 + start + 2], dtype=float)
     if not world:
         return {}
     offset = np.median([world[p.name] - (p.x, p.y) for p in placed if p.name in world], axis=0)
     return {name: xy - offset for name, xy in world.items()}
 
 
-def free_spots(problem: dict, count: int, rng: np.random.Generator, radii: dict[str, float],
-               positions: dict[str, np.ndarray] | None = None, tries: int = 400) -> list[tuple[str, float, float]]:
+def free_spots(
+    problem: dict,
+    count: int,
+    rng: np.random.Generator,
+    radii: dict[str, float],
+    positions: dict[str, np.ndarray] | None = None,
+    tries: int = 400,
+) -> list[tuple[str, float, float]]:
     """Up to ``count`` spots (target, x, y) on the surface most things stand on, clear of
     everything placed (by its footprint radius plus a distractor's) and of each other,
     drawn from ``rng`` inside the placed things' bounding box grown by 5 cm. Things are
@@ -124,22 +150,29 @@ def free_spots(problem: dict, count: int, rng: np.random.Generator, radii: dict[
     return spots
 
 
-def choose_distractors(problem: dict, count: int, rng: np.random.Generator, radii: dict[str, float],
-                       positions: dict[str, np.ndarray] | None = None) -> list[Distractor]:
+def choose_distractors(
+    problem: dict,
+    count: int,
+    rng: np.random.Generator,
+    radii: dict[str, float],
+    positions: dict[str, np.ndarray] | None = None,
+) -> list[Distractor]:
     """``count`` distractors (fewer if the surface is full) of categories not in the scene."""
     present = set(problem["objects"])
     categories = [c for c in DISTRACTOR_CATEGORIES if c not in present]
     spots = free_spots(problem, min(count, len(categories)), rng, radii, positions)
     chosen = rng.choice(len(categories), size=len(spots), replace=False) if spots else []
-    return [Distractor(f"{categories[c]}_{91 + i}", categories[c], target, x, y)
-            for i, (c, (target, x, y)) in enumerate(zip(chosen, spots))]
+    return [
+        Distractor(f"{categories[c]}_{91 + i}", categories[c], target, x, y)
+        for i, (c, (target, x, y)) in enumerate(zip(chosen, spots))
+    ]
 
 
 def _insert_after(text: str, header: str, addition: str) -> str:
     match = re.search(rf"\({re.escape(header)}\b", text)
     if match is None:
         raise ValueError(f"the BDDL file has no ({header} ...) section")
-    return text[:match.end()] + "\n" + addition + text[match.end():]
+    return text[: match.end()] + "\n" + addition + text[match.end() :]
 
 
 def with_distractors(bddl: str, distractors: list[Distractor]) -> str:
@@ -147,9 +180,16 @@ def with_distractors(bddl: str, distractors: list[Distractor]) -> str:
     regions, objects, init = [], [], []
     for d in distractors:
         region = f"{d.name}_distractor_region"
-        x0, y0, x1, y1 = d.x - REGION_HALF_WIDTH, d.y - REGION_HALF_WIDTH, d.x + REGION_HALF_WIDTH, d.y + REGION_HALF_WIDTH
-        regions.append(f"      ({region}\n          (:target {d.target})\n"
-                       f"          (:ranges (\n              ({x0:.4f} {y0:.4f} {x1:.4f} {y1:.4f})\n            )\n          )\n      )")
+        x0, y0, x1, y1 = (
+            d.x - REGION_HALF_WIDTH,
+            d.y - REGION_HALF_WIDTH,
+            d.x + REGION_HALF_WIDTH,
+            d.y + REGION_HALF_WIDTH,
+        )
+        regions.append(
+            f"      ({region}\n          (:target {d.target})\n"
+            f"          (:ranges (\n              ({x0:.4f} {y0:.4f} {x1:.4f} {y1:.4f})\n            )\n          )\n      )"
+        )
         objects.append(f"    {d.name} - {d.category}")
         init.append(f"    (On {d.name} {d.target}_{region})")
     bddl = _insert_after(bddl, ":regions", "\n".join(regions))
@@ -180,10 +220,12 @@ class JointLayout:
         return cls(int(model.nq), int(model.nv), qpos, qvel)
 
 
-def carry_init_states(states: np.ndarray,  # [n, 1 + nq_old + nv_old]
-                      old: JointLayout, new: JointLayout,
-                      new_state: np.ndarray,  # [1 + nq_new + nv_new]: the new model's state after its reset
-                      ) -> np.ndarray:  # [n, 1 + nq_new + nv_new]
+def carry_init_states(
+    states: np.ndarray,  # [n, 1 + nq_old + nv_old]
+    old: JointLayout,
+    new: JointLayout,
+    new_state: np.ndarray,  # [1 + nq_new + nv_new]: the new model's state after its reset
+) -> np.ndarray:  # [n, 1 + nq_new + nv_new]
     """Each old init state on the new model: every joint the two share takes its old values;
     the others (the distractors) keep ``new_state``'s positions and are at rest."""
     states = np.asarray(states, dtype=float)
@@ -195,12 +237,12 @@ def carry_init_states(states: np.ndarray,  # [n, 1 + nq_old + nv_old]
     if missing:
         raise ValueError(f"the new model lacks joints of the old one: {missing[:5]}")
     carried = np.repeat(new_state[None], len(states), axis=0)
-    carried[:, 1 + new.nq:] = 0.0
+    carried[:, 1 + new.nq :] = 0.0
     carried[:, 0] = states[:, 0]
     for name, (start, end) in old.qpos.items():
         new_start, new_end = new.qpos[name]
-        carried[:, 1 + new_start:1 + new_end] = states[:, 1 + start:1 + end]
+        carried[:, 1 + new_start : 1 + new_end] = states[:, 1 + start : 1 + end]
     for name, (start, end) in old.qvel.items():
         new_start, new_end = new.qvel[name]
-        carried[:, 1 + new.nq + new_start:1 + new.nq + new_end] = states[:, 1 + old.nq + start:1 + old.nq + end]
+        carried[:, 1 + new.nq + new_start : 1 + new.nq + new_end] = states[:, 1 + old.nq + start : 1 + old.nq + end]
     return carried

@@ -151,8 +151,12 @@ def liberoplus() -> SimpleNamespace:
             os.environ.pop("LIBERO_CONFIG_PATH", None)
         else:
             os.environ["LIBERO_CONFIG_PATH"] = previous
-    return SimpleNamespace(benchmark=benchmark, get_libero_path=get_libero_path,
-                           OffScreenRenderEnv=OffScreenRenderEnv, get_problem_info=get_problem_info)
+    return SimpleNamespace(
+        benchmark=benchmark,
+        get_libero_path=get_libero_path,
+        OffScreenRenderEnv=OffScreenRenderEnv,
+        get_problem_info=get_problem_info,
+    )
 
 
 @cache
@@ -221,14 +225,24 @@ class LiberoPlusEnv(LiberoEnv):
     ``_ensure_env`` (the names ``lerobot_internals.LEROBOT_PRIVATE_NAMES`` lists and tests).
     """
 
-    def __init__(self, task_suite, task_id: int, task_suite_name: str, *, init_states: bool = True,
-                 hard_reset: bool = True, **kwargs) -> None:
+    def __init__(
+        self,
+        task_suite,
+        task_id: int,
+        task_suite_name: str,
+        *,
+        init_states: bool = True,
+        hard_reset: bool = True,
+        **kwargs,
+    ) -> None:
         # The parent would load hf-libero's init states and BDDL path; it gets neither job.
         super().__init__(task_suite, task_id, task_suite_name, init_states=False, hard_reset=True, **kwargs)
         self.init_states, self.hard_reset = init_states, hard_reset
         task = task_suite.get_task(task_id)
         self._init_states = task_init_states(task) if init_states else None
-        self._task_bddl_file = str(Path(liberoplus().get_libero_path("bddl_files")) / task.problem_folder / task.bddl_file)
+        self._task_bddl_file = str(
+            Path(liberoplus().get_libero_path("bddl_files")) / task.problem_folder / task.bddl_file
+        )
         self.task_description = instruction(task)
         self.dimension = task_dimension(task.name)
 
@@ -236,28 +250,40 @@ class LiberoPlusEnv(LiberoEnv):
         if self._env is not None:
             return
         env = liberoplus().OffScreenRenderEnv(
-            bddl_file_name=self._task_bddl_file, camera_heights=self.observation_height,
-            camera_widths=self.observation_width, control_freq=self.control_freq, hard_reset=self.hard_reset,
+            bddl_file_name=self._task_bddl_file,
+            camera_heights=self.observation_height,
+            camera_widths=self.observation_width,
+            control_freq=self.control_freq,
+            hard_reset=self.hard_reset,
         )
         env.reset()
         self._env = env
 
 
-def create_libero_plus_envs(suite_name: str, dimension: str, n_envs: int, task_ids: list[int] | None,
-                            env_kwargs: dict, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+def create_libero_plus_envs(
+    suite_name: str,
+    dimension: str,
+    n_envs: int,
+    task_ids: list[int] | None,
+    env_kwargs: dict,
+    use_async_envs: bool = False,
+) -> dict[str, dict[int, gym.vector.VectorEnv]]:
     """``{suite: {k: vector env}}`` for the k-th official task of ``dimension`` (k in ``task_ids``,
     default all), each vector env holding ``n_envs`` copies at successive init states."""
     official = official_task_ids(suite_name, dimension)
     selected = list(range(len(official))) if task_ids is None else sorted(set(task_ids))
     if not selected or not all(0 <= k < len(official) for k in selected):
-        raise ValueError(f"--env.task_ids must lie in 0..{len(official) - 1} "
-                         f"({len(official)} official {dimension} tasks in {suite_name}), got {task_ids}")
+        raise ValueError(
+            f"--env.task_ids must lie in 0..{len(official) - 1} "
+            f"({len(official)} official {dimension} tasks in {suite_name}), got {task_ids}"
+        )
     task_suite = suite(suite_name)
     envs = {}
     for k in selected:
         factories = [
             lambda index=index, task_id=official[k]: LiberoPlusEnv(
-                task_suite, task_id, suite_name, episode_index=index, n_envs=n_envs, **env_kwargs)
+                task_suite, task_id, suite_name, episode_index=index, n_envs=n_envs, **env_kwargs
+            )
             for index in range(n_envs)
         ]
         envs[k] = vector_env(factories, use_async_envs)
@@ -269,6 +295,11 @@ def official_task_name(suite_name: str, dimension: str, k: int) -> str:
 
 
 __all__ = [
-    "LiberoPlusEnv", "LiberoPlusUnavailable", "OFFICIAL_DIMENSIONS", "create_libero_plus_envs",
-    "official_task_ids", "official_task_name", "task_dimension",
+    "LiberoPlusEnv",
+    "LiberoPlusUnavailable",
+    "OFFICIAL_DIMENSIONS",
+    "create_libero_plus_envs",
+    "official_task_ids",
+    "official_task_name",
+    "task_dimension",
 ]

@@ -14,6 +14,7 @@ def vector_env(factories: Sequence[Callable[[], gym.Env]], use_async_envs: bool 
     is not safe to share). A single factory runs in-process: a worker would only add its
     start-up."""
     if use_async_envs and len(factories) > 1:
-        return gym.vector.AsyncVectorEnv(list(factories), context="forkserver",
-                                         autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
+        return gym.vector.AsyncVectorEnv(
+            list(factories), context="forkserver", autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP
+        )
     return gym.vector.SyncVectorEnv(list(factories), autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)

@@ -130,8 +130,18 @@ class _SparseComposite(torch.autograd.Function):
         grad_out = torch.cat([grad_features_out, grad_depth_out[..., None], grad_coverage_out[..., None]], dim=-1)
         grads = _kernels().composite_backward(grad_out, *ctx.saved_tensors, *ctx.settings, features_grad)
         grad_means2d, grad_conics, grad_log_opacity, grad_depth, grad_features = grads
-        return (grad_means2d, grad_conics, grad_log_opacity, grad_depth,
-                grad_features if features_grad else None, None, None, None, None, None)
+        return (
+            grad_means2d,
+            grad_conics,
+            grad_log_opacity,
+            grad_depth,
+            grad_features if features_grad else None,
+            None,
+            None,
+            None,
+            None,
+            None,
+        )
 
 
 def composite_sparse(

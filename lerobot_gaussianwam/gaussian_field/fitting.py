@@ -50,8 +50,18 @@ def _masked_mean(values: Tensor, mask: Tensor) -> Tensor:  # [B, ...] -> [B]
 def render_field(field: GaussianField, obs: GridObservation, config: TeacherConfig) -> RenderOutput:
     g = obs.grid_size
     return render_gaussians(
-        field.means, field.quats, field.scales, field.opacities, field.features,
-        obs.extrinsics, obs.intrinsics, g, g, mask=field.mask, config=config.render, compile=config.compile,
+        field.means,
+        field.quats,
+        field.scales,
+        field.opacities,
+        field.features,
+        obs.extrinsics,
+        obs.intrinsics,
+        g,
+        g,
+        mask=field.mask,
+        config=config.render,
+        compile=config.compile,
     )
 
 
@@ -75,7 +85,9 @@ class _CosineSimilarity(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_cosine):
         x, target, inverse, x_coefficient = ctx.saved_tensors
-        grad_x = torch.addcmul(target * (grad_cosine * inverse)[..., None], x, (grad_cosine * x_coefficient)[..., None], value=-1)
+        grad_x = torch.addcmul(
+            target * (grad_cosine * inverse)[..., None], x, (grad_cosine * x_coefficient)[..., None], value=-1
+        )
         return grad_x, None, None
 
 

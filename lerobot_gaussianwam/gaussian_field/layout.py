@@ -44,7 +44,9 @@ class TokenLayout:
         if len(widths) != 1:
             raise ValueError(f"layout {self.name!r}: every frame must tile the same number of views")
         if self.cameras and (len(self.cameras) != len(views) or len(set(self.cameras)) != len(self.cameras)):
-            raise ValueError(f"layout {self.name!r}: cameras {list(self.cameras)} must name its {len(views)} views once each")
+            raise ValueError(
+                f"layout {self.name!r}: cameras {list(self.cameras)} must name its {len(views)} views once each"
+            )
 
     @property
     def num_views(self) -> int:
@@ -81,7 +83,9 @@ class TokenLayout:
         pooled = _masked_pool(maps, self.view_tokens, self.min_valid_fraction)
 
         def tile(tensor: Tensor, width_dim: int) -> Tensor:  # [B, V, h, w, ...] -> [B, frames, h, w * n, ...]
-            return torch.stack([torch.cat([tensor[:, v] for v in frame], dim=width_dim) for frame in self.frames], dim=1)
+            return torch.stack(
+                [torch.cat([tensor[:, v] for v in frame], dim=width_dim) for frame in self.frames], dim=1
+            )
 
         return TargetMaps(
             semantic=tile(pooled.semantic, -2),
@@ -95,7 +99,11 @@ def _masked_pool(maps: TargetMaps, size: tuple[int, int], min_valid_fraction: fl
     batch, views = maps.valid.shape[:2]
     mask = maps.valid.flatten(0, 1)[:, None].float()  # [BV, 1, G, G]
     stacked = torch.cat(
-        [maps.semantic.flatten(0, 1).permute(0, 3, 1, 2), maps.depth.flatten(0, 1)[:, None], maps.alpha.flatten(0, 1)[:, None]],
+        [
+            maps.semantic.flatten(0, 1).permute(0, 3, 1, 2),
+            maps.depth.flatten(0, 1)[:, None],
+            maps.alpha.flatten(0, 1)[:, None],
+        ],
         dim=1,
     )  # [BV, C + 2, G, G]
     fraction = F.adaptive_avg_pool2d(mask, size)
@@ -124,8 +132,10 @@ def tiled_layout(
     if views == 0:
         raise ValueError(f"layout {name!r} needs at least one camera")
     if height < token_stride or width < token_stride * views:
-        raise ValueError(f"image size {height}x{width} gives no token: {views} views of {token_stride}-px tokens "
-                         f"need at least {token_stride}x{token_stride * views}")
+        raise ValueError(
+            f"image size {height}x{width} gives no token: {views} views of {token_stride}-px tokens "
+            f"need at least {token_stride}x{token_stride * views}"
+        )
     if height % token_stride or width % (token_stride * views):
         raise ValueError(
             f"image size {height}x{width} does not split into {views} views of {token_stride}-px tokens: "
@@ -148,5 +158,8 @@ def layout_dict(layout: TokenLayout) -> dict:
 def layout_from_dict(data: dict) -> TokenLayout:
     """The inverse of ``layout_dict``."""
     return TokenLayout(
-        data["name"], tuple(tuple(f) for f in data["frames"]), tuple(data["view_tokens"]), tuple(data.get("cameras", ()))
+        data["name"],
+        tuple(tuple(f) for f in data["frames"]),
+        tuple(data["view_tokens"]),
+        tuple(data.get("cameras", ())),
     )

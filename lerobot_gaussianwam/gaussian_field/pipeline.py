@@ -33,15 +33,18 @@ class TeacherResult:
         cosine = torch.nn.functional.cosine_similarity(rendered.features, obs.features, dim=-1)
         return depth_error[valid], cosine[valid]
 
-    def token_targets(self, layout: TokenLayout, fit_frame: ImageFrame = CAMERA,
-                      image_frame: ImageFrame = CAMERA) -> tuple[TargetMaps, TargetMaps]:
+    def token_targets(
+        self, layout: TokenLayout, fit_frame: ImageFrame = CAMERA, image_frame: ImageFrame = CAMERA
+    ) -> tuple[TargetMaps, TargetMaps]:
         """On the layout's token grid, in the frame of the images the policy sees: the
         Gaussian targets, and the teachers' own maps (the direct 2D baseline's targets).
         The fit ran on maps in ``fit_frame``; each view goes to ``image_frame`` first."""
         obs = self.observation
         direct = targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid)
-        return (layout.compose(self.targets.converted(fit_frame, image_frame)),
-                layout.compose(direct.converted(fit_frame, image_frame)))
+        return (
+            layout.compose(self.targets.converted(fit_frame, image_frame)),
+            layout.compose(direct.converted(fit_frame, image_frame)),
+        )
 
 
 class GaussianTeacher:
@@ -70,9 +73,13 @@ class GaussianTeacher:
         finite = torch.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=-1.0)
         refuse_unless((finite >= 0).flatten(2).all(-1), "depth has negative values (missing geometry is NaN, inf or 0)")
         if features.ndim != 5 or features.shape[:2] != depth.shape[:2]:
-            raise ValueError(f"features must be [B, V, C, H, W] with B, V of depth {list(depth.shape[:2])}, got {list(features.shape)}")
+            raise ValueError(
+                f"features must be [B, V, C, H, W] with B, V of depth {list(depth.shape[:2])}, got {list(features.shape)}"
+            )
         if features.shape[2] != config.feature_dim:
-            raise ValueError(f"features have {features.shape[2]} channels, the teacher expects feature_dim={config.feature_dim}")
+            raise ValueError(
+                f"features have {features.shape[2]} channels, the teacher expects feature_dim={config.feature_dim}"
+            )
         refuse_unless(torch.isfinite(features).flatten(2).all(-1), "semantic features contain NaN or inf")
         depth, confidence, intrinsics = depth.float(), confidence.float(), intrinsics.float()
         depth_grid, conf_grid, intrinsics_grid = resize_to_grid(depth, confidence, intrinsics, config.grid_size)

@@ -46,11 +46,21 @@ class QualityStats:
     @classmethod
     def merged(cls, parts: list[QualityStats]) -> QualityStats:
         """The statistics of all ``parts`` (one per process) as if one process had computed them."""
-        sums = {name: sum(getattr(p, name) for p in parts)
-                for name in ("frames", "valid", "geometry", "coverage", "coverage_off", "fit_loss_initial",
-                             "fit_loss_final")}
-        return cls(**sums, depth_error=[e for p in parts for e in p.depth_error],
-                   cosine=[c for p in parts for c in p.cosine])
+        sums = {
+            name: sum(getattr(p, name) for p in parts)
+            for name in (
+                "frames",
+                "valid",
+                "geometry",
+                "coverage",
+                "coverage_off",
+                "fit_loss_initial",
+                "fit_loss_final",
+            )
+        }
+        return cls(
+            **sums, depth_error=[e for p in parts for e in p.depth_error], cosine=[c for p in parts for c in p.cosine]
+        )
 
     def summary(self) -> dict:
         errors = torch.cat(self.depth_error) if self.depth_error else torch.zeros(0)

@@ -308,7 +308,18 @@ def render_gaussians(
     backend = resolve_backend(config.backend, means.device)
     compositor = {"cpu": _composite_cpu, "reference": _composite_reference, "gsplat": _composite_gsplat}[backend]
     rendered_features, rendered_depth, coverage = compositor(
-        means, quats, scales, opacities, features, viewmats[..., :3, :], intrinsics, mask, width, height, config, compile
+        means,
+        quats,
+        scales,
+        opacities,
+        features,
+        viewmats[..., :3, :],
+        intrinsics,
+        mask,
+        width,
+        height,
+        config,
+        compile,
     )
     grid = (means.shape[0], viewmats.shape[1], height, width)
     return RenderOutput(
@@ -325,7 +336,12 @@ def _composite_reference(
     coeffs, sorted_features, depth, visible = splat(*projected, opacities, features, mask, width, height, config)
     # Invisible Gaussians are last in every view: cut the tail no view of any sample needs.
     keep = max(int(visible.sum(-1).max()), 1)
-    coeffs, sorted_features, depth, visible = coeffs[..., :keep], sorted_features[..., :keep, :], depth[..., :keep], visible[..., :keep]
+    coeffs, sorted_features, depth, visible = (
+        coeffs[..., :keep],
+        sorted_features[..., :keep, :],
+        depth[..., :keep],
+        visible[..., :keep],
+    )
     basis = _pixel_basis(height, width, means.dtype, means.device)
     return _normalised(*composite(basis, coeffs, sorted_features, depth, visible))
 
@@ -350,7 +366,16 @@ def _composite_cpu(
     log_opacity = _log_peak(opacities, config)
     # The kernel sorts each view as the reference does: by depth, equal depths by index.
     return composite_sparse(
-        means2d, conics, log_opacity, depth, features, visible, width, height, config.sparse_log_alpha_cut, normalise=True
+        means2d,
+        conics,
+        log_opacity,
+        depth,
+        features,
+        visible,
+        width,
+        height,
+        config.sparse_log_alpha_cut,
+        normalise=True,
     )
 
 
@@ -417,6 +442,8 @@ def _composite_gsplat(
     if means.dtype != torch.float32:
         raise ValueError(f"the gsplat renderer renders float32 Gaussians, got {means.dtype}")
     arguments = gsplat_arguments(means, quats, scales, opacities, features, viewmats, intrinsics, mask, config)
-    rendered, coverage, _ = gsplat.rasterization(width=width, height=height, **arguments)  # [B, V, H, W, C + 1], [.., 1]
+    rendered, coverage, _ = gsplat.rasterization(
+        width=width, height=height, **arguments
+    )  # [B, V, H, W, C + 1], [.., 1]
     rendered = rendered.flatten(2, 3)
     return _normalised(rendered[..., :-1], rendered[..., -1], coverage.flatten(2, 4))

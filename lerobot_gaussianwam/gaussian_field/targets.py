@@ -27,8 +27,12 @@ class TargetMaps:
 
     def converted(self, source: ImageFrame, target: ImageFrame) -> "TargetMaps":
         """Every map taken from the image frame ``source`` to ``target``."""
-        return TargetMaps(convert(self.semantic, source, target, CHANNELS_LAST), convert(self.depth, source, target),
-                          convert(self.alpha, source, target), convert(self.valid, source, target))
+        return TargetMaps(
+            convert(self.semantic, source, target, CHANNELS_LAST),
+            convert(self.depth, source, target),
+            convert(self.alpha, source, target),
+            convert(self.valid, source, target),
+        )
 
     def __post_init__(self) -> None:
         lead = tuple(self.valid.shape)

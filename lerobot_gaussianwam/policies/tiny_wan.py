@@ -105,8 +105,14 @@ def tiny_wan_text_encoder(*, torch_dtype: torch.dtype = torch.float32, device: s
     from transformers import UMT5Config, UMT5EncoderModel
 
     config = UMT5Config(
-        vocab_size=TINY_VOCAB, d_model=TINY_TEXT_DIM, d_kv=8, d_ff=64, num_layers=1, num_heads=4,
-        relative_attention_num_buckets=8, dropout_rate=0.0,
+        vocab_size=TINY_VOCAB,
+        d_model=TINY_TEXT_DIM,
+        d_kv=8,
+        d_ff=64,
+        num_layers=1,
+        num_heads=4,
+        relative_attention_num_buckets=8,
+        dropout_rate=0.0,
     )
     with _seeded(TINY_SEED + 1):
         encoder = UMT5EncoderModel(config)

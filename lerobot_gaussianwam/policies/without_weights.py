@@ -40,18 +40,40 @@ def build_without_weights(policy_class: type[nn.Module], config: DistillationCon
 # The frozen networks' published configurations (their Hub config.json files), for counting
 # what a training process holds beside the policy. Keys are AutoencoderKLWan / T5 config fields.
 WAN22_VAE = {  # Wan-AI/Wan2.2-TI2V-5B-Diffusers vae/: FastWAM's
-    "base_dim": 160, "decoder_base_dim": 256, "z_dim": 48, "dim_mult": [1, 2, 4, 4], "num_res_blocks": 2,
-    "attn_scales": [], "temperal_downsample": [False, True, True], "is_residual": True, "in_channels": 12,
-    "out_channels": 12, "patch_size": 2, "scale_factor_temporal": 4, "scale_factor_spatial": 16,
+    "base_dim": 160,
+    "decoder_base_dim": 256,
+    "z_dim": 48,
+    "dim_mult": [1, 2, 4, 4],
+    "num_res_blocks": 2,
+    "attn_scales": [],
+    "temperal_downsample": [False, True, True],
+    "is_residual": True,
+    "in_channels": 12,
+    "out_channels": 12,
+    "patch_size": 2,
+    "scale_factor_temporal": 4,
+    "scale_factor_spatial": 16,
 }
 WAN21_VAE = {"base_dim": 96, "z_dim": 16}  # Wan-AI/Wan2.1-T2V-1.3B-Diffusers vae/ (else the defaults): Cosmos Policy's
 UMT5_XXL_ENCODER = {  # the text_encoder/ of Wan2.2-TI2V-5B-Diffusers (google/umt5-xxl): FastWAM's
-    "d_model": 4096, "d_ff": 10240, "d_kv": 64, "num_heads": 64, "num_layers": 24, "vocab_size": 256384,
-    "feed_forward_proj": "gated-gelu", "relative_attention_num_buckets": 32,
+    "d_model": 4096,
+    "d_ff": 10240,
+    "d_kv": 64,
+    "num_heads": 64,
+    "num_layers": 24,
+    "vocab_size": 256384,
+    "feed_forward_proj": "gated-gelu",
+    "relative_attention_num_buckets": 32,
 }
 T5_11B_ENCODER = {  # google-t5/t5-11b: Cosmos Policy's, unless its instruction embeddings are precomputed
-    "d_model": 1024, "d_ff": 65536, "d_kv": 128, "num_heads": 128, "num_layers": 24, "vocab_size": 32128,
-    "feed_forward_proj": "relu", "relative_attention_num_buckets": 32,
+    "d_model": 1024,
+    "d_ff": 65536,
+    "d_kv": 128,
+    "num_heads": 128,
+    "num_layers": 24,
+    "vocab_size": 32128,
+    "feed_forward_proj": "relu",
+    "relative_attention_num_buckets": 32,
 }
 
 
@@ -75,8 +97,10 @@ def frozen_networks_without_weights(config: DistillationConfig) -> dict[str, nn.
     with init_empty_weights():
         if isinstance(config, FastWAMConfig):  # both loaded in the policy's torch_dtype
             dtype = getattr(torch, config.torch_dtype)
-            return {"Wan2.2 VAE": AutoencoderKLWan(**WAN22_VAE).to(dtype),
-                    "UMT5-XXL encoder": encoder(UMT5EncoderModel, UMT5Config, UMT5_XXL_ENCODER).to(dtype)}
+            return {
+                "Wan2.2 VAE": AutoencoderKLWan(**WAN22_VAE).to(dtype),
+                "UMT5-XXL encoder": encoder(UMT5EncoderModel, UMT5Config, UMT5_XXL_ENCODER).to(dtype),
+            }
         networks = {"Wan2.1 VAE": AutoencoderKLWan(**WAN21_VAE)}  # from_pretrained's default: float32
         if not config.text_embeddings:
             networks["T5-11B encoder"] = encoder(T5EncoderModel, T5Config, T5_11B_ENCODER)

@@ -58,7 +58,10 @@ def save_teacher_figure(
         panels = [
             (images[v], {}),
             (np.ma.masked_invalid(teacher_depth[v].numpy()), {"cmap": "viridis", "vmin": vmin, "vmax": vmax}),
-            (np.ma.masked_where(~valid[v].numpy(), rendered_depth[v].numpy()), {"cmap": "viridis", "vmin": vmin, "vmax": vmax}),
+            (
+                np.ma.masked_where(~valid[v].numpy(), rendered_depth[v].numpy()),
+                {"cmap": "viridis", "vmin": vmin, "vmax": vmax},
+            ),
             (coverage[v].numpy(), {"cmap": "magma", "vmin": 0, "vmax": 1}),
             (valid[v].numpy(), {"cmap": "gray", "vmin": 0, "vmax": 1}),
             (colors[v], {}),
@@ -127,7 +130,9 @@ def save_target_overlay(
     if alpha is None:
         columns.remove("coverage")
     extent = (0, width, height, 0)  # the token maps stretched over the image's pixels
-    fig, axes = plt.subplots(views, len(columns), figsize=(2.4 * len(columns), 2.5 * views * height / width), squeeze=False)
+    fig, axes = plt.subplots(
+        views, len(columns), figsize=(2.4 * len(columns), 2.5 * views * height / width), squeeze=False
+    )
     for v in range(views):
         mask = ~valid[v].numpy()
         overlays = [

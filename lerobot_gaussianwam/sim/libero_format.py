@@ -15,10 +15,16 @@ IMAGE_KEYS = ("observation.images.image", "observation.images.image2")  # agentv
 def libero_features(height: int, width: int, use_videos: bool = False) -> dict:
     """The cameras, the 8-D state, the 7-D action and the per-episode rollout and success flags."""
     kind = "video" if use_videos else "image"
-    features = {key: {"dtype": kind, "shape": (height, width, 3), "names": ["height", "width", "channels"]}
-                for key in IMAGE_KEYS}
-    return {**features, "observation.state": {"dtype": "float32", "shape": (8,), "names": None},
-            "action": {"dtype": "float32", "shape": (7,), "names": None}, **episode_flag_features()}
+    features = {
+        key: {"dtype": kind, "shape": (height, width, 3), "names": ["height", "width", "channels"]}
+        for key in IMAGE_KEYS
+    }
+    return {
+        **features,
+        "observation.state": {"dtype": "float32", "shape": (8,), "names": None},
+        "action": {"dtype": "float32", "shape": (7,), "names": None},
+        **episode_flag_features(),
+    }
 
 
 def libero_state(

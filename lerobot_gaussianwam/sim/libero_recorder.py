@@ -116,7 +116,9 @@ def exploratory_actions(length: int, seed: int) -> np.ndarray:  # [length, 7] in
     freqs = rng.uniform(0.02, 0.08, size=(2, 6))
     phases = rng.uniform(0, 2 * np.pi, size=(2, 6))
     amplitude = np.array([0.6, 0.6, 0.4, 0.15, 0.15, 0.15])
-    motion = amplitude * 0.5 * (np.sin(2 * np.pi * freqs[0] * t + phases[0]) + np.sin(2 * np.pi * freqs[1] * t + phases[1]))
+    motion = (
+        amplitude * 0.5 * (np.sin(2 * np.pi * freqs[0] * t + phases[0]) + np.sin(2 * np.pi * freqs[1] * t + phases[1]))
+    )
     motion[:, 2] -= 0.25  # drift down towards the objects
     gripper = np.where(t[:, 0] < length // 2, -1.0, 1.0)[:, None]
     return np.clip(np.concatenate([motion, gripper], axis=1), -1, 1).astype(np.float32)
@@ -126,8 +128,14 @@ class GraspScript:
     """Waypoints on the simulator state: above the object, down, close, lift, over the
     place target, open. Actions are OSC position deltas (1 = 5 cm a step) towards them."""
 
-    PHASES = (("above", 0.22, -1.0), ("down", 0.14, -1.0), ("close", 0.08, 1.0), ("lift", 0.12, 1.0),
-              ("carry", 0.32, 1.0), ("open", 0.12, -1.0))
+    PHASES = (
+        ("above", 0.22, -1.0),
+        ("down", 0.14, -1.0),
+        ("close", 0.08, 1.0),
+        ("lift", 0.12, 1.0),
+        ("carry", 0.32, 1.0),
+        ("open", 0.12, -1.0),
+    )
     CARRY_HEIGHT = 0.25  # above the place target's base: clears a basket's rim
 
     def __init__(self, problem, length: int, seed: int) -> None:
@@ -177,7 +185,8 @@ class PolicyActions:
         self.policy = make_policy(policy_config, env_cfg=env_config).eval()
         device = {"device_processor": {"device": policy_config.device}}
         self.preprocessor, self.postprocessor = make_pre_post_processors(
-            policy_config, pretrained_path=policy_config.pretrained_path, preprocessor_overrides=device)
+            policy_config, pretrained_path=policy_config.pretrained_path, preprocessor_overrides=device
+        )
         self.env_preprocessor, self.env_postprocessor = make_env_pre_post_processors(env_config, policy_config)
         self.task = ""
 
@@ -206,7 +215,9 @@ def _with_batch_dim(obs):  # a single env's observation as a vector env of one g
 def policy_state(robot_state: dict) -> np.ndarray:
     """The 8-D observation.state that lerobot's LiberoProcessorStep builds."""
     eef, gripper = robot_state["eef"], robot_state["gripper"]
-    return libero_state(np.asarray(eef["pos"])[None], np.asarray(eef["quat"])[None], np.asarray(gripper["qpos"])[None])[0]
+    return libero_state(np.asarray(eef["pos"])[None], np.asarray(eef["quat"])[None], np.asarray(gripper["qpos"])[None])[
+        0
+    ]
 
 
 def policy_image(raw: np.ndarray) -> np.ndarray:
@@ -228,8 +239,9 @@ def make_env(suite, task_id: int, config: LiberoRecordConfig):
     from ..envs.perturbations import perturb
 
     size = config.image_size
-    env = LiberoEnv(suite, task_id, config.env.task, obs_type="pixels_agent_pos", observation_width=size,
-                    observation_height=size)
+    env = LiberoEnv(
+        suite, task_id, config.env.task, obs_type="pixels_agent_pos", observation_width=size, observation_height=size
+    )
     if config.perturbation is None:
         return env
     return perturb(env, config.perturbation, config.level, config.perturbation_seed)
@@ -248,7 +260,9 @@ def record_episode(env, obs: dict, controller, dataset, task: str, config: Liber
             if renderer is not None:
                 views.append(renderer.render(mujoco_data(sim), list(CAMERAS)))
             frame = {key: policy_image(obs["pixels"][RAW_KEYS[cam]]) for cam, key in CAMERAS.items()}
-            frames.append(frame | {"observation.state": policy_state(obs["robot_state"]), "action": action, "task": task})
+            frames.append(
+                frame | {"observation.state": policy_state(obs["robot_state"]), "action": action, "task": task}
+            )
             obs, _, terminated, _, info = env.step(action)
             success = bool(info.get("is_success", False))
             if terminated:
@@ -282,7 +296,11 @@ def _record(root: Path, suite, task_ids: list[int], config: LiberoRecordConfig) 
 
     root.rmdir()  # LeRobotDataset.create makes the dataset's root itself
     dataset = LeRobotDataset.create(
-        repo_id=config.repo_id, fps=20, root=root, robot_type="panda", use_videos=False,
+        repo_id=config.repo_id,
+        fps=20,
+        root=root,
+        robot_type="panda",
+        use_videos=False,
         features=libero_features(config.image_size, config.image_size),
     )
     policy = PolicyActions(config.policy, config.env.task) if config.controller == "policy" else None
@@ -305,13 +323,20 @@ def _record(root: Path, suite, task_ids: list[int], config: LiberoRecordConfig) 
                 controller = policy
             else:
                 explore = exploratory_actions(config.episode_length, config.seed + init_state)
-                controller = lambda t, _: explore[t]  # noqa: E731
+                controller = lambda t, _, actions=explore: actions[t]  # noqa: E731
             views = record_episode(env, obs, controller, dataset, task, config)
             dataset.save_episode()
             if config.sim_channels:
                 first = dataset.meta.total_frames - len(views)
-                write_sim_episode(root, episode, first, views, list(CAMERAS.values()),
-                                  image_flip=IMAGE_FLIP, geom_bodies=geom_bodies(mujoco_model(libero.sim)))
+                write_sim_episode(
+                    root,
+                    episode,
+                    first,
+                    views,
+                    list(CAMERAS.values()),
+                    image_flip=IMAGE_FLIP,
+                    geom_bodies=geom_bodies(mujoco_model(libero.sim)),
+                )
     finally:
         for env in libero_envs.values():
             env.close()
@@ -324,7 +349,9 @@ def parse_cli(args: list[str]) -> LiberoRecordConfig:
     policy_path = parser.get_path_arg("policy", args)
     config = draccus.parse(LiberoRecordConfig, args=parser.filter_path_args(["policy"], args))
     if policy_path:
-        config.policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=parser.get_cli_overrides("policy", args))
+        config.policy = PreTrainedConfig.from_pretrained(
+            policy_path, cli_overrides=parser.get_cli_overrides("policy", args)
+        )
         config.policy.pretrained_path = Path(policy_path)
     return config
 

@@ -40,7 +40,7 @@ def tabletop_xml(seed: int = 0, camera_positions: dict[str, tuple[float, float, 
     rng = np.random.default_rng(seed)
     top = TABLE_HEIGHT
     bodies = []
-    for i, (name, kind, size, rgba) in enumerate(_OBJECTS):
+    for name, kind, size, rgba in _OBJECTS:
         x, y = rng.uniform(-0.22, 0.22), rng.uniform(-0.15, 0.15)
         yaw = rng.uniform(0, 180)
         euler = "90 0 0" if kind == "capsule" else f"0 0 {yaw:.1f}"
@@ -68,8 +68,8 @@ def tabletop_xml(seed: int = 0, camera_positions: dict[str, tuple[float, float, 
     <geom name="floor" type="plane" size="1.6 1.6 0.1" material="floor"/>
     <geom name="table_top" type="box" pos="0 0 {top - 0.02}" size="0.4 0.3 0.02" material="wood"/>
     <geom name="table_leg" type="box" pos="0 0 {(top - 0.04) / 2}" size="0.05 0.05 {(top - 0.04) / 2}" material="wood"/>
-    {''.join(bodies)}
-    {''.join(cameras)}
+    {"".join(bodies)}
+    {"".join(cameras)}
   </worldbody>
 </mujoco>"""
 

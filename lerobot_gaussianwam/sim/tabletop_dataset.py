@@ -45,9 +45,11 @@ def camera_keys() -> list[str]:
 
 def _mocap_scene(seed: int) -> tuple[mujoco.MjModel, mujoco.MjData]:
     """The tabletop with the red box welded to a mocap body that the script moves."""
-    xml = tabletop_xml(seed).replace(
-        "<worldbody>", '<worldbody><body name="pusher" mocap="true" pos="0 0 1"/>', 1
-    ).replace("</worldbody>", "</worldbody><equality><weld body1=\"pusher\" body2=\"red_box\"/></equality>", 1)
+    xml = (
+        tabletop_xml(seed)
+        .replace("<worldbody>", '<worldbody><body name="pusher" mocap="true" pos="0 0 1"/>', 1)
+        .replace("</worldbody>", '</worldbody><equality><weld body1="pusher" body2="red_box"/></equality>', 1)
+    )
     model = mujoco.MjModel.from_xml_string(xml)
     data = mujoco.MjData(model)
     box = model.body("red_box").id
@@ -65,12 +67,17 @@ def _box_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:  # [8]
     return np.concatenate([data.xpos[box], axis_angle, np.zeros(2)]).astype(np.float32)
 
 
-def dataset_features(image_size: int, layout: TokenLayout, feature_dim: int, with_targets: bool = False,
-                     videos: bool = False) -> dict:
+def dataset_features(
+    image_size: int, layout: TokenLayout, feature_dim: int, with_targets: bool = False, videos: bool = False
+) -> dict:
     frames, height, width = layout.token_grid
     grid = (frames, height, width)
     features = {
-        f"observation.images.{name}": {"dtype": "video" if videos else "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
+        f"observation.images.{name}": {
+            "dtype": "video" if videos else "image",
+            "shape": (image_size, image_size, 3),
+            "names": ["height", "width", "channels"],
+        }
         for name in CAMERAS
     }
     features["observation.state"] = {"dtype": "float32", "shape": (8,), "names": None}
@@ -108,8 +115,16 @@ def record_tabletop_dataset(
     return LeRobotDatasetMetadata(repo_id, root=root)
 
 
-def _record(root: Path, repo_id: str, num_episodes: int, episode_length: int, image_size: int,
-            teacher_config: TeacherConfig | None, with_targets: bool, videos: bool) -> None:
+def _record(
+    root: Path,
+    repo_id: str,
+    num_episodes: int,
+    episode_length: int,
+    image_size: int,
+    teacher_config: TeacherConfig | None,
+    with_targets: bool,
+    videos: bool,
+) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root.rmdir()  # LeRobotDataset.create makes the dataset's root itself
@@ -117,7 +132,11 @@ def _record(root: Path, repo_id: str, num_episodes: int, episode_length: int, im
     # The views in sorted camera order, as FastWAM tiles them (CAMERAS is sorted).
     layout = fastwam_layout(camera_keys(), image_size=(image_size, image_size * len(CAMERAS)))
     dataset = LeRobotDataset.create(
-        repo_id=repo_id, fps=FPS, root=root, robot_type="tabletop_pusher", use_videos=videos,
+        repo_id=repo_id,
+        fps=FPS,
+        root=root,
+        robot_type="tabletop_pusher",
+        use_videos=videos,
         features=dataset_features(image_size, layout, teacher.config.feature_dim, with_targets, videos),
     )
     for episode in range(num_episodes):
@@ -185,7 +204,12 @@ def main(argv: list[str] | None = None) -> None:
     with reported_user_errors("lerobot-gaussianwam-tabletop"):
         config = draccus.parse(RecordConfig, args=argv)
         dataset = record_tabletop_dataset(
-            config.root, config.repo_id, config.num_episodes, config.episode_length, config.image_size, config.teacher,
+            config.root,
+            config.repo_id,
+            config.num_episodes,
+            config.episode_length,
+            config.image_size,
+            config.teacher,
             config.with_targets,
         )
     what = "with Gaussian targets" if config.with_targets else "with simulator channels for the teacher"

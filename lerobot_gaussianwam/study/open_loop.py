@@ -25,7 +25,9 @@ def chunk_error(
 ) -> float:
     """Mean absolute error over the steps both have and every action dimension."""
     if predicted.ndim != 2 or truth.ndim != 2 or predicted.shape[1] != truth.shape[1]:
-        raise ValueError(f"predicted [T, A] and truth [T', A] must share A, got {list(predicted.shape)} and {list(truth.shape)}")
+        raise ValueError(
+            f"predicted [T, A] and truth [T', A] must share A, got {list(predicted.shape)} and {list(truth.shape)}"
+        )
     steps = min(len(predicted), len(truth))
     if steps == 0:
         raise ValueError("no recorded action to compare the chunk with")
@@ -54,7 +56,9 @@ def observation_batch(item: dict) -> dict:
 
 
 @torch.no_grad()
-def open_loop_errors(policy, preprocessor, postprocessor, dataset, frame_stride: int = 8, seed: int = 0) -> list[ChunkError]:
+def open_loop_errors(
+    policy, preprocessor, postprocessor, dataset, frame_stride: int = 8, seed: int = 0
+) -> list[ChunkError]:
     """The chunk error at every ``frame_stride``-th frame of every episode of ``dataset``
     (frames without their own image features are not read). The sampling noise is seeded
     once per call, so two recordings of the same episodes meet the same noise."""

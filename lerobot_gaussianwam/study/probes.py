@@ -36,6 +36,7 @@ def capture_observation_tokens(policy, batch: dict, layers: Sequence[int]) -> di
     def keep(index: int):
         def hook(_module, _inputs, output):
             captured[index] = policy.current_observation_tokens(policy.distill_hidden_tokens(output)).detach()
+
         return hook
 
     handles = [policy.distill_layer_module(i).register_forward_hook(keep(i)) for i in layers]
@@ -54,7 +55,9 @@ def fit_linear_probe(features: Tensor, targets: Tensor, ridge: float = 1e-2) -> 
     """Ridge regression targets [N] ~ features [N, D] on features standardised with
     their own mean and std; returns (weight [D], bias [], mean [D], std [D]), float64."""
     if features.ndim != 2 or targets.shape != features.shape[:1]:
-        raise ValueError(f"features must be [N, D] and targets [N], got {list(features.shape)} and {list(targets.shape)}")
+        raise ValueError(
+            f"features must be [N, D] and targets [N], got {list(features.shape)} and {list(targets.shape)}"
+        )
     x, y = features.double(), targets.double()
     mean, std = x.mean(0), x.std(0).clamp_min(1e-8)
     x = (x - mean) / std
@@ -92,7 +95,9 @@ def depth_probe(
     return depth_scores(apply_linear_probe(probe, test_tokens), test_depth)
 
 
-def knn_accuracy(train_tokens: Tensor, train_labels: Tensor, test_tokens: Tensor, test_labels: Tensor, k: int = 10) -> float:
+def knn_accuracy(
+    train_tokens: Tensor, train_labels: Tensor, test_tokens: Tensor, test_labels: Tensor, k: int = 10
+) -> float:
     """Balanced accuracy (the mean over the test classes of each one's recall) of the
     majority label of a test token's k nearest training tokens (cosine): how well the
     tokens separate the classes, with a large class (the room, the table) counting no

@@ -51,8 +51,10 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
 
 def _by_arm(config, models: dict, value) -> dict[str, list[float]]:
     """{arm: [value(result of seed) for each seed with a result]}."""
-    return {arm: [value(models[f"{arm}_seed{s}"]) for s in config.seeds if f"{arm}_seed{s}" in models]
-            for arm in config.arms}
+    return {
+        arm: [value(models[f"{arm}_seed{s}"]) for s in config.seeds if f"{arm}_seed{s}" in models]
+        for arm in config.arms
+    }
 
 
 def probe_section(config, probe: dict) -> str:
@@ -67,7 +69,12 @@ def probe_section(config, probe: dict) -> str:
         row = [ARM_NAMES[arm]]
         for layer in config.probe_layers:
             for key, digits in (("r2", 3), ("abs_rel", 3), ("knn_class_accuracy", 3)):
-                row.append(spread(_by_arm(config, models, lambda m: m["layers"][str(layer)][key])[arm], digits))
+                row.append(
+                    spread(
+                        _by_arm(config, models, lambda m, layer=layer, key=key: m["layers"][str(layer)][key])[arm],
+                        digits,
+                    )
+                )
         rows.append(row)
     first = next(iter(models.values()))["layers"][str(config.probe_layers[-1])]["tokens"]
     classes = ", ".join(probe["vocabulary"])
@@ -101,7 +108,9 @@ def open_loop_section(config, open_loop: dict, figure: Path | None) -> str:
         for _, keys in columns:
             row.append(spread(_by_arm(config, models, lambda m, keys=keys: mean_error(m, keys))[arm]))
         row.append(spread(_by_arm(config, models, lambda m: mean_error(m, perturbed))[arm]))
-        row.append(spread(_by_arm(config, models, lambda m: mean_error(m, perturbed) / mean_error(m, ["clean_0"]))[arm], 2))
+        row.append(
+            spread(_by_arm(config, models, lambda m: mean_error(m, perturbed) / mean_error(m, ["clean_0"]))[arm], 2)
+        )
         rows.append(row)
     text = (
         "## Open-loop action error under perturbation\n\n"
@@ -131,7 +140,9 @@ def open_loop_figure(config, open_loop: dict, path: Path) -> Path:
         for arm in config.arms:
             levels = [0, *config.levels]
             keys = ["clean_0", *(f"{dimension}_{level}" for level in config.levels)]
-            means = [statistics.fmean(statistics.fmean(models[f"{arm}_seed{s}"][k]) for s in config.seeds) for k in keys]
+            means = [
+                statistics.fmean(statistics.fmean(models[f"{arm}_seed{s}"][k]) for s in config.seeds) for k in keys
+            ]
             ax.plot(levels, means, marker="o", label=ARM_NAMES[arm])
         ax.set_title(dimension)
         ax.set_xlabel("level")
@@ -172,17 +183,28 @@ def training_section(config, train: dict) -> str:
     def final(losses: list[float]) -> float:
         return statistics.fmean(losses[-3:]) if losses else float("nan")
 
-    rows = [[ARM_NAMES[arm], spread([final(train["losses"][f"{arm}_seed{s}"]) for s in config.seeds
-                                     if f"{arm}_seed{s}" in train["losses"]])] for arm in config.arms]
-    return ("## Training\n\nlerobot-train's logged loss (FastWAM's loss plus lambda_g * L_G where distilled), "
-            "mean of the last three logs.\n\n" + _table(["Arm", "final training loss"], rows))
+    rows = [
+        [
+            ARM_NAMES[arm],
+            spread(
+                [final(train["losses"][f"{arm}_seed{s}"]) for s in config.seeds if f"{arm}_seed{s}" in train["losses"]]
+            ),
+        ]
+        for arm in config.arms
+    ]
+    return (
+        "## Training\n\nlerobot-train's logged loss (FastWAM's loss plus lambda_g * L_G where distilled), "
+        "mean of the last three logs.\n\n" + _table(["Arm", "final training loss"], rows)
+    )
 
 
 def closed_loop_section(config, closed: dict) -> str:
     from .stages import ARM_NAMES
 
-    rows = {f"{ARM_NAMES[name.rsplit('_seed', 1)[0]]} (seed {name.rsplit('_seed', 1)[1]})": table
-            for name, table in closed["tables"].items()}
+    rows = {
+        f"{ARM_NAMES[name.rsplit('_seed', 1)[0]]} (seed {name.rsplit('_seed', 1)[1]})": table
+        for name, table in closed["tables"].items()
+    }
     dims = ", ".join(config.closed_loop_dimensions)
     return (
         "## Closed loop\n\n"
@@ -197,8 +219,11 @@ VISUAL_DIMENSIONS = ("camera", "light", "background", "noise")  # change the ima
 
 def _paired(config, models: dict, arm: str, value) -> list[float]:
     """value(arm) - value(baseline) per seed that both have (same data, same seeds)."""
-    return [value(models[f"{arm}_seed{s}"]) - value(models[f"{BASELINE}_seed{s}"]) for s in config.seeds
-            if f"{arm}_seed{s}" in models and f"{BASELINE}_seed{s}" in models]
+    return [
+        value(models[f"{arm}_seed{s}"]) - value(models[f"{BASELINE}_seed{s}"])
+        for s in config.seeds
+        if f"{arm}_seed{s}" in models and f"{BASELINE}_seed{s}" in models
+    ]
 
 
 def _half_range(values: list[float]) -> float:
@@ -210,8 +235,11 @@ def _final_terms(log: Path) -> dict[str, float]:
     import re
 
     text = log.read_text() if log.is_file() else ""
-    return {name: float(values[-1]) for name in ("loss_sem", "loss_depth", "loss_alpha")
-            if (values := re.findall(rf"\b{name}:([0-9.eE+-]+)", text))}
+    return {
+        name: float(values[-1])
+        for name in ("loss_sem", "loss_depth", "loss_alpha")
+        if (values := re.findall(rf"\b{name}:([0-9.eE+-]+)", text))
+    }
 
 
 def reading_section(config, stage: dict, paths) -> str:
@@ -231,37 +259,48 @@ def reading_section(config, stage: dict, paths) -> str:
                 if arm != BASELINE:
                     deltas = _paired(config, models, arm, lambda m, key=key: m["layers"][last][key])
                     if deltas:
-                        lines.append(f"- {ARM_NAMES[arm]} - FastWAM, layer {last} {name}: "
-                                     f"{', '.join(f'{d:+.3f}' for d in deltas)} (seeds {config.seeds}); FastWAM's own "
-                                     f"seeds differ by ±{spread_base:.3f}.")
+                        lines.append(
+                            f"- {ARM_NAMES[arm]} - FastWAM, layer {last} {name}: "
+                            f"{', '.join(f'{d:+.3f}' for d in deltas)} (seeds {config.seeds}); FastWAM's own "
+                            f"seeds differ by ±{spread_base:.3f}."
+                        )
     if stage["open_loop"]:
         models = stage["open_loop"]["models"]
         visual = [d for d in VISUAL_DIMENSIONS if d in config.dimensions]
 
         def shift(result: dict) -> float:  # the largest relative change of the error under an image-only dimension
             clean = statistics.fmean(result["clean_0"])
-            return max(abs(statistics.fmean(result[f"{d}_{level}"]) - clean) / clean for d in visual for level in config.levels)
+            return max(
+                abs(statistics.fmean(result[f"{d}_{level}"]) - clean) / clean for d in visual for level in config.levels
+            )
 
         if visual:
             worst = max(shift(m) for m in models.values())
-            line = (f"- Under the image-only dimensions ({', '.join(visual)}) no policy's open-loop error moves by "
-                    f"more than {100 * worst:.2f}% of its clean error at any level")
+            line = (
+                f"- Under the image-only dimensions ({', '.join(visual)}) no policy's open-loop error moves by "
+                f"more than {100 * worst:.2f}% of its clean error at any level"
+            )
             if worst < 0.01:
                 line += ": the policies hardly act on what they see, so these columns cannot separate the arms"
             lines.append(line + ".")
     if stage["train"]:
         seed = config.seeds[0]
-        terms = {arm: _final_terms(paths.root / "logs" / f"train_{arm}_seed{seed}.log") for arm in config.arms
-                 if arm != BASELINE}
+        terms = {
+            arm: _final_terms(paths.root / "logs" / f"train_{arm}_seed{seed}.log")
+            for arm in config.arms
+            if arm != BASELINE
+        }
         for arm, values in terms.items():
             losses = stage["train"]["losses"].get(f"{arm}_seed{seed}", [])
             if values and losses:
                 weights = term_weights(paths.checkpoint(arm, seed) / "config.json")
                 weighted = sum(weights[name] * value for name, value in values.items() if name in weights)
                 listed = ", ".join(f"{k} {v:.3f}" for k, v in values.items())
-                lines.append(f"- {ARM_NAMES[arm]}, seed {seed}, last logged distillation terms: {listed}; weighted as "
-                             f"this policy trained them they add {weighted:.4f} to a logged training loss of "
-                             f"{losses[-1]:.3f}.")
+                lines.append(
+                    f"- {ARM_NAMES[arm]}, seed {seed}, last logged distillation terms: {listed}; weighted as "
+                    f"this policy trained them they add {weighted:.4f} to a logged training loss of "
+                    f"{losses[-1]:.3f}."
+                )
     if not lines:
         return ""
     return "## Reading\n\nComputed from the tables above:\n\n" + "\n".join(lines) + "\n"
@@ -272,9 +311,11 @@ def term_weights(policy_config: Path) -> dict[str, float]:
     from a trained policy's own ``config.json`` (0 for a switched-off term)."""
     values = json.loads(policy_config.read_text())
     alpha_on = values["use_alpha_loss"] and values["distill_mode"] == "gaussian"  # direct 2D has no coverage target
-    return {"loss_sem": values["lambda_g"] * values["lambda_sem"] * values["use_semantic_loss"],
-            "loss_depth": values["lambda_g"] * values["lambda_depth"] * values["use_depth_loss"],
-            "loss_alpha": values["lambda_g"] * values["lambda_alpha"] * alpha_on}
+    return {
+        "loss_sem": values["lambda_g"] * values["lambda_sem"] * values["use_semantic_loss"],
+        "loss_depth": values["lambda_g"] * values["lambda_depth"] * values["use_depth_loss"],
+        "loss_alpha": values["lambda_g"] * values["lambda_alpha"] * alpha_on,
+    }
 
 
 def write_report(config, paths) -> Path:
@@ -284,7 +325,10 @@ def write_report(config, paths) -> Path:
     figures = report.with_suffix("")
     figures.mkdir(parents=True, exist_ok=True)
     relative = Path(figures.name)
-    stage = {name: _read(paths.result(name)) for name in ("record", "precompute", "train", "probe", "open_loop", "closed_loop")}
+    stage = {
+        name: _read(paths.result(name))
+        for name in ("record", "precompute", "train", "probe", "open_loop", "closed_loop")
+    }
     settings = json.dumps(config.settings(), indent=1)
     parts = [
         "# CPU study: what Gaussian distillation changes in a small FastWAM\n\n"
@@ -303,9 +347,11 @@ def write_report(config, paths) -> Path:
     if stage["probe"]:
         parts.append(probe_section(config, stage["probe"]))
         tsne = tsne_figure(config, paths.results, stage["probe"]["vocabulary"], figures / "tsne.png")
-        parts.append(f"\n![t-SNE of held-out tokens]({relative / tsne.name})\n\n"
-                     f"t-SNE (perplexity 30, PCA init, seed 0) of {config.tsne_tokens} held-out tokens of the last "
-                     f"probed layer, seed {config.seeds[0]}'s policy of each arm, coloured by object class.\n")
+        parts.append(
+            f"\n![t-SNE of held-out tokens]({relative / tsne.name})\n\n"
+            f"t-SNE (perplexity 30, PCA init, seed 0) of {config.tsne_tokens} held-out tokens of the last "
+            f"probed layer, seed {config.seeds[0]}'s policy of each arm, coloured by object class.\n"
+        )
     if stage["open_loop"]:
         figure = open_loop_figure(config, stage["open_loop"], figures / "open_loop.png")
         parts.append(open_loop_section(config, stage["open_loop"], relative / figure.name))
@@ -315,8 +361,10 @@ def write_report(config, paths) -> Path:
     seconds = stage_times(paths)
     timing = [[name, f"{seconds[name] / 60:.1f}"] for name in STAGES if name in seconds]
     total = sum(seconds.values())
-    parts.append("## Wall time\n\nOn the 2-core CPU that ran it, minutes per stage, summed over every run of the "
-                 "stage that did work (an interrupted or widened stage runs again on what is missing).\n\n"
-                 + _table(["stage", "minutes"], [*timing, ["total", f"{total / 60:.1f}"]]))
+    parts.append(
+        "## Wall time\n\nOn the 2-core CPU that ran it, minutes per stage, summed over every run of the "
+        "stage that did work (an interrupted or widened stage runs again on what is missing).\n\n"
+        + _table(["stage", "minutes"], [*timing, ["total", f"{total / 60:.1f}"]])
+    )
     atomic_write_bytes(report, "\n".join(parts).encode())
     return report

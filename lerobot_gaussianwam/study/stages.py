@@ -109,18 +109,35 @@ class StudyConfig:
         refuse([s for s in self.stages if s not in STAGES], "stages", STAGES)
         refuse([a for a in self.arms if a not in ARMS], "arms", ARMS)
         refuse([d for d in self.dimensions if d not in PERTURBED], "dimensions", PERTURBED)
-        refuse([d for d in self.closed_loop_dimensions if d not in ("clean", *PERTURBED)], "closed-loop dimensions",
-               ("clean", *PERTURBED))
+        refuse(
+            [d for d in self.closed_loop_dimensions if d not in ("clean", *PERTURBED)],
+            "closed-loop dimensions",
+            ("clean", *PERTURBED),
+        )
         if any(not 1 <= level <= MAX_LEVEL for level in [*self.levels, self.closed_loop_level]):
             raise ConfigError(f"perturbation levels are 1..{MAX_LEVEL}, got {self.levels} and {self.closed_loop_level}")
-        refuse([s for s in self.closed_loop_seeds if s not in self.seeds], "closed-loop seeds (not trained)", self.seeds)
+        refuse(
+            [s for s in self.closed_loop_seeds if s not in self.seeds], "closed-loop seeds (not trained)", self.seeds
+        )
         if self.heldout_first_init_state < self.train_episodes:
-            raise ConfigError(f"held-out init states start at {self.heldout_first_init_state}, inside the "
-                              f"{self.train_episodes} training ones")
+            raise ConfigError(
+                f"held-out init states start at {self.heldout_first_init_state}, inside the "
+                f"{self.train_episodes} training ones"
+            )
         with reported_config_errors():
-            for name in ("train_episodes", "heldout_episodes", "episode_length", "image_size", "steps", "batch_size",
-                         "probe_train_stride", "probe_heldout_stride", "tsne_tokens", "open_loop_stride",
-                         "closed_loop_episode_length"):
+            for name in (
+                "train_episodes",
+                "heldout_episodes",
+                "episode_length",
+                "image_size",
+                "steps",
+                "batch_size",
+                "probe_train_stride",
+                "probe_heldout_stride",
+                "tsne_tokens",
+                "open_loop_stride",
+                "closed_loop_episode_length",
+            ):
                 check_number(f"--{name}", getattr(self, name), low=1, integer=True)
             check_number("--fit_steps", self.fit_steps, low=0, integer=True)
             check_number("--probe_ridge", self.probe_ridge, low=0)
@@ -187,17 +204,31 @@ def record(config: StudyConfig, paths: Layout) -> dict:
         if target.is_dir():
             return  # recorded by an earlier run: the recorder renames a dataset into place when complete
         print(f"recording {target.name}", flush=True)
-        record_libero_dataset(LiberoRecordConfig(
-            env=RecordEnvArgs(task=config.suite, task_ids=list(config.task_ids)), num_episodes=episodes,
-            episode_length=config.episode_length, output_dir=target, repo_id=REPO_ID, image_size=config.image_size,
-            first_init_state=first_init_state, **kwargs))
+        record_libero_dataset(
+            LiberoRecordConfig(
+                env=RecordEnvArgs(task=config.suite, task_ids=list(config.task_ids)),
+                num_episodes=episodes,
+                episode_length=config.episode_length,
+                output_dir=target,
+                repo_id=REPO_ID,
+                image_size=config.image_size,
+                first_init_state=first_init_state,
+                **kwargs,
+            )
+        )
 
     one(paths.train_data, config.train_episodes, 0)
     one(paths.heldout, config.heldout_episodes, config.heldout_first_init_state)
     for dimension in config.dimensions:
         for level in config.levels:
-            one(paths.perturbed(dimension, level), config.heldout_episodes, config.heldout_first_init_state,
-                perturbation=dimension, level=level, sim_channels=False)
+            one(
+                paths.perturbed(dimension, level),
+                config.heldout_episodes,
+                config.heldout_first_init_state,
+                perturbation=dimension,
+                level=level,
+                sim_channels=False,
+            )
     return {"datasets": 2 + len(config.dimensions) * len(config.levels)}
 
 
@@ -208,9 +239,19 @@ def precompute(config: StudyConfig, paths: Layout) -> dict:
     for name, root in (("train", paths.train_data), ("heldout", paths.heldout)):
         if (root / "gaussian_cache" / "manifest.json").is_file():
             continue
-        runinstalled_command([installed_command("lerobot-gaussianwam-precompute"), f"--dataset.repo_id={REPO_ID}", f"--dataset.root={root}",
-                     *POLICY, "--direct_2d=true", f"--teacher.fit.optim.steps={config.fit_steps}", "--batch_size=16",
-                     "--report_frames=2"], paths.root / "logs" / f"precompute_{name}.log")
+        runinstalled_command(
+            [
+                installed_command("lerobot-gaussianwam-precompute"),
+                f"--dataset.repo_id={REPO_ID}",
+                f"--dataset.root={root}",
+                *POLICY,
+                "--direct_2d=true",
+                f"--teacher.fit.optim.steps={config.fit_steps}",
+                "--batch_size=16",
+                "--report_frames=2",
+            ],
+            paths.root / "logs" / f"precompute_{name}.log",
+        )
     return {}
 
 
@@ -225,12 +266,26 @@ def train(config: StudyConfig, paths: Layout) -> dict:
             log = paths.root / "logs" / f"train_{name}.log"
             if not (paths.checkpoint(arm, seed) / "model.safetensors").is_file():
                 shutil.rmtree(paths.run(arm, seed), ignore_errors=True)  # an interrupted run starts again
-                runinstalled_command([installed_command("lerobot-train"), *POLICY, *ARMS[arm], f"--dataset.repo_id={REPO_ID}",
-                             f"--dataset.root={paths.train_data}", f"--steps={config.steps}",
-                             f"--batch_size={config.batch_size}", "--policy.device=cpu", "--policy.push_to_hub=false",
-                             f"--output_dir={paths.run(arm, seed)}", f"--log_freq={max(1, config.steps // 20)}",
-                             f"--save_freq={config.steps}", "--num_workers=0", "--wandb.enable=false",
-                             f"--seed={seed}"], log)
+                runinstalled_command(
+                    [
+                        installed_command("lerobot-train"),
+                        *POLICY,
+                        *ARMS[arm],
+                        f"--dataset.repo_id={REPO_ID}",
+                        f"--dataset.root={paths.train_data}",
+                        f"--steps={config.steps}",
+                        f"--batch_size={config.batch_size}",
+                        "--policy.device=cpu",
+                        "--policy.push_to_hub=false",
+                        f"--output_dir={paths.run(arm, seed)}",
+                        f"--log_freq={max(1, config.steps // 20)}",
+                        f"--save_freq={config.steps}",
+                        "--num_workers=0",
+                        "--wandb.enable=false",
+                        f"--seed={seed}",
+                    ],
+                    log,
+                )
             losses[name] = logged_losses(log.read_text())
     return {"losses": losses}
 
@@ -299,7 +354,9 @@ def class_maps(root: Path, indices: list[int], cameras: list[str], vocabulary: l
     for row, index in enumerate(indices):
         episode = int(episodes[index])
         if episode not in lookup:
-            lookup[episode] = torch.tensor([vocabulary.index(body_class(b)) for b in episode_geom_bodies(root, episode)])
+            lookup[episode] = torch.tensor(
+                [vocabulary.index(body_class(b)) for b in episode_geom_bodies(root, episode)]
+            )
         geoms = segmentation[row]
         out[row] = torch.where(geoms >= 0, lookup[episode][geoms.clamp_min(0)], -1)
     return convert(out, CAMERA, channels.image_frame)  # the channels are of their cameras
@@ -315,7 +372,9 @@ def class_vocabulary(roots: list[Path]) -> list[str]:
     return sorted(names)
 
 
-def token_features(policy, preprocessor, dataset, indices: list[int], layers: list[int], batch_size: int = 8) -> dict[int, torch.Tensor]:
+def token_features(
+    policy, preprocessor, dataset, indices: list[int], layers: list[int], batch_size: int = 8
+) -> dict[int, torch.Tensor]:
     """Current-observation tokens [N, frames, h, w, D] of the frames ``indices`` per layer (0-based)."""
     from torch.utils.data import default_collate
 
@@ -332,7 +391,10 @@ def token_features(policy, preprocessor, dataset, indices: list[int], layers: li
 
 def probe_sets(config: StudyConfig, paths: Layout) -> dict[str, tuple[Path, int]]:
     """The probe's two sets: (dataset root, frame stride) of the training and held-out frames."""
-    return {"train": (paths.train_data, config.probe_train_stride), "heldout": (paths.heldout, config.probe_heldout_stride)}
+    return {
+        "train": (paths.train_data, config.probe_train_stride),
+        "heldout": (paths.heldout, config.probe_heldout_stride),
+    }
 
 
 def probe_targets(config: StudyConfig, paths: Layout, layout, vocabulary: list[str]) -> dict[str, tuple]:
@@ -359,7 +421,9 @@ def probe_one(config: StudyConfig, paths: Layout, arm: str, seed: int, vocabular
     policy, preprocessor, _ = load_policy(paths.checkpoint(arm, seed))
     if "targets" not in shared:
         shared["targets"] = probe_targets(config, paths, policy.config.token_layout, vocabulary)
-        shared["datasets"] = {name: load_dataset(root, policy.config) for name, (root, _) in probe_sets(config, paths).items()}
+        shared["datasets"] = {
+            name: load_dataset(root, policy.config) for name, (root, _) in probe_sets(config, paths).items()
+        }
     layers = [layer - 1 for layer in config.probe_layers]
     sets = {}
     for name, (indices, depth, valid, classes) in shared["targets"].items():
@@ -370,11 +434,20 @@ def probe_one(config: StudyConfig, paths: Layout, arm: str, seed: int, vocabular
         (train_tokens, train_depth, train_valid, train_classes) = sets["train"]
         (test_tokens, test_depth, test_valid, test_classes) = sets["heldout"]
         d = train_tokens[layer].shape[-1]
-        scores = depth_probe(train_tokens[layer][train_valid].reshape(-1, d), train_depth[train_valid],
-                             test_tokens[layer][test_valid].reshape(-1, d), test_depth[test_valid], config.probe_ridge)
+        scores = depth_probe(
+            train_tokens[layer][train_valid].reshape(-1, d),
+            train_depth[train_valid],
+            test_tokens[layer][test_valid].reshape(-1, d),
+            test_depth[test_valid],
+            config.probe_ridge,
+        )
         has_train, has_test = train_classes >= 0, test_classes >= 0
-        scores["knn_class_accuracy"] = knn_accuracy(train_tokens[layer][has_train], train_classes[has_train],
-                                                    test_tokens[layer][has_test], test_classes[has_test])
+        scores["knn_class_accuracy"] = knn_accuracy(
+            train_tokens[layer][has_train],
+            train_classes[has_train],
+            test_tokens[layer][has_test],
+            test_classes[has_test],
+        )
         scores["tokens"] = {"train": int(train_valid.sum()), "heldout": int(test_valid.sum())}
         result["layers"][str(layer + 1)] = scores
     # The held-out tokens of the last probed layer for the t-SNE picture: a fixed subsample.
@@ -383,8 +456,10 @@ def probe_one(config: StudyConfig, paths: Layout, arm: str, seed: int, vocabular
     keep = test_classes >= 0
     flat_tokens, flat_classes = test_tokens[keep], test_classes[keep]
     chosen = balanced_subsample(flat_classes, config.tsne_tokens)
-    torch.save({"tokens": flat_tokens[chosen], "classes": flat_classes[chosen], "layer": last + 1},
-               paths.results / f"tokens_{arm}_seed{seed}.pt")
+    torch.save(
+        {"tokens": flat_tokens[chosen], "classes": flat_classes[chosen], "layer": last + 1},
+        paths.results / f"tokens_{arm}_seed{seed}.pt",
+    )
     return result
 
 
@@ -424,8 +499,9 @@ def open_loop(config: StudyConfig, paths: Layout) -> dict:
                     root = paths.heldout if dimension == "clean" else paths.perturbed(dimension, level)
                     if root not in datasets:
                         datasets[root] = load_dataset(root)
-                    errors = open_loop_errors(policy, preprocessor, postprocessor, datasets[root],
-                                              config.open_loop_stride, seed=seed)
+                    errors = open_loop_errors(
+                        policy, preprocessor, postprocessor, datasets[root], config.open_loop_stride, seed=seed
+                    )
                     done[f"{dimension}_{level}"] = [e.error for e in errors]
                     write_json(path, done)  # after every recording: an interrupted run keeps them
             results[f"{arm}_seed{seed}"] = done
@@ -442,11 +518,20 @@ def closed_loop(config: StudyConfig, paths: Layout) -> dict:
     for arm in config.arms:
         for seed in config.closed_loop_seeds:
             name = f"{arm}_seed{seed}"
-            summary = run_benchmark(BenchmarkConfig(
-                policy_path=paths.checkpoint(arm, seed), suites=[config.suite], dimensions=config.closed_loop_dimensions,
-                levels=[config.closed_loop_level], task_ids=config.closed_loop_task_ids, n_episodes=1,
-                episode_length=config.closed_loop_episode_length, observation_size=config.image_size,
-                output_dir=paths.root / "closed_loop" / name, method=ARM_NAMES[arm]))
+            summary = run_benchmark(
+                BenchmarkConfig(
+                    policy_path=paths.checkpoint(arm, seed),
+                    suites=[config.suite],
+                    dimensions=config.closed_loop_dimensions,
+                    levels=[config.closed_loop_level],
+                    task_ids=config.closed_loop_task_ids,
+                    n_episodes=1,
+                    episode_length=config.closed_loop_episode_length,
+                    observation_size=config.image_size,
+                    output_dir=paths.root / "closed_loop" / name,
+                    method=ARM_NAMES[arm],
+                )
+            )
             tables[name] = summary["table"]
     return {"tables": tables}
 
@@ -480,11 +565,19 @@ def run_study(config: StudyConfig) -> Path:
     paths.results.mkdir(parents=True, exist_ok=True)
     settings_path = paths.root / "settings.json"
     if settings_path.is_file() and read_json(settings_path) != config.settings():
-        raise ConfigError(f"{paths.root} holds a study with other settings ({settings_path}); "
-                          "use another --output_dir or the same settings")
+        raise ConfigError(
+            f"{paths.root} holds a study with other settings ({settings_path}); "
+            "use another --output_dir or the same settings"
+        )
     write_json(settings_path, config.settings())
-    stages = {"record": record, "precompute": precompute, "train": train, "probe": probe, "open_loop": open_loop,
-              "closed_loop": closed_loop}
+    stages = {
+        "record": record,
+        "precompute": precompute,
+        "train": train,
+        "probe": probe,
+        "open_loop": open_loop,
+        "closed_loop": closed_loop,
+    }
     for number, stage in enumerate(STAGES, start=1):
         if stage not in config.stages:
             continue

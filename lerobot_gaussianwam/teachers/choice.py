@@ -41,8 +41,10 @@ class TeacherArgs:
             self.check()
 
     def check(self) -> None:
-        for role, name, table in (("geometry", self.geometry, GEOMETRY_TEACHERS),
-                                  ("semantic", self.semantic, SEMANTIC_TEACHERS)):
+        for role, name, table in (
+            ("geometry", self.geometry, GEOMETRY_TEACHERS),
+            ("semantic", self.semantic, SEMANTIC_TEACHERS),
+        ):
             if name not in table:
                 raise ValueError(f"{role} teacher {name!r} is not available; choose one of {list(table)}")
             table[name].check_choice(self)

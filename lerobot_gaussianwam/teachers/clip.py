@@ -57,7 +57,13 @@ class ClipSemanticTeacher(TeacherDefaults):
     map_frame = MAP_FRAME
     reads = "images"
 
-    def __init__(self, model_id_or_path: str = CLIP_MODEL_ID, feature_dim: int = 64, device: str = "cpu", projection_seed: int = 0):
+    def __init__(
+        self,
+        model_id_or_path: str = CLIP_MODEL_ID,
+        feature_dim: int = 64,
+        device: str = "cpu",
+        projection_seed: int = 0,
+    ):
         from transformers import CLIPVisionConfig
 
         self.model_id = str(model_id_or_path)
@@ -73,8 +79,10 @@ class ClipSemanticTeacher(TeacherDefaults):
     def from_choice(cls, choice: TeacherArgs, device: str) -> ClipSemanticTeacher:
         teacher = cls(choice.clip_model, choice.fit.feature_dim, device, choice.projection_seed)
         if teacher.grid_size != choice.fit.grid_size:
-            raise ValueError(f"CLIP gives a {teacher.grid_size}x{teacher.grid_size} token grid, the teacher grid is "
-                             f"{choice.fit.grid_size}")
+            raise ValueError(
+                f"CLIP gives a {teacher.grid_size}x{teacher.grid_size} token grid, the teacher grid is "
+                f"{choice.fit.grid_size}"
+            )
         return teacher
 
     @functools.cached_property
@@ -92,8 +100,11 @@ class ClipSemanticTeacher(TeacherDefaults):
         return tensor_hash(self.projection)
 
     def fingerprint(self) -> dict:
-        return {"clip_model": self.model_id, "projection_seed": self.projection_seed,
-                "projection_hash": self.projection_hash}
+        return {
+            "clip_model": self.model_id,
+            "projection_seed": self.projection_seed,
+            "projection_hash": self.projection_hash,
+        }
 
     def files(self) -> dict[str, bytes]:
         from safetensors.torch import save
@@ -109,7 +120,9 @@ class ClipSemanticTeacher(TeacherDefaults):
             raise ValueError(f"images must be [B, V, 3, H, W], got {list(images.shape)}")
         batch, views = images.shape[:2]
         x = images.flatten(0, 1).float()
-        x = F.interpolate(x, size=(self.image_size, self.image_size), mode="bicubic", antialias=True, align_corners=False)
+        x = F.interpolate(
+            x, size=(self.image_size, self.image_size), mode="bicubic", antialias=True, align_corners=False
+        )
         x = ((x.clamp(0, 1) - self.mean) / self.std).to(self.device)
         tokens = self.model(pixel_values=x).last_hidden_state[:, 1:].float().cpu()  # [BV, g*g, hidden]
         features = tokens @ self.projection  # [BV, g*g, feature_dim]

@@ -111,13 +111,19 @@ def load_depth_anything_3(model_id_or_path: str = DA3_MODEL_ID) -> torch.nn.Modu
         raise DepthAnything3LoadError(f"{weights} is not a {model_name} checkpoint: {reason}") from None
     if missing or unexpected:
         missing, unexpected = sorted(missing), sorted(unexpected)
-        details = [f"{len(missing)} missing (e.g. {missing[:3]})" if missing else "",
-                   f"{len(unexpected)} unexpected (e.g. {unexpected[:3]})" if unexpected else ""]
-        raise DepthAnything3LoadError(f"{weights} is not a {model_name} checkpoint: " + "; ".join(d for d in details if d))
+        details = [
+            f"{len(missing)} missing (e.g. {missing[:3]})" if missing else "",
+            f"{len(unexpected)} unexpected (e.g. {unexpected[:3]})" if unexpected else "",
+        ]
+        raise DepthAnything3LoadError(
+            f"{weights} is not a {model_name} checkpoint: " + "; ".join(d for d in details if d)
+        )
     return wrapper.model.eval().requires_grad_(False)
 
 
-def processed_size(height: int, width: int, process_res: int = PROCESS_RES, patch_size: int = PATCH_SIZE) -> tuple[int, int]:
+def processed_size(
+    height: int, width: int, process_res: int = PROCESS_RES, patch_size: int = PATCH_SIZE
+) -> tuple[int, int]:
     """(height, width) of the package's ``upper_bound_resize`` of a ``height`` x ``width`` image."""
 
     def nearest_multiple(x: int) -> int:
@@ -128,7 +134,9 @@ def processed_size(height: int, width: int, process_res: int = PROCESS_RES, patc
     scale = process_res / max(height, width)
     size = nearest_multiple(max(1, round(height * scale))), nearest_multiple(max(1, round(width * scale)))
     if min(size) < patch_size:
-        raise ValueError(f"a {height}x{width} image is too narrow for Depth Anything 3's {process_res}-px preprocessing")
+        raise ValueError(
+            f"a {height}x{width} image is too narrow for Depth Anything 3's {process_res}-px preprocessing"
+        )
     return size
 
 
@@ -142,7 +150,9 @@ class DepthAnything3GeometryTeacher(TeacherDefaults):
     map_frame = MAP_FRAME
     reads = "images"
 
-    def __init__(self, model_id_or_path: str = DA3_MODEL_ID, device: str = "cpu", process_res: int = PROCESS_RES) -> None:
+    def __init__(
+        self, model_id_or_path: str = DA3_MODEL_ID, device: str = "cpu", process_res: int = PROCESS_RES
+    ) -> None:
         self.model_id = str(model_id_or_path)
         self.device = torch.device(device)
         self.process_res = process_res
@@ -170,8 +180,9 @@ class DepthAnything3GeometryTeacher(TeacherDefaults):
 
     def preprocess(self, images: Tensor) -> Tensor:  # [B, V, 3, H, W] in [0, 1] -> [B, V, 3, h, w] normalised
         size = processed_size(*images.shape[-2:], self.process_res)
-        x = F.interpolate(images.flatten(0, 1).float(), size=size, mode="bicubic", align_corners=False,
-                          antialias=True).clamp(0, 1)
+        x = F.interpolate(
+            images.flatten(0, 1).float(), size=size, mode="bicubic", align_corners=False, antialias=True
+        ).clamp(0, 1)
         return ((x - self.mean) / self.std).unflatten(0, images.shape[:2])
 
     @torch.no_grad()
@@ -187,8 +198,10 @@ class DepthAnything3GeometryTeacher(TeacherDefaults):
         processed = (*x.shape[-2:], 0)  # no rows cropped
         fov = 2 * torch.atan(x.shape[-1] / (2 * intrinsics[..., 0, 0]))
         if not (torch.isfinite(fov).all() and (fov > 1e-3).all()):
-            raise ValueError(f"Depth Anything 3 predicted fields of view outside (0, pi): {fov.flatten().tolist()[:8]}; "
-                             "are these the published weights?")
+            raise ValueError(
+                f"Depth Anything 3 predicted fields of view outside (0, pi): {fov.flatten().tolist()[:8]}; "
+                "are these the published weights?"
+            )
         return {
             "depth": to_camera_grid(out["depth"].float().cpu(), processed, (height, width), fill=math.nan),
             "confidence": to_camera_grid(out["depth_conf"].float().cpu(), processed, (height, width), fill=0.0),

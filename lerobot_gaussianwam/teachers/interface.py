@@ -88,8 +88,10 @@ def refuse_confidence_threshold_below_one(choice, teacher: str) -> None:
     an absolute threshold below 1 would not give: it keeps every cell."""
     mask = choice.fit.geometry
     if mask.mode == "absolute" and mask.threshold < 1.0:
-        raise ValueError(f"--teacher.fit.geometry.threshold={mask.threshold} keeps every {teacher} cell (its "
-                         "confidences are >= 1); use --teacher.fit.geometry.mode=quantile or a threshold above 1")
+        raise ValueError(
+            f"--teacher.fit.geometry.threshold={mask.threshold} keeps every {teacher} cell (its "
+            "confidences are >= 1); use --teacher.fit.geometry.mode=quantile or a threshold above 1"
+        )
 
 
 def inference_autocast(device: torch.device):
@@ -108,6 +110,8 @@ def checked_inputs(teacher: Teacher, batch: TeacherBatch, keys: tuple[str, ...])
     if missing:
         raise ValueError(f"the {teacher.name!r} teacher gave {sorted(inputs)}, not {missing}")
     if inputs[keys[0]].shape[:2] != (len(batch.frames), len(batch.cameras)):
-        raise ValueError(f"the {teacher.name!r} teacher gave {keys[0]} of shape {list(inputs[keys[0]].shape)} for "
-                         f"{len(batch.frames)} frames of {len(batch.cameras)} cameras")
+        raise ValueError(
+            f"the {teacher.name!r} teacher gave {keys[0]} of shape {list(inputs[keys[0]].shape)} for "
+            f"{len(batch.frames)} frames of {len(batch.cameras)} cameras"
+        )
     return {key: inputs[key] for key in keys}

@@ -16,7 +16,7 @@ def to_camera_grid(
 ) -> Tensor:  # [B, V, H, W]
     resized_height, resized_width, crop_top = resized
     full = maps.new_full((*maps.shape[:2], resized_height, resized_width), fill)
-    full[:, :, crop_top:crop_top + maps.shape[2]] = maps
+    full[:, :, crop_top : crop_top + maps.shape[2]] = maps
     out = F.interpolate(full.flatten(0, 1)[:, None], size=image_size, mode="bilinear", align_corners=False)[:, 0]
     return out.unflatten(0, maps.shape[:2])
 

@@ -90,7 +90,11 @@ def read_state_dict(weights: Path) -> dict[str, Tensor]:
         for key in ("model", "state_dict"):
             if isinstance(state.get(key), dict):
                 state = state[key]
-    return {k.removeprefix("module."): v for k, v in state.items() if not k.removeprefix("module.").startswith(UNUSED_PREFIXES)}
+    return {
+        k.removeprefix("module."): v
+        for k, v in state.items()
+        if not k.removeprefix("module.").startswith(UNUSED_PREFIXES)
+    }
 
 
 def load_vggt(model_id_or_path: str = VGGT_MODEL_ID) -> VGGT:
@@ -104,9 +108,11 @@ def load_vggt(model_id_or_path: str = VGGT_MODEL_ID) -> VGGT:
     unexpected = sorted(set(state) - set(expected))
     wrong = sorted(k for k in set(state) & set(expected) if state[k].shape != expected[k].shape)
     if missing or unexpected or wrong:
-        details = [f"{len(missing)} missing (e.g. {missing[:3]})" if missing else "",
-                   f"{len(unexpected)} unexpected (e.g. {unexpected[:3]})" if unexpected else "",
-                   f"{len(wrong)} of another shape (e.g. {wrong[:3]})" if wrong else ""]
+        details = [
+            f"{len(missing)} missing (e.g. {missing[:3]})" if missing else "",
+            f"{len(unexpected)} unexpected (e.g. {unexpected[:3]})" if unexpected else "",
+            f"{len(wrong)} of another shape (e.g. {wrong[:3]})" if wrong else "",
+        ]
         raise VGGTLoadError(f"{weights} is not a VGGT checkpoint of this size: " + "; ".join(d for d in details if d))
     model.load_state_dict(state)
     return model.eval().requires_grad_(False)
@@ -170,11 +176,18 @@ class VGGTGeometryTeacher(TeacherDefaults):
 
     def preprocess(self, images: Tensor) -> tuple[Tensor, int]:  # -> [B, V, 3, h, w], rows cropped from the top
         height, width = images.shape[-2:]
-        resized_height, resized_width, crop_top = preprocess_size(height, width, self.config.img_size, self.config.patch_size)
-        x = F.interpolate(images.flatten(0, 1).float(), size=(resized_height, resized_width), mode="bicubic",
-                          align_corners=False, antialias=True).clamp(0, 1)
+        resized_height, resized_width, crop_top = preprocess_size(
+            height, width, self.config.img_size, self.config.patch_size
+        )
+        x = F.interpolate(
+            images.flatten(0, 1).float(),
+            size=(resized_height, resized_width),
+            mode="bicubic",
+            align_corners=False,
+            antialias=True,
+        ).clamp(0, 1)
         crop_height = min(resized_height, self.config.img_size)
-        x = x[:, :, crop_top:crop_top + crop_height]
+        x = x[:, :, crop_top : crop_top + crop_height]
         return x.unflatten(0, images.shape[:2]), crop_top
 
     @torch.no_grad()
@@ -188,8 +201,10 @@ class VGGTGeometryTeacher(TeacherDefaults):
         pose_enc = out["pose_enc"].float().cpu()
         fov = pose_enc[..., 7:]
         if not ((fov > 0) & (fov < math.pi)).all():
-            raise ValueError(f"VGGT predicted fields of view outside (0, pi): {fov.flatten().tolist()[:8]}; "
-                             "are these the published weights?")
+            raise ValueError(
+                f"VGGT predicted fields of view outside (0, pi): {fov.flatten().tolist()[:8]}; "
+                "are these the published weights?"
+            )
         extrinsics, intrinsics = pose_encoding_to_cameras(pose_enc, tuple(x.shape[-2:]))
         depth = out["depth"].float().cpu()
         confidence = out["depth_conf"].float().cpu()

@@ -139,8 +139,14 @@ class Block(nn.Module):
     """Pre-norm transformer block with LayerScale."""
 
     def __init__(
-        self, dim: int, num_heads: int, mlp_ratio: float, init_values: float, qk_norm: bool = False,
-        rope_frequency: float | None = None, norm_eps: float = 1e-5,
+        self,
+        dim: int,
+        num_heads: int,
+        mlp_ratio: float,
+        init_values: float,
+        qk_norm: bool = False,
+        rope_frequency: float | None = None,
+        norm_eps: float = 1e-5,
     ) -> None:
         super().__init__()
         self.norm1 = nn.LayerNorm(dim, eps=norm_eps)
@@ -205,7 +211,7 @@ class DinoBackbone(nn.Module):
         x = torch.cat([x[:, :1], self.register_tokens.expand(n, -1, -1), x[:, 1:]], dim=1)
         for block in self.blocks:
             x = block(x)
-        return self.norm(x)[:, 1 + self.num_register_tokens:]
+        return self.norm(x)[:, 1 + self.num_register_tokens :]
 
 
 # ----------------------------------------------------------------------------- aggregator
@@ -218,7 +224,9 @@ def frame_specific_tokens(tokens: Tensor, batch: int, frames: int) -> Tensor:
     return torch.cat([first, rest], dim=1).flatten(0, 1)
 
 
-def patch_positions(rows: int, cols: int, special: int, count: int, device) -> Tensor:  # [count, special + rows*cols, 2]
+def patch_positions(
+    rows: int, cols: int, special: int, count: int, device
+) -> Tensor:  # [count, special + rows*cols, 2]
     """(row, column) of every token, patches from 1 so that the special tokens sit at 0."""
     grid = torch.cartesian_prod(torch.arange(rows, device=device), torch.arange(cols, device=device)) + 1
     positions = torch.cat([torch.zeros(special, 2, dtype=grid.dtype, device=device), grid])
@@ -236,8 +244,14 @@ class Aggregator(nn.Module):
 
         def blocks() -> nn.ModuleList:
             return nn.ModuleList(
-                Block(dim, config.num_heads, config.mlp_ratio, config.init_values, qk_norm=True,
-                      rope_frequency=config.rope_frequency)
+                Block(
+                    dim,
+                    config.num_heads,
+                    config.mlp_ratio,
+                    config.init_values,
+                    qk_norm=True,
+                    rope_frequency=config.rope_frequency,
+                )
                 for _ in range(config.depth)
             )
 
@@ -252,14 +266,18 @@ class Aggregator(nn.Module):
     def forward(self, images: Tensor) -> list[Tensor]:  # [B, S, 3, H, W] -> per layer [B, S, P, 2 * dim]
         batch, frames, _, height, width = images.shape
         patches = self.patch_embed(((images - self.mean) / self.std).flatten(0, 1))
-        tokens = torch.cat([
-            frame_specific_tokens(self.camera_token, batch, frames),
-            frame_specific_tokens(self.register_token, batch, frames),
-            patches,
-        ], dim=1)  # [B*S, P, C]
+        tokens = torch.cat(
+            [
+                frame_specific_tokens(self.camera_token, batch, frames),
+                frame_specific_tokens(self.register_token, batch, frames),
+                patches,
+            ],
+            dim=1,
+        )  # [B*S, P, C]
         count, dim = tokens.shape[1], tokens.shape[2]
-        positions = patch_positions(height // self.patch_size, width // self.patch_size, self.patch_start,
-                                    batch * frames, images.device)
+        positions = patch_positions(
+            height // self.patch_size, width // self.patch_size, self.patch_start, batch * frames, images.device
+        )
         global_positions = positions.reshape(batch, frames * count, 2)
         outputs = []
         for frame_block, global_block in zip(self.frame_blocks, self.global_blocks):
@@ -280,9 +298,12 @@ class CameraHead(nn.Module):
         super().__init__()
         dim = 2 * config.embed_dim
         self.iterations = config.camera_iterations
-        self.trunk = nn.Sequential(*(
-            Block(dim, config.num_heads, config.mlp_ratio, config.init_values) for _ in range(config.camera_trunk_depth)
-        ))
+        self.trunk = nn.Sequential(
+            *(
+                Block(dim, config.num_heads, config.mlp_ratio, config.init_values)
+                for _ in range(config.camera_trunk_depth)
+            )
+        )
         self.token_norm = nn.LayerNorm(dim)
         self.trunk_norm = nn.LayerNorm(dim)
         self.empty_pose_tokens = nn.Parameter(torch.zeros(1, 1, 9))
@@ -343,7 +364,9 @@ def uv_grid(width: int, height: int, aspect_ratio: float, device, dtype) -> Tens
     diagonal = math.sqrt(aspect_ratio**2 + 1)
     span_x, span_y = aspect_ratio / diagonal, 1 / diagonal
     x = torch.linspace(-span_x * (width - 1) / width, span_x * (width - 1) / width, width, device=device, dtype=dtype)
-    y = torch.linspace(-span_y * (height - 1) / height, span_y * (height - 1) / height, height, device=device, dtype=dtype)
+    y = torch.linspace(
+        -span_y * (height - 1) / height, span_y * (height - 1) / height, height, device=device, dtype=dtype
+    )
     return torch.stack(torch.meshgrid(x, y, indexing="xy"), dim=-1)
 
 
@@ -356,7 +379,9 @@ def sincos_embedding(coords: Tensor, dim: int, omega: float = 100.0) -> Tensor: 
 def add_position_embedding(x: Tensor, aspect_ratio: float, ratio: float = 0.1) -> Tensor:  # [N, C, h, w]
     channels, height, width = x.shape[1:]
     grid = uv_grid(width, height, aspect_ratio, x.device, x.dtype).reshape(-1, 2)
-    embedding = torch.cat([sincos_embedding(grid[:, 0], channels // 2), sincos_embedding(grid[:, 1], channels // 2)], dim=-1)
+    embedding = torch.cat(
+        [sincos_embedding(grid[:, 0], channels // 2), sincos_embedding(grid[:, 1], channels // 2)], dim=-1
+    )
     return x + ratio * embedding.view(height, width, channels).permute(2, 0, 1).to(x.dtype)[None]
 
 
@@ -370,12 +395,14 @@ class DPTHead(nn.Module):
         self.layers = config.dpt_layers
         self.norm = nn.LayerNorm(dim)
         self.projects = nn.ModuleList(nn.Conv2d(dim, c, 1) for c in channels)
-        self.resize_layers = nn.ModuleList([
-            nn.ConvTranspose2d(channels[0], channels[0], kernel_size=4, stride=4),
-            nn.ConvTranspose2d(channels[1], channels[1], kernel_size=2, stride=2),
-            nn.Identity(),
-            nn.Conv2d(channels[3], channels[3], kernel_size=3, stride=2, padding=1),
-        ])
+        self.resize_layers = nn.ModuleList(
+            [
+                nn.ConvTranspose2d(channels[0], channels[0], kernel_size=4, stride=4),
+                nn.ConvTranspose2d(channels[1], channels[1], kernel_size=2, stride=2),
+                nn.Identity(),
+                nn.Conv2d(channels[3], channels[3], kernel_size=3, stride=2, padding=1),
+            ]
+        )
         self.scratch = nn.Module()
         for i, c in enumerate(channels, start=1):
             setattr(self.scratch, f"layer{i}_rn", nn.Conv2d(c, features, 3, padding=1, bias=False))
@@ -386,7 +413,9 @@ class DPTHead(nn.Module):
             nn.Conv2d(features // 2, 32, 3, padding=1), nn.ReLU(), nn.Conv2d(32, output_dim, 1)
         )
 
-    def forward(self, layer_tokens: list[Tensor], image_size: tuple[int, int], patch_start: int) -> tuple[Tensor, Tensor]:
+    def forward(
+        self, layer_tokens: list[Tensor], image_size: tuple[int, int], patch_start: int
+    ) -> tuple[Tensor, Tensor]:
         height, width = image_size
         rows, cols = height // self.patch_size, width // self.patch_size
         aspect = width / height
@@ -461,6 +490,14 @@ def pose_encoding_to_cameras(
 def tiny_vggt_config() -> VGGTConfig:
     """VGGT at toy size (every module present, 56-px input) for tests and offline runs."""
     return VGGTConfig(
-        img_size=56, embed_dim=32, depth=2, num_heads=2, backbone_depth=1, backbone_num_heads=2,
-        camera_trunk_depth=1, dpt_features=16, dpt_out_channels=(8, 16, 32, 32), dpt_layers=(0, 0, 1, 1),
+        img_size=56,
+        embed_dim=32,
+        depth=2,
+        num_heads=2,
+        backbone_depth=1,
+        backbone_num_heads=2,
+        camera_trunk_depth=1,
+        dpt_features=16,
+        dpt_out_channels=(8, 16, 32, 32),
+        dpt_layers=(0, 0, 1, 1),
     )

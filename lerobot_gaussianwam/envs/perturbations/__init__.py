@@ -40,8 +40,15 @@ from .scene import BackgroundPerturbation, LightPerturbation
 
 PERTURBATIONS: dict[str, type[LiberoPerturbation]] = {
     cls.name: cls
-    for cls in (CameraPerturbation, RobotInitPerturbation, LanguagePerturbation, LightPerturbation,
-                BackgroundPerturbation, SensorNoisePerturbation, LayoutPerturbation)
+    for cls in (
+        CameraPerturbation,
+        RobotInitPerturbation,
+        LanguagePerturbation,
+        LightPerturbation,
+        BackgroundPerturbation,
+        SensorNoisePerturbation,
+        LayoutPerturbation,
+    )
 }
 
 
@@ -52,7 +59,16 @@ def perturb(env: gym.Env, name: str, level: int, seed: int = 0, **kwargs) -> gym
 
 
 __all__ = [
-    "MAX_LEVEL", "NOISE_KINDS", "PERTURBATIONS", "BackgroundPerturbation", "CameraPerturbation", "LanguagePerturbation",
-    "LayoutPerturbation", "LiberoPerturbation", "LightPerturbation", "RobotInitPerturbation", "SensorNoisePerturbation",
+    "MAX_LEVEL",
+    "NOISE_KINDS",
+    "PERTURBATIONS",
+    "BackgroundPerturbation",
+    "CameraPerturbation",
+    "LanguagePerturbation",
+    "LayoutPerturbation",
+    "LiberoPerturbation",
+    "LightPerturbation",
+    "RobotInitPerturbation",
+    "SensorNoisePerturbation",
     "perturb",
 ]

@@ -8,6 +8,7 @@ import numpy as np
 
 from .protocol import AGENTVIEW, LiberoPerturbation
 
+
 def look_rotation(forward: np.ndarray, up_hint: np.ndarray) -> np.ndarray:
     """MuJoCo camera frame (x right, y up, looking along -z) as a world rotation matrix."""
     z = -forward / np.linalg.norm(forward)
@@ -48,7 +49,9 @@ class CameraPerturbation(LiberoPerturbation):
         radius, heading = np.linalg.norm(offset[:2]), math.atan2(offset[1], offset[0]) + azimuth
         pitch = math.atan2(offset[2], radius) + elevation
         length = np.linalg.norm(offset) * scale
-        new_offset = length * np.array([math.cos(pitch) * math.cos(heading), math.cos(pitch) * math.sin(heading), math.sin(pitch)])
+        new_offset = length * np.array(
+            [math.cos(pitch) * math.cos(heading), math.cos(pitch) * math.sin(heading), math.sin(pitch)]
+        )
         new_position = pivot + new_offset
         rotation = look_rotation(pivot - new_position, np.array([0.0, 0.0, 1.0]))
         self.set_model("cam_pos", cam, new_position)
@@ -60,5 +63,9 @@ def object_height(model, data) -> float:
     """Median height of the free (task) objects: the surface the camera looks at."""
     import mujoco
 
-    heights = [data.qpos[model.jnt_qposadr[j] + 2] for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+    heights = [
+        data.qpos[model.jnt_qposadr[j] + 2]
+        for j in range(model.njnt)
+        if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE
+    ]
     return float(np.median(heights)) if heights else 0.0

@@ -10,6 +10,7 @@ import numpy as np
 
 from .protocol import LiberoPerturbation
 
+
 class LanguagePerturbation(LiberoPerturbation):
     """Paraphrases the instruction; each level adds one kind of rewrite (synonyms, a
     polite frame, object re-description, a distracting clause, a verbose rewrite)."""
@@ -33,7 +34,7 @@ class LanguagePerturbation(LiberoPerturbation):
         out = []
         i = 0
         while i < len(words):  # level >= 1: verb phrases and function words by synonyms
-            two = " ".join(words[i:i + 2])
+            two = " ".join(words[i : i + 2])
             if two in table["phrases"]:
                 out.append(rng.choice(table["phrases"][two]))
                 i += 2

@@ -9,6 +9,7 @@ import numpy as np
 from ..distractors import Distractor, choose_distractors, object_positions, placements
 from .protocol import LiberoPerturbation
 
+
 class LayoutPerturbation(LiberoPerturbation):
     """Adds (level + 1) // 2 distractor objects (LIBERO groceries not in the scene, on free
     spots of the table; see distractors.py), then shifts every other free object by up to
@@ -36,10 +37,10 @@ class LayoutPerturbation(LiberoPerturbation):
             if model.jnt_type[j] != mujoco.mjtJoint.mjJNT_FREE or model.joint(j).name.startswith(added):
                 continue  # the distractors stand on free spots already
             address = int(model.jnt_qposadr[j])
-            data.qpos[address:address + 2] += 0.01 * s * rng.uniform(-1.0, 1.0, size=2)
+            data.qpos[address : address + 2] += 0.01 * s * rng.uniform(-1.0, 1.0, size=2)
             angle = math.radians(6.0 * s) * rng.uniform(-1.0, 1.0)
             turn = np.array([math.cos(angle / 2), 0.0, 0.0, math.sin(angle / 2)])
             quat = np.zeros(4)
-            mujoco.mju_mulQuat(quat, turn, data.qpos[address + 3:address + 7].copy())
-            data.qpos[address + 3:address + 7] = quat
-            data.qvel[int(model.jnt_dofadr[j]):int(model.jnt_dofadr[j]) + 6] = 0.0
+            mujoco.mju_mulQuat(quat, turn, data.qpos[address + 3 : address + 7].copy())
+            data.qpos[address + 3 : address + 7] = quat
+            data.qvel[int(model.jnt_dofadr[j]) : int(model.jnt_dofadr[j]) + 6] = 0.0

@@ -12,6 +12,7 @@ from torchvision.transforms.v2 import functional as TF
 
 from .protocol import AGENTVIEW_KEY, NOISE_KINDS, LiberoPerturbation
 
+
 def motion_blur(image: torch.Tensor, length: int, angle: float) -> torch.Tensor:  # [3, H, W] in [0, 1]
     size = 2 * length + 1
     kernel = torch.zeros(size, size)
@@ -46,7 +47,9 @@ def zoom(image: torch.Tensor, factor: float) -> torch.Tensor:
     """Centre crop of 1 / factor of the image, resized back (a digital zoom)."""
     height, width = image.shape[1:]
     crop_h, crop_w = round(height / factor), round(width / factor)
-    return TF.resized_crop(image, (height - crop_h) // 2, (width - crop_w) // 2, crop_h, crop_w, [height, width], antialias=True)
+    return TF.resized_crop(
+        image, (height - crop_h) // 2, (width - crop_w) // 2, crop_h, crop_w, [height, width], antialias=True
+    )
 
 
 class SensorNoisePerturbation(LiberoPerturbation):

@@ -57,8 +57,13 @@ class CleanScene:
         from libero.libero.envs.bddl_utils import robosuite_parse_problem
 
         sim, bddl_file = libero_task_env(libero).sim, libero_scene_file(libero)
-        return cls(bddl_file, libero_init_states(libero), JointLayout.of(mujoco_model(sim)),
-                   robosuite_parse_problem(bddl_file), footprint_radii(mujoco_model(sim), mujoco_data(sim)))
+        return cls(
+            bddl_file,
+            libero_init_states(libero),
+            JointLayout.of(mujoco_model(sim)),
+            robosuite_parse_problem(bddl_file),
+            footprint_radii(mujoco_model(sim), mujoco_data(sim)),
+        )
 
 
 class LiberoPerturbation(gym.Wrapper):
@@ -177,8 +182,12 @@ class LiberoPerturbation(gym.Wrapper):
         set_libero_init_states(inner, clean.init_states)
         if added and clean.init_states is not None:
             sim = libero_task_env(inner).sim
-            set_libero_init_states(inner, carry_init_states(clean.init_states, clean.joints, JointLayout.of(mujoco_model(sim)),
-                                                            sim.get_state().flatten()))
+            set_libero_init_states(
+                inner,
+                carry_init_states(
+                    clean.init_states, clean.joints, JointLayout.of(mujoco_model(sim)), sim.get_state().flatten()
+                ),
+            )
         if not inner.hard_reset:
             # LIBERO's first soft reset after a build settles differently from the later ones
             # (which a freshly made env's user sees from its second episode on): spend it here.

@@ -7,6 +7,7 @@ import numpy as np
 from ...lerobot_internals import libero_render_env
 from .protocol import LiberoPerturbation
 
+
 class RobotInitPerturbation(LiberoPerturbation):
     """Offsets every arm joint's initial angle by up to 0.05 rad x level before the scene settles."""
 

@@ -8,6 +8,7 @@ import numpy as np
 
 from .protocol import LiberoPerturbation
 
+
 class LightPerturbation(LiberoPerturbation):
     """Scales each light's intensity (up to 15% x level, brighter or darker), tilts its
     direction (up to 10 deg x level), tints its colour, and from level 3 casts shadows."""

@@ -70,7 +70,9 @@ class WanLatentEncoder(nn.Module):
         super().__init__()
         self.vae = vae.eval().requires_grad_(False)
         if vae.config.z_dim != LATENT_CHANNELS:
-            raise ValueError(f"Cosmos Policy needs a VAE with {LATENT_CHANNELS} latent channels, got {vae.config.z_dim}")
+            raise ValueError(
+                f"Cosmos Policy needs a VAE with {LATENT_CHANNELS} latent channels, got {vae.config.z_dim}"
+            )
         self.register_buffer("mean", torch.tensor(vae.config.latents_mean).view(1, -1, 1, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(vae.config.latents_std).view(1, -1, 1, 1, 1), persistent=False)
 
@@ -136,7 +138,9 @@ def tiny_vae() -> nn.Module:
 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(TINY_SEED)
-        return AutoencoderKLWan(base_dim=8, z_dim=LATENT_CHANNELS, dim_mult=[1, 2, 4, 4], num_res_blocks=1, attn_scales=[])
+        return AutoencoderKLWan(
+            base_dim=8, z_dim=LATENT_CHANNELS, dim_mult=[1, 2, 4, 4], num_res_blocks=1, attn_scales=[]
+        )
 
 
 def tiny_text_encoder(text_dim: int) -> T5TextEncoder:
@@ -145,7 +149,12 @@ def tiny_text_encoder(text_dim: int) -> T5TextEncoder:
 
     tokenizer = ByT5Tokenizer()
     config = T5Config(
-        vocab_size=len(tokenizer), d_model=text_dim, d_kv=16, d_ff=2 * text_dim, num_layers=1, num_heads=2,
+        vocab_size=len(tokenizer),
+        d_model=text_dim,
+        d_kv=16,
+        d_ff=2 * text_dim,
+        num_layers=1,
+        num_heads=2,
         feed_forward_proj="gated-gelu",
     )
     with torch.random.fork_rng(devices=[]):

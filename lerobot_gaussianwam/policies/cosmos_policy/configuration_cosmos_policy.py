@@ -169,7 +169,9 @@ class CosmosConfig(PreTrainedConfig):
             if self.preset not in PRESETS:
                 raise ValueError(f"unknown preset {self.preset!r}; expected one of {list(PRESETS)}")
             if self.proprio_format not in PROPRIO_FORMATS:
-                raise ValueError(f"unknown proprio_format {self.proprio_format!r}; expected one of {list(PROPRIO_FORMATS)}")
+                raise ValueError(
+                    f"unknown proprio_format {self.proprio_format!r}; expected one of {list(PROPRIO_FORMATS)}"
+                )
             if self.dit_config is None:
                 self.dit_config = dict(TINY_DIT if self.preset == "tiny" else PREDICT2_2B_DIT)
             if self.preset == "tiny":
@@ -256,14 +258,18 @@ class CosmosConfig(PreTrainedConfig):
 
     def get_optimizer_preset(self) -> AdamWConfig:
         return AdamWConfig(
-            lr=self.optimizer_lr, betas=self.optimizer_betas, weight_decay=self.optimizer_weight_decay,
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            weight_decay=self.optimizer_weight_decay,
             grad_clip_norm=self.optimizer_grad_clip_norm,
         )
 
     def get_scheduler_preset(self) -> WarmupLinearDecaySchedulerConfig:
         return WarmupLinearDecaySchedulerConfig(
-            num_warmup_steps=self.scheduler_warmup_steps, decay_end_step=self.scheduler_decay_end_step,
-            final_lr_ratio=self.scheduler_final_lr_ratio, second_cycle_ratio=self.scheduler_second_cycle_ratio,
+            num_warmup_steps=self.scheduler_warmup_steps,
+            decay_end_step=self.scheduler_decay_end_step,
+            final_lr_ratio=self.scheduler_final_lr_ratio,
+            second_cycle_ratio=self.scheduler_second_cycle_ratio,
         )
 
     def validate_features(self) -> None:

@@ -73,9 +73,13 @@ def draw_augmentation(
         return ((2 * uniform[:, column] - 1) * amount).float()
 
     return AugmentationDraws(
-        top=top, left=left, degrees=between(0, augmentation.rotation_degrees),
-        brightness=1 + between(1, augmentation.brightness), contrast=1 + between(2, augmentation.contrast),
-        saturation=1 + between(3, augmentation.saturation), hue=between(4, augmentation.hue),
+        top=top,
+        left=left,
+        degrees=between(0, augmentation.rotation_degrees),
+        brightness=1 + between(1, augmentation.brightness),
+        contrast=1 + between(2, augmentation.contrast),
+        saturation=1 + between(3, augmentation.saturation),
+        hue=between(4, augmentation.hue),
     )
 
 
@@ -116,7 +120,9 @@ def augment(
     side = augmentation.crop_side(size)
     out = []
     for b in range(len(draws)):
-        sample = TF.resized_crop(images[b], int(draws.top[b]), int(draws.left[b]), side, side, [size, size], antialias=True)
+        sample = TF.resized_crop(
+            images[b], int(draws.top[b]), int(draws.left[b]), side, side, [size, size], antialias=True
+        )
         sample = TF.rotate(sample, float(draws.degrees[b]), interpolation=TF.InterpolationMode.NEAREST)
         sample = TF.adjust_brightness(sample, float(draws.brightness[b]))
         sample = TF.adjust_contrast(sample, float(draws.contrast[b]))

@@ -18,7 +18,12 @@ BLANK, PROPRIO, WRIST, AGENTVIEW, ACTION, FUTURE_PROPRIO, FUTURE_WRIST, FUTURE_A
 NUM_LATENT_FRAMES = 9
 # Clean conditioning frames (no noise, timestep 0, no loss): the blank frame and the current observation.
 NUM_CONDITION_FRAMES = 4
-IMAGE_FRAMES = {WRIST: "wrist", AGENTVIEW: "agentview", FUTURE_WRIST: "future_wrist", FUTURE_AGENTVIEW: "future_agentview"}
+IMAGE_FRAMES = {
+    WRIST: "wrist",
+    AGENTVIEW: "agentview",
+    FUTURE_WRIST: "future_wrist",
+    FUTURE_AGENTVIEW: "future_agentview",
+}
 PIXEL_FRAMES_PER_ITEM = 4  # the VAE's temporal stride
 BLANK_PIXEL = -1.0  # a black image in the VAE's [-1, 1] range
 VALUE_KEY = "value_target"  # the value target of a training sample, [B] in [-1, 1] (the cosmos_value step adds it)
@@ -41,7 +46,9 @@ def pixel_video(
     for frame in range(1, latent_frames):
         image = images.get(frame, blank)
         if image.shape != first.shape:
-            raise ValueError(f"the image of latent frame {frame} has shape {list(image.shape)}, expected {list(first.shape)}")
+            raise ValueError(
+                f"the image of latent frame {frame} has shape {list(image.shape)}, expected {list(first.shape)}"
+            )
         frames += [image] * PIXEL_FRAMES_PER_ITEM
     return torch.stack(frames, dim=2)
 

@@ -127,7 +127,10 @@ class CosmosPolicy(PreTrainedPolicy):
         drawn now unless the batch has them; unchanged when the policy does not augment."""
         if not (self.config.image_augmentation and self.training) or AUGMENTATION_DRAWS in batch:
             return batch
-        return {**batch, AUGMENTATION_DRAWS: draw_augmentation(len(batch[ACTION]), self.config.image_size, self.augmentation)}
+        return {
+            **batch,
+            AUGMENTATION_DRAWS: draw_augmentation(len(batch[ACTION]), self.config.image_size, self.augmentation),
+        }
 
     def camera_images(self, batch: dict[str, Any], step: int | None, training: bool) -> dict[int, Tensor]:
         """Latent frame -> its image [B, 3, S, S] in [-1, 1]: the current views (and, with
@@ -135,7 +138,12 @@ class CosmosPolicy(PreTrainedPolicy):
         in training, augmented by the batch's ``AUGMENTATION_DRAWS``."""
         frames = {L.WRIST: (self.config.wrist_camera, 0), L.AGENTVIEW: (self.config.agentview_camera, 0)}
         if step is not None:
-            frames.update({L.FUTURE_WRIST: (self.config.wrist_camera, step), L.FUTURE_AGENTVIEW: (self.config.agentview_camera, step)})
+            frames.update(
+                {
+                    L.FUTURE_WRIST: (self.config.wrist_camera, step),
+                    L.FUTURE_AGENTVIEW: (self.config.agentview_camera, step),
+                }
+            )
         images = []
         for key, index in frames.values():
             image = batch[key]

@@ -99,9 +99,15 @@ def demonstrations(root: Path, suite: str | None = None) -> Iterator[Episode]:
         with h5py.File(path, "r") as f:
             for name in sorted(f["data"], key=lambda n: int(n.split("_")[1])):
                 demo = f["data"][name]
-                yield Episode(task, _images(demo["obs"], "agentview_rgb"), _images(demo["obs"], "eye_in_hand_rgb"),
-                              np.asarray(demo["actions"], dtype=np.float32), np.asarray(demo["robot_states"], dtype=np.float32),
-                              rollout=False, success=True)
+                yield Episode(
+                    task,
+                    _images(demo["obs"], "agentview_rgb"),
+                    _images(demo["obs"], "eye_in_hand_rgb"),
+                    np.asarray(demo["actions"], dtype=np.float32),
+                    np.asarray(demo["robot_states"], dtype=np.float32),
+                    rollout=False,
+                    success=True,
+                )
 
 
 def rollouts(root: Path, suite: str | None = None) -> Iterator[Episode]:
@@ -115,9 +121,15 @@ def rollouts(root: Path, suite: str | None = None) -> Iterator[Episode]:
                 raise ValueError(f"{path} has no task_description attribute: its instruction is unknown")
             if "success" not in f.attrs:
                 raise ValueError(f"{path} has no success attribute: whether the rollout succeeded is unknown")
-            yield Episode(task, _images(f, "primary_images"), _images(f, "wrist_images"),
-                          np.asarray(f["actions"], dtype=np.float32), np.asarray(f["proprio"], dtype=np.float32),
-                          rollout=True, success=bool(f.attrs["success"]))
+            yield Episode(
+                task,
+                _images(f, "primary_images"),
+                _images(f, "wrist_images"),
+                np.asarray(f["actions"], dtype=np.float32),
+                np.asarray(f["proprio"], dtype=np.float32),
+                rollout=True,
+                success=bool(f.attrs["success"]),
+            )
 
 
 def _check(episode: Episode, where: str) -> None:
@@ -125,8 +137,10 @@ def _check(episode: Episode, where: str) -> None:
     if len(lengths) != 1 or 0 in lengths:
         raise ValueError(f"{where}: images, actions and proprio have {sorted(lengths)} frames; they must agree")
     if episode.actions.shape[1:] != (7,) or episode.proprio.shape[1:] != (9,):
-        raise ValueError(f"{where}: actions {list(episode.actions.shape)} and proprio {list(episode.proprio.shape)} "
-                         "must be [T, 7] and [T, 9]")
+        raise ValueError(
+            f"{where}: actions {list(episode.actions.shape)} and proprio {list(episode.proprio.shape)} "
+            "must be [T, 7] and [T, 9]"
+        )
     if episode.agentview.shape[1:] != episode.wrist.shape[1:]:
         raise ValueError(f"{where}: the two cameras' images differ in size")
 
@@ -148,14 +162,18 @@ def _source_root(config: CosmosDataConfig) -> Path:
     from huggingface_hub import snapshot_download
 
     parts = [DEMONSTRATIONS] + ([ROLLOUTS] if config.rollouts else [])
-    return Path(snapshot_download(repo_id=config.source, repo_type="dataset", allow_patterns=[f"{p}/**" for p in parts]))
+    return Path(
+        snapshot_download(repo_id=config.source, repo_type="dataset", allow_patterns=[f"{p}/**" for p in parts])
+    )
 
 
 def convert_cosmos_data(config: CosmosDataConfig):
     """Write the converted dataset into ``config.output_dir`` (whole or not at all): its metadata."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
-    check_output_directory(Path(config.output_dir), CONVERTED_KIND)  # before a download: nothing of the user's is replaced
+    check_output_directory(
+        Path(config.output_dir), CONVERTED_KIND
+    )  # before a download: nothing of the user's is replaced
     root = _source_root(config)
     if not (root / DEMONSTRATIONS).is_dir():
         raise ValueError(f"{config.source} has no {DEMONSTRATIONS}/ directory of demonstrations")
@@ -170,11 +188,18 @@ def convert_cosmos_data(config: CosmosDataConfig):
                 _check(episode, f"{episode.task!r} episode {number}")
                 if dataset is None:
                     dataset = LeRobotDataset.create(
-                        repo_id=config.repo_id, fps=LIBERO_FPS, root=staging, robot_type="panda",
-                        use_videos=config.use_videos, features=libero_features(*episode.agentview.shape[1:3], config.use_videos))
+                        repo_id=config.repo_id,
+                        fps=LIBERO_FPS,
+                        root=staging,
+                        robot_type="panda",
+                        use_videos=config.use_videos,
+                        features=libero_features(*episode.agentview.shape[1:3], config.use_videos),
+                    )
                 _add_episode(dataset, episode)
         if dataset is None:
-            raise ValueError(f"{config.source} holds no demonstration" + (f" of {config.suite}" if config.suite else ""))
+            raise ValueError(
+                f"{config.source} holds no demonstration" + (f" of {config.suite}" if config.suite else "")
+            )
         dataset.finalize()
         _write_embeddings(root / DEMONSTRATIONS, staging)
     return LeRobotDatasetMetadata(config.repo_id, root=config.output_dir)
@@ -184,11 +209,20 @@ def _add_episode(dataset, episode: Episode) -> None:
     state = lerobot_state(episode.proprio)
     flags = episode_flags(episode.rollout, episode.success)
     for t in range(len(episode.actions)):
-        dataset.add_frame({
-            "observation.images.image": np.ascontiguousarray(convert(episode.agentview[t], ORIGINAL_FRAME, LEROBOT_FRAME, CHANNELS_LAST)),
-            "observation.images.image2": np.ascontiguousarray(convert(episode.wrist[t], ORIGINAL_FRAME, LEROBOT_FRAME, CHANNELS_LAST)),
-            "observation.state": state[t], "action": episode.actions[t], "task": episode.task, **flags,
-        })
+        dataset.add_frame(
+            {
+                "observation.images.image": np.ascontiguousarray(
+                    convert(episode.agentview[t], ORIGINAL_FRAME, LEROBOT_FRAME, CHANNELS_LAST)
+                ),
+                "observation.images.image2": np.ascontiguousarray(
+                    convert(episode.wrist[t], ORIGINAL_FRAME, LEROBOT_FRAME, CHANNELS_LAST)
+                ),
+                "observation.state": state[t],
+                "action": episode.actions[t],
+                "task": episode.task,
+                **flags,
+            }
+        )
     dataset.save_episode()
 
 

@@ -51,7 +51,9 @@ def value_targets(
     frame, gamma ** (frames left), rescaled from [0, 1] to [-1, 1]."""
     last = episode_ends.to(index.device)[episode_index.long()] - 1
     if bool((index > last).any()):
-        raise ValueError("a frame index lies past its episode's end: the cosmos_value step was made for another dataset")
+        raise ValueError(
+            "a frame index lies past its episode's end: the cosmos_value step was made for another dataset"
+        )
     frames_left = last - torch.minimum(index.long() + offset, last)
     return 2.0 * torch.pow(torch.tensor(gamma, dtype=torch.float64), frames_left.double()).float() - 1.0
 
@@ -81,13 +83,18 @@ class CosmosValueStep(ProcessorStep):
         value = value_targets(index, episode, self.episode_ends, self.offset, self.gamma)
         kinds = self.episode_kinds.to(episode.device)[episode] if len(self.episode_kinds) else torch.zeros_like(episode)
         if bool((kinds == UNKNOWN).any()):
-            raise ValueError(f"episodes {sorted(set(episode[kinds == UNKNOWN].tolist()))} were not in the dataset's data "
-                             "files when the processors were made: their rollout and success flags are unknown")
+            raise ValueError(
+                f"episodes {sorted(set(episode[kinds == UNKNOWN].tolist()))} were not in the dataset's data "
+                "files when the processors were made: their rollout and success flags are unknown"
+            )
         failed = (kinds[:, None] == torch.tensor(FAILED, device=kinds.device)).any(-1)
         value = torch.where(failed, -1.0, value)  # a failure's reward is 0: its return is 0 throughout
         transition = dict(transition)
         transition[TransitionKey.COMPLEMENTARY_DATA] = {
-            **data, VALUE_KEY: value, SAMPLE_KIND_KEY: kinds, SAMPLE_WEIGHT_KEY: self.kind_weights.to(value.device)[kinds],
+            **data,
+            VALUE_KEY: value,
+            SAMPLE_KIND_KEY: kinds,
+            SAMPLE_WEIGHT_KEY: self.kind_weights.to(value.device)[kinds],
         }
         return transition
 
@@ -95,7 +102,11 @@ class CosmosValueStep(ProcessorStep):
         return {"offset": self.offset, "gamma": self.gamma}
 
     def state_dict(self) -> dict[str, Tensor]:
-        return {"episode_ends": self.episode_ends, "episode_kinds": self.episode_kinds, "kind_weights": self.kind_weights}
+        return {
+            "episode_ends": self.episode_ends,
+            "episode_kinds": self.episode_kinds,
+            "kind_weights": self.kind_weights,
+        }
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
         self.episode_ends = state["episode_ends"].long()
@@ -163,7 +174,10 @@ def make_cosmos_policy_pre_post_processors(
     if dataset_meta is not None:
         value_step.episode_ends = episode_ends(dataset_meta)
         value_step.episode_kinds = episode_kinds(dataset_meta)
-        value_step.kind_weights = kind_weights(kind_frames(dataset_meta, value_step.episode_kinds),
-                                               config.demonstration_sampling_prob, config.success_rollout_sampling_prob)
+        value_step.kind_weights = kind_weights(
+            kind_frames(dataset_meta, value_step.episode_kinds),
+            config.demonstration_sampling_prob,
+            config.success_rollout_sampling_prob,
+        )
     input_steps += [value_step, steps.to_device, steps.normalize]
     return make_policy_processor_pipelines(input_steps=input_steps, output_steps=[steps.unnormalize, steps.to_cpu])

@@ -167,8 +167,13 @@ def released_config(**overrides):
         "observation.state": PolicyFeature(FeatureType.STATE, (RELEASED_PROPRIO_DIM,)),
     }
     values = dict(
-        preset="full", proprio_format="libero_released", flip_images=True, jpeg_quality=95, image_augmentation=True,
-        text_embeddings=CONVERTED_EMBEDDINGS, input_features=features,
+        preset="full",
+        proprio_format="libero_released",
+        flip_images=True,
+        jpeg_quality=95,
+        image_augmentation=True,
+        text_embeddings=CONVERTED_EMBEDDINGS,
+        input_features=features,
         output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
     )
     return CosmosConfig(**{**values, **overrides})
@@ -186,7 +191,9 @@ def _source_file(source: str, pattern: str) -> Path:
     return found[0]
 
 
-def convert_released_checkpoint(source: str, output_dir: str | Path, checkpoint_file: str = "*.pt", config=None) -> Path:
+def convert_released_checkpoint(
+    source: str, output_dir: str | Path, checkpoint_file: str = "*.pt", config=None
+) -> Path:
     """Write a cosmos_policy checkpoint (config, DiT weights, processors with the release's
     statistics, instruction embeddings as safetensors) from a release directory or Hub id;
     ``output_dir`` appears whole or not at all."""

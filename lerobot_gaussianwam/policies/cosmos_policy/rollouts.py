@@ -44,7 +44,10 @@ def episode_flag_features() -> dict[str, dict]:
 
 def episode_flags(rollout: bool, success: bool) -> dict:
     """One frame's values of the two columns."""
-    return {ROLLOUT_KEY: np.array([float(rollout)], dtype=np.float32), SUCCESS_KEY: np.array([float(success)], dtype=np.float32)}
+    return {
+        ROLLOUT_KEY: np.array([float(rollout)], dtype=np.float32),
+        SUCCESS_KEY: np.array([float(success)], dtype=np.float32),
+    }
 
 
 def kinds_of(rollout: Tensor, success: Tensor) -> Tensor:  # [N], [N] -> [N] long, one of KINDS
@@ -68,13 +71,18 @@ def episode_kinds(dataset_meta) -> Tensor:  # [E] long: the kind of each episode
     for path in sorted((Path(dataset_meta.root) / "data").glob("*/*.parquet")):
         table = pq.read_table(path, columns=["episode_index", ROLLOUT_KEY, SUCCESS_KEY])
         index = torch.as_tensor(table.column("episode_index").to_numpy())
-        flags = [torch.as_tensor(np.stack(table.column(key).to_numpy(zero_copy_only=False))) for key in (ROLLOUT_KEY, SUCCESS_KEY)]
+        flags = [
+            torch.as_tensor(np.stack(table.column(key).to_numpy(zero_copy_only=False)))
+            for key in (ROLLOUT_KEY, SUCCESS_KEY)
+        ]
         frame_kinds = kinds_of(*flags)
         for episode in torch.unique(index).tolist():
             values = torch.unique(frame_kinds[index == episode])
             if len(values) != 1:
-                raise ValueError(f"episode {episode} of {dataset_meta.root} changes its {ROLLOUT_KEY!r} or "
-                                 f"{SUCCESS_KEY!r} between frames: they are per-episode flags")
+                raise ValueError(
+                    f"episode {episode} of {dataset_meta.root} changes its {ROLLOUT_KEY!r} or "
+                    f"{SUCCESS_KEY!r} between frames: they are per-episode flags"
+                )
             kinds[episode] = values[0]
     return kinds
 
@@ -95,22 +103,33 @@ def kind_weights(
     included; successful rollouts; failed rollouts), for the groups the dataset has (the
     recipe's shares renormalised over them): the recipe's mix in expectation, weight 1 when
     the dataset already has it."""
-    groups = torch.stack([frames[DEMONSTRATION] + frames[FAILED_DEMONSTRATION], frames[SUCCESS_ROLLOUT],
-                          frames[FAILURE_ROLLOUT]]).double()
-    recipe = torch.tensor([demonstration_prob, (1 - demonstration_prob) * success_rollout_prob,
-                           (1 - demonstration_prob) * (1 - success_rollout_prob)], dtype=torch.float64)
+    groups = torch.stack(
+        [frames[DEMONSTRATION] + frames[FAILED_DEMONSTRATION], frames[SUCCESS_ROLLOUT], frames[FAILURE_ROLLOUT]]
+    ).double()
+    recipe = torch.tensor(
+        [
+            demonstration_prob,
+            (1 - demonstration_prob) * success_rollout_prob,
+            (1 - demonstration_prob) * (1 - success_rollout_prob),
+        ],
+        dtype=torch.float64,
+    )
     present = groups > 0
     names = ("demonstrations", "successful rollouts", "failed rollouts")
     if not bool((recipe[present] > 0).any()):
-        raise ValueError(f"the sampling probabilities give no weight to what this dataset holds "
-                         f"({', '.join(n for n, p in zip(names, present.tolist()) if p)})")
+        raise ValueError(
+            f"the sampling probabilities give no weight to what this dataset holds "
+            f"({', '.join(n for n, p in zip(names, present.tolist()) if p)})"
+        )
     recipe = torch.where(present, recipe, 0.0)
     recipe = recipe / recipe.sum()
     weights = torch.where(present, recipe / (groups / groups.sum()).clamp_min(1e-12), 0.0).float()
     if float(weights.max()) > LARGE_WEIGHT:
         group = int(weights.argmax())
-        logging.warning(f"Cosmos Policy's mix weights the {names[group]} ({int(groups[group])} of "
-                        f"{int(groups.sum())} frames) by {float(weights[group]):.1f}: a few frames carry "
-                        f"{float(recipe[group]):.0%} of the loss; set --policy.demonstration_sampling_prob / "
-                        "--policy.success_rollout_sampling_prob to change the mix")
+        logging.warning(
+            f"Cosmos Policy's mix weights the {names[group]} ({int(groups[group])} of "
+            f"{int(groups.sum())} frames) by {float(weights[group]):.1f}: a few frames carry "
+            f"{float(recipe[group]):.0%} of the loss; set --policy.demonstration_sampling_prob / "
+            "--policy.success_rollout_sampling_prob to change the mix"
+        )
     return weights[[0, 0, 1, 2]]

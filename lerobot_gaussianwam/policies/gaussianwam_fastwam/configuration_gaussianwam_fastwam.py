@@ -25,7 +25,9 @@ PRESETS = ("full", "tiny")
 FASTWAM_TOKEN_STRIDE = 32
 
 
-def fastwam_layout(cameras: Sequence[str] = ("observation.images.image",), image_size: tuple[int, int] = (224, 448)) -> TokenLayout:
+def fastwam_layout(
+    cameras: Sequence[str] = ("observation.images.image",), image_size: tuple[int, int] = (224, 448)
+) -> TokenLayout:
     """FastWAM's current-observation tokens: the cameras, in sorted key order (as FastWAM
     stacks them), side by side in one ``image_size`` image, one token frame; 7 x 14 tokens
     (7 x 7 a view) for two cameras at the default 224 x 448."""
