@@ -10,6 +10,10 @@ from lerobot_gaussianwam.commands import offline_environment
 
 BIN = Path(sys.executable).parent
 
+# The session's LIBERO recording (conftest's libero_object_recording): episodes longer than one
+# Cosmos action chunk (16), so frames have a future and a discounted value.
+LIBERO_EPISODE_LENGTH = 20
+
 
 def run_cli(
     command: list[str], cwd: Path, check: bool = True, timeout: int = 900, environment: dict[str, str] | None = None

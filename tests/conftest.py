@@ -80,6 +80,28 @@ def tabletop_views():
 
 
 @pytest.fixture(scope="session")
+def libero_object_recording(tmp_path_factory):
+    """Two scripted libero_object episodes at 64 px with their simulator channels, recorded once
+    a session by lerobot-gaussianwam-record: tests read it, and copy it to add a cache."""
+    from cli import BIN, LIBERO_EPISODE_LENGTH, run_cli
+
+    root = tmp_path_factory.mktemp("libero_recording") / "libero_object_sim"
+    run_cli(
+        [
+            str(BIN / "lerobot-gaussianwam-record"),
+            "--env.task=libero_object",
+            "--env.task_ids=[0]",
+            "--num_episodes=2",
+            f"--episode_length={LIBERO_EPISODE_LENGTH}",
+            "--image_size=64",
+            f"--output_dir={root}",
+        ],
+        cwd=root.parent,
+    )
+    return root
+
+
+@pytest.fixture(scope="session")
 def tabletop_root(tmp_path_factory):
     """A tabletop dataset of 2 episodes of 5 frames with its simulator channels, recorded once
     for the session: tests read it, and copy it to change it."""

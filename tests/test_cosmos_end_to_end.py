@@ -4,33 +4,21 @@ and LIBERO-Plus, the benchmark runner and the Hub card."""
 
 import json
 import re
+import shutil
 import sys
 from pathlib import Path
 
 import pytest
 import torch
-from cli import BIN, lerobot_train, on_processes, run_cli
+from cli import BIN, LIBERO_EPISODE_LENGTH, lerobot_train, on_processes, run_cli
 
 from lerobot_gaussianwam.distillation.export import export_plain_policy
 
-EPISODE_LENGTH = 20  # longer than one action chunk (16), so frames have a future and a discounted value
-
 
 @pytest.fixture(scope="module")
-def dataset_root(tmp_path_factory) -> Path:
+def dataset_root(libero_object_recording, tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("libero") / "libero_object_sim"
-    run_cli(
-        [
-            str(BIN / "lerobot-gaussianwam-record"),
-            "--env.task=libero_object",
-            "--env.task_ids=[0]",
-            "--num_episodes=2",
-            f"--episode_length={EPISODE_LENGTH}",
-            "--image_size=64",
-            f"--output_dir={root}",
-        ],
-        cwd=root.parent,
-    )
+    shutil.copytree(libero_object_recording, root)
     run_cli(
         [
             str(BIN / "lerobot-gaussianwam-precompute"),
@@ -73,8 +61,8 @@ def test_the_cache_is_on_the_cosmos_layout(dataset_root):
     cache = GaussianCache(dataset_root / "gaussian_cache")
     assert cache.manifest.layout["name"] == "cosmos"
     assert cache.manifest.layout["cameras"] == ["observation.images.image2", "observation.images.image"]
-    targets = cache.lookup(torch.arange(2 * EPISODE_LENGTH))
-    assert targets["semantic"].shape == (2 * EPISODE_LENGTH, 2, 14, 14, 64)
+    targets = cache.lookup(torch.arange(2 * LIBERO_EPISODE_LENGTH))
+    assert targets["semantic"].shape == (2 * LIBERO_EPISODE_LENGTH, 2, 14, 14, 64)
     assert 0.3 < targets["valid"].float().mean() <= 1.0
 
 
@@ -220,7 +208,7 @@ def eval_args(policy: Path, output: Path, env: list[str]) -> list[str]:
         *env,
         "--env.task=libero_object",
         "--env.task_ids=[0]",
-        f"--env.episode_length={EPISODE_LENGTH}",
+        f"--env.episode_length={LIBERO_EPISODE_LENGTH}",
         "--env.observation_height=64",
         "--env.observation_width=64",
         "--eval.n_episodes=1",
@@ -253,7 +241,7 @@ def test_the_benchmark_runner_takes_the_export(exported, tmp_path):
             "--levels=[1]",
             "--task_ids=[0]",
             "--n_episodes=1",
-            f"--episode_length={EPISODE_LENGTH}",
+            f"--episode_length={LIBERO_EPISODE_LENGTH}",
             "--observation_size=64",
             f"--output_dir={tmp_path / 'bench'}",
             "--method=Cosmos Policy + GaussianWAM",
@@ -332,38 +320,3 @@ def test_the_datasets_instructions_are_embedded_once_for_the_policy_to_read(data
     assert (
         capsys.readouterr().err == f"lerobot-gaussianwam-cosmos-embed: there is no dataset at {tmp_path / 'nowhere'}\n"
     )
-
-
-def test_the_gpu_check_runs_the_pass_bf16_training_and_the_export_of_both_policies(dataset_root, tmp_path):
-    """bench/gpu_check.py as bench/gpu_check.sh runs it on a GPU, here on the CPU at one step."""
-    output = tmp_path / "check"
-    result = run_cli(
-        [
-            sys.executable,
-            "bench/gpu_check.py",
-            f"--dataset_root={dataset_root}",
-            "--device=cpu",
-            "--steps=1",
-            "--batch_size=2",
-            "--fit_steps=1",
-            f"--output_dir={output}",
-        ],
-        cwd=Path(__file__).parents[1],
-    )
-    lines = [line for line in result.stdout.splitlines() if line.startswith(("device:", "pass", "train", "export"))]
-    assert lines[0].startswith("device: ") and len(lines) == 7
-    frames = 2 * EPISODE_LENGTH
-    for policy, (pass_line, train_line, export_line) in zip(
-        ("gaussianwam_fastwam", "gaussianwam_cosmos"), (lines[1:4], lines[4:7])
-    ):
-        assert (
-            pass_line.startswith(f"pass ({policy} layout): {frames} frames in ") and "render backend auto" in pass_line
-        )
-        assert train_line.startswith(f"train {policy} (bf16): 1 steps at batch 2 in ") and " L_G " in train_line
-        assert export_line == f"export {policy}: the plain policy's actions equal the checkpoint's bitwise: True"
-    again = run_cli(
-        [sys.executable, "bench/gpu_check.py", f"--dataset_root={dataset_root}", f"--output_dir={output}"],
-        cwd=Path(__file__).parents[1],
-        check=False,
-    )
-    assert again.returncode == 2 and f"--output_dir={output} exists: give a new directory" in again.stderr
