@@ -16,7 +16,7 @@ import numpy as np
 
 import lerobot_gaussianwam  # noqa: F401  (LIBERO offline set-up)
 from lerobot_gaussianwam.envs.perturbations import PERTURBATIONS, perturb
-from lerobot_gaussianwam.report.figures import save_figure
+from lerobot_gaussianwam.figures import save_figure
 
 
 def main() -> None:

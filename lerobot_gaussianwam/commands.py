@@ -11,7 +11,9 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import shlex
 import shutil
+import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -40,7 +42,10 @@ def user_error_message(error: BaseException) -> str | None:
 
     if isinstance(error, draccus.utils.ParsingError) and error.__cause__ is not None:
         error = error.__cause__  # draccus wraps the config's own message
-    if isinstance(error, ConfigError | OutputRefused | ValueError | LiberoPlusUnavailable | draccus.utils.ParsingError):
+    if isinstance(
+        error,
+        ConfigError | OutputRefused | ValueError | LiberoPlusUnavailable | CommandFailed | draccus.utils.ParsingError,
+    ):
         return str(error)
     if isinstance(error, OSError) and error.errno in _PATH_FAULTS:
         where = error.filename if error.filename is not None else "a file it was writing"
@@ -69,6 +74,26 @@ def installed_command(name: str) -> str:
     (packages installed with ``pip install --target`` put their scripts in a folder of their own)."""
     own = Path(sys.executable).parent / name
     return str(own) if own.is_file() else (shutil.which(name) or str(own))
+
+
+class CommandFailed(RuntimeError):
+    """A command that a pipeline (the demo, the study) ran exited with an error."""
+
+
+def run_offline(command: list[str], cwd: Path | None = None, log: Path | None = None) -> None:
+    """Run one command line with the Hub and wandb off, shown first as ``$ command``; its output
+    goes to the terminal as it comes, or to ``log``. A failure raises CommandFailed naming the
+    command and its exit status (with the log's end when there is one)."""
+    print("$ " + shlex.join(command), flush=True)
+    if log is None:
+        result = subprocess.run(command, cwd=cwd, env=offline_environment())
+    else:
+        log.parent.mkdir(parents=True, exist_ok=True)
+        with open(log, "w") as out:
+            result = subprocess.run(command, cwd=cwd, env=offline_environment(), stdout=out, stderr=subprocess.STDOUT)
+    if result.returncode != 0:
+        where = f"; the end of {log}:\n{log.read_text()[-3000:]}" if log is not None else ""
+        raise CommandFailed(f"{Path(command[0]).name} failed (exit {result.returncode}){where}")
 
 
 def offline_environment() -> dict[str, str]:

@@ -26,8 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import shlex
-import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,12 +33,12 @@ from pathlib import Path
 import draccus
 import torch
 
-from .commands import installed_command, offline_environment, reported_user_errors
+from .commands import installed_command, reported_user_errors, run_offline
 from .config_errors import ConfigError, check_number, reported_config_errors
 from .benchmark.results import EpisodeResult, markdown_table, success_table
 from .files import atomic_write_bytes
 from .policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import fastwam_layout
-from .report.figures import save_teacher_figure
+from .figures import save_teacher_figure
 from .sim.mujoco_cameras import CameraRenderer
 from .sim.tabletop import CAMERAS, make_tabletop
 from .gaussian_field.config import TeacherConfig
@@ -255,15 +253,6 @@ def stage_commands(config: DemoConfig, paths: Paths) -> dict[str, list[list[str]
     }
 
 
-def run_stage_command(command: list[str], cwd: Path) -> None:
-    """Run one command line with its output shown as it comes; a failure stops the demo."""
-    print("$ " + shlex.join(command), flush=True)
-    env = offline_environment()
-    result = subprocess.run(command, cwd=cwd, env=env)
-    if result.returncode != 0:
-        raise SystemExit(f"lerobot-gaussianwam-demo: {Path(command[0]).name} failed (exit {result.returncode})")
-
-
 def results_table(config: DemoConfig, paths: Paths) -> str:
     """The table of the evaluated episodes, written to ``table.md``."""
     results = []
@@ -289,7 +278,7 @@ def run_pipeline(config: DemoConfig) -> dict[str, Path]:
             run_teacher_figure(config)
         else:
             for command in commands[stage]:
-                run_stage_command(command, cwd=paths.root)
+                run_offline(command, cwd=paths.root)
         seconds[stage] = time.perf_counter() - start
     outputs = {
         "teacher figure": paths.root / "teacher.png",

@@ -24,7 +24,7 @@ from .commands import reported_user_errors
 from .config_errors import check_number
 from .distillation.config import DistillationConfig
 from .files import atomic_directory, atomic_write_bytes, check_output_directory
-from .report.figures import save_target_overlay, uint8_pictures, view_targets
+from .figures import save_target_overlay, uint8_pictures, view_targets
 from .teachers.sim import camera_name
 
 KIND = "inspection pictures"

@@ -44,7 +44,7 @@ from .config_errors import check_device, check_number, reported_config_errors
 from .dataset_identity import dataset_identity
 from .distillation.config import DistillationConfig, configured_for_dataset
 from .files import OutputRefused, atomic_write_bytes
-from .report.figures import save_target_overlay, save_teacher_figure, uint8_pictures, view_targets
+from .figures import save_target_overlay, save_teacher_figure, uint8_pictures, view_targets
 from .sharding import gather_on_first, process_device, process_share
 from .gaussian_field.cameras import TeacherInputError
 from .gaussian_field.layout import TokenLayout, layout_dict

@@ -112,7 +112,7 @@ def test_the_overlay_draws_the_direct_2d_maps_without_a_coverage_panel(tmp_path)
     from PIL import Image
 
     from lerobot_gaussianwam.gaussian_field.layout import TokenLayout
-    from lerobot_gaussianwam.report.figures import save_target_overlay, view_targets
+    from lerobot_gaussianwam.figures import save_target_overlay, view_targets
 
     layout = TokenLayout("two", ((0, 1),), (4, 4))
     g = torch.Generator().manual_seed(0)

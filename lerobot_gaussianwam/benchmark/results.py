@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from ..files import atomic_write_bytes
-from ..report.figures import save_figure
+from ..figures import save_figure
 
 # (column, perturbation dimension); "clean" is plain LIBERO.
 COLUMNS = (

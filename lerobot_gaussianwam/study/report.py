@@ -11,7 +11,7 @@ from pathlib import Path
 import torch
 
 from ..files import atomic_write_bytes
-from ..report.figures import save_figure
+from ..figures import save_figure
 from ..benchmark.results import COLUMNS, markdown_table
 
 BASELINE = "fastwam"

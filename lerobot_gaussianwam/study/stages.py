@@ -27,16 +27,14 @@ from __future__ import annotations
 import json
 import logging
 import re
-import shlex
 import shutil
-import subprocess
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
 
-from ..commands import installed_command, offline_environment, reported_user_errors
+from ..commands import installed_command, reported_user_errors, run_offline
 from ..config_errors import ConfigError, check_number, reported_config_errors
 from ..envs.perturbations import MAX_LEVEL
 from ..files import atomic_write_bytes
@@ -182,18 +180,6 @@ def read_json(path: Path):
     return json.loads(path.read_text())
 
 
-def runinstalled_command(command: list[str], log: Path) -> None:
-    """Run one command line offline, its output to ``log``; a failure shows the log's end."""
-    print("$ " + shlex.join(command), flush=True)
-    env = offline_environment()
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with open(log, "w") as out:
-        result = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT, env=env)
-    if result.returncode != 0:
-        tail = log.read_text()[-3000:]
-        raise RuntimeError(f"{Path(command[0]).name} failed (exit {result.returncode}); the end of {log}:\n{tail}")
-
-
 # ----------------------------------------------------------------------------- 1. record
 
 
@@ -239,7 +225,7 @@ def precompute(config: StudyConfig, paths: Layout) -> dict:
     for name, root in (("train", paths.train_data), ("heldout", paths.heldout)):
         if (root / "gaussian_cache" / "manifest.json").is_file():
             continue
-        runinstalled_command(
+        run_offline(
             [
                 installed_command("lerobot-gaussianwam-precompute"),
                 f"--dataset.repo_id={REPO_ID}",
@@ -250,7 +236,7 @@ def precompute(config: StudyConfig, paths: Layout) -> dict:
                 "--batch_size=16",
                 "--report_frames=2",
             ],
-            paths.root / "logs" / f"precompute_{name}.log",
+            log=paths.root / "logs" / f"precompute_{name}.log",
         )
     return {}
 
@@ -266,7 +252,7 @@ def train(config: StudyConfig, paths: Layout) -> dict:
             log = paths.root / "logs" / f"train_{name}.log"
             if not (paths.checkpoint(arm, seed) / "model.safetensors").is_file():
                 shutil.rmtree(paths.run(arm, seed), ignore_errors=True)  # an interrupted run starts again
-                runinstalled_command(
+                run_offline(
                     [
                         installed_command("lerobot-train"),
                         *POLICY,
@@ -284,7 +270,7 @@ def train(config: StudyConfig, paths: Layout) -> dict:
                         "--wandb.enable=false",
                         f"--seed={seed}",
                     ],
-                    log,
+                    log=log,
                 )
             losses[name] = logged_losses(log.read_text())
     return {"losses": losses}

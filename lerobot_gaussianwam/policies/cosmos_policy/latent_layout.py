@@ -18,19 +18,9 @@ BLANK, PROPRIO, WRIST, AGENTVIEW, ACTION, FUTURE_PROPRIO, FUTURE_WRIST, FUTURE_A
 NUM_LATENT_FRAMES = 9
 # Clean conditioning frames (no noise, timestep 0, no loss): the blank frame and the current observation.
 NUM_CONDITION_FRAMES = 4
-IMAGE_FRAMES = {
-    WRIST: "wrist",
-    AGENTVIEW: "agentview",
-    FUTURE_WRIST: "future_wrist",
-    FUTURE_AGENTVIEW: "future_agentview",
-}
 PIXEL_FRAMES_PER_ITEM = 4  # the VAE's temporal stride
 BLANK_PIXEL = -1.0  # a black image in the VAE's [-1, 1] range
 VALUE_KEY = "value_target"  # the value target of a training sample, [B] in [-1, 1] (the cosmos_value step adds it)
-
-
-def num_pixel_frames(latent_frames: int) -> int:
-    return 1 + PIXEL_FRAMES_PER_ITEM * (latent_frames - 1)
 
 
 def pixel_video(
