@@ -91,7 +91,7 @@ def save_figure(fig, path: str | Path) -> Path:
 
     import matplotlib.pyplot as plt
 
-    from ..files import atomic_write_bytes
+    from .files import atomic_write_bytes
 
     fig.tight_layout()
     buffer = io.BytesIO()
