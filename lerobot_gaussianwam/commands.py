@@ -18,7 +18,7 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-from .config_errors import ConfigError
+from .config_errors import ConfigError, MissingPackage
 from .envs.libero_setup import LiberoPlusUnavailable
 from .files import OutputRefused
 
@@ -44,7 +44,13 @@ def user_error_message(error: BaseException) -> str | None:
         error = error.__cause__  # draccus wraps the config's own message
     if isinstance(
         error,
-        ConfigError | OutputRefused | ValueError | LiberoPlusUnavailable | CommandFailed | draccus.utils.ParsingError,
+        ConfigError
+        | OutputRefused
+        | ValueError
+        | LiberoPlusUnavailable
+        | CommandFailed
+        | MissingPackage
+        | draccus.utils.ParsingError,
     ):
         return str(error)
     if isinstance(error, OSError) and error.errno in _PATH_FAULTS:

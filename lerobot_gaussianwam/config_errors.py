@@ -17,6 +17,10 @@ class ConfigError(Exception):
     """A setting that cannot train or run; the message names the field."""
 
 
+class MissingPackage(ImportError):
+    """An optional package a chosen setting needs is not installed; the message says how to install it."""
+
+
 @contextlib.contextmanager
 def reported_config_errors() -> Iterator[None]:
     """Turn the ValueErrors of a config's checks (its own or its base's) into ConfigError."""

@@ -3,13 +3,14 @@ weights: preprocessing, the maps and cameras brought back to each camera, loadin
 preprocessing pass running it through the teacher interface alone."""
 
 import json
+import re
 import sys
 
 import pytest
 import torch
 from geometry_teachers import assert_cameras_and_maps_on_the_camera_grid, assert_reloads_alike_and_views_attend
 from passes import precompute_config
-from test_precompute_and_cache import first_frame_images, teachers_own_targets
+from test_precompute_and_cache import assert_direct_2d_is_the_teachers_own, first_frame_images, precompute_main
 
 from lerobot_gaussianwam.cache import GaussianCache
 from lerobot_gaussianwam.config_errors import ConfigError
@@ -125,6 +126,27 @@ def test_without_the_package_the_error_says_how_to_install_it(monkeypatch):
         build_network("da3-small")
 
 
+def test_the_pass_names_the_missing_package_in_one_line_before_any_work(tabletop_root, tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "depth_anything_3.cfg", None)
+    output = tmp_path / "cache"
+    argv = [
+        "--dataset.repo_id=local/tabletop",
+        f"--dataset.root={tabletop_root}",
+        "--policy.type=gaussianwam_fastwam",
+        "--policy.preset=tiny",
+        "--teacher.geometry=depth_anything_3",
+        "--teacher.fit.geometry.mode=quantile",
+        f"--output_dir={output}",
+    ]
+    status, stderr = precompute_main(argv, capsys)
+    assert status == 2 and not output.exists()
+    assert re.fullmatch(
+        r"lerobot-gaussianwam-precompute: --teacher.geometry=depth_anything_3 needs the depth-anything-3 "
+        r"package: pip install .*\n",
+        stderr,
+    ), stderr
+
+
 def test_an_absolute_threshold_that_keeps_every_cell_is_refused():
     with pytest.raises(
         ConfigError, match=r"threshold=0.5 keeps every Depth Anything 3 cell \(its confidences are >= 1\)"
@@ -153,8 +175,5 @@ def test_the_pass_runs_depth_anything_3_through_the_teacher_interface(tabletop_r
     # the token grid, and the Gaussian targets are valid within that mask, nearly all of it
     teacher = DepthAnything3GeometryTeacher(str(tiny_da3_dir), process_res=252)
     geometry = teacher.predict(first_frame_images(tabletop_root))
-    expected = teachers_own_targets(tabletop_root, config, **geometry)
-    direct = cache.lookup(torch.tensor([0]), direct=True)
-    assert torch.equal(direct["valid"], expected["valid"])
-    torch.testing.assert_close(direct["depth"], expected["depth"], atol=1e-4, rtol=1e-4)
+    direct = assert_direct_2d_is_the_teachers_own(cache, tabletop_root, config, **geometry)
     assert (valid[0] <= direct["valid"][0]).all() and valid[0].sum() >= 0.9 * direct["valid"][0].sum()

@@ -338,6 +338,16 @@ def teachers_own_targets(dataset_root: Path, config: PrecomputeConfig, **teacher
     return {"semantic": maps.semantic.float(), "depth": maps.depth.float(), "valid": maps.valid}
 
 
+def assert_direct_2d_is_the_teachers_own(cache: GaussianCache, root: Path, config: PrecomputeConfig, **teacher_maps):
+    """Frame 0's direct-2D targets in ``cache`` are ``teacher_maps`` on the token grid (the
+    simulator's for the rest): the same valid cells, the same depth. Returns them."""
+    expected = teachers_own_targets(root, config, **teacher_maps)
+    direct = cache.lookup(torch.tensor([0]), direct=True)
+    assert torch.equal(direct["valid"], expected["valid"])
+    torch.testing.assert_close(direct["depth"], expected["depth"], atol=1e-4, rtol=1e-4)
+    return direct
+
+
 def test_precompute_with_clip_semantics_records_its_projection(dataset_root, tiny_clip, tmp_path):
     from lerobot_gaussianwam.teachers.clip import ClipSemanticTeacher
 
@@ -383,10 +393,7 @@ def test_precompute_with_vggt_geometry(dataset_root, tiny_vggt_dir, tmp_path):
     assert 0.6 < valid.float().mean() < 0.8
     # the depth targets are VGGT's depth, rendered back by the field fitted to it
     geometry = VGGTGeometryTeacher(str(tiny_vggt_dir)).predict(first_frame_images(dataset_root))
-    expected = teachers_own_targets(dataset_root, config, **geometry)
-    direct = cache.lookup(torch.tensor([0]), direct=True)
-    assert torch.equal(direct["valid"], expected["valid"])
-    torch.testing.assert_close(direct["depth"], expected["depth"], atol=1e-4, rtol=1e-4)
+    direct = assert_direct_2d_is_the_teachers_own(cache, dataset_root, config, **geometry)
     first = valid[0]
     relative = (targets["depth"][0] - direct["depth"][0]).abs() / direct["depth"][0]
     assert relative[first].median() < 0.05

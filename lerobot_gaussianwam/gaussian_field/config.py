@@ -44,6 +44,13 @@ RENDER_BACKENDS = ("auto", "reference", "cpu", "gsplat")
 BACKEND_ALIASES = {"dense": "reference", "sparse": "cpu"}
 
 
+def check_backend_name(backend: str) -> None:
+    """Refuse a render.backend that is neither a backend, "auto", nor an earlier release's name."""
+    if backend not in (*RENDER_BACKENDS, *BACKEND_ALIASES):
+        choices = ", ".join(repr(name) for name in RENDER_BACKENDS)
+        raise ValueError(f"render.backend must be one of {choices}, got {backend!r}")
+
+
 @dataclass
 class RenderConfig:
     """Settings of the differentiable splatting renderer."""
@@ -75,9 +82,7 @@ class RenderConfig:
 
     def __post_init__(self) -> None:
         with reported_config_errors():
-            if self.backend not in (*RENDER_BACKENDS, *BACKEND_ALIASES):
-                choices = ", ".join(repr(name) for name in RENDER_BACKENDS)
-                raise ValueError(f"render.backend must be one of {choices}, got {self.backend!r}")
+            check_backend_name(self.backend)
             # Below -80 exp() leaves float32's normal range (the dense path's floor too).
             check_number("render.sparse_log_alpha_cut", self.sparse_log_alpha_cut, low=-80, high=0, high_open=True)
             check_number("render.eps2d", self.eps2d, low=0)

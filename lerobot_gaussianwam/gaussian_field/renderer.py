@@ -32,7 +32,8 @@ import torch
 from torch import Tensor
 
 from .cameras import pixel_centers
-from .config import BACKEND_ALIASES, RenderConfig
+from ..config_errors import MissingPackage
+from .config import BACKEND_ALIASES, RenderConfig, check_backend_name
 from .compositing import composite
 from .cpu_splatting import composite_sparse, project_gaussians_cpu
 from .gaussians import quat_to_rotmat
@@ -249,6 +250,7 @@ def resolve_backend(backend: str, device: torch.device | str) -> str:
     releases map to their successors. A backend that cannot run on ``device``
     is refused here, before any work.
     """
+    check_backend_name(backend)  # a config changed after it was checked
     device_type = torch.device(device).type
     resolved = BACKEND_ALIASES.get(backend, backend)
     if resolved == "auto":
@@ -260,13 +262,11 @@ def resolve_backend(backend: str, device: torch.device | str) -> str:
         )
     if resolved == "gsplat":
         _import_gsplat()
-    if resolved == "gsplat" and device_type != "cuda":
-        raise ValueError(
-            f"render.backend='gsplat' runs on CUDA, the tensors are on {device_type}: "
-            "use render.backend=cpu or reference there"
-        )
-    if resolved not in ("reference", "cpu", "gsplat"):
-        raise ValueError(f"render.backend must be 'auto', 'reference', 'cpu' or 'gsplat', got {backend!r}")
+        if device_type != "cuda":
+            raise ValueError(
+                f"render.backend='gsplat' runs on CUDA, the tensors are on {device_type}: "
+                "use render.backend=cpu or reference there"
+            )
     return resolved
 
 
@@ -427,7 +427,7 @@ def _import_gsplat():
     try:
         import gsplat
     except ImportError as error:
-        raise ImportError(
+        raise MissingPackage(
             "render.backend='gsplat' needs the gsplat package (pip install 'lerobot_policy_gaussianwam[gsplat]'), "
             f"which could not be imported: {error}"
         ) from error

@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..config_errors import check_number
+from ..config_errors import MissingPackage, check_number
 from ..image_frame import OF_ITS_IMAGES
 from .interface import TeacherBatch, TeacherDefaults, inference_autocast, refuse_confidence_threshold_below_one
 from .resampling import to_camera_grid, to_camera_intrinsics
@@ -60,7 +60,7 @@ def _import_package():
         from depth_anything_3.cfg import create_object, load_config
         from depth_anything_3.registry import MODEL_REGISTRY
     except ImportError as error:
-        raise ImportError(
+        raise MissingPackage(
             "--teacher.geometry=depth_anything_3 needs the depth-anything-3 package: pip install "
             "'lerobot_policy_gaussianwam[depth_anything_3]' && pip install --no-deps depth-anything-3==0.1.1 "
             f"({error})"
@@ -161,6 +161,7 @@ class DepthAnything3GeometryTeacher(TeacherDefaults):
 
     @classmethod
     def from_choice(cls, choice: TeacherArgs, device: str) -> DepthAnything3GeometryTeacher:
+        _import_package()  # a missing package is named before the pass does any work
         return cls(choice.da3_model, device, choice.da3_process_res)
 
     @staticmethod
