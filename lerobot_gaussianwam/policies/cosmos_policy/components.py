@@ -79,7 +79,11 @@ class WanLatentEncoder(nn.Module):
     @torch.no_grad()
     def forward(self, video: Tensor) -> Tensor:  # [B, 3, 1 + 4k, H, W] -> [B, 16, 1 + k, H/8, W/8]
         weight = next(self.vae.parameters())
-        mu = self.vae.encode(video.to(weight)).latent_dist.mode().float()
+        # A CPU's bf16 autocast would run the VAE's conv3d in torch's reference loop wherever the
+        # CPU lacks bf16 instructions (measured 25x slower than float32); the frozen VAE's latents
+        # leave in float32 anyway. CUDA's autocast is untouched.
+        with torch.autocast("cpu", enabled=False):
+            mu = self.vae.encode(video.to(weight)).latent_dist.mode().float()
         return (mu - self.mean) / self.std
 
 
