@@ -98,6 +98,20 @@ def test_the_pixel_video_holds_each_item_as_four_frames_after_one_blank():
     assert L.pixel_video({L.WRIST: wrist}, latent_frames=4).shape == (1, 3, 13, 8, 8)
 
 
+def test_the_frozen_vae_encodes_in_float32_inside_a_cpu_bf16_autocast():
+    """torch's CPU bf16 conv3d is a reference loop on CPUs without bf16 instructions; the frozen
+    VAE gives its float32 latents instead, bitwise."""
+    from lerobot_gaussianwam.policies.cosmos_policy.components import WanLatentEncoder, tiny_vae
+
+    encoder = WanLatentEncoder(tiny_vae())
+    video = torch.rand(1, 3, 5, 16, 16, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    expected = encoder(video)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        latents = encoder(video)
+    assert latents.shape == (1, 16, 2, 2, 2) and latents.dtype == torch.float32
+    assert torch.equal(latents, expected)
+
+
 # Rectified flow.
 
 
