@@ -40,11 +40,12 @@ demo: $(STAMP)
 study: $(STAMP)
 	$(VENV)/bin/python eval/cpu_study.py
 
-# One pytest worker per core, each test module whole on one worker (its module fixtures are made once);
+# One pytest worker per core, each test module whole on one worker (its module fixtures are made once),
+# the longest modules first (tests/conftest.py: LONGEST_MODULES);
 # the 25 slowest steps are listed at the end.
 TEST_WORKERS ?= auto
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest tests -n $(TEST_WORKERS) --dist loadscope --durations=25
+	$(VENV)/bin/python -m pytest tests -n $(TEST_WORKERS) --dist loadscope --no-loadscope-reorder --durations=25
 
 # ruff's checks and its formatter (settings in pyproject.toml); .ci/run runs this before the tests.
 lint: $(STAMP)

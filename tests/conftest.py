@@ -1,9 +1,13 @@
 import json
 import math
 import os
+import shutil
+from collections.abc import Callable
+from pathlib import Path
 
 import pytest
 import torch
+from filelock import FileLock
 
 from lerobot_gaussianwam.gaussian_field.config import TeacherConfig
 
@@ -12,6 +16,33 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     # the commands it starts, so that the workers do not fight over the cores.
     os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = "1"
     torch.set_num_threads(1)
+
+
+# The modules that run for minutes (end-to-end commands), longest first as `--durations=0`
+# measured them: make test hands whole modules to its workers in this order (the rest after,
+# as collected), so that no long module starts last and keeps one worker busy alone.
+LONGEST_MODULES = (
+    "test_cosmos_end_to_end",
+    "test_libero",
+    "test_training_and_export",
+    "test_cpu_study",
+    "test_gpu_check",
+    "test_demo_and_package",
+    "test_data_parallel",
+    "test_libero_plus",
+    "test_precompute_and_cache",
+    "test_paper_size",
+    "test_libero_recorder",
+    "test_hub_cache",
+)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    def rank(item: pytest.Item) -> int:
+        name = item.path.stem
+        return LONGEST_MODULES.index(name) if name in LONGEST_MODULES else len(LONGEST_MODULES)
+
+    items.sort(key=rank)  # stable: a module's tests keep their order
 
 
 def look_at_extrinsics(position, target, up=(0.0, 0.0, 1.0)) -> torch.Tensor:  # [3, 4] OpenCV camera-from-world
@@ -79,14 +110,28 @@ def tabletop_views():
         return renderer.render(data, CAMERAS)
 
 
-@pytest.fixture(scope="session")
-def libero_object_recording(tmp_path_factory):
-    """Two scripted libero_object episodes at 64 px with their simulator channels, recorded once
-    a session by lerobot-gaussianwam-record: tests read it, and copy it to add a cache."""
+def made_once_a_run(tmp_path_factory, name: str, make: Callable[[Path], object]) -> Path:
+    """``make(path)`` once for the whole run, at ``path`` named ``name``: the pytest-xdist
+    workers share one base folder, so the first to ask makes it under a lock while the others
+    wait, then read it. Tests copy it to change it."""
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # the folder above each worker's own
+    path, done = base / name, base / f"{name}.done"
+    with FileLock(base / f"{name}.lock"):
+        if not done.exists():
+            shutil.rmtree(path, ignore_errors=True)  # what a worker that failed to make it left
+            make(path)
+            done.touch()
+    return path
+
+
+def record_libero_object(folder: Path) -> None:
     from cli import BIN, LIBERO_EPISODE_LENGTH, run_cli
 
-    root = tmp_path_factory.mktemp("libero_recording") / "libero_object_sim"
-    run_cli(
+    root = folder / "libero_object_sim"
+    folder.mkdir()
+    result = run_cli(
         [
             str(BIN / "lerobot-gaussianwam-record"),
             "--env.task=libero_object",
@@ -96,20 +141,30 @@ def libero_object_recording(tmp_path_factory):
             "--image_size=64",
             f"--output_dir={root}",
         ],
-        cwd=root.parent,
+        cwd=folder,
     )
-    return root
+    assert f"recorded 2 episodes, {2 * LIBERO_EPISODE_LENGTH} frames" in result.stdout, result.stdout[-2000:]
 
 
 @pytest.fixture(scope="session")
-def tabletop_root(tmp_path_factory):
+def libero_object_recording(tmp_path_factory) -> Path:
+    """Two scripted libero_object episodes at 64 px with their simulator channels, recorded once
+    a run by lerobot-gaussianwam-record: tests read it, and copy it to add a cache."""
+    return made_once_a_run(tmp_path_factory, "libero_recording", record_libero_object) / "libero_object_sim"
+
+
+@pytest.fixture(scope="session")
+def tabletop_root(tmp_path_factory) -> Path:
     """A tabletop dataset of 2 episodes of 5 frames with its simulator channels, recorded once
-    for the session: tests read it, and copy it to change it."""
+    a run: tests read it, and copy it to change it."""
+    return made_once_a_run(tmp_path_factory, "tabletop", record_tabletop) / "tabletop"
+
+
+def record_tabletop(folder: Path) -> None:
     from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
 
-    root = tmp_path_factory.mktemp("tabletop") / "tabletop"
-    record_tabletop_dataset(root, num_episodes=2, episode_length=5)
-    return root
+    folder.mkdir()
+    record_tabletop_dataset(folder / "tabletop", num_episodes=2, episode_length=5)
 
 
 @pytest.fixture(scope="session")
@@ -151,8 +206,6 @@ def tiny_da3_dir(tmp_path_factory):
 @pytest.fixture
 def offline_hub(monkeypatch) -> dict:
     """Stands in for the Hub during ``push_model_to_hub``: fills with the uploaded files (name -> bytes)."""
-    from pathlib import Path
-
     from huggingface_hub import ModelCard
 
     uploaded: dict[str, bytes] = {}

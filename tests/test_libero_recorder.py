@@ -2,54 +2,39 @@
 preprocessing pass reads."""
 
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from cli import LIBERO_EPISODE_LENGTH
 
 from lerobot_gaussianwam.gaussian_field.cameras import backproject_depth, project, world_to_camera
 from lerobot_gaussianwam.sim_channels import SimChannels
 
-BIN = Path(sys.executable).parent
 CAMERAS = ["observation.images.image", "observation.images.image2"]
+LENGTH = LIBERO_EPISODE_LENGTH
+FRAMES = 2 * LENGTH
 
 
 @pytest.fixture(scope="module")
-def recorded(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("libero") / "libero_object_sim"
-    run = subprocess.run(
-        [
-            str(BIN / "lerobot-gaussianwam-record"),
-            "--env.task=libero_object",
-            "--env.task_ids=[0]",
-            "--num_episodes=2",
-            "--episode_length=6",
-            "--image_size=64",
-            f"--output_dir={root}",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert run.returncode == 0, run.stderr[-3000:]
-    assert "recorded 2 episodes, 12 frames" in run.stdout
-    return root
+def recorded(libero_object_recording) -> Path:
+    """The run's libero_object recording: 2 scripted episodes of LIBERO_EPISODE_LENGTH frames."""
+    return libero_object_recording
 
 
 def test_recorded_dataset_loads_with_policy_inputs(recorded):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     dataset = LeRobotDataset("local/libero", root=recorded)
-    assert dataset.meta.total_frames == 12 and dataset.meta.total_episodes == 2
+    assert dataset.meta.total_frames == FRAMES and dataset.meta.total_episodes == 2
     frame = dataset[7]
     assert frame["observation.images.image"].shape == frame["observation.images.image2"].shape == (3, 64, 64)
     assert frame["observation.state"].shape == (8,) and frame["action"].shape == (7,)
     assert "alphabet soup" in frame["task"]
     # the arm moves: the end effector is elsewhere at the end of the episode
-    assert torch.linalg.norm(dataset[11]["observation.state"][:3] - dataset[6]["observation.state"][:3]) > 0.01
+    second_episode = dataset[LENGTH]["observation.state"][:3], dataset[FRAMES - 1]["observation.state"][:3]
+    assert torch.linalg.norm(second_episode[1] - second_episode[0]) > 0.01
 
 
 def test_stored_images_are_the_mirror_of_the_channels_cameras(recorded):
@@ -71,7 +56,7 @@ def test_stored_images_are_the_mirror_of_the_channels_cameras(recorded):
 
 
 def test_depth_and_cameras_reproject_between_the_two_cameras(recorded):
-    batch = SimChannels(recorded).batch([0, 6], CAMERAS)
+    batch = SimChannels(recorded).batch([0, LENGTH], CAMERAS)
     for i in range(2):
         depth, intrinsics, extrinsics = batch["depth"][i], batch["intrinsics"][i], batch["extrinsics"][i]
         points = backproject_depth(depth[0].double(), intrinsics[0].double(), extrinsics[0].double())
@@ -105,15 +90,15 @@ def test_the_pass_runs_on_the_recorded_dataset(recorded, tmp_path):
     config = PrecomputeConfig(
         dataset=DatasetArgs(repo_id="local/libero", root=recorded),
         output_dir=tmp_path / "cache",
-        batch_size=6,
+        batch_size=8,
         policy=GaussianWamFastWamConfig(preset="tiny", device="cpu"),
         direct_2d=True,
         teacher=TeacherArgs(fit=TeacherConfig(optim=FitOptimConfig(steps=5))),
     )
     summary = run_precompute(config)
-    assert summary["frames"] == 12
+    assert summary["frames"] == FRAMES
     cache = GaussianCache(tmp_path / "cache")
-    valid = cache.lookup(torch.arange(12))["valid"]
+    valid = cache.lookup(torch.arange(FRAMES))["valid"]
     assert 0.3 < valid.float().mean() <= 1.0
     # the targets are mirrored to the stored images: the teacher's own depth map, flipped left-right
     inputs = sim_teacher_batch(SimChannels(recorded).batch([0], CAMERAS), 64, grid_size=14)
@@ -220,7 +205,7 @@ def perturbed_recordings(tmp_path_factory) -> dict[str, Path]:
             LiberoRecordConfig(
                 env=RecordEnvArgs(task="libero_object", task_ids=[0]),
                 num_episodes=1,
-                episode_length=6,
+                episode_length=LENGTH,
                 image_size=64,
                 output_dir=roots[name],
                 first_init_state=1,
@@ -231,7 +216,7 @@ def perturbed_recordings(tmp_path_factory) -> dict[str, Path]:
 
 
 def test_first_init_state_starts_where_the_fixtures_second_episode_starts(recorded, perturbed_recordings):
-    second_episode = _frames(recorded)[6:]
+    second_episode = _frames(recorded)[LENGTH:]
     again = _frames(perturbed_recordings["clean"])
     for key in ("observation.state", "action", "observation.images.image2"):
         torch.testing.assert_close(torch.stack([f[key] for f in again]), torch.stack([f[key] for f in second_episode]))

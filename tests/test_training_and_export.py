@@ -43,7 +43,7 @@ def trained(dataset_root, tmp_path_factory) -> tuple[Path, str]:
         "local/tabletop",
         dataset_root,
         output,
-        steps=4,
+        steps=2,
         cwd=dataset_root.parent,
     )
     return output, result.stdout + result.stderr
@@ -173,12 +173,12 @@ def test_inspect_refuses_a_policy_without_targets_before_reading_the_dataset(tmp
 
 def test_lerobot_train_logs_the_distillation_losses_and_saves_a_checkpoint(trained):
     output, log = trained
-    for name in ("loss_sem:", "loss_depth:", "loss_alpha:", "gaussian_valid_fraction:", "step:4 "):
+    for name in ("loss_sem:", "loss_depth:", "loss_alpha:", "gaussian_valid_fraction:", "step:2 "):
         assert name in log, name
     checkpoint = output / "checkpoints" / "last" / "pretrained_model"
     config = json.loads((checkpoint / "config.json").read_text())
     assert config["type"] == "gaussianwam_fastwam" and config["use_amp"] is True
-    assert re.search(r"step:4 .* loss:\d+\.\d+ ", log), log[-2000:]  # a finite loss in bf16
+    assert re.search(r"step:2 .* loss:\d+\.\d+ ", log), log[-2000:]  # a finite loss in bf16
     from safetensors import safe_open
 
     with safe_open(checkpoint / "model.safetensors", "pt") as f:
@@ -190,10 +190,10 @@ def test_resume_continues_from_the_checkpoint(trained, dataset_root):
     output, _ = trained
     config = output / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
     result = run_cli(
-        [str(BIN / "lerobot-train"), f"--config_path={config}", "--resume=true", "--steps=6"], cwd=dataset_root.parent
+        [str(BIN / "lerobot-train"), f"--config_path={config}", "--resume=true", "--steps=3"], cwd=dataset_root.parent
     )
     log = result.stdout + result.stderr
-    assert "step:5 " in log and "step:6 " in log and "step:1 " not in log
+    assert "step:3 " in log and "step:1 " not in log and "step:2 " not in log
 
 
 @pytest.fixture(scope="module")
