@@ -30,7 +30,7 @@ from .files import atomic_write_bytes
 from .image_frame import ImageFrame, frame_named
 
 if TYPE_CHECKING:
-    from .sim.mujoco_cameras import CameraViews
+    from .sim.camera_views import CameraViews
 
 SIM_CHANNELS_DIR = "sim_channels"
 IMAGE_FLIPS = ("none", "horizontal")

@@ -1,5 +1,6 @@
 """The simulator channels' side store: written per episode, read lazily, no simulator needed."""
 
+import os
 import subprocess
 import sys
 from types import SimpleNamespace
@@ -82,8 +83,10 @@ def test_an_unknown_image_flip_is_refused_before_anything_is_written(tmp_path):
 
 def test_reading_channels_and_the_pass_import_no_simulator():
     code = (
-        "import sys, lerobot_gaussianwam.sim_channels, lerobot_gaussianwam.teachers.sim, lerobot_gaussianwam.precompute; "
-        "print(sorted(m for m in ('mujoco', 'robosuite') if m in sys.modules))"
+        "import os, sys, lerobot_gaussianwam.sim_channels, lerobot_gaussianwam.teachers.sim, lerobot_gaussianwam.precompute; "
+        "import lerobot_gaussianwam.sim.camera_views; "
+        "print(sorted(m for m in ('mujoco', 'robosuite') if m in sys.modules), os.environ.get('MUJOCO_GL'))"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert out.strip() == "[]"
+    environment = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=environment)
+    assert out.stdout.strip() == "[] None"  # nor the renderer's GL choice

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -20,19 +19,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco  # noqa: E402
 
+from .camera_views import CameraViews  # noqa: E402
+
 _OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0])
-
-
-@dataclass
-class CameraViews:
-    """What the simulator teacher needs from V cameras at one instant."""
-
-    camera_names: tuple[str, ...]
-    rgb: np.ndarray  # [V, H, W, 3] uint8
-    depth: np.ndarray  # [V, H, W] float32 z-depth in metres, NaN where no geometry
-    segmentation: np.ndarray  # [V, H, W] int32 geom id, -1 where no geometry
-    intrinsics: np.ndarray  # [V, 3, 3] float32, pixels
-    extrinsics: np.ndarray  # [V, 3, 4] float32, OpenCV camera-from-world
 
 
 def camera_id(model: mujoco.MjModel, name: str) -> int:

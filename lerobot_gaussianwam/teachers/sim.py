@@ -18,7 +18,7 @@ from ..image_frame import CAMERA
 from .interface import TeacherBatch, TeacherDefaults
 
 if TYPE_CHECKING:
-    from ..sim.mujoco_cameras import CameraViews
+    from ..sim.camera_views import CameraViews
     from .choice import TeacherArgs
 
 # Its maps are the simulator's physical cameras' views, which a dataset's stored images may
