@@ -7,11 +7,14 @@ When lerobot moves, this is the module to mend.
 from __future__ import annotations
 
 import inspect
+import re
 from typing import Any
 
 
-def runtime_dataset_meta(policy_config) -> Any | None:
-    """The dataset metadata ``make_policy`` attached to a policy config, or None.
+def runtime_dataset_meta(policy_config, dataset_meta: Any | None = None) -> Any | None:
+    """The dataset metadata a policy's processors are made for: ``dataset_meta`` when
+    lerobot passed its factory one, else the metadata ``make_policy`` attached to the
+    config, else None (no dataset: lerobot-eval of a fresh policy, say).
 
     lerobot-train builds the policy (``make_policy(cfg, ds_meta=...)``) before the
     processors, but passes the dataset's metadata to a policy's processor factory
@@ -19,8 +22,12 @@ def runtime_dataset_meta(policy_config) -> Any | None:
     ``_runtime_dataset_meta`` (lerobot's own groot processor reads it the same way).
     The targets step needs it to find ``<dataset root>/gaussian_cache`` and to
     check that the cache was made from this dataset; Cosmos Policy's value step
-    reads the episodes' ends from it.
+    reads the episodes' ends from it. The attribute is absent whenever there is no
+    dataset, so a missing one is not an error here; that lerobot still sets it under
+    this name is checked against its source (``LEROBOT_PRIVATE_SETTERS``).
     """
+    if dataset_meta is not None:
+        return dataset_meta
     return getattr(policy_config, "_runtime_dataset_meta", None)
 
 
@@ -157,3 +164,22 @@ LEROBOT_PRIVATE_NAMES = (
     ("lerobot.policies.fastwam.modeling_fastwam", None, "_stack_video_from_images"),
 )
 LIBERO_ENV_PRIVATE_ATTRIBUTES = ("_env", "_task_bddl_file", "_init_states")
+# The private attributes lerobot sets on a config at run time, which this package reads with
+# a default (they are absent by design in some runs): (module, the function or class whose
+# source sets it, attribute). A rename in lerobot would otherwise go unnoticed.
+LEROBOT_PRIVATE_SETTERS = (
+    ("lerobot.policies.factory", "make_policy", "_runtime_dataset_meta"),
+    ("lerobot.policies.fastwam.configuration_fastwam", "FastWAMConfig", "_auto_pretrained_path"),
+)
+
+
+def missing_private_setters() -> list[str]:
+    """The entries of ``LEROBOT_PRIVATE_SETTERS`` whose setter no longer assigns the attribute."""
+    import importlib
+
+    missing = []
+    for module_name, setter, attribute in LEROBOT_PRIVATE_SETTERS:
+        source = inspect.getsource(getattr(importlib.import_module(module_name), setter))
+        if not re.search(rf"\.{attribute}\s*=", source):
+            missing.append(f"{module_name}.{setter} sets no {attribute}")
+    return missing

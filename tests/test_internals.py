@@ -5,7 +5,13 @@ moves one, this fails naming it."""
 import importlib
 
 import lerobot_gaussianwam  # noqa: F401  (LIBERO offline set-up)
-from lerobot_gaussianwam.lerobot_internals import LEROBOT_PRIVATE_NAMES, LIBERO_ENV_PRIVATE_ATTRIBUTES, libero_suite
+from lerobot_gaussianwam import lerobot_internals
+from lerobot_gaussianwam.lerobot_internals import (
+    LEROBOT_PRIVATE_NAMES,
+    LIBERO_ENV_PRIVATE_ATTRIBUTES,
+    libero_suite,
+    missing_private_setters,
+)
 
 
 def test_the_private_names_of_lerobot_this_package_reaches_exist():
@@ -16,6 +22,13 @@ def test_the_private_names_of_lerobot_this_package_reaches_exist():
         if holder is None or not hasattr(holder, attribute):
             missing.append(f"{module_name}.{owner + '.' if owner else ''}{attribute}")
     assert not missing, f"lerobot no longer has {missing}: mend lerobot_gaussianwam/lerobot_internals.py"
+
+
+def test_the_private_attributes_lerobot_sets_on_a_config_are_still_set_under_their_names(monkeypatch):
+    assert missing_private_setters() == []
+    renamed = (("lerobot.policies.factory", "make_policy", "_dataset_meta_at_run_time"),)
+    monkeypatch.setattr(lerobot_internals, "LEROBOT_PRIVATE_SETTERS", renamed)
+    assert missing_private_setters() == ["lerobot.policies.factory.make_policy sets no _dataset_meta_at_run_time"]
 
 
 def test_a_libero_env_has_the_attributes_the_wrappers_reach_and_robosuite_its_raw_mujoco():

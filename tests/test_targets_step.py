@@ -120,6 +120,27 @@ def test_the_training_preprocessor_joins_the_cached_targets_by_index(dataset_roo
     assert not any(key in preprocessor(observation) for key in TARGET_KEYS.values())
 
 
+def test_lerobots_factory_argument_dataset_meta_gives_the_step_without_make_policy(dataset_root):
+    from lerobot.configs import FeatureType
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    meta = LeRobotDataset(REPO_ID, root=dataset_root).meta
+    features = dataset_to_policy_features(meta.features)
+    steps = {}
+    for name, kwargs in (("given", {"dataset_meta": meta}), ("none", {})):
+        config = GaussianWamFastWamConfig(  # never through make_policy: the dataset's features set by hand
+            preset="tiny",
+            device="cpu",
+            input_features={k: f for k, f in features.items() if f.type is not FeatureType.ACTION},
+            output_features={k: f for k, f in features.items() if f.type is FeatureType.ACTION},
+        )
+        preprocessor, _ = make_pre_post_processors(config, dataset_stats=meta.stats, **kwargs)
+        steps[name] = [s for s in preprocessor.steps if isinstance(s, GaussianTargetsStep)]
+    assert [step.cache_dir for step in steps["given"]] == [str((dataset_root / "gaussian_cache").resolve())]
+    assert steps["given"][0].dataset["repo_id"] == REPO_ID
+    assert steps["none"] == []  # no dataset: the targets come as columns, or the first batch says they are missing
+
+
 def test_the_step_round_trips_through_a_saved_preprocessor_and_its_cache_path_can_be_overridden(dataset_root, tmp_path):
     preprocessor = training_preprocessor(dataset_root)
     preprocessor.save_pretrained(tmp_path / "saved")

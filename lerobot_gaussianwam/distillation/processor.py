@@ -139,6 +139,13 @@ def insert_targets_step(pipeline, step: GaussianTargetsStep):
     return pipeline
 
 
+def without_targets_step(pipeline):
+    """``pipeline`` without its targets step: what deploys (the export) and what reads other
+    datasets than the cache's (the study's analyses) keep."""
+    pipeline.steps = [s for s in pipeline.steps if not isinstance(s, GaussianTargetsStep)]
+    return pipeline
+
+
 def targets_step_for(config: DistillationConfig, dataset_meta=None) -> GaussianTargetsStep | None:
     """The targets step of a GaussianWAM policy's training preprocessor, checked against
     its cache now; None when distillation is off or there is no cache (the targets then
@@ -148,7 +155,7 @@ def targets_step_for(config: DistillationConfig, dataset_meta=None) -> GaussianT
     dataset is ``dataset_meta``, else the one ``make_policy`` attached to the config."""
     if not config.distillation_enabled:
         return None
-    dataset_meta = dataset_meta if dataset_meta is not None else runtime_dataset_meta(config)
+    dataset_meta = runtime_dataset_meta(config, dataset_meta)
     if config.gaussian_cache is not None:
         root = Path(config.gaussian_cache)
         _refuse_file(root, "--policy.gaussian_cache")

@@ -164,13 +164,16 @@ class LiberoReleasedProprioStep(ObservationProcessorStep):
 def make_cosmos_policy_pre_post_processors(
     config: CosmosConfig,
     dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
+    dataset_meta=None,
 ):
+    """``dataset_meta``: lerobot's dataset metadata when its factory passes it, else the
+    dataset ``make_policy`` was given; the value step reads its episodes."""
     steps = make_default_policy_processor_steps(config, dict(dataset_stats or {}))
     input_steps = [steps.rename_observations, steps.add_batch_dim]
     if config.proprio_format == "libero_released":
         input_steps.append(LiberoReleasedProprioStep())
     value_step = CosmosValueStep(offset=config.future_offset, gamma=config.value_gamma)
-    dataset_meta = runtime_dataset_meta(config)
+    dataset_meta = runtime_dataset_meta(config, dataset_meta)
     if dataset_meta is not None:
         value_step.episode_ends = episode_ends(dataset_meta)
         value_step.episode_kinds = episode_kinds(dataset_meta)

@@ -13,6 +13,9 @@ from .configuration_gaussianwam_cosmos import GaussianWamCosmosConfig
 def make_gaussianwam_cosmos_pre_post_processors(
     config: GaussianWamCosmosConfig,
     dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
+    dataset_meta=None,
 ):
-    preprocessor, postprocessor = make_cosmos_policy_pre_post_processors(config, dataset_stats)
-    return add_targets_step(config, preprocessor), postprocessor
+    """The base's processors, and the targets step (for ``dataset_meta``, lerobot's dataset
+    metadata when its factory passes it, else the dataset ``make_policy`` was given)."""
+    preprocessor, postprocessor = make_cosmos_policy_pre_post_processors(config, dataset_stats, dataset_meta)
+    return add_targets_step(config, preprocessor, dataset_meta), postprocessor
