@@ -47,7 +47,7 @@ RUN_IDENTITY = ("checkpoint_digest", "seed", "perturbation_seed", "episode_lengt
 @dataclass
 class BenchmarkConfig:
     policy_path: Path | None = None  # a pretrained_model directory (lerobot-train's or the export's)
-    suites: list[str] = field(default_factory=lambda: ["libero_spatial", "libero_object", "libero_goal", "libero_10"])
+    suites: list[str] = field(default_factory=lambda: list(SUITES))
     dimensions: list[str] = field(default_factory=lambda: list(DIMENSIONS))  # "clean" and/or perturbation names
     levels: list[int] = field(default_factory=lambda: list(range(1, MAX_LEVEL + 1)))  # for the perturbed dimensions
     task_ids: list[int] | None = None  # default: every task of each suite

@@ -23,7 +23,7 @@ from ..commands import reported_user_errors
 from ..files import atomic_directory, check_output_directory
 from .config import DistillationConfig
 from .policy import HEADS_ATTRIBUTE
-from .processor import GaussianTargetsStep
+from .processor import without_targets_step
 
 PREPROCESSOR = "policy_preprocessor"
 EXPORT_KIND = "plain policy export"
@@ -83,8 +83,7 @@ def export_plain_policy(checkpoint: str | Path, output_dir: str | Path) -> Path:
         save_file(state, staging / "model.safetensors", metadata={"format": "pt"})
         if (checkpoint / f"{PREPROCESSOR}.json").is_file():
             preprocessor = PolicyProcessorPipeline.from_pretrained(checkpoint, config_filename=f"{PREPROCESSOR}.json")
-            preprocessor.steps = [s for s in preprocessor.steps if not isinstance(s, GaussianTargetsStep)]
-            preprocessor.save_pretrained(staging)
+            without_targets_step(preprocessor).save_pretrained(staging)
         for processor_file in checkpoint.glob("policy_postprocessor*"):
             shutil.copy2(processor_file, staging / processor_file.name)
         (staging / "README.md").write_text(_exported_card(checkpoint, config, plain.type))

@@ -291,14 +291,13 @@ def load_policy(checkpoint: Path):
     from lerobot.policies import make_pre_post_processors
     from lerobot.policies.factory import get_policy_class
 
-    from ..distillation.processor import GaussianTargetsStep
+    from ..distillation.processor import without_targets_step
 
     policy_cfg = PreTrainedConfig.from_pretrained(checkpoint)
     policy_cfg.pretrained_path = checkpoint
     policy = get_policy_class(policy_cfg.type).from_pretrained(checkpoint).eval()
     preprocessor, postprocessor = make_pre_post_processors(policy_cfg=policy_cfg, pretrained_path=str(checkpoint))
-    preprocessor.steps = [step for step in preprocessor.steps if not isinstance(step, GaussianTargetsStep)]
-    return policy, preprocessor, postprocessor
+    return policy, without_targets_step(preprocessor), postprocessor
 
 
 def load_dataset(root: Path, policy_cfg=None):
