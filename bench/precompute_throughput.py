@@ -74,7 +74,7 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "tabletop"
-        record_tabletop_dataset(root, num_episodes=2, episode_length=args.frames // 2, with_targets=False)
+        record_tabletop_dataset(root, num_episodes=2, episode_length=args.frames // 2)
         config = PrecomputeConfig(
             dataset=DatasetArgs(repo_id="local/tabletop", root=root),
             batch_size=args.batch_size,

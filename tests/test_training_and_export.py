@@ -12,24 +12,21 @@ from pathlib import Path
 import pytest
 import torch
 from cli import BIN, lerobot_train, on_processes, run_cli
+from passes import precompute_config
 
-from lerobot_gaussianwam.distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
 from lerobot_gaussianwam.distillation.export import export_plain_policy
 from lerobot_gaussianwam.files import OUTPUT_MARKER, OutputRefused
 from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
-from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, TeacherConfig
+from lerobot_gaussianwam.precompute import run_precompute
 
 
 @pytest.fixture(scope="module")
 def dataset_root(tmp_path_factory) -> Path:
+    """A tabletop dataset with its cache, Gaussian and direct-2D targets, where training looks
+    by default (<root>/gaussian_cache)."""
     root = tmp_path_factory.mktemp("data") / "tabletop"
-    record_tabletop_dataset(
-        root,
-        num_episodes=2,
-        episode_length=6,
-        teacher_config=TeacherConfig(optim=FitOptimConfig(steps=10)),
-        with_targets=True,
-    )
+    record_tabletop_dataset(root, num_episodes=2, episode_length=6)
+    run_precompute(precompute_config(root, root / "gaussian_cache", steps=10, direct_2d=True, batch_size=6))
     return root
 
 
@@ -52,15 +49,18 @@ def trained(dataset_root, tmp_path_factory) -> tuple[Path, str]:
 def test_recorded_dataset_has_cameras_state_actions_and_targets(dataset_root):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from lerobot_gaussianwam.cache import GaussianCache
+
     dataset = LeRobotDataset("local/tabletop", root=dataset_root)
     assert dataset.num_episodes == 2 and len(dataset) == 12
     frame = dataset[3]
     assert frame["observation.images.front"].shape == (3, 224, 224)
-    assert frame[TARGET_KEYS["semantic"]].shape == (1, 7, 14, 64)
-    assert frame[DIRECT_TARGET_KEYS["semantic"]].shape == (1, 7, 14, 64)
+    cache = GaussianCache(dataset_root / "gaussian_cache")
+    gaussian, direct = cache.lookup(torch.tensor([3])), cache.lookup(torch.tensor([3]), direct=True)
+    assert gaussian["semantic"].shape == direct["semantic"].shape == (1, 1, 7, 14, 64)
     # Both target sets are valid on the same geometry, the Gaussian one only where covered.
-    assert (frame[TARGET_KEYS["valid"]] <= frame[DIRECT_TARGET_KEYS["valid"]] + 1e-6).all()
-    assert 0.3 < frame[TARGET_KEYS["valid"]].mean() < 1.0
+    assert (gaussian["valid"] <= direct["valid"]).all()
+    assert 0.3 < gaussian["valid"].float().mean() < 1.0
     # The pusher moves the box along the push (the action's x, y) in each episode.
     for first, last in ((0, 5), (6, 11)):
         moved = dataset[last]["observation.state"][:2] - dataset[first]["observation.state"][:2]
@@ -254,9 +254,12 @@ def test_export_gives_a_plain_fastwam_that_acts_identically(trained, tmp_path):
 
     checkpoint = trained[0] / "checkpoints" / "last" / "pretrained_model"
     exported = export_plain_policy(checkpoint, tmp_path / "fastwam")
+    # The preprocessor without its targets step (before the normalizer): the normalizer's state is step 3's, not 4's.
+    assert (checkpoint / "policy_preprocessor_step_4_normalizer_processor.safetensors").is_file()
     assert sorted(p.name for p in exported.iterdir()) == sorted(
-        [OUTPUT_MARKER, "README.md", "config.json", "model.safetensors"]
-        + [p.name for p in checkpoint.glob("policy_*processor*")]
+        [OUTPUT_MARKER, "README.md", "config.json", "model.safetensors", "policy_preprocessor.json"]
+        + ["policy_preprocessor_step_3_normalizer_processor.safetensors"]
+        + [p.name for p in checkpoint.glob("policy_postprocessor*")]
     )
     assert not list(tmp_path.glob(".fastwam*")), "no staging folder may be left behind"
     trained_policy = GaussianWamFastWamPolicy.from_pretrained(checkpoint)
