@@ -6,6 +6,7 @@ When lerobot moves, this is the module to mend.
 
 from __future__ import annotations
 
+import importlib
 import inspect
 import re
 from typing import Any
@@ -175,8 +176,6 @@ LEROBOT_PRIVATE_SETTERS = (
 
 def missing_private_setters() -> list[str]:
     """The entries of ``LEROBOT_PRIVATE_SETTERS`` whose setter no longer assigns the attribute."""
-    import importlib
-
     missing = []
     for module_name, setter, attribute in LEROBOT_PRIVATE_SETTERS:
         source = inspect.getsource(getattr(importlib.import_module(module_name), setter))

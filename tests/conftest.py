@@ -111,9 +111,9 @@ def tabletop_views():
 
 
 def made_once_a_run(tmp_path_factory, name: str, make: Callable[[Path], object]) -> Path:
-    """``make(path)`` once for the whole run, at ``path`` named ``name``: the pytest-xdist
-    workers share one base folder, so the first to ask makes it under a lock while the others
-    wait, then read it. Tests copy it to change it."""
+    """``make(folder)`` once for the whole run, into a new folder named ``name``: the
+    pytest-xdist workers share one base folder, so the first to ask makes it under a lock
+    while the others wait, then read it. Tests copy it to change it."""
     base = tmp_path_factory.getbasetemp()
     if os.environ.get("PYTEST_XDIST_WORKER"):
         base = base.parent  # the folder above each worker's own
@@ -121,6 +121,7 @@ def made_once_a_run(tmp_path_factory, name: str, make: Callable[[Path], object])
     with FileLock(base / f"{name}.lock"):
         if not done.exists():
             shutil.rmtree(path, ignore_errors=True)  # what a worker that failed to make it left
+            path.mkdir()
             make(path)
             done.touch()
     return path
@@ -130,7 +131,6 @@ def record_libero_object(folder: Path) -> None:
     from cli import BIN, LIBERO_EPISODE_LENGTH, run_cli
 
     root = folder / "libero_object_sim"
-    folder.mkdir()
     result = run_cli(
         [
             str(BIN / "lerobot-gaussianwam-record"),
@@ -161,10 +161,19 @@ def tabletop_root(tmp_path_factory) -> Path:
 
 
 def record_tabletop(folder: Path) -> None:
-    from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
+    """By the command, in a process of its own: a worker that has built and closed a LIBERO env
+    can no longer make a MuJoCo GL context, and any worker may be the first to ask."""
+    from cli import BIN, run_cli
 
-    folder.mkdir()
-    record_tabletop_dataset(folder / "tabletop", num_episodes=2, episode_length=5)
+    run_cli(
+        [
+            str(BIN / "lerobot-gaussianwam-tabletop"),
+            f"--root={folder / 'tabletop'}",
+            "--num_episodes=2",
+            "--episode_length=5",
+        ],
+        cwd=folder,
+    )
 
 
 @pytest.fixture(scope="session")
