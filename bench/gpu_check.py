@@ -4,7 +4,7 @@ token layout, bf16 training of each G policy at the tiny size through lerobot-tr
 the export, checked to act bitwise like the trained checkpoint.
 
     lerobot-gaussianwam-record --env.task=libero_object --env.task_ids=[0] --num_episodes=2 \\
-        --episode_length=20 --image_size=64 --output_dir=outputs/bench/libero     # where MuJoCo is
+        --episode_length=20 --image_size=64 --dataset.root=outputs/bench/libero    # where MuJoCo is
     python bench/gpu_check.py --dataset_root=outputs/bench/libero --device=cuda --steps=300
 
 The dataset needs the recorder's simulator channels (the pass's geometry and semantics

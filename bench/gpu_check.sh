@@ -6,7 +6,7 @@
 #
 #   bench/gpu_wheels.sh
 #   .venv/bin/lerobot-gaussianwam-record --env.task=libero_object --env.task_ids=[0] --num_episodes=2 \
-#       --episode_length=20 --image_size=64 --output_dir=outputs/bench/libero
+#       --episode_length=20 --image_size=64 --dataset.root=outputs/bench/libero
 #
 # and run this script from the repository root there. It prints the card with each figure.
 set -euo pipefail

@@ -17,9 +17,8 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 
-from lerobot_gaussianwam.commands import reported_user_errors
+from lerobot_gaussianwam.commands import parse_command, reported_user_errors
 from lerobot_gaussianwam.config_errors import ConfigError
 from lerobot_gaussianwam.benchmark.results import (
     ResultLog,
@@ -46,7 +45,7 @@ class MakeTableConfig:
 
 def main(argv: list[str] | None = None) -> None:
     with reported_user_errors("make_table"):
-        config = draccus.parse(MakeTableConfig, args=argv)
+        config = parse_command("make_table", MakeTableConfig, argv)
     rows, everything, checkpoints = {}, [], {}
     for method, path in config.logs.items():
         results = ResultLog(path).read()

@@ -1,6 +1,6 @@
 """Evaluate one checkpoint on LIBERO and the LIBERO-Plus dimensions, resumable, and write the table.
 
-    python eval/run_benchmark.py --policy_path=outputs/train/checkpoints/last/pretrained_model \\
+    python eval/run_benchmark.py --policy.path=outputs/train/checkpoints/last/pretrained_model \\
         --suites='[libero_object]' --dimensions='[clean,camera,noise]' --levels='[1,3,5]' \\
         --n_episodes=10 --output_dir=outputs/eval/gaussianwam --method="FastWAM + GaussianWAM"
 
@@ -21,9 +21,7 @@ from __future__ import annotations
 
 import logging
 
-import draccus
-
-from lerobot_gaussianwam.commands import reported_user_errors
+from lerobot_gaussianwam.commands import parse_command, reported_user_errors
 from lerobot_gaussianwam.benchmark.results import markdown_table
 from lerobot_gaussianwam.benchmark.runner import BenchmarkConfig, run_benchmark
 
@@ -31,7 +29,7 @@ from lerobot_gaussianwam.benchmark.runner import BenchmarkConfig, run_benchmark
 def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.INFO)
     with reported_user_errors("run_benchmark"):
-        config = draccus.parse(BenchmarkConfig, args=argv)
+        config = parse_command("run_benchmark", BenchmarkConfig, argv, renamed={"policy_path": "policy.path"})
         summary = run_benchmark(config)
     print(markdown_table({config.method: summary["table"]}), end="")
     print(f"{summary['episodes_run']} episodes run, {summary['episodes_logged']} logged in {config.output_dir}")

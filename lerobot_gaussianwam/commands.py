@@ -1,26 +1,34 @@
-"""The package's command lines: how they report a user's error, and running them from
-Python (the demo, the study).
+"""The package's command lines: how they are parsed, how they report a user's error, and
+running them from Python (the demo, the study).
 
-A user's error (a bad setting, a mismatched cache, a path that cannot be written, a
-full disk) ends a command with one line on stderr naming the command and the
-problem, and exit status 2; a traceback means a bug.
+Every command parses its pipeline config through lerobot's own ``parser.wrap()``, as
+lerobot-train does (``parse_command``). A user's error (a bad flag or setting, a
+mismatched cache, a path that cannot be written, a full disk) ends a command with one
+line on stderr naming the command and the problem, and exit status 2; a traceback means
+a bug.
 """
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import errno
+import io
 import os
 import shlex
 import shutil
 import subprocess
 import sys
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 from .config_errors import ConfigError, MissingPackage
 from .envs.libero_setup import LiberoPlusUnavailable
 from .files import OutputRefused
+
+Config = TypeVar("Config")
 
 # What a path's fault means for the user, by errno.
 _PATH_FAULTS = {
@@ -60,6 +68,115 @@ def user_error_message(error: BaseException) -> str | None:
             fault = _PATH_FAULTS[errno.ENOTDIR]  # mkdir of a directory whose path is a file's
         return f"cannot use {where}: {fault} ({error.strerror})"
     return None
+
+
+@dataclass
+class PolicyPath:
+    """``--policy.path=CHECKPOINT``: a trained policy's ``pretrained_model`` directory."""
+
+    path: Path
+
+
+@dataclass
+class DatasetArgs:
+    """A LeRobotDataset, as lerobot's commands name one: ``--dataset.repo_id`` and ``--dataset.root``
+    (its folder; None: the Hub cache's copy of ``repo_id``). A command's defaults are a subclass's
+    (draccus builds a nested config from its class's defaults, not from the field's default)."""
+
+    repo_id: str
+    root: Path | None = None
+
+
+class PolicyFromCheckpoint:
+    """For a pipeline config whose ``policy`` (a ``PreTrainedConfig``) may come from a checkpoint:
+    ``--policy.path=CHECKPOINT`` with any ``--policy.*`` overrides, as lerobot-train reads it."""
+
+    @classmethod
+    def __get_path_fields__(cls) -> list[str]:
+        return ["policy"]  # lerobot's parser.wrap() keeps these flags out of draccus's parse
+
+    def load_policy_path(self, args: Sequence[str]) -> None:
+        from lerobot.configs import PreTrainedConfig, parser
+
+        path = parser.get_path_arg("policy", args)
+        if path:
+            self.policy = PreTrainedConfig.from_pretrained(path, cli_overrides=parser.get_cli_overrides("policy", args))
+            self.policy.pretrained_path = Path(path)
+
+
+def parse_command(
+    command: str,
+    config_class: type[Config],
+    argv: Sequence[str] | None = None,
+    renamed: Mapping[str, str] | None = None,
+) -> Config:
+    """``config_class`` from a command line (default: ``sys.argv[1:]``) through lerobot's
+    ``parser.wrap()``: plugins (``--<field>.discover_packages_path``), ``--config_path``,
+    ``--policy.path`` with ``--policy.*`` overrides (a ``PolicyFromCheckpoint`` config), and
+    ``--help`` scoped to the chosen ``--policy.type``. ``renamed`` maps a flag's former name
+    to its name now: the former still works, with a note on stderr. A flag that does not
+    parse raises ConfigError with the parser's message, reported as every user's error is."""
+    from lerobot.configs import parser
+
+    args = renamed_flags(command, list(sys.argv[1:] if argv is None else argv), renamed or {})
+
+    def parsed(config):
+        return config
+
+    parsed.__annotations__ = {"config": config_class}  # what parser.wrap() builds, by the first argument's type
+    # parser.wrap() reports a flag it cannot parse on stderr before exiting (with 1 for a value,
+    # 2 with a usage block for a name): it is caught there so that the package's one-line
+    # report (exit 2) is the only one.
+    saved_stderr, sys.stderr = sys.stderr, io.StringIO()
+    try:
+        with command_line(command, args):
+            config = parser.wrap()(parsed)()
+            if isinstance(config, PolicyFromCheckpoint):
+                config.load_policy_path(args)
+    except SystemExit as exit:
+        if exit.code in (0, None):  # --help
+            saved_stderr.write(sys.stderr.getvalue())
+            raise
+        raise ConfigError(_parse_error(sys.stderr.getvalue(), exit.code)) from None
+    except argparse.ArgumentError as error:  # lerobot's parser: both --policy.path and --policy.type
+        raise ConfigError(error.message) from None
+    finally:
+        captured, sys.stderr = sys.stderr.getvalue(), saved_stderr
+    sys.stderr.write(captured)
+    return config
+
+
+@contextlib.contextmanager
+def command_line(command: str, args: Sequence[str]) -> Iterator[None]:
+    """``sys.argv`` as ``command args`` meanwhile: lerobot's parser, and lerobot-train's config
+    checks (``TrainPipelineConfig.validate``), read the command line there."""
+    saved, sys.argv = sys.argv, [command, *args]
+    try:
+        yield
+    finally:
+        sys.argv = saved
+
+
+def _parse_error(report: str, code) -> str:
+    """The message of the parser's error report (a usage block, then ``prog: error: message``)."""
+    _, found, message = report.partition("error: ")
+    message = " ".join(message.split())
+    return message if found and message else f"the command line does not parse (exit {code})"
+
+
+def renamed_flags(command: str, args: list[str], renamed: Mapping[str, str]) -> list[str]:
+    """``args`` with each former flag name of ``renamed`` replaced by its name now, noted on stderr."""
+    out = []
+    for arg in args:
+        name, equals, value = arg.partition("=")
+        if name.startswith("--") and name[2:] in renamed:
+            now = renamed[name[2:]]
+            print(
+                f"{command}: --{name[2:]} is now --{now}; the former name will go in a later release", file=sys.stderr
+            )
+            arg = f"--{now}{equals}{value}"
+        out.append(arg)
+    return out
 
 
 @contextlib.contextmanager

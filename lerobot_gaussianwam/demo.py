@@ -30,10 +30,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 import torch
 
-from .commands import installed_command, reported_user_errors, run_offline
+from .commands import installed_command, parse_command, reported_user_errors, run_offline
 from .config_errors import ConfigError, check_number, reported_config_errors
 from .benchmark.results import EpisodeResult, markdown_table, success_table
 from .files import atomic_write_bytes
@@ -53,6 +52,8 @@ REPO_ID = "local/libero_demo"
 
 @dataclass
 class DemoConfig:
+    """The method end to end on one LIBERO task, on a CPU: record, pass, figure, train, export, evaluate."""
+
     output_dir: Path = Path("outputs/demo")
     seed: int = 0  # places the tabletop's objects; seeds the recorder and training
     image_size: int = 224  # of the tabletop teacher figure
@@ -200,9 +201,9 @@ def stage_commands(config: DemoConfig, paths: Paths) -> dict[str, list[list[str]
                 f"--num_episodes={config.episodes}",
                 f"--episode_length={config.episode_length}",
                 f"--image_size={config.camera_size}",
-                f"--repo_id={REPO_ID}",
+                f"--dataset.repo_id={REPO_ID}",
+                f"--dataset.root={paths.dataset}",
                 f"--seed={config.seed}",
-                f"--output_dir={paths.dataset}",
             ]
         ],
         "precompute": [
@@ -302,7 +303,7 @@ def run_pipeline(config: DemoConfig) -> dict[str, Path]:
 
 def main(argv: list[str] | None = None) -> None:
     with reported_user_errors("lerobot-gaussianwam-demo"):
-        config = draccus.parse(DemoConfig, args=argv)
+        config = parse_command("lerobot-gaussianwam-demo", DemoConfig, argv)
         run_pipeline(config)
 
 

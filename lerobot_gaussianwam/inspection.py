@@ -17,16 +17,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from lerobot.configs import parser
 from lerobot.configs.train import TrainPipelineConfig
 
-from .commands import reported_user_errors
+from .commands import command_line, parse_command, reported_user_errors
 from .config_errors import check_number
 from .distillation.config import DistillationConfig
 from .files import atomic_directory, atomic_write_bytes, check_output_directory
 from .figures import save_target_overlay, uint8_pictures, view_targets
 from .teachers.sim import camera_name
 
+COMMAND = "lerobot-gaussianwam-inspect"
 KIND = "inspection pictures"
 DEFAULT_OUTPUT = Path("outputs/inspect")
 
@@ -119,14 +119,11 @@ def _preprocessor(cfg: InspectConfig, policy, dataset):
 
 
 def main(argv: list[str] | None = None) -> None:
-    # lerobot's parser and TrainPipelineConfig.validate read --policy.path from sys.argv.
     args = sys.argv[1:] if argv is None else argv
-    with reported_user_errors("lerobot-gaussianwam-inspect"):
-        saved, sys.argv = sys.argv, [sys.argv[0], *args]
-        try:
-            summary = parser.wrap()(run_inspection)()
-        finally:
-            sys.argv = saved
+    with reported_user_errors(COMMAND):
+        config = parse_command(COMMAND, InspectConfig, args)
+        with command_line(COMMAND, args):  # TrainPipelineConfig.validate reads --policy.path there
+            summary = run_inspection(config)
     print(f"{len(summary['pictures'])} pictures of frames {summary['frames']} in {summary['output_dir']}/")
 
 

@@ -18,14 +18,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 import torch
-from lerobot.configs import PreTrainedConfig, parser
+from lerobot.configs import PreTrainedConfig
 from tqdm import tqdm
 
 from . import __version__
@@ -39,7 +37,7 @@ from .cache import (
     shard_tensors,
     write_shard,
 )
-from .commands import reported_user_errors
+from .commands import DatasetArgs, PolicyFromCheckpoint, parse_command, reported_user_errors
 from .config_errors import check_device, check_number, reported_config_errors
 from .dataset_identity import dataset_identity
 from .distillation.config import DistillationConfig, configured_for_dataset
@@ -59,15 +57,15 @@ from .teachers.interface import GEOMETRY_KEYS, SEMANTIC_KEYS, Teacher, TeacherBa
 from .teachers.sim import camera_name
 
 
-@dataclass
-class DatasetArgs:
-    repo_id: str = "local/tabletop"
-    root: Path | None = None
+COMMAND = "lerobot-gaussianwam-precompute"
 
 
 @dataclass
-class PrecomputeConfig:
-    dataset: DatasetArgs = field(default_factory=DatasetArgs)
+class PrecomputeConfig(PolicyFromCheckpoint):
+    """The preprocessing pass: the Gaussian targets of every frame of ``--dataset``, composed on
+    the token layout of ``--policy`` (``--policy.type`` with its flags, or ``--policy.path``)."""
+
+    dataset: DatasetArgs
     # The GaussianWAM policy the targets are for: its token layout and camera order.
     policy: PreTrainedConfig | None = None
     teacher: TeacherArgs = field(default_factory=TeacherArgs)
@@ -449,21 +447,9 @@ def print_summary(summary: dict) -> None:
     print("\n".join(lines))
 
 
-def parse_cli(args: list[str]) -> PrecomputeConfig:
-    """The pass's config from its command line; ``--policy.path=CHECKPOINT`` (with any
-    ``--policy.*`` overrides) reads the policy's config from a checkpoint, as lerobot-train does."""
-    policy_path = parser.get_path_arg("policy", args)
-    config = draccus.parse(PrecomputeConfig, args=parser.filter_path_args(["policy"], args))
-    if policy_path:
-        config.policy = PreTrainedConfig.from_pretrained(
-            policy_path, cli_overrides=parser.get_cli_overrides("policy", args)
-        )
-    return config
-
-
 def main(argv: list[str] | None = None) -> None:
-    with reported_user_errors("lerobot-gaussianwam-precompute"):
-        config = parse_cli(sys.argv[1:] if argv is None else argv)
+    with reported_user_errors(COMMAND):
+        config = parse_command(COMMAND, PrecomputeConfig, argv)
         summary = run_precompute(config)
     print_summary(summary)
 

@@ -139,7 +139,7 @@ def record_libero_object(folder: Path) -> None:
             "--num_episodes=2",
             f"--episode_length={LIBERO_EPISODE_LENGTH}",
             "--image_size=64",
-            f"--output_dir={root}",
+            f"--dataset.root={root}",
         ],
         cwd=folder,
     )
@@ -168,7 +168,7 @@ def record_tabletop(folder: Path) -> None:
     run_cli(
         [
             str(BIN / "lerobot-gaussianwam-tabletop"),
-            f"--root={folder / 'tabletop'}",
+            f"--dataset.root={folder / 'tabletop'}",
             "--num_episodes=2",
             "--episode_length=5",
         ],

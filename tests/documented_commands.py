@@ -68,7 +68,7 @@ def flags_of(words: list[str]) -> dict[str, str]:
     return flags
 
 
-def _script_module(path: str) -> types.ModuleType:
+def script_module(path: str) -> types.ModuleType:
     """The script imported as ``python path`` runs it: its folder first on the path."""
     name = f"documented_{Path(path).stem}"
     if name not in sys.modules:  # dataclasses look their module up there
@@ -107,18 +107,16 @@ def _parser_of(main) -> object:
 
 def command_parser(command: str):
     """What parses ``command``'s flags: lerobot's pipeline configs for its commands, and the
-    config class or argparse parser the package's commands and scripts parse with."""
+    config class (which lerobot's parser.wrap() hands to draccus) or argparse parser (the
+    benches') the package's commands and scripts parse with."""
     from lerobot.configs.eval import EvalPipelineConfig
     from lerobot.configs.train import TrainPipelineConfig
 
-    from lerobot_gaussianwam.inspection import InspectConfig
-
     known = {"lerobot-train": TrainPipelineConfig, "lerobot-eval": EvalPipelineConfig}
-    known["lerobot-gaussianwam-inspect"] = InspectConfig  # through lerobot's parser.wrap, as lerobot-train
     if command in known:
         return known[command]
     if command.endswith(".py"):
-        return _parser_of(_script_module(command).main)
+        return _parser_of(script_module(command).main)
     scripts = {e.name: e for e in importlib.metadata.entry_points(group="console_scripts")}
     if command not in scripts or not scripts[command].value.startswith("lerobot_gaussianwam."):
         raise AssertionError(f"{command} is not a command of this package or one the docs' check knows")

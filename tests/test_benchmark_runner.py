@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from lerobot_gaussianwam.commands import PolicyPath
 from lerobot_gaussianwam.config_errors import ConfigError
 
 from lerobot_gaussianwam.benchmark.results import ResultLog
@@ -41,7 +42,7 @@ def checkpoint(tmp_path_factory) -> Path:
 
 def test_runner_logs_each_episode_survives_a_crash_and_resumes(checkpoint, tmp_path, monkeypatch):
     config = BenchmarkConfig(
-        policy_path=checkpoint,
+        policy=PolicyPath(checkpoint),
         suites=["libero_object"],
         dimensions=["clean", "noise"],
         levels=[2],
@@ -96,7 +97,7 @@ def test_runner_logs_each_episode_survives_a_crash_and_resumes(checkpoint, tmp_p
 
 def test_a_rerun_with_another_seed_or_checkpoint_is_refused_before_any_episode(checkpoint, tmp_path):
     config = BenchmarkConfig(
-        policy_path=checkpoint,
+        policy=PolicyPath(checkpoint),
         suites=["libero_object"],
         dimensions=["clean"],
         task_ids=[0],
@@ -120,16 +121,16 @@ def test_a_rerun_with_another_seed_or_checkpoint_is_refused_before_any_episode(c
         match=r"holds the episodes of another run \(of .*: checkpoint_digest '[0-9a-f]+' there, "
         r"'[0-9a-f]+' now\)",
     ):
-        run_benchmark(dataclasses.replace(config, policy_path=other))
+        run_benchmark(dataclasses.replace(config, policy=PolicyPath(other)))
     moved = tmp_path / "moved"
     shutil.copytree(checkpoint, moved)  # the same checkpoint elsewhere: its episodes are still its own
-    claim_output(config.output_dir, run_record(dataclasses.replace(config, policy_path=moved)))
+    claim_output(config.output_dir, run_record(dataclasses.replace(config, policy=PolicyPath(moved))))
 
 
 def test_a_log_of_unknown_origin_is_not_extended(checkpoint, tmp_path):
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "episodes.jsonl").write_text('{"suite": "libero_object"}\n')
-    config = BenchmarkConfig(policy_path=checkpoint, output_dir=tmp_path / "run")
+    config = BenchmarkConfig(policy=PolicyPath(checkpoint), output_dir=tmp_path / "run")
     with pytest.raises(
         ValueError,
         match=r"holds an episode log without run.json, so whose episodes they are is unknown; "
@@ -142,7 +143,7 @@ def test_runner_runs_official_liberoplus_tasks_and_says_so(checkpoint, tmp_path)
     from lerobot_gaussianwam.envs.libero_plus import official_task_name
 
     config = BenchmarkConfig(
-        policy_path=checkpoint,
+        policy=PolicyPath(checkpoint),
         suites=["libero_object"],
         dimensions=["camera", "light"],
         levels=[1],

@@ -117,7 +117,7 @@ def test_rollouts_of_the_trained_policy_are_recorded_with_its_actions_and_their_
             f"--policy.path={checkpoint}",
             "--policy.device=cpu",
             "--sim_channels=false",
-            f"--output_dir={output}",
+            f"--dataset.root={output}",
         ],
         cwd=tmp_path,
     )
@@ -235,7 +235,7 @@ def test_the_benchmark_runner_takes_the_export(exported, tmp_path):
         [
             sys.executable,
             "eval/run_benchmark.py",
-            f"--policy_path={exported}",
+            f"--policy.path={exported}",
             "--suites=[libero_object]",
             "--dimensions=[clean,noise]",
             "--levels=[1]",

@@ -17,6 +17,7 @@ from lerobot_gaussianwam.policies.cosmos_policy.configuration_cosmos_policy impo
 from lerobot_gaussianwam.policies.cosmos_policy.modeling_cosmos_policy import CosmosPolicy
 from lerobot_gaussianwam.policies.cosmos_policy.original_data import (
     CosmosDataConfig,
+    CosmosDatasetArgs,
     convert_cosmos_data,
     instruction_from_file_name,
     main,
@@ -107,7 +108,9 @@ def write_original_data(root: Path) -> Path:
 def converted(tmp_path_factory):
     source = write_original_data(tmp_path_factory.mktemp("original"))
     output = tmp_path_factory.mktemp("converted") / "libero_cosmos"
-    meta = convert_cosmos_data(CosmosDataConfig(source=str(source), output_dir=output, use_videos=False))
+    meta = convert_cosmos_data(
+        CosmosDataConfig(source=str(source), dataset=CosmosDatasetArgs(root=output), use_videos=False)
+    )
     return source, output, meta
 
 
@@ -237,7 +240,7 @@ def test_rollout_samples_generate_the_future_from_a_clean_action_or_only_the_val
 
 def test_a_source_without_demonstrations_is_refused_in_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
-        main([f"--source={tmp_path}", f"--output_dir={tmp_path / 'out'}"])
+        main([f"--source={tmp_path}", f"--dataset.root={tmp_path / 'out'}"])
     assert exit_info.value.code == 2
     assert capsys.readouterr().err.strip() == (
         f"lerobot-gaussianwam-cosmos-data: {tmp_path} has no success_only/ directory of demonstrations"
@@ -247,6 +250,6 @@ def test_a_source_without_demonstrations_is_refused_in_one_line(tmp_path, capsys
     mine.mkdir()
     (mine / "notes.txt").write_text("keep")
     with pytest.raises(SystemExit):
-        main(["--source=nvidia/not-downloaded", f"--output_dir={mine}"])  # refused before the Hub is asked
-    assert capsys.readouterr().err.startswith(f"lerobot-gaussianwam-cosmos-data: --output_dir={mine} already exists")
+        main(["--source=nvidia/not-downloaded", f"--dataset.root={mine}"])  # refused before the Hub is asked
+    assert capsys.readouterr().err.startswith(f"lerobot-gaussianwam-cosmos-data: --dataset.root={mine} already exists")
     assert (mine / "notes.txt").read_text() == "keep"

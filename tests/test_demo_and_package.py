@@ -103,19 +103,20 @@ def test_every_command_line_is_installed_and_runs_its_main():
 
 
 def test_demo_cli_flags_parse():
-    import draccus
+    from lerobot_gaussianwam.commands import parse_command
 
-    config = draccus.parse(DemoConfig, args=["--seed=3", "--teacher.optim.steps=7", "--output_dir=/tmp/x"])
+    config = parse_command(
+        "lerobot-gaussianwam-demo", DemoConfig, ["--seed=3", "--teacher.optim.steps=7", "--output_dir=/tmp/x"]
+    )
     assert config.seed == 3 and config.teacher.optim.steps == 7 and config.output_dir == Path("/tmp/x")
 
 
 def test_the_demo_hands_its_teacher_settings_to_its_pass(tmp_path):
     import dataclasses
 
-    import draccus
-
+    from lerobot_gaussianwam.commands import parse_command
     from lerobot_gaussianwam.demo import Paths, stage_commands
-    from lerobot_gaussianwam.precompute import parse_cli
+    from lerobot_gaussianwam.precompute import COMMAND, PrecomputeConfig
 
     flags = [
         "--teacher.tau_alpha=0.001",
@@ -125,12 +126,12 @@ def test_the_demo_hands_its_teacher_settings_to_its_pass(tmp_path):
         "--teacher.geometry.mode=quantile",
         "--fit_steps=9",
     ]
-    config = draccus.parse(DemoConfig, args=flags)
+    config = parse_command("lerobot-gaussianwam-demo", DemoConfig, flags)
     paths = Paths(tmp_path)
     (paths.dataset / "meta").mkdir(parents=True)
     (paths.dataset / "meta" / "info.json").write_text("{}")  # the pass checks its dataset is there
     (command,) = stage_commands(config, paths)["precompute"]
-    fit = parse_cli(command[1:]).teacher.fit
+    fit = parse_command(COMMAND, PrecomputeConfig, command[1:]).teacher.fit
     assert fit == dataclasses.replace(config.teacher, optim=dataclasses.replace(config.teacher.optim, steps=9))
     assert (fit.render.backend, fit.render.eps2d, fit.tau_alpha, fit.optim.optimize_features) == (
         "reference",
@@ -141,10 +142,10 @@ def test_the_demo_hands_its_teacher_settings_to_its_pass(tmp_path):
 
 
 def test_shipped_demo_config_is_the_defaults():
-    import draccus
+    from lerobot_gaussianwam.commands import parse_command
 
     root = Path(__file__).resolve().parents[1]
-    config = draccus.parse(DemoConfig, config_path=str(root / "configs" / "demo.yaml"), args=[])
+    config = parse_command("lerobot-gaussianwam-demo", DemoConfig, [f"--config_path={root / 'configs' / 'demo.yaml'}"])
     assert config == DemoConfig()
 
 

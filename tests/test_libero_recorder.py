@@ -158,7 +158,7 @@ def test_recorder_refuses_unknown_tasks_and_controllers(tmp_path, capsys):
         (["--env.task_ids=[99]"], "libero_object has tasks 0..9, not [99]"),
     ):
         with pytest.raises(SystemExit) as exit_info:
-            main([*argv, f"--output_dir={tmp_path / 'x'}"])
+            main([*argv, f"--dataset.root={tmp_path / 'x'}"])
         assert exit_info.value.code == 2
         assert (
             capsys.readouterr().err.splitlines()[-1] == f"lerobot-gaussianwam-record: {message}"
@@ -191,7 +191,12 @@ def _frames(root: Path) -> list[dict]:
 def perturbed_recordings(tmp_path_factory) -> dict[str, Path]:
     """Init state 1 (the fixture's second episode) recorded clean, under sensor noise and
     under paraphrased instructions, in one process."""
-    from lerobot_gaussianwam.sim.libero_recorder import LiberoRecordConfig, RecordEnvArgs, record_libero_dataset
+    from lerobot_gaussianwam.sim.libero_recorder import (
+        LiberoDatasetArgs,
+        LiberoRecordConfig,
+        RecordEnvArgs,
+        record_libero_dataset,
+    )
 
     base = tmp_path_factory.mktemp("perturbed")
     roots = {}
@@ -207,7 +212,7 @@ def perturbed_recordings(tmp_path_factory) -> dict[str, Path]:
                 num_episodes=1,
                 episode_length=LENGTH,
                 image_size=64,
-                output_dir=roots[name],
+                dataset=LiberoDatasetArgs(root=roots[name]),
                 first_init_state=1,
                 **kwargs,
             )
@@ -266,7 +271,12 @@ def test_the_recorder_refuses_bad_perturbation_settings(kwargs, message):
 
 def test_recording_over_a_dataset_that_holds_more_than_its_recording_is_refused(recorded, tmp_path):
     from lerobot_gaussianwam.files import OutputRefused
-    from lerobot_gaussianwam.sim.libero_recorder import LiberoRecordConfig, RecordEnvArgs, record_libero_dataset
+    from lerobot_gaussianwam.sim.libero_recorder import (
+        LiberoDatasetArgs,
+        LiberoRecordConfig,
+        RecordEnvArgs,
+        record_libero_dataset,
+    )
 
     copy = tmp_path / "dataset"
     shutil.copytree(recorded, copy)
@@ -275,7 +285,7 @@ def test_recording_over_a_dataset_that_holds_more_than_its_recording_is_refused(
     before = {str(p): p.read_bytes() for p in copy.rglob("*") if p.is_file()}
     with pytest.raises(
         OutputRefused,
-        match=rf"^--output_dir={copy} is an earlier recorded dataset but also holds files "
+        match=rf"^--dataset.root={copy} is an earlier recorded dataset but also holds files "
         r"it did not write \(gaussian_cache/manifest.json\)",
     ):
         record_libero_dataset(
@@ -284,7 +294,7 @@ def test_recording_over_a_dataset_that_holds_more_than_its_recording_is_refused(
                 num_episodes=1,
                 episode_length=2,
                 image_size=64,
-                output_dir=copy,
+                dataset=LiberoDatasetArgs(root=copy),
             )
         )
     assert {str(p): p.read_bytes() for p in copy.rglob("*") if p.is_file()} == before

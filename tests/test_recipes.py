@@ -11,6 +11,7 @@ from lerobot.configs.train import TrainPipelineConfig
 from lerobot.policies.factory import get_policy_class
 
 import lerobot_gaussianwam  # noqa: F401  (registers the plugin's policy types)
+from lerobot_gaussianwam.commands import parse_command
 from lerobot_gaussianwam.benchmark.runner import BenchmarkConfig
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import tiny_fastwam_fields
 from lerobot_gaussianwam.policies.tiny_wan import tiny_wan_components
@@ -99,7 +100,10 @@ def test_the_cosmos_recipes_hold_the_papers_settings_and_build_at_the_tiny_prese
     ],
 )
 def test_the_evaluation_recipes_parse_for_the_benchmark_runner(name, dimensions):
-    config = draccus.parse(BenchmarkConfig, config_path=str(CONFIGS / "eval" / name), args=["--policy_path=outputs/x"])
+    config = parse_command(
+        "run_benchmark", BenchmarkConfig, [f"--config_path={CONFIGS / 'eval' / name}", "--policy.path=outputs/x"]
+    )
+    assert config.policy.path == Path("outputs/x")
     assert config.suites == ["libero_spatial", "libero_object", "libero_goal", "libero_10"]
     assert config.dimensions == dimensions
     assert config.n_episodes == (50 if name == "libero.yaml" else 1)

@@ -96,7 +96,7 @@ def test_the_tabletop_recorder_writes_a_new_dataset_or_nothing(tabletop_root, tm
     (tmp_path / "mine" / "notes.txt").write_text("keep me")
     with pytest.raises(
         OutputRefused,
-        match=r"--root=.*mine already exists and is not written by this package as a "
+        match=r"--dataset.root=.*mine already exists and is not written by this package as a "
         r"recorded dataset \(1 files: notes.txt\)",
     ):
         record_tabletop_dataset(tmp_path / "mine", num_episodes=1, episode_length=1)

@@ -34,6 +34,7 @@ import xxhash
 from ..envs.libero_setup import SUITES
 from ..envs.official_tasks import OFFICIAL_DIMENSIONS
 from ..envs.perturbations import MAX_LEVEL
+from ..commands import PolicyPath
 from ..config_errors import check_device, check_number, reported_config_errors
 from ..files import OUTPUT_MARKER, atomic_write_bytes
 from .results import DIMENSIONS, EpisodeResult, ResultLog, dimension_sources, success_table, write_tables
@@ -46,7 +47,9 @@ RUN_IDENTITY = ("checkpoint_digest", "seed", "perturbation_seed", "episode_lengt
 
 @dataclass
 class BenchmarkConfig:
-    policy_path: Path | None = None  # a pretrained_model directory (lerobot-train's or the export's)
+    """Evaluate one checkpoint on LIBERO and LIBERO-Plus's dimensions, resumable, and write the table."""
+
+    policy: PolicyPath | None = None  # --policy.path: a pretrained_model directory (lerobot-train's or the export's)
     suites: list[str] = field(default_factory=lambda: list(SUITES))
     dimensions: list[str] = field(default_factory=lambda: list(DIMENSIONS))  # "clean" and/or perturbation names
     levels: list[int] = field(default_factory=lambda: list(range(1, MAX_LEVEL + 1)))  # for the perturbed dimensions
@@ -195,9 +198,9 @@ def checkpoint_digest(path: Path) -> str:
 
 def run_record(config: BenchmarkConfig) -> dict:
     """Whose episodes a log holds: the checkpoint and the settings of RUN_IDENTITY."""
-    path = Path(config.policy_path).resolve()
+    path = Path(config.policy.path).resolve()
     if not (path / "config.json").is_file():
-        raise ValueError(f"--policy_path={config.policy_path} is not a policy checkpoint (it has no config.json)")
+        raise ValueError(f"--policy.path={config.policy.path} is not a policy checkpoint (it has no config.json)")
     return {
         "checkpoint": str(path),
         "checkpoint_digest": checkpoint_digest(path),
@@ -230,8 +233,8 @@ def claim_output(output_dir: Path, record: dict) -> None:
 
 
 def run_benchmark(config: BenchmarkConfig, runner: PolicyRunner | None = None) -> dict:
-    if config.policy_path is None:
-        raise ValueError("--policy_path is required")
+    if config.policy is None:
+        raise ValueError("--policy.path is required: the checkpoint to evaluate")
     check_device("--device", config.device)  # here, not when parsed: a GPU recipe parses on any machine
     record = run_record(config)
     claim_output(config.output_dir, record)
@@ -253,7 +256,7 @@ def run_benchmark(config: BenchmarkConfig, runner: PolicyRunner | None = None) -
             for task, env in envs.items():
                 todo = [k for k in range(config.n_episodes) if (suite, dimension, level, task, k) not in done]
                 if todo and runner is None:
-                    runner = PolicyRunner(Path(config.policy_path), config.device, env_cfg)
+                    runner = PolicyRunner(Path(config.policy.path), config.device, env_cfg)
                 for k in todo:
                     position_episode(env, k)
                     success = runner.episode(env, env_cfg, config.seed + k)

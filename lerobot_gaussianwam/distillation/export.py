@@ -16,10 +16,9 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-import draccus
 from safetensors.torch import load_file, save_file
 
-from ..commands import reported_user_errors
+from ..commands import PolicyPath, parse_command, reported_user_errors
 from ..files import atomic_directory, check_output_directory
 from .config import DistillationConfig
 from .policy import HEADS_ATTRIBUTE
@@ -27,11 +26,6 @@ from .processor import without_targets_step
 
 PREPROCESSOR = "policy_preprocessor"
 EXPORT_KIND = "plain policy export"
-
-
-@dataclass
-class PolicyPath:
-    path: Path
 
 
 @dataclass
@@ -102,7 +96,7 @@ def _exported_card(checkpoint: Path, config: DistillationConfig, plain_type: str
 
 def main(argv: list[str] | None = None) -> None:
     with reported_user_errors("lerobot-gaussianwam-export"):
-        config = draccus.parse(ExportConfig, args=argv)
+        config = parse_command("lerobot-gaussianwam-export", ExportConfig, argv)
         path = export_plain_policy(config.policy.path, config.output_dir)
     plain_type = json.loads((path / "config.json").read_text())["type"]
     print(f"wrote a plain {plain_type} checkpoint to {path}")

@@ -1,7 +1,7 @@
 """``lerobot-gaussianwam-record``: a LeRobotDataset recorded from LIBERO, with simulator channels.
 
     lerobot-gaussianwam-record --env.task=libero_object --num_episodes=4 --episode_length=60 \\
-        --output_dir=outputs/libero_object_sim
+        --dataset.root=outputs/libero_object_sim
 
 Episode e starts task ``task_ids[e % n]`` from LIBERO's init state
 ``first_init_state + e`` (so held-out episodes can start where training ones do not). LIBERO's own
@@ -45,16 +45,14 @@ perturbed scene. ``--sim_channels=false`` skips the simulator channels (faster).
 from __future__ import annotations
 
 import contextlib
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 import numpy as np
 import torch
-from lerobot.configs import PreTrainedConfig, parser
+from lerobot.configs import PreTrainedConfig
 
-from ..commands import reported_user_errors
+from ..commands import DatasetArgs, PolicyFromCheckpoint, parse_command, reported_user_errors
 from ..envs.robosuite_internals import mujoco_data, mujoco_model
 from ..config_errors import check_number
 from ..files import atomic_directory
@@ -78,12 +76,19 @@ class RecordEnvArgs:
 
 
 @dataclass
-class LiberoRecordConfig:
+class LiberoDatasetArgs(DatasetArgs):
+    repo_id: str = "local/libero"
+    root: Path | None = Path("outputs/libero_dataset")
+
+
+@dataclass
+class LiberoRecordConfig(PolicyFromCheckpoint):
+    """Record LIBERO episodes (with the simulator's channels) into a LeRobotDataset."""
+
     env: RecordEnvArgs = field(default_factory=RecordEnvArgs)
+    dataset: LiberoDatasetArgs = field(default_factory=LiberoDatasetArgs)  # the LeRobotDataset to write
     num_episodes: int = 2
     episode_length: int = 150  # the scripted controller needs about 150 steps to place an object
-    output_dir: Path = Path("outputs/libero_dataset")
-    repo_id: str = "local/libero"
     image_size: int = 128
     seed: int = 0
     controller: str = "scripted"  # scripted | explore | policy
@@ -108,6 +113,8 @@ class LiberoRecordConfig:
         for name in ("num_episodes", "episode_length", "image_size"):
             check_number(f"--{name}", getattr(self, name), low=1, integer=True)
         check_number("--seed", self.seed, low=0, integer=True)
+        if self.dataset.root is None:
+            raise ValueError("--dataset.root is required: the folder to record the dataset into")
 
 
 def exploratory_actions(length: int, seed: int) -> np.ndarray:  # [length, 7] in [-1, 1]
@@ -274,7 +281,7 @@ def record_episode(env, obs: dict, controller, dataset, task: str, config: Liber
 
 
 def record_libero_dataset(config: LiberoRecordConfig):
-    """Record ``config.num_episodes`` episodes into ``config.output_dir``, which appears
+    """Record ``config.num_episodes`` episodes into ``config.dataset.root``, which appears
     whole or not at all and must be new (or an empty directory). Returns its metadata."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from .. import envs  # noqa: F401  (LIBERO offline set-up)
@@ -286,9 +293,9 @@ def record_libero_dataset(config: LiberoRecordConfig):
     unknown = [t for t in task_ids if not 0 <= t < len(suite.tasks)]
     if unknown:
         raise ValueError(f"{config.env.task} has tasks 0..{len(suite.tasks) - 1}, not {unknown}")
-    with atomic_directory(Path(config.output_dir), DATASET_KIND) as staging:
+    with atomic_directory(Path(config.dataset.root), DATASET_KIND, flag="--dataset.root") as staging:
         _record(staging, suite, task_ids, config)
-    return LeRobotDatasetMetadata(config.repo_id, root=config.output_dir)
+    return LeRobotDatasetMetadata(config.dataset.repo_id, root=config.dataset.root)
 
 
 def _record(root: Path, suite, task_ids: list[int], config: LiberoRecordConfig) -> None:
@@ -296,7 +303,7 @@ def _record(root: Path, suite, task_ids: list[int], config: LiberoRecordConfig) 
 
     root.rmdir()  # LeRobotDataset.create makes the dataset's root itself
     dataset = LeRobotDataset.create(
-        repo_id=config.repo_id,
+        repo_id=config.dataset.repo_id,
         fps=20,
         root=root,
         robot_type="panda",
@@ -343,24 +350,16 @@ def _record(root: Path, suite, task_ids: list[int], config: LiberoRecordConfig) 
     dataset.finalize()
 
 
-def parse_cli(args: list[str]) -> LiberoRecordConfig:
-    """The recorder's config; ``--policy.path=CHECKPOINT`` (with any ``--policy.*`` overrides)
-    reads the policy's config from a checkpoint, as lerobot-eval does."""
-    policy_path = parser.get_path_arg("policy", args)
-    config = draccus.parse(LiberoRecordConfig, args=parser.filter_path_args(["policy"], args))
-    if policy_path:
-        config.policy = PreTrainedConfig.from_pretrained(
-            policy_path, cli_overrides=parser.get_cli_overrides("policy", args)
-        )
-        config.policy.pretrained_path = Path(policy_path)
-    return config
+COMMAND = "lerobot-gaussianwam-record"
+# Former flag names, still taken.
+RENAMED_FLAGS = {"output_dir": "dataset.root", "repo_id": "dataset.repo_id"}
 
 
 def main(argv: list[str] | None = None) -> None:
-    with reported_user_errors("lerobot-gaussianwam-record"):
-        config = parse_cli(sys.argv[1:] if argv is None else argv)
+    with reported_user_errors(COMMAND):
+        config = parse_command(COMMAND, LiberoRecordConfig, argv, renamed=RENAMED_FLAGS)
         dataset = record_libero_dataset(config)
-    print(f"recorded {dataset.total_episodes} episodes, {dataset.total_frames} frames to {config.output_dir}")
+    print(f"recorded {dataset.total_episodes} episodes, {dataset.total_frames} frames to {config.dataset.root}")
 
 
 if __name__ == "__main__":

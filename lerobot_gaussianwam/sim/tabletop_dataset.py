@@ -12,13 +12,12 @@ the preprocessing pass's sim teacher, which makes the targets.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 import numpy as np
 
-from ..commands import reported_user_errors
+from ..commands import DatasetArgs, parse_command, reported_user_errors
 from ..config_errors import check_number, reported_config_errors
 from ..files import atomic_directory
 from ..sim_channels import write_sim_episode
@@ -85,7 +84,7 @@ def record_tabletop_dataset(
     an empty directory). Returns its metadata."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
-    with atomic_directory(Path(root), DATASET_KIND, flag="--root") as staging:
+    with atomic_directory(Path(root), DATASET_KIND, flag="--dataset.root") as staging:
         _record(staging, repo_id, num_episodes, episode_length, image_size, videos)
     return LeRobotDatasetMetadata(repo_id, root=root)
 
@@ -135,10 +134,22 @@ def _record(
     dataset.finalize()
 
 
+COMMAND = "lerobot-gaussianwam-tabletop"
+# Former flag names, still taken.
+RENAMED_FLAGS = {"root": "dataset.root", "repo_id": "dataset.repo_id"}
+
+
+@dataclass
+class TabletopDatasetArgs(DatasetArgs):
+    repo_id: str = "local/tabletop"
+    root: Path | None = Path("outputs/tabletop_dataset")
+
+
 @dataclass
 class RecordConfig:
-    root: Path = Path("outputs/tabletop_dataset")
-    repo_id: str = "local/tabletop"
+    """Record a tabletop LeRobotDataset with the simulator's channels for the sim teacher."""
+
+    dataset: TabletopDatasetArgs = field(default_factory=TabletopDatasetArgs)
     num_episodes: int = 2
     episode_length: int = 12
     image_size: int = 224
@@ -147,21 +158,23 @@ class RecordConfig:
         with reported_config_errors():
             for name in ("num_episodes", "episode_length", "image_size"):
                 check_number(f"--{name}", getattr(self, name), low=1, integer=True)
+            if self.dataset.root is None:
+                raise ValueError("--dataset.root is required: the folder to record the dataset into")
 
 
 def main(argv: list[str] | None = None) -> None:
-    with reported_user_errors("lerobot-gaussianwam-tabletop"):
-        config = draccus.parse(RecordConfig, args=argv)
+    with reported_user_errors(COMMAND):
+        config = parse_command(COMMAND, RecordConfig, argv, renamed=RENAMED_FLAGS)
         dataset = record_tabletop_dataset(
-            config.root,
-            config.repo_id,
+            config.dataset.root,
+            config.dataset.repo_id,
             config.num_episodes,
             config.episode_length,
             config.image_size,
         )
     print(
         f"wrote {dataset.total_episodes} episodes, {dataset.total_frames} frames with simulator channels "
-        f"for the teacher to {config.root}"
+        f"for the teacher to {config.dataset.root}"
     )
 
 

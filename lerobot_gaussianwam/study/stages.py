@@ -34,7 +34,7 @@ from pathlib import Path
 
 import torch
 
-from ..commands import installed_command, reported_user_errors, run_offline
+from ..commands import PolicyPath, installed_command, parse_command, reported_user_errors, run_offline
 from ..config_errors import ConfigError, check_number, reported_config_errors
 from ..envs.perturbations import MAX_LEVEL
 from ..files import atomic_write_bytes
@@ -65,6 +65,8 @@ ARM_NAMES = {
 
 @dataclass
 class StudyConfig:
+    """The CPU study: FastWAM with and without Gaussian distillation, measured on LIBERO."""
+
     output_dir: Path = Path("outputs/cpu_study")
     report: Path = Path("docs/cpu_study.md")  # its figures go to a folder of the same name
     stages: list[str] = field(default_factory=lambda: list(STAGES))
@@ -184,7 +186,7 @@ def read_json(path: Path):
 
 
 def record(config: StudyConfig, paths: Layout) -> dict:
-    from ..sim.libero_recorder import LiberoRecordConfig, RecordEnvArgs, record_libero_dataset
+    from ..sim.libero_recorder import LiberoDatasetArgs, LiberoRecordConfig, RecordEnvArgs, record_libero_dataset
 
     def one(target: Path, episodes: int, first_init_state: int, **kwargs) -> None:
         if target.is_dir():
@@ -195,8 +197,7 @@ def record(config: StudyConfig, paths: Layout) -> dict:
                 env=RecordEnvArgs(task=config.suite, task_ids=list(config.task_ids)),
                 num_episodes=episodes,
                 episode_length=config.episode_length,
-                output_dir=target,
-                repo_id=REPO_ID,
+                dataset=LiberoDatasetArgs(repo_id=REPO_ID, root=target),
                 image_size=config.image_size,
                 first_init_state=first_init_state,
                 **kwargs,
@@ -505,7 +506,7 @@ def closed_loop(config: StudyConfig, paths: Layout) -> dict:
             name = f"{arm}_seed{seed}"
             summary = run_benchmark(
                 BenchmarkConfig(
-                    policy_path=paths.checkpoint(arm, seed),
+                    policy=PolicyPath(paths.checkpoint(arm, seed)),
                     suites=[config.suite],
                     dimensions=config.closed_loop_dimensions,
                     levels=[config.closed_loop_level],
@@ -584,9 +585,7 @@ def run_study(config: StudyConfig) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    import draccus
-
     logging.basicConfig(level=logging.WARNING)
     with reported_user_errors("cpu_study"):
-        config = draccus.parse(StudyConfig, args=argv)
+        config = parse_command("cpu_study", StudyConfig, argv)
         run_study(config)

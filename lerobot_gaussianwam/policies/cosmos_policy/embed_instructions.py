@@ -12,25 +12,25 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 import torch
 from torch import Tensor
 
-from ...commands import reported_user_errors
+from ...commands import DatasetArgs, parse_command, reported_user_errors
 from ...config_errors import check_device, check_number, reported_config_errors
 from ...files import atomic_write_bytes
 from .components import TINY_DIT, T5TextEncoder, pretrained_text_encoder, tiny_text_encoder
 
 
 @dataclass
-class DatasetArgs:
+class LiberoDatasetArgs(DatasetArgs):
     repo_id: str = "HuggingFaceVLA/libero"
-    root: Path | None = None
 
 
 @dataclass
 class EmbedConfig:
-    dataset: DatasetArgs = field(default_factory=DatasetArgs)
+    """Encode a dataset's instructions with T5 once, into the file ``--policy.text_embeddings`` reads."""
+
+    dataset: LiberoDatasetArgs = field(default_factory=LiberoDatasetArgs)
     output: Path = Path("outputs/t5_embeddings.safetensors")
     preset: str = "full"  # full: text_encoder_id's T5; tiny: the tiny preset's seeded one-layer T5
     text_encoder_id: str = "google-t5/t5-11b"
@@ -83,9 +83,12 @@ def run_embed(config: EmbedConfig) -> Path:
     return Path(config.output)
 
 
+COMMAND = "lerobot-gaussianwam-cosmos-embed"
+
+
 def main(argv: list[str] | None = None) -> None:
-    with reported_user_errors("lerobot-gaussianwam-cosmos-embed"):
-        config = draccus.parse(EmbedConfig, args=argv)
+    with reported_user_errors(COMMAND):
+        config = parse_command(COMMAND, EmbedConfig, argv)
         path = run_embed(config)
     print(f"wrote the embeddings of {config.dataset.repo_id}'s instructions to {path}")
 

@@ -1,7 +1,7 @@
 """``lerobot-gaussianwam-cosmos-data``: Cosmos Policy's own LIBERO training data as one LeRobotDataset.
 
     lerobot-gaussianwam-cosmos-data --source=nvidia/LIBERO-Cosmos-Policy --suite=libero_object \\
-        --output_dir=outputs/libero_object_cosmos
+        --dataset.root=outputs/libero_object_cosmos
 
 The original trains on HDF5 files (``cosmos_policy/datasets/libero_dataset.py``):
 
@@ -27,13 +27,13 @@ from __future__ import annotations
 
 import io
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 import numpy as np
 
-from ...commands import reported_user_errors
+from ...config_errors import ConfigError
+from ...commands import DatasetArgs, parse_command, reported_user_errors
 from ...files import atomic_directory, check_output_directory
 from ...image_frame import CAMERA, CHANNELS_LAST, MIRROR, convert
 from ...sim.libero_format import libero_features, libero_state
@@ -146,13 +146,24 @@ def _check(episode: Episode, where: str) -> None:
 
 
 @dataclass
-class CosmosDataConfig:
-    source: str = DATA_REPO  # a Hub dataset id or a directory holding success_only/ and all_episodes/
-    output_dir: Path = Path("outputs/libero_cosmos")
+class CosmosDatasetArgs(DatasetArgs):
     repo_id: str = "local/libero_cosmos"
+    root: Path | None = Path("outputs/libero_cosmos")
+
+
+@dataclass
+class CosmosDataConfig:
+    """Convert Cosmos Policy's LIBERO data into a LeRobotDataset (``--dataset.root``)."""
+
+    source: str = DATA_REPO  # a Hub dataset id or a directory holding success_only/ and all_episodes/
+    dataset: CosmosDatasetArgs = field(default_factory=CosmosDatasetArgs)  # the LeRobotDataset to write
     suite: str | None = None  # keep only files whose path names this suite (e.g. libero_object)
     rollouts: bool = True  # also convert all_episodes/ (the recipe's other half)
     use_videos: bool = True  # store the cameras as videos (as lerobot's LIBERO datasets); false: images
+
+    def __post_init__(self) -> None:
+        if self.dataset.root is None:
+            raise ConfigError("--dataset.root is required: the folder to write the converted dataset into")
 
 
 def _source_root(config: CosmosDataConfig) -> Path:
@@ -168,19 +179,18 @@ def _source_root(config: CosmosDataConfig) -> Path:
 
 
 def convert_cosmos_data(config: CosmosDataConfig):
-    """Write the converted dataset into ``config.output_dir`` (whole or not at all): its metadata."""
+    """Write the converted dataset into ``config.dataset.root`` (whole or not at all): its metadata."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
-    check_output_directory(
-        Path(config.output_dir), CONVERTED_KIND
-    )  # before a download: nothing of the user's is replaced
+    # Before a download: nothing of the user's is replaced.
+    check_output_directory(Path(config.dataset.root), CONVERTED_KIND, flag="--dataset.root")
     root = _source_root(config)
     if not (root / DEMONSTRATIONS).is_dir():
         raise ValueError(f"{config.source} has no {DEMONSTRATIONS}/ directory of demonstrations")
     parts = [demonstrations(root / DEMONSTRATIONS, config.suite)]
     if config.rollouts and (root / ROLLOUTS).is_dir():
         parts.append(rollouts(root / ROLLOUTS, config.suite))
-    with atomic_directory(Path(config.output_dir), CONVERTED_KIND) as staging:
+    with atomic_directory(Path(config.dataset.root), CONVERTED_KIND, flag="--dataset.root") as staging:
         staging.rmdir()  # LeRobotDataset.create makes the dataset's root itself
         dataset = None
         for part in parts:
@@ -188,7 +198,7 @@ def convert_cosmos_data(config: CosmosDataConfig):
                 _check(episode, f"{episode.task!r} episode {number}")
                 if dataset is None:
                     dataset = LeRobotDataset.create(
-                        repo_id=config.repo_id,
+                        repo_id=config.dataset.repo_id,
                         fps=LIBERO_FPS,
                         root=staging,
                         robot_type="panda",
@@ -202,7 +212,7 @@ def convert_cosmos_data(config: CosmosDataConfig):
             )
         dataset.finalize()
         _write_embeddings(root / DEMONSTRATIONS, staging)
-    return LeRobotDatasetMetadata(config.repo_id, root=config.output_dir)
+    return LeRobotDatasetMetadata(config.dataset.repo_id, root=config.dataset.root)
 
 
 def _add_episode(dataset, episode: Episode) -> None:
@@ -236,11 +246,16 @@ def _write_embeddings(demonstrations_root: Path, dataset_root: Path) -> None:
         save_file(read_t5_embeddings_pickle(found[0]), dataset_root / EMBEDDINGS_FILE)
 
 
+COMMAND = "lerobot-gaussianwam-cosmos-data"
+# Former flag names, still taken.
+RENAMED_FLAGS = {"output_dir": "dataset.root", "repo_id": "dataset.repo_id"}
+
+
 def main(argv: list[str] | None = None) -> None:
-    with reported_user_errors("lerobot-gaussianwam-cosmos-data"):
-        config = draccus.parse(CosmosDataConfig, args=argv)
+    with reported_user_errors(COMMAND):
+        config = parse_command(COMMAND, CosmosDataConfig, argv, renamed=RENAMED_FLAGS)
         meta = convert_cosmos_data(config)
-    print(f"converted {meta.total_episodes} episodes, {meta.total_frames} frames to {config.output_dir}")
+    print(f"converted {meta.total_episodes} episodes, {meta.total_frames} frames to {config.dataset.root}")
 
 
 if __name__ == "__main__":

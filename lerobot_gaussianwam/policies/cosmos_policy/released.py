@@ -20,11 +20,10 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-import draccus
 import torch
 from torch import Tensor
 
-from ...commands import reported_user_errors
+from ...commands import parse_command, reported_user_errors
 from ...files import atomic_directory, check_output_directory
 
 RELEASED_REPO = "nvidia/Cosmos-Policy-LIBERO-Predict2-2B"
@@ -219,14 +218,19 @@ def convert_released_checkpoint(
 
 @dataclass
 class ConvertConfig:
+    """Convert Cosmos Policy's released LIBERO checkpoint into a cosmos_policy checkpoint."""
+
     source: str = RELEASED_REPO  # a Hub id or a directory with the release's files
     output_dir: Path = Path("outputs/cosmos_policy_libero")
     checkpoint_file: str = "*.pt"  # glob of the state dict inside the release
 
 
+COMMAND = "lerobot-gaussianwam-cosmos-convert"
+
+
 def main(argv: list[str] | None = None) -> None:
-    with reported_user_errors("lerobot-gaussianwam-cosmos-convert"):
-        args = draccus.parse(ConvertConfig, args=argv)
+    with reported_user_errors(COMMAND):
+        args = parse_command(COMMAND, ConvertConfig, argv)
         path = convert_released_checkpoint(args.source, args.output_dir, args.checkpoint_file)
     print(f"wrote a cosmos_policy checkpoint to {path}")
 
