@@ -30,7 +30,7 @@ from teacher_throughput import rendered_batch
 
 from lerobot_gaussianwam.gaussian_field import renderer
 from lerobot_gaussianwam.gaussian_field.compositing import composite
-from lerobot_gaussianwam.gaussian_field.config import TeacherConfig
+from lerobot_gaussianwam.gaussian_field.config import FitConfig
 from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
 
 TILES = {"pixel": 1, "2x2 tile": 2, "7x7 tile": 7}
@@ -55,7 +55,7 @@ def main() -> None:
     parser.add_argument("--log_alpha_cut", type=float, default=-20.0)
     args = parser.parse_args()
 
-    config = TeacherConfig()
+    config = FitConfig()
     config.render.backend = "reference"  # the study is of the reference path's pairs and its compositing share
     teacher = GaussianTeacher(config)
     obs = teacher.prepare(**rendered_batch(args.batch_size, 224))

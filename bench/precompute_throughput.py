@@ -23,9 +23,9 @@ import time
 from pathlib import Path
 
 from lerobot_gaussianwam.commands import installed_command, offline_environment
-from lerobot_gaussianwam.gaussian_field.config import TeacherConfig
+from lerobot_gaussianwam.gaussian_field.config import FitConfig
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
-from lerobot_gaussianwam.precompute import DatasetArgs, PrecomputeConfig, TeacherArgs, print_summary, run_precompute
+from lerobot_gaussianwam.precompute import DatasetArgs, PrecomputeConfig, print_summary, run_precompute
 from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
 
 
@@ -81,7 +81,7 @@ def main() -> None:
             policy=GaussianWamFastWamConfig(preset="tiny", device="cpu"),
             output_dir=Path(tmp) / "in_process",
             shard_size=args.batch_size * 2,
-            teacher=TeacherArgs(fit=TeacherConfig(compile=args.compile)),
+            fit=FitConfig(compile=args.compile),
         )
         summary = run_precompute(config)
         print_summary(summary)

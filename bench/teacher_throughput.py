@@ -24,7 +24,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from lerobot_gaussianwam.gaussian_field.config import TeacherConfig
+from lerobot_gaussianwam.gaussian_field.config import FitConfig
 from lerobot_gaussianwam.gaussian_field.fitting import GridObservation
 from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
 
@@ -88,7 +88,7 @@ def main() -> None:
     parser.add_argument(
         "--compile",
         action="store_true",
-        help="also time each with --teacher.compile (the loss; dense: also the projection)",
+        help="also time each with --fit.compile (the loss; dense: also the projection)",
     )
     parser.add_argument("--device", default="cpu", help="where the fit runs: cpu or cuda")
     parser.add_argument(
@@ -106,7 +106,7 @@ def main() -> None:
 
     device = torch.device(args.device)
     backends = args.backends.split(",") if args.backends else DEFAULT_BACKENDS[device.type]
-    config = TeacherConfig()
+    config = FitConfig()
     config.optim.steps = args.steps
     teacher = GaussianTeacher(config)
     if args.inputs:

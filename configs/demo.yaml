@@ -15,7 +15,7 @@ perturbation: camera
 level: 3
 # the tabletop teacher figure
 image_size: 224
-teacher:
+fit:
   grid_size: 14          # paper
   feature_dim: 64        # paper
   tau_alpha: 0.0001      # paper

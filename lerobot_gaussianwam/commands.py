@@ -165,15 +165,16 @@ def _parse_error(report: str, code) -> str:
 
 
 def renamed_flags(command: str, args: list[str], renamed: Mapping[str, str]) -> list[str]:
-    """``args`` with each former flag name of ``renamed`` replaced by its name now, noted on stderr."""
+    """``args`` with each former flag name of ``renamed`` replaced by its name now, noted on stderr;
+    a name ending in a dot renames every flag under it (``{"teacher.fit.": "fit."}``)."""
     out = []
     for arg in args:
-        name, equals, value = arg.partition("=")
-        if name.startswith("--") and name[2:] in renamed:
-            now = renamed[name[2:]]
-            print(
-                f"{command}: --{name[2:]} is now --{now}; the former name will go in a later release", file=sys.stderr
-            )
+        flag, equals, value = arg.partition("=")
+        name = flag.removeprefix("--")
+        old = next((o for o in renamed if name == o or (o.endswith(".") and name.startswith(o))), None)
+        if flag.startswith("--") and old is not None:
+            now = renamed[old] + name[len(old) :]
+            print(f"{command}: --{name} is now --{now}; the former name will go in a later release", file=sys.stderr)
             arg = f"--{now}{equals}{value}"
         out.append(arg)
     return out

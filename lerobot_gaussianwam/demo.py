@@ -40,11 +40,12 @@ from .policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import fast
 from .figures import save_teacher_figure
 from .sim.mujoco_cameras import CameraRenderer
 from .sim.tabletop import CAMERAS, make_tabletop
-from .gaussian_field.config import TeacherConfig
+from .gaussian_field.config import FitConfig
 from .gaussian_field.pipeline import GaussianTeacher, TeacherResult
 from .gaussian_field.quality import QualityStats
 from .teachers.sim import sim_teacher_inputs
 
+RENAMED_FLAGS = {"teacher.": "fit."}  # former names, still taken
 STAGES = ("teacher", "record", "precompute", "train", "export", "evaluate")
 SUITE = "libero_object"
 REPO_ID = "local/libero_demo"
@@ -57,12 +58,12 @@ class DemoConfig:
     output_dir: Path = Path("outputs/demo")
     seed: int = 0  # places the tabletop's objects; seeds the recorder and training
     image_size: int = 224  # of the tabletop teacher figure
-    teacher: TeacherConfig = field(default_factory=TeacherConfig)
+    fit: FitConfig = field(default_factory=FitConfig)  # the Gaussian field's fit (the figure's; the pass's too)
     stages: list[str] = field(default_factory=lambda: list(STAGES))
     episodes: int = 4  # recorded with the scripted controller
     episode_length: int = 40
     camera_size: int = 128  # the recorded and evaluated LIBERO cameras
-    fit_steps: int = 50  # of the preprocessing pass (the figure's: --teacher.optim.steps)
+    fit_steps: int = 50  # of the preprocessing pass (the figure's: --fit.optim.steps)
     train_steps: int = 40
     batch_size: int = 4
     eval_episode_length: int = 64
@@ -113,9 +114,9 @@ def run_teacher_figure(config: DemoConfig) -> Path:
     model, data = make_tabletop(config.seed)
     with CameraRenderer(model, config.image_size, config.image_size) as renderer:
         views = renderer.render(data, CAMERAS)
-    inputs = sim_teacher_inputs(views, config.teacher.feature_dim, seed=config.seed)
+    inputs = sim_teacher_inputs(views, config.fit.feature_dim, seed=config.seed)
     start = time.perf_counter()
-    result = GaussianTeacher(config.teacher)(**inputs)
+    result = GaussianTeacher(config.fit)(**inputs)
     seconds = time.perf_counter() - start
     tokens = fastwam_layout([f"observation.images.{name}" for name in CAMERAS]).compose(result.targets)
 
@@ -130,7 +131,7 @@ def run_teacher_figure(config: DemoConfig) -> Path:
         result.rendered.features[0],
         view_names=CAMERAS,
         title=f"Gaussian teacher, tabletop seed {config.seed}: "
-        f"{int(result.field.num_valid[0])} Gaussians, {config.teacher.optim.steps} fitting steps",
+        f"{int(result.field.num_valid[0])} Gaussians, {config.fit.optim.steps} fitting steps",
     )
     print(f"fitted {int(result.field.num_valid[0])} Gaussians to {len(CAMERAS)} views in {seconds:.2f} s")
     for name, value in fit_statistics(result).items():
@@ -167,10 +168,10 @@ def changed_flags(settings, defaults, prefix: str) -> list[str]:
     return flags
 
 
-def pass_teacher_flags(config: DemoConfig) -> list[str]:
-    """The demo's teacher settings as the pass's flags, with the pass's own fitting steps."""
-    fit = dataclasses.replace(config.teacher, optim=dataclasses.replace(config.teacher.optim, steps=config.fit_steps))
-    return changed_flags(fit, TeacherConfig(), "teacher.fit")
+def pass_fit_flags(config: DemoConfig) -> list[str]:
+    """The demo's fit settings as the pass's flags, with the pass's own fitting steps."""
+    fit = dataclasses.replace(config.fit, optim=dataclasses.replace(config.fit.optim, steps=config.fit_steps))
+    return changed_flags(fit, FitConfig(), "fit")
 
 
 def stage_commands(config: DemoConfig, paths: Paths) -> dict[str, list[list[str]]]:
@@ -212,7 +213,7 @@ def stage_commands(config: DemoConfig, paths: Paths) -> dict[str, list[list[str]
                 f"--dataset.repo_id={REPO_ID}",
                 f"--dataset.root={paths.dataset}",
                 *policy,
-                *pass_teacher_flags(config),
+                *pass_fit_flags(config),
                 "--batch_size=8",
             ]
         ],
@@ -303,7 +304,7 @@ def run_pipeline(config: DemoConfig) -> dict[str, Path]:
 
 def main(argv: list[str] | None = None) -> None:
     with reported_user_errors("lerobot-gaussianwam-demo"):
-        config = parse_command("lerobot-gaussianwam-demo", DemoConfig, argv)
+        config = parse_command("lerobot-gaussianwam-demo", DemoConfig, argv, renamed=RENAMED_FLAGS)
         run_pipeline(config)
 
 

@@ -45,6 +45,7 @@ from .files import OutputRefused, atomic_write_bytes
 from .figures import save_target_overlay, save_teacher_figure, uint8_pictures, view_targets
 from .sharding import gather_on_first, process_device, process_share
 from .gaussian_field.cameras import TeacherInputError
+from .gaussian_field.config import FitConfig
 from .gaussian_field.layout import TokenLayout, layout_dict
 from .gaussian_field.pipeline import GaussianTeacher, TeacherResult
 from .gaussian_field.quality import QualityStats
@@ -58,6 +59,7 @@ from .teachers.sim import camera_name
 
 
 COMMAND = "lerobot-gaussianwam-precompute"
+RENAMED_FLAGS = {"teacher.fit.": "fit."}  # former names, still taken
 
 
 @dataclass
@@ -68,7 +70,8 @@ class PrecomputeConfig(PolicyFromCheckpoint):
     dataset: DatasetArgs
     # The GaussianWAM policy the targets are for: its token layout and camera order.
     policy: PreTrainedConfig | None = None
-    teacher: TeacherArgs = field(default_factory=TeacherArgs)
+    teacher: TeacherArgs = field(default_factory=TeacherArgs)  # the frozen models: --teacher.geometry, ...
+    fit: FitConfig = field(default_factory=FitConfig)  # the Gaussian field's fit to their maps
     # Also store the teachers' own maps on the token grid (what distill_mode=direct_2d trains on).
     direct_2d: bool = False
     output_dir: Path | None = None  # default: <dataset root>/gaussian_cache
@@ -85,7 +88,7 @@ class PrecomputeConfig(PolicyFromCheckpoint):
 
     def check(self) -> None:
         """Every setting the pass takes, checked before any work (also when the config is built in Python)."""
-        self.teacher.check()
+        self.teacher.check(self.fit)
         check_number("--batch_size", self.batch_size, low=1, integer=True)
         check_number("--shard_size", self.shard_size, low=1, integer=True)
         check_number("--report_frames", self.report_frames, low=0, integer=True)
@@ -128,7 +131,7 @@ def policy_layout(policy: PreTrainedConfig | None, meta) -> TokenLayout:
 
 
 def _fingerprint(config: PrecomputeConfig, meta, layout: TokenLayout, geometry: Teacher, semantic: Teacher) -> dict:
-    fit = dataclasses.asdict(config.teacher.fit)
+    fit = dataclasses.asdict(config.fit)
     fit.pop("compile")  # how it ran, not what it computes
     teachers = {"geometry": config.teacher.geometry, "semantic": config.teacher.semantic}
     return {
@@ -160,10 +163,9 @@ def with_resolved_backend(config: PrecomputeConfig) -> PrecomputeConfig:
     """``config`` with its renderer's backend resolved for its device: the name the fit
     runs under and the cache's fingerprint records ("auto" and the names of earlier
     releases computed what their resolved backend computes)."""
-    fit = config.teacher.fit
+    fit = config.fit
     render = dataclasses.replace(fit.render, backend=resolve_backend(fit.render.backend, config.device))
-    teacher = dataclasses.replace(config.teacher, fit=dataclasses.replace(fit, render=render))
-    return dataclasses.replace(config, teacher=teacher)
+    return dataclasses.replace(config, fit=dataclasses.replace(fit, render=render))
 
 
 def run_precompute(config: PrecomputeConfig) -> dict:
@@ -174,13 +176,13 @@ def run_precompute(config: PrecomputeConfig) -> dict:
     layout = policy_layout(config.policy, meta)
     output = Path(config.output_dir) if config.output_dir else Path(meta.root) / "gaussian_cache"
     check_cache_directory(output)
-    geometry, semantic = make_teachers(config.teacher, config.device)
+    geometry, semantic = make_teachers(config.teacher, config.fit, config.device)
     manifest = CacheManifest(
         fingerprint=_fingerprint(config, meta, layout, geometry, semantic),
         shard_size=config.shard_size,
         num_frames=meta.total_frames,
         layout=layout_dict(layout),
-        feature_dim=config.teacher.fit.feature_dim,
+        feature_dim=config.fit.feature_dim,
         direct_2d=config.direct_2d,
     )
     _claim_cache(output, manifest)
@@ -313,7 +315,7 @@ def _compute_shards(
 ) -> tuple[QualityStats, list]:
     """Fit and write the shards ``todo``: their quality statistics and the first frames' pictures."""
     cameras = list(layout.cameras)
-    teacher = GaussianTeacher(config.teacher.fit)
+    teacher = GaussianTeacher(config.fit)
     stats = QualityStats()
     pictures: list[tuple[int, dict, TeacherResult]] = []
     frames_todo = sum(manifest.shard_range(k)[1] - manifest.shard_range(k)[0] for k in todo)
@@ -449,7 +451,7 @@ def print_summary(summary: dict) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     with reported_user_errors(COMMAND):
-        config = parse_command(COMMAND, PrecomputeConfig, argv)
+        config = parse_command(COMMAND, PrecomputeConfig, argv, renamed=RENAMED_FLAGS)
         summary = run_precompute(config)
     print_summary(summary)
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 from filelock import FileLock
 
-from lerobot_gaussianwam.gaussian_field.config import TeacherConfig
+from lerobot_gaussianwam.gaussian_field.config import FitConfig
 
 if os.environ.get("PYTEST_XDIST_WORKER"):
     # The suite runs in one worker per core (make test): one thread each, for the worker and
@@ -92,12 +92,12 @@ def plane_observation(plane_two_views):
 
     depth, intrinsics, extrinsics = plane_two_views
     features = torch.randn(1, 2, 64, 14, 14, generator=torch.Generator().manual_seed(0))
-    return GaussianTeacher(TeacherConfig()).prepare(depth, torch.ones_like(depth), intrinsics, extrinsics, features)
+    return GaussianTeacher(FitConfig()).prepare(depth, torch.ones_like(depth), intrinsics, extrinsics, features)
 
 
 @pytest.fixture
 def config():
-    return TeacherConfig()
+    return FitConfig()
 
 
 @pytest.fixture(scope="session")

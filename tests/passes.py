@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, TeacherConfig
+from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, FitConfig
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
-from lerobot_gaussianwam.precompute import DatasetArgs, PrecomputeConfig, TeacherArgs
+from lerobot_gaussianwam.precompute import DatasetArgs, PrecomputeConfig
 
 
 def precompute_config(root: Path, output: Path, steps: int = 5, **kwargs) -> PrecomputeConfig:
@@ -16,6 +16,6 @@ def precompute_config(root: Path, output: Path, steps: int = 5, **kwargs) -> Pre
     return PrecomputeConfig(
         dataset=DatasetArgs(repo_id="local/tabletop", root=root),
         output_dir=output,
-        teacher=TeacherArgs(fit=TeacherConfig(optim=FitOptimConfig(steps=steps))),
+        fit=FitConfig(optim=FitOptimConfig(steps=steps)),
         **kwargs,
     )

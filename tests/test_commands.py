@@ -98,6 +98,28 @@ def test_a_former_flag_name_still_parses_as_its_new_one_with_a_note(case, tmp_pa
     ]
 
 
+def test_the_fits_former_flags_parse_as_fit_flags(capsys):
+    from lerobot_gaussianwam import demo, precompute
+
+    config = parse_command(
+        precompute.COMMAND,
+        precompute.PrecomputeConfig,
+        ["--dataset.repo_id=local/x", "--teacher.fit.optim.steps=7", "--teacher.fit.render.backend=reference"],
+        renamed=precompute.RENAMED_FLAGS,
+    )
+    assert (config.fit.optim.steps, config.fit.render.backend) == (7, "reference")
+    figure = parse_command(
+        "lerobot-gaussianwam-demo", demo.DemoConfig, ["--teacher.tau_alpha=0.01"], renamed=demo.RENAMED_FLAGS
+    )
+    assert figure.fit.tau_alpha == 0.01
+    assert capsys.readouterr().err.splitlines() == [
+        f"{precompute.COMMAND}: --teacher.fit.optim.steps is now --fit.optim.steps; the former name will go in a later release",
+        f"{precompute.COMMAND}: --teacher.fit.render.backend is now --fit.render.backend; the former name will go in a "
+        "later release",
+        "lerobot-gaussianwam-demo: --teacher.tau_alpha is now --fit.tau_alpha; the former name will go in a later release",
+    ]
+
+
 def test_the_benchmark_runner_takes_its_former_policy_path_flag(capsys):
     main = command_main("run_benchmark")
     from lerobot_gaussianwam.benchmark.runner import BenchmarkConfig

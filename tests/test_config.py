@@ -6,12 +6,12 @@ from lerobot_gaussianwam.gaussian_field.config import (
     FitOptimConfig,
     GeometryMaskConfig,
     RenderConfig,
-    TeacherConfig,
+    FitConfig,
 )
 
 
 def test_defaults_are_the_papers_values():
-    config = TeacherConfig()
+    config = FitConfig()
     assert (config.grid_size, config.feature_dim, config.optim.steps, config.tau_alpha) == (14, 64, 50, 1e-4)
     assert config.optim.optimize_features is False and config.compile is False
 
@@ -28,7 +28,7 @@ def test_defaults_are_the_papers_values():
 )
 def test_bad_values_are_refused(kwargs, message):
     with pytest.raises(ConfigError, match=message):
-        TeacherConfig(**kwargs)
+        FitConfig(**kwargs)
 
 
 @pytest.mark.parametrize(

@@ -26,7 +26,7 @@ def dataset_root(libero_object_recording, tmp_path_factory) -> Path:
             f"--dataset.root={root}",
             "--policy.type=gaussianwam_cosmos",
             "--policy.preset=tiny",
-            "--teacher.fit.optim.steps=5",
+            "--fit.optim.steps=5",
             "--batch_size=8",
         ],
         cwd=root.parent,

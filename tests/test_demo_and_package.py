@@ -10,11 +10,11 @@ import pytest
 
 from lerobot_gaussianwam.config_errors import ConfigError
 from lerobot_gaussianwam.demo import DemoConfig, run_pipeline, run_teacher_figure
-from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, TeacherConfig
+from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, FitConfig
 
 
 def test_demo_writes_the_teacher_figure(tmp_path, capsys):
-    config = DemoConfig(output_dir=tmp_path, image_size=112, teacher=TeacherConfig(optim=FitOptimConfig(steps=5)))
+    config = DemoConfig(output_dir=tmp_path, image_size=112, teacher=FitConfig(optim=FitOptimConfig(steps=5)))
     path = run_teacher_figure(config)
     assert path == tmp_path / "teacher.png"
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -38,7 +38,7 @@ def test_the_demo_runs_record_precompute_train_export_and_evaluate_at_a_small_si
     config = DemoConfig(
         output_dir=tmp_path / "demo",
         image_size=112,
-        teacher=TeacherConfig(optim=FitOptimConfig(steps=5)),
+        teacher=FitConfig(optim=FitOptimConfig(steps=5)),
         episodes=2,
         episode_length=6,
         camera_size=64,
@@ -106,9 +106,9 @@ def test_demo_cli_flags_parse():
     from lerobot_gaussianwam.commands import parse_command
 
     config = parse_command(
-        "lerobot-gaussianwam-demo", DemoConfig, ["--seed=3", "--teacher.optim.steps=7", "--output_dir=/tmp/x"]
+        "lerobot-gaussianwam-demo", DemoConfig, ["--seed=3", "--fit.optim.steps=7", "--output_dir=/tmp/x"]
     )
-    assert config.seed == 3 and config.teacher.optim.steps == 7 and config.output_dir == Path("/tmp/x")
+    assert config.seed == 3 and config.fit.optim.steps == 7 and config.output_dir == Path("/tmp/x")
 
 
 def test_the_demo_hands_its_teacher_settings_to_its_pass(tmp_path):
@@ -119,11 +119,11 @@ def test_the_demo_hands_its_teacher_settings_to_its_pass(tmp_path):
     from lerobot_gaussianwam.precompute import COMMAND, PrecomputeConfig
 
     flags = [
-        "--teacher.tau_alpha=0.001",
-        "--teacher.render.backend=reference",
-        "--teacher.render.eps2d=0.5",
-        "--teacher.optim.optimize_features=true",
-        "--teacher.geometry.mode=quantile",
+        "--fit.tau_alpha=0.001",
+        "--fit.render.backend=reference",
+        "--fit.render.eps2d=0.5",
+        "--fit.optim.optimize_features=true",
+        "--fit.geometry.mode=quantile",
         "--fit_steps=9",
     ]
     config = parse_command("lerobot-gaussianwam-demo", DemoConfig, flags)
@@ -131,8 +131,8 @@ def test_the_demo_hands_its_teacher_settings_to_its_pass(tmp_path):
     (paths.dataset / "meta").mkdir(parents=True)
     (paths.dataset / "meta" / "info.json").write_text("{}")  # the pass checks its dataset is there
     (command,) = stage_commands(config, paths)["precompute"]
-    fit = parse_command(COMMAND, PrecomputeConfig, command[1:]).teacher.fit
-    assert fit == dataclasses.replace(config.teacher, optim=dataclasses.replace(config.teacher.optim, steps=9))
+    fit = parse_command(COMMAND, PrecomputeConfig, command[1:]).fit
+    assert fit == dataclasses.replace(config.fit, optim=dataclasses.replace(config.fit.optim, steps=9))
     assert (fit.render.backend, fit.render.eps2d, fit.tau_alpha, fit.optim.optimize_features) == (
         "reference",
         0.5,

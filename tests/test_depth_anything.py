@@ -15,8 +15,8 @@ from test_precompute_and_cache import assert_direct_2d_is_the_teachers_own, firs
 from lerobot_gaussianwam.cache import GaussianCache
 from lerobot_gaussianwam.config_errors import ConfigError
 from lerobot_gaussianwam.gaussian_field.cameras import project
-from lerobot_gaussianwam.gaussian_field.config import GeometryMaskConfig, TeacherConfig
-from lerobot_gaussianwam.precompute import run_precompute
+from lerobot_gaussianwam.gaussian_field.config import GeometryMaskConfig, FitConfig
+from lerobot_gaussianwam.precompute import DatasetArgs, PrecomputeConfig, run_precompute
 from lerobot_gaussianwam.teachers.choice import TeacherArgs
 from lerobot_gaussianwam.teachers.depth_anything import (
     DepthAnything3GeometryTeacher,
@@ -38,10 +38,10 @@ def test_processed_size_follows_the_packages_upper_bound_resize(size, expected):
 def test_the_processing_resolution_is_a_setting():
     assert processed_size(96, 128, process_res=252) == (196, 252)  # 189 rows round up to 196
     with pytest.raises(ConfigError, match=r"^--teacher.da3_process_res must be an integer >= 14, got 10$"):
-        TeacherArgs(
-            geometry="depth_anything_3",
-            da3_process_res=10,
-            fit=TeacherConfig(geometry=GeometryMaskConfig(mode="quantile")),
+        PrecomputeConfig(
+            dataset=DatasetArgs("local/tabletop"),
+            teacher=TeacherArgs(geometry="depth_anything_3", da3_process_res=10),
+            fit=FitConfig(geometry=GeometryMaskConfig(mode="quantile")),
         )
 
 
@@ -135,7 +135,7 @@ def test_the_pass_names_the_missing_package_in_one_line_before_any_work(tabletop
         "--policy.type=gaussianwam_fastwam",
         "--policy.preset=tiny",
         "--teacher.geometry=depth_anything_3",
-        "--teacher.fit.geometry.mode=quantile",
+        "--fit.geometry.mode=quantile",
         f"--output_dir={output}",
     ]
     status, stderr = precompute_main(argv, capsys)
@@ -151,7 +151,7 @@ def test_an_absolute_threshold_that_keeps_every_cell_is_refused():
     with pytest.raises(
         ConfigError, match=r"threshold=0.5 keeps every Depth Anything 3 cell \(its confidences are >= 1\)"
     ):
-        TeacherArgs(geometry="depth_anything_3")
+        PrecomputeConfig(dataset=DatasetArgs("local/tabletop"), teacher=TeacherArgs(geometry="depth_anything_3"))
 
 
 def test_the_pass_runs_depth_anything_3_through_the_teacher_interface(tabletop_root, tiny_da3_dir, tmp_path):
@@ -159,7 +159,7 @@ def test_the_pass_runs_depth_anything_3_through_the_teacher_interface(tabletop_r
     config.teacher.geometry = "depth_anything_3"
     config.teacher.da3_model = str(tiny_da3_dir)
     config.teacher.da3_process_res = 252  # a quarter of the default's patches: the same code, faster
-    config.teacher.fit.geometry = GeometryMaskConfig(mode="quantile", quantile=0.25)
+    config.fit.geometry = GeometryMaskConfig(mode="quantile", quantile=0.25)
     summary = run_precompute(config)
     cache = GaussianCache(tmp_path / "cache")
     assert cache.manifest.fingerprint["teachers"] == {

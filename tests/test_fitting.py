@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, TeacherConfig
+from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, FitConfig
 from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
 from lerobot_gaussianwam.teachers.sim import sim_teacher_inputs
 
@@ -12,7 +12,7 @@ def tabletop_inputs(tabletop_views):
 
 
 def teacher(steps=50, **optim):
-    return GaussianTeacher(TeacherConfig(optim=FitOptimConfig(steps=steps, **optim)))
+    return GaussianTeacher(FitConfig(optim=FitOptimConfig(steps=steps, **optim)))
 
 
 def test_fitting_lowers_every_data_term_on_a_rendered_scene(tabletop_inputs):
@@ -112,7 +112,7 @@ def test_bad_inputs_are_refused_with_one_clear_error(tabletop_inputs):
 
 def test_compiled_teacher_gives_the_eager_results(tabletop_inputs):
     eager = teacher(3)(**tabletop_inputs)
-    config = TeacherConfig(optim=FitOptimConfig(steps=3), compile=True)
+    config = FitConfig(optim=FitOptimConfig(steps=3), compile=True)
     compiled = GaussianTeacher(config)(**tabletop_inputs)
     assert torch.equal(compiled.targets.valid, eager.targets.valid)
     # Inductor's fused kernels sum in another order, by how much depends on the CPU's vector width,

@@ -15,7 +15,7 @@ import torch
 # a GPU, and the statement of its conventions (it has no public CPU entry point).
 from gsplat.cuda._torch_impl import _fully_fused_projection, _quat_scale_to_covar_preci
 
-from lerobot_gaussianwam.gaussian_field.config import RenderConfig, TeacherConfig
+from lerobot_gaussianwam.gaussian_field.config import RenderConfig, FitConfig
 from lerobot_gaussianwam.gaussian_field.gaussians import init_gaussian_field
 from lerobot_gaussianwam.gaussian_field.renderer import gsplat_arguments, project_gaussians, render_gaussians
 
@@ -27,9 +27,7 @@ def plane_field(plane_observation):
     """The initial field of two views of a plane, with random 64-D features; Gaussian 0 is
     moved far off every image (where the projection's clamps act) and Gaussian 1 masked out."""
     obs = plane_observation
-    field, _ = init_gaussian_field(
-        obs.depth, obs.geo_valid, obs.intrinsics, obs.extrinsics, obs.features, TeacherConfig()
-    )
+    field, _ = init_gaussian_field(obs.depth, obs.geo_valid, obs.intrinsics, obs.extrinsics, obs.features, FitConfig())
     field.means[0, 0] += torch.tensor([0.0, 2.0, 0.0])
     field.mask[0, 1] = False
     return field, obs

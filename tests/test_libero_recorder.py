@@ -80,8 +80,8 @@ def test_the_pass_runs_on_the_recorded_dataset(recorded, tmp_path):
         GaussianWamFastWamConfig,
         fastwam_layout,
     )
-    from lerobot_gaussianwam.precompute import DatasetArgs, PrecomputeConfig, TeacherArgs, run_precompute
-    from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, TeacherConfig
+    from lerobot_gaussianwam.precompute import DatasetArgs, PrecomputeConfig, run_precompute
+    from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, FitConfig
     from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
     from lerobot_gaussianwam.gaussian_field.targets import targets_from_teacher_maps
     from lerobot_gaussianwam.image_frame import CAMERA, MIRROR
@@ -93,7 +93,7 @@ def test_the_pass_runs_on_the_recorded_dataset(recorded, tmp_path):
         batch_size=8,
         policy=GaussianWamFastWamConfig(preset="tiny", device="cpu"),
         direct_2d=True,
-        teacher=TeacherArgs(fit=TeacherConfig(optim=FitOptimConfig(steps=5))),
+        fit=FitConfig(optim=FitOptimConfig(steps=5)),
     )
     summary = run_precompute(config)
     assert summary["frames"] == FRAMES
@@ -102,7 +102,7 @@ def test_the_pass_runs_on_the_recorded_dataset(recorded, tmp_path):
     assert 0.3 < valid.float().mean() <= 1.0
     # the targets are mirrored to the stored images: the teacher's own depth map, flipped left-right
     inputs = sim_teacher_batch(SimChannels(recorded).batch([0], CAMERAS), 64, grid_size=14)
-    obs = GaussianTeacher(TeacherConfig()).prepare(**inputs)
+    obs = GaussianTeacher(FitConfig()).prepare(**inputs)
     direct = targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid)
     layout = fastwam_layout(CAMERAS)
     cached = cache.lookup(torch.tensor([0]), direct=True)["depth"].flatten()

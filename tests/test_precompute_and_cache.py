@@ -20,7 +20,7 @@ from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_
 from passes import precompute_config
 
 from lerobot_gaussianwam.precompute import PrecomputeConfig, run_precompute
-from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, TeacherConfig
+from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, FitConfig
 from lerobot_gaussianwam.gaussian_field.layout import TokenLayout
 from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
 from lerobot_gaussianwam.gaussian_field.targets import targets_from_teacher_maps
@@ -48,7 +48,7 @@ def cache_dir(dataset_root, tmp_path_factory) -> Path:
 def test_cached_targets_are_the_teachers_on_the_token_grid(dataset_root, cache_dir):
     channels = SimChannels(dataset_root).batch([4, 5], CAMERAS)  # one batch of the pass (shard 1)
     assert channels["depth"].shape == (2, 2, 224, 224) and channels["extrinsics"].shape == (2, 2, 3, 4)
-    teacher = GaussianTeacher(TeacherConfig(optim=FitOptimConfig(steps=5)))
+    teacher = GaussianTeacher(FitConfig(optim=FitOptimConfig(steps=5)))
     expected = fastwam_layout(CAMERAS).compose(teacher(**sim_teacher_batch(channels)).targets)
     cached = GaussianCache(cache_dir).lookup(torch.tensor([4, 5]))
     assert torch.equal(cached["valid"], expected.valid)
@@ -85,9 +85,7 @@ def test_the_direct_2d_maps_are_stored_only_when_asked_for(dataset_root, cache_d
     cache = GaussianCache(tmp_path / "direct")
     assert cache.manifest.direct_2d
     direct = cache.lookup(torch.tensor([4, 5]), direct=True)
-    obs = GaussianTeacher(TeacherConfig()).prepare(
-        **sim_teacher_batch(SimChannels(dataset_root).batch([4, 5], CAMERAS))
-    )
+    obs = GaussianTeacher(FitConfig()).prepare(**sim_teacher_batch(SimChannels(dataset_root).batch([4, 5], CAMERAS)))
     expected = fastwam_layout(CAMERAS).compose(targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid))
     assert set(direct) == {"semantic", "depth", "valid"}
     assert torch.equal(direct["valid"], expected.valid)
@@ -124,11 +122,11 @@ def test_the_cache_records_the_backend_the_fit_ran_under(cache_dir, dataset_root
     assert GaussianCache(cache_dir).manifest.fingerprint["teacher_config"]["render"]["backend"] == "cpu"
     for name in ("cpu", "sparse"):
         config = precompute_config(dataset_root, cache_dir)
-        config.teacher.fit.render.backend = name
+        config.fit.render.backend = name
         summary = run_precompute(config)
         assert (summary["shards_written"], summary["shards_skipped"]) == (0, 3)
     config = precompute_config(dataset_root, cache_dir)
-    config.teacher.fit.render.backend = "reference"
+    config.fit.render.backend = "reference"
     with pytest.raises(CacheError, match="holds a cache made differently"):
         run_precompute(config)
 
@@ -192,7 +190,7 @@ def _precompute_command(dataset_root: Path, output: Path) -> list[str]:
         f"--output_dir={output}",
         "--batch_size=2",
         "--shard_size=4",
-        "--teacher.fit.optim.steps=5",
+        "--fit.optim.steps=5",
     ]
 
 
@@ -331,7 +329,7 @@ def teachers_own_targets(dataset_root: Path, config: PrecomputeConfig, **teacher
     """Frame 0's teacher maps (the simulator's, replaced by ``teacher_maps``) on the token
     layout: what the pass's direct-2D targets of that frame must be."""
     inputs = sim_teacher_batch(SimChannels(dataset_root).batch([0], CAMERAS), 64, grid_size=14) | teacher_maps
-    obs = GaussianTeacher(config.teacher.fit).prepare(
+    obs = GaussianTeacher(config.fit).prepare(
         **{key: inputs[key] for key in ("depth", "confidence", "intrinsics", "extrinsics", "features")}
     )
     maps = fastwam_layout(CAMERAS).compose(targets_from_teacher_maps(obs.features, obs.depth, obs.geo_valid))
@@ -377,7 +375,7 @@ def test_precompute_with_vggt_geometry(dataset_root, tiny_vggt_dir, tmp_path):
     config = precompute_config(dataset_root, tmp_path / "vggt_cache", direct_2d=True)
     config.teacher.geometry = "vggt"
     config.teacher.vggt_model = str(tiny_vggt_dir)
-    config.teacher.fit.geometry = GeometryMaskConfig(mode="quantile", quantile=0.25)
+    config.fit.geometry = GeometryMaskConfig(mode="quantile", quantile=0.25)
     summary = run_precompute(config)
     cache = GaussianCache(tmp_path / "vggt_cache")
     assert cache.manifest.fingerprint["teachers"] == {

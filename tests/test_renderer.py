@@ -5,7 +5,7 @@ import torch
 
 from conftest import look_at_extrinsics, pinhole
 from lerobot_gaussianwam.gaussian_field.compositing import composite, composite_reference
-from lerobot_gaussianwam.gaussian_field.config import RenderConfig, TeacherConfig
+from lerobot_gaussianwam.gaussian_field.config import RenderConfig, FitConfig
 from lerobot_gaussianwam.gaussian_field.gaussians import init_gaussian_field, quat_to_rotmat, rotmat_to_quat
 from lerobot_gaussianwam.gaussian_field.renderer import render_gaussians
 
@@ -204,7 +204,7 @@ def test_composite_gradcheck():
 
 
 def test_renderer_gradients_reach_every_parameter_and_match_finite_differences():
-    config = TeacherConfig()
+    config = FitConfig()
     grid = 6
     intrinsics, extrinsics = overhead_cameras(grid)
     depth = 1.0 + 0.1 * torch.rand(1, 2, grid, grid)
@@ -280,7 +280,7 @@ def test_culling_far_gaussians_matches_the_dense_renderer(tabletop_views):
     from lerobot_gaussianwam.teachers.sim import sim_teacher_inputs
     from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
 
-    config = TeacherConfig()
+    config = FitConfig()
     obs = GaussianTeacher(config).prepare(**sim_teacher_inputs(tabletop_views))
     field, _ = init_gaussian_field(obs.depth, obs.geo_valid, obs.intrinsics, obs.extrinsics, obs.features, config)
     # Move a third of the Gaussians far to the side, out of both views: culling must drop them.

@@ -6,7 +6,7 @@ import torch
 from lerobot_gaussianwam.config_errors import ConfigError
 from lerobot_gaussianwam.gaussian_field import cpu_splatting, renderer
 from lerobot_gaussianwam.gaussian_field.compositing import composite
-from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, RenderConfig, TeacherConfig
+from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, RenderConfig, FitConfig
 from lerobot_gaussianwam.gaussian_field.gaussians import init_gaussian_field
 from lerobot_gaussianwam.gaussian_field.fitting import render_field
 from lerobot_gaussianwam.gaussian_field.pipeline import GaussianTeacher
@@ -150,12 +150,12 @@ def test_composite_sparse_names_a_wrong_shape():
 
 
 def render(field, obs, backend, **render_settings):
-    return render_field(field, obs, TeacherConfig(render=RenderConfig(backend=backend, **render_settings)))
+    return render_field(field, obs, FitConfig(render=RenderConfig(backend=backend, **render_settings)))
 
 
 @pytest.fixture(scope="module")
 def tabletop_field(tabletop_views):
-    config = TeacherConfig()
+    config = FitConfig()
     obs = GaussianTeacher(config).prepare(**sim_teacher_inputs(tabletop_views))
     field, _ = init_gaussian_field(obs.depth, obs.geo_valid, obs.intrinsics, obs.extrinsics, obs.features, config)
     return field, obs
@@ -237,7 +237,7 @@ def test_sparse_and_dense_teachers_fit_alike(tabletop_views, one_projection):
     inputs = sim_teacher_inputs(tabletop_views)
     results = {}
     for backend in ("reference", "cpu"):
-        config = TeacherConfig(optim=FitOptimConfig(steps=10), render=RenderConfig(backend=backend))
+        config = FitConfig(optim=FitOptimConfig(steps=10), render=RenderConfig(backend=backend))
         results[backend] = GaussianTeacher(config)(**inputs)
     sparse, dense = results["cpu"], results["reference"]
     # The first render is the same; after it the gradients agree to float rounding, which
@@ -350,7 +350,7 @@ def test_a_kernel_that_does_not_build_names_a_backend_that_renders_without_it(ta
     monkeypatch.setattr(cpu_splatting, "_kernels", cpu_splatting._kernels.__wrapped__)  # build again, uncached
     with pytest.raises(
         RuntimeError,
-        match=r"did not build: c\+\+: command not found.*--teacher.fit.render.backend=reference in the pass",
+        match=r"did not build: c\+\+: command not found.*--fit.render.backend=reference, in the pass and in the demo",
     ):
         render(field, obs, "cpu")
     rendered = render(field, obs, "reference")

@@ -25,9 +25,9 @@ from lerobot_gaussianwam.distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
 from lerobot_gaussianwam.distillation.export import export_plain_policy
 from lerobot_gaussianwam.distillation.processor import GaussianTargetsStep, insert_targets_step
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
-from lerobot_gaussianwam.precompute import DatasetArgs, PrecomputeConfig, TeacherArgs, run_precompute
+from lerobot_gaussianwam.precompute import DatasetArgs, PrecomputeConfig, run_precompute
 from lerobot_gaussianwam.sim.tabletop_dataset import record_tabletop_dataset
-from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, TeacherConfig
+from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, FitConfig
 from lerobot_gaussianwam.gaussian_field.targets import TargetMaps
 
 REPO_ID = "local/tabletop"
@@ -44,7 +44,7 @@ def dataset_root(tmp_path_factory) -> Path:
             batch_size=5,
             shard_size=4,
             policy=GaussianWamFastWamConfig(preset="tiny", device="cpu"),
-            teacher=TeacherArgs(fit=TeacherConfig(optim=FitOptimConfig(steps=3))),
+            fit=FitConfig(optim=FitOptimConfig(steps=3)),
         )
     )
     return root
@@ -307,7 +307,7 @@ def test_the_direct_2d_baseline_reads_the_teachers_own_maps_through_the_step(dat
             output_dir=tmp_path / "direct",
             policy=GaussianWamFastWamConfig(preset="tiny", device="cpu"),
             direct_2d=True,
-            teacher=TeacherArgs(fit=TeacherConfig(optim=FitOptimConfig(steps=3))),
+            fit=FitConfig(optim=FitOptimConfig(steps=3)),
         )
     )
     preprocessor = training_preprocessor(dataset_root)

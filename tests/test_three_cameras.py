@@ -81,7 +81,7 @@ def dataset_root(tmp_path_factory) -> Path:
             f"--dataset.root={root}",
             *POLICY_FLAGS,
             "--batch_size=6",
-            "--teacher.fit.optim.steps=5",
+            "--fit.optim.steps=5",
         ],
         cwd=root.parent,
     )
@@ -168,7 +168,7 @@ def test_the_pass_from_the_checkpoint_gives_the_same_cache(dataset_root, trained
             f"--policy.path={checkpoint}",
             f"--output_dir={tmp_path / 'again'}",
             "--batch_size=6",
-            "--teacher.fit.optim.steps=5",
+            "--fit.optim.steps=5",
         ],
         cwd=tmp_path,
     )

@@ -136,7 +136,7 @@ class FitOptimConfig:
 
 
 @dataclass
-class TeacherConfig:
+class FitConfig:
     """Everything the Gaussian teacher needs, with the paper's values as defaults."""
 
     grid_size: int = 14  # teacher grid per view (paper)

@@ -72,7 +72,7 @@ def _kernels():
         raise RuntimeError(
             f"the cpu render backend's C++ kernels ({_SOURCE.name}) did not build: {error}. They need a C++ "
             "compiler and ninja; without them render with the pure-PyTorch backend (render.backend=reference: "
-            "--teacher.fit.render.backend=reference in the pass, --teacher.render.backend=reference in the demo)"
+            "--fit.render.backend=reference, in the pass and in the demo)"
         ) from error
     return torch.ops.gaussianwam_splat
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .config import TeacherConfig
+from .config import FitConfig
 from .gaussians import GaussianField
 from .renderer import RenderOutput, render_gaussians
 
@@ -47,7 +47,7 @@ def _masked_mean(values: Tensor, mask: Tensor) -> Tensor:  # [B, ...] -> [B]
     return (values * mask).sum(dims) / mask.sum(dims).clamp(min=1.0)
 
 
-def render_field(field: GaussianField, obs: GridObservation, config: TeacherConfig) -> RenderOutput:
+def render_field(field: GaussianField, obs: GridObservation, config: FitConfig) -> RenderOutput:
     g = obs.grid_size
     return render_gaussians(
         field.means,
@@ -184,7 +184,7 @@ class _FieldParameters(torch.nn.Module):
             terms["feature"] = _weighted_sum(self.feature_offset.square().mean(-1), weight)
         return terms
 
-    def optimizer(self, config: TeacherConfig) -> torch.optim.Adam:
+    def optimizer(self, config: FitConfig) -> torch.optim.Adam:
         optim = config.optim
         groups = [
             {"params": [self.center_offset], "lr": optim.lr_center},
@@ -198,7 +198,7 @@ class _FieldParameters(torch.nn.Module):
         return torch.optim.Adam(groups, fused=True)
 
 
-def _total(terms: dict[str, Tensor], config: TeacherConfig) -> Tensor:  # [B]
+def _total(terms: dict[str, Tensor], config: FitConfig) -> Tensor:  # [B]
     w = config.loss
     total = w.lambda_sem * terms["sem"] + w.lambda_depth * terms["depth"] + w.lambda_cov * terms["cov"]
     total = total + w.weight_scale * terms["scale"] + w.weight_drift * terms["drift"]
@@ -211,7 +211,7 @@ def fit_gaussian_field(
     field: GaussianField,
     footprint: Tensor,  # [B, N] world size of each Gaussian's initial cell
     obs: GridObservation,
-    config: TeacherConfig,
+    config: FitConfig,
 ) -> tuple[GaussianField, FitHistory]:
     """Optimise centres, rotations, scales and opacities (and features when
     ``config.optim.optimize_features``) of every sample's field for

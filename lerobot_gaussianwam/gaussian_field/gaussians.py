@@ -12,7 +12,7 @@ import torch
 from torch import Tensor
 
 from .cameras import backproject_depth, camera_to_world_rotation
-from .config import TeacherConfig
+from .config import FitConfig
 
 
 @dataclass
@@ -127,7 +127,7 @@ def init_gaussian_field(
     intrinsics: Tensor,  # [B, V, 3, 3] of the grid
     extrinsics: Tensor,  # [B, V, 3, 4] camera-from-world
     features: Tensor,  # [B, V, G, G, C]
-    config: TeacherConfig,
+    config: FitConfig,
 ) -> tuple[GaussianField, Tensor]:  # the field, and the footprint of each Gaussian [B, N]
     """Dense initialisation with stride 1: one Gaussian per geometry-valid cell.
 

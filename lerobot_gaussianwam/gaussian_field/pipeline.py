@@ -9,7 +9,7 @@ from torch import Tensor
 
 from ..image_frame import CAMERA, ImageFrame
 from .cameras import check_cameras, geometry_valid_mask, refuse_unless, resize_features_to_grid, resize_to_grid
-from .config import TeacherConfig
+from .config import FitConfig
 from .fitting import FitHistory, GridObservation, fit_gaussian_field, render_field
 from .gaussians import GaussianField, init_gaussian_field
 from .renderer import RenderOutput
@@ -50,8 +50,8 @@ class TeacherResult:
 class GaussianTeacher:
     """Builds, fits and renders one Gaussian field per sample, a batch at a time."""
 
-    def __init__(self, config: TeacherConfig | None = None) -> None:
-        self.config = config or TeacherConfig()
+    def __init__(self, config: FitConfig | None = None) -> None:
+        self.config = config or FitConfig()
 
     def prepare(
         self,

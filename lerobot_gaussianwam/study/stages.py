@@ -233,7 +233,7 @@ def precompute(config: StudyConfig, paths: Layout) -> dict:
                 f"--dataset.root={root}",
                 *POLICY,
                 "--direct_2d=true",
-                f"--teacher.fit.optim.steps={config.fit_steps}",
+                f"--fit.optim.steps={config.fit_steps}",
                 "--batch_size=16",
                 "--report_frames=2",
             ],

@@ -26,6 +26,7 @@ from ..image_frame import OF_ITS_IMAGES
 from .interface import TeacherBatch, TeacherDefaults
 
 if TYPE_CHECKING:
+    from ..gaussian_field.config import FitConfig
     from .choice import TeacherArgs
 
 CLIP_MODEL_ID = "openai/clip-vit-base-patch16"
@@ -76,12 +77,12 @@ class ClipSemanticTeacher(TeacherDefaults):
         self.std = torch.tensor(CLIP_STD).view(1, 3, 1, 1)
 
     @classmethod
-    def from_choice(cls, choice: TeacherArgs, device: str) -> ClipSemanticTeacher:
-        teacher = cls(choice.clip_model, choice.fit.feature_dim, device, choice.projection_seed)
-        if teacher.grid_size != choice.fit.grid_size:
+    def from_choice(cls, choice: TeacherArgs, fit: FitConfig, device: str) -> ClipSemanticTeacher:
+        teacher = cls(choice.clip_model, fit.feature_dim, device, choice.projection_seed)
+        if teacher.grid_size != fit.grid_size:
             raise ValueError(
-                f"CLIP gives a {teacher.grid_size}x{teacher.grid_size} token grid, the teacher grid is "
-                f"{choice.fit.grid_size}"
+                f"CLIP gives a {teacher.grid_size}x{teacher.grid_size} token grid, the fit's grid is "
+                f"{fit.grid_size} (--fit.grid_size)"
             )
         return teacher
 

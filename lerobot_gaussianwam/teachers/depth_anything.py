@@ -40,6 +40,7 @@ from .interface import TeacherBatch, TeacherDefaults, inference_autocast, refuse
 from .resampling import to_camera_grid, to_camera_intrinsics
 
 if TYPE_CHECKING:
+    from ..gaussian_field.config import FitConfig
     from .choice import TeacherArgs
 
 DA3_MODEL_ID = "depth-anything/DA3-LARGE"
@@ -160,13 +161,13 @@ class DepthAnything3GeometryTeacher(TeacherDefaults):
         self.std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
 
     @classmethod
-    def from_choice(cls, choice: TeacherArgs, device: str) -> DepthAnything3GeometryTeacher:
+    def from_choice(cls, choice: TeacherArgs, fit: FitConfig, device: str) -> DepthAnything3GeometryTeacher:
         _import_package()  # a missing package is named before the pass does any work
         return cls(choice.da3_model, device, choice.da3_process_res)
 
     @staticmethod
-    def check_choice(choice: TeacherArgs) -> None:
-        refuse_confidence_threshold_below_one(choice, "Depth Anything 3")  # its confidences are exp(.) + 1
+    def check_choice(choice: TeacherArgs, fit: FitConfig) -> None:
+        refuse_confidence_threshold_below_one(fit, "Depth Anything 3")  # its confidences are exp(.) + 1
         check_number("--teacher.da3_process_res", choice.da3_process_res, low=PATCH_SIZE, integer=True)
 
     @functools.cached_property

@@ -46,13 +46,14 @@ class Teacher(Protocol):
     reads: Reads
 
     @classmethod
-    def from_choice(cls, choice, device: str) -> Teacher:
-        """This teacher as ``teachers.choice.TeacherArgs`` sets it up, for ``device``."""
+    def from_choice(cls, choice, fit, device: str) -> Teacher:
+        """This teacher as ``teachers.choice.TeacherArgs`` sets it up, for the Gaussian fit
+        ``fit`` (a ``FitConfig``: its grid and feature size) on ``device``."""
         ...
 
     @staticmethod
-    def check_choice(choice) -> None:
-        """Refuse settings it cannot run with, before any work (``TeacherArgs.check``)."""
+    def check_choice(choice, fit) -> None:
+        """Refuse settings it cannot run with (``TeacherArgs``, the fit's), before any work."""
         ...
 
     def fingerprint(self) -> dict:
@@ -73,7 +74,7 @@ class TeacherDefaults:
     """What a teacher without settings checks, records and keeps: nothing."""
 
     @staticmethod
-    def check_choice(choice) -> None:
+    def check_choice(choice, fit) -> None:
         """Refuse settings of ``teachers.choice.TeacherArgs`` this teacher cannot run with."""
 
     def fingerprint(self) -> dict:
@@ -83,14 +84,14 @@ class TeacherDefaults:
         return {}
 
 
-def refuse_confidence_threshold_below_one(choice, teacher: str) -> None:
+def refuse_confidence_threshold_below_one(fit, teacher: str) -> None:
     """Teachers whose confidences are 1 + exp(.) (VGGT, Depth Anything 3) need a mask that
     an absolute threshold below 1 would not give: it keeps every cell."""
-    mask = choice.fit.geometry
+    mask = fit.geometry
     if mask.mode == "absolute" and mask.threshold < 1.0:
         raise ValueError(
-            f"--teacher.fit.geometry.threshold={mask.threshold} keeps every {teacher} cell (its "
-            "confidences are >= 1); use --teacher.fit.geometry.mode=quantile or a threshold above 1"
+            f"--fit.geometry.threshold={mask.threshold} keeps every {teacher} cell (its "
+            "confidences are >= 1); use --fit.geometry.mode=quantile or a threshold above 1"
         )
 
 

@@ -19,6 +19,7 @@ from .interface import TeacherBatch, TeacherDefaults
 
 if TYPE_CHECKING:
     from ..sim.camera_views import CameraViews
+    from ..gaussian_field.config import FitConfig
     from .choice import TeacherArgs
 
 # Its maps are the simulator's physical cameras' views, which a dataset's stored images may
@@ -106,7 +107,7 @@ class SimGeometryTeacher(TeacherDefaults):
     reads = "sim_channels"
 
     @classmethod
-    def from_choice(cls, choice: TeacherArgs, device: str) -> SimGeometryTeacher:
+    def from_choice(cls, choice: TeacherArgs, fit: FitConfig, device: str) -> SimGeometryTeacher:
         return cls()
 
     def __call__(self, batch: TeacherBatch) -> dict[str, Tensor]:
@@ -124,8 +125,8 @@ class SimSemanticTeacher(TeacherDefaults):
         self.feature_dim, self.grid_size, self.seed = feature_dim, grid_size, seed
 
     @classmethod
-    def from_choice(cls, choice: TeacherArgs, device: str) -> SimSemanticTeacher:
-        return cls(choice.fit.feature_dim, choice.fit.grid_size)
+    def from_choice(cls, choice: TeacherArgs, fit: FitConfig, device: str) -> SimSemanticTeacher:
+        return cls(fit.feature_dim, fit.grid_size)
 
     def __call__(self, batch: TeacherBatch) -> dict[str, Tensor]:
         segmentation = batch.channels["segmentation"].long()

@@ -34,6 +34,7 @@ from .resampling import to_camera_grid, to_camera_intrinsics
 from .vggt_model import VGGT, VGGTConfig, pose_encoding_to_cameras
 
 if TYPE_CHECKING:
+    from ..gaussian_field.config import FitConfig
     from .choice import TeacherArgs
 
 VGGT_MODEL_ID = "facebook/VGGT-1B"
@@ -153,12 +154,12 @@ class VGGTGeometryTeacher(TeacherDefaults):
         self.device = torch.device(device)
 
     @classmethod
-    def from_choice(cls, choice: TeacherArgs, device: str) -> VGGTGeometryTeacher:
+    def from_choice(cls, choice: TeacherArgs, fit: FitConfig, device: str) -> VGGTGeometryTeacher:
         return cls(choice.vggt_model, device)
 
     @staticmethod
-    def check_choice(choice: TeacherArgs) -> None:
-        refuse_confidence_threshold_below_one(choice, "VGGT")  # its confidences are 1 + exp(.)
+    def check_choice(choice: TeacherArgs, fit: FitConfig) -> None:
+        refuse_confidence_threshold_below_one(fit, "VGGT")  # its confidences are 1 + exp(.)
 
     @functools.cached_property
     def model(self) -> VGGT:
