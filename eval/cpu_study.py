@@ -6,10 +6,10 @@
 Resumable: a rerun skips every finished stage (and inside a stage, every finished
 recording, training run and model), so it can run in pieces. Writes the report
 (``--report``, default docs/cpu_study.md, its figures in docs/cpu_study/) and keeps
-everything else under ``--output_dir``. See lerobot_gaussianwam/study/stages.py.
+everything else under ``--output_dir``. See lerobot_gaussianwam/study/runner.py.
 """
 
-from lerobot_gaussianwam.study.stages import main
+from lerobot_gaussianwam.study.runner import main
 
 if __name__ == "__main__":
     main()

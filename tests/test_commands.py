@@ -28,7 +28,7 @@ def command_main(name: str):
     if name in SCRIPTS:
         return script_module(SCRIPTS[name]).main
     if name == "cpu_study":
-        from lerobot_gaussianwam.study.stages import main
+        from lerobot_gaussianwam.study.runner import main
 
         return main
     return package_commands()[name]()

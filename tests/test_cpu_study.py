@@ -1,6 +1,7 @@
 """eval/cpu_study.py end to end at a small size: every stage, the report, and a rerun
 that skips what is finished."""
 
+import ast
 import json
 import sys
 from pathlib import Path
@@ -8,7 +9,8 @@ from pathlib import Path
 import pytest
 
 from cli import run_cli
-from lerobot_gaussianwam.study.stages import Layout, log_stage_time, stage_times
+from lerobot_gaussianwam.study.records import log_stage_time, stage_times
+from lerobot_gaussianwam.study.settings import StudyPaths
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDY = [sys.executable, str(ROOT / "eval" / "cpu_study.py")]
@@ -96,7 +98,7 @@ def test_a_rerun_skips_every_finished_stage(study):
 
 
 def test_the_wall_time_sums_every_run_of_a_stage(tmp_path):
-    paths = Layout(tmp_path)
+    paths = StudyPaths(tmp_path)
     log_stage_time(paths, "train", 60.0)
     log_stage_time(paths, "probe", 5.0)
     log_stage_time(paths, "train", 30.5)  # resumed: the runs that were missing
@@ -104,7 +106,7 @@ def test_the_wall_time_sums_every_run_of_a_stage(tmp_path):
 
 
 def test_a_rerun_with_other_settings_is_refused_before_anything_runs(study, capsys):
-    from lerobot_gaussianwam.study.stages import main
+    from lerobot_gaussianwam.study.runner import main
 
     root, command, _ = study
     with pytest.raises(SystemExit) as exit_info:
@@ -114,7 +116,7 @@ def test_a_rerun_with_other_settings_is_refused_before_anything_runs(study, caps
 
 
 def test_unknown_arms_and_sizes_are_refused_with_the_choices(capsys):
-    from lerobot_gaussianwam.study.stages import main
+    from lerobot_gaussianwam.study.runner import main
 
     for argv, message in (
         (["--arms=[fastwam,bigger]"], "unknown arms ['bigger']; choose from ['fastwam', 'gaussianwam', 'direct_2d'"),
@@ -124,3 +126,10 @@ def test_unknown_arms_and_sizes_are_refused_with_the_choices(capsys):
             main(argv)
         assert exit_info.value.code == 2
         assert capsys.readouterr().err.startswith(f"cpu_study: {message}")
+
+
+def test_the_report_reads_the_settings_and_results_alone():
+    """The report is written from the settings and the stages' result files: it imports no stage."""
+    tree = ast.parse((ROOT / "lerobot_gaussianwam" / "study" / "report.py").read_text())
+    imported = {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.level > 0}
+    assert imported == {"benchmark.results", "figures", "files", "records", "settings"}

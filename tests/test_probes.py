@@ -13,7 +13,8 @@ from lerobot_gaussianwam.study.probes import (
     knn_accuracy,
     token_classes,
 )
-from lerobot_gaussianwam.study.stages import body_class, logged_losses
+from lerobot_gaussianwam.study.stages.probe import body_class
+from lerobot_gaussianwam.study.stages.train import logged_losses
 from lerobot_gaussianwam.gaussian_field.layout import TokenLayout
 
 

@@ -13,6 +13,8 @@ import torch
 from ..files import atomic_write_bytes
 from ..figures import save_figure
 from ..benchmark.results import COLUMNS, markdown_table
+from .records import stage_times
+from .settings import ARM_NAMES, STAGES
 
 BASELINE = "fastwam"
 
@@ -58,8 +60,6 @@ def _by_arm(config, models: dict, value) -> dict[str, list[float]]:
 
 
 def probe_section(config, probe: dict) -> str:
-    from .stages import ARM_NAMES
-
     models = probe["models"]
     header = ["Arm"]
     for layer in config.probe_layers:
@@ -90,8 +90,6 @@ def probe_section(config, probe: dict) -> str:
 
 
 def open_loop_section(config, open_loop: dict, figure: Path | None) -> str:
-    from .stages import ARM_NAMES
-
     models = open_loop["models"]
     columns = [("Clean", ["clean_0"])] + [
         (name, [f"{d}_{level}" for level in config.levels]) for name, d in COLUMNS if d in config.dimensions
@@ -131,8 +129,6 @@ def open_loop_figure(config, open_loop: dict, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .stages import ARM_NAMES
-
     models = open_loop["models"]
     dims = [d for _, d in COLUMNS if d in config.dimensions]
     fig, axes = plt.subplots(1, len(dims), figsize=(2.2 * len(dims), 2.6), sharey=True, squeeze=False)
@@ -158,8 +154,6 @@ def tsne_figure(config, results_dir: Path, vocabulary: list[str], path: Path) ->
     import matplotlib.pyplot as plt
     from sklearn.manifold import TSNE
 
-    from .stages import ARM_NAMES
-
     seed = config.seeds[0]
     fig, axes = plt.subplots(1, len(config.arms), figsize=(3.4 * len(config.arms), 3.4), squeeze=False)
     cmap = plt.get_cmap("tab20")
@@ -178,8 +172,6 @@ def tsne_figure(config, results_dir: Path, vocabulary: list[str], path: Path) ->
 
 
 def training_section(config, train: dict) -> str:
-    from .stages import ARM_NAMES
-
     def final(losses: list[float]) -> float:
         return statistics.fmean(losses[-3:]) if losses else float("nan")
 
@@ -199,8 +191,6 @@ def training_section(config, train: dict) -> str:
 
 
 def closed_loop_section(config, closed: dict) -> str:
-    from .stages import ARM_NAMES
-
     rows = {
         f"{ARM_NAMES[name.rsplit('_seed', 1)[0]]} (seed {name.rsplit('_seed', 1)[1]})": table
         for name, table in closed["tables"].items()
@@ -245,8 +235,6 @@ def _final_terms(log: Path) -> dict[str, float]:
 def reading_section(config, stage: dict, paths) -> str:
     """The differences to the undistilled arm, next to the spread between its own seeds:
     what the numbers above say, computed, with nothing chosen by hand."""
-    from .stages import ARM_NAMES
-
     if BASELINE not in config.arms:
         return ""
     lines = []
@@ -319,8 +307,6 @@ def term_weights(policy_config: Path) -> dict[str, float]:
 
 
 def write_report(config, paths) -> Path:
-    from .stages import STAGES, stage_times
-
     report = Path(config.report)
     figures = report.with_suffix("")
     figures.mkdir(parents=True, exist_ok=True)
@@ -339,7 +325,7 @@ def write_report(config, paths) -> Path:
         "seeded small Wan VAE and text encoder), the one size that trains at about 1.4 s a step at batch 4 on 2 CPU cores. "
         "Targets: the simulator teacher (exact depth and cameras, segmentation codes as semantics), fitted "
         f"{config.fit_steps} steps. Arms differ only in their distillation flags (`ARMS` in "
-        "`lerobot_gaussianwam/study/stages.py`).\n\n"
+        "`lerobot_gaussianwam/study/settings.py`).\n\n"
         f"<details><summary>settings.json</summary>\n\n```json\n{settings}\n```\n</details>\n"
     ]
     if stage["train"]:

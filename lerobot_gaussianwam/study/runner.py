@@ -1,0 +1,84 @@
+"""The CPU study: what Gaussian distillation changes in a small FastWAM, measured.
+
+    python eval/cpu_study.py --output_dir=outputs/cpu_study --report=docs/cpu_study.md
+
+Every arm gets the same data, steps, seeds and model size; the settings are written
+(``settings.json``) before anything runs and quoted by the report. Stages, each
+resumable (a rerun skips what is finished, so the study can run in pieces):
+
+1. record: a libero_object training set and held-out episodes with the scripted
+   controller (simulator channels kept), and the held-out episodes again under each
+   perturbation dimension and level, from the same init states and controller seeds;
+2. precompute: the preprocessing pass with the simulator teacher on the training
+   and held-out sets, with the direct 2D maps (the direct_2d arm's targets, and the
+   depth probe's: the simulator's depth on the token grid);
+3. train: ``lerobot-train`` of every arm and seed;
+4. probe: a linear depth probe on frozen current-observation tokens (fitted on
+   training episodes, scored on held-out ones) at every probed layer, a k-NN test of
+   how the tokens separate the simulator's object classes, and t-SNE pictures;
+5. open_loop: each policy's action-chunk error on the held-out episodes, clean and
+   perturbed, against the recorded scripted actions;
+6. closed_loop: ``eval/run_benchmark.py``'s runner on a few tasks, clean and perturbed;
+7. report: the markdown report with its tables and figures.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+from ..commands import parse_command, reported_user_errors
+from ..config_errors import ConfigError
+from .records import log_stage_time, read_json, write_json
+from .report import write_report
+from .settings import STAGES, StudyConfig, StudyPaths
+from .stages.data import precompute, record
+from .stages.evaluate import closed_loop, open_loop
+from .stages.probe import probe
+from .stages.train import train
+
+
+def run_study(config: StudyConfig) -> Path:
+    paths = StudyPaths(Path(config.output_dir).resolve())
+    paths.results.mkdir(parents=True, exist_ok=True)
+    settings_path = paths.root / "settings.json"
+    if settings_path.is_file() and read_json(settings_path) != config.settings():
+        raise ConfigError(
+            f"{paths.root} holds a study with other settings ({settings_path}); "
+            "use another --output_dir or the same settings"
+        )
+    write_json(settings_path, config.settings())
+    stages = {
+        "record": record,
+        "precompute": precompute,
+        "train": train,
+        "probe": probe,
+        "open_loop": open_loop,
+        "closed_loop": closed_loop,
+    }
+    for number, stage in enumerate(STAGES, start=1):
+        if stage not in config.stages:
+            continue
+        path = paths.result(stage)
+        print(f"\n=== [{number}/{len(STAGES)}] {stage} ===", flush=True)
+        if stage == "report":
+            report = write_report(config, paths)
+            print(f"wrote {report}")
+            continue
+        if path.is_file():
+            print(f"done in an earlier run ({path})")
+            continue
+        start = time.perf_counter()
+        result = stages[stage](config, paths)
+        seconds = time.perf_counter() - start
+        log_stage_time(paths, stage, seconds)
+        write_json(path, {"seconds": seconds, **result})
+    return Path(config.report)
+
+
+def main(argv: list[str] | None = None) -> None:
+    logging.basicConfig(level=logging.WARNING)
+    with reported_user_errors("cpu_study"):
+        config = parse_command("cpu_study", StudyConfig, argv)
+        run_study(config)

@@ -1,0 +1,149 @@
+"""The study's settings (fixed in ``settings.json`` before a run), its arms, and where its files go."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from ..benchmark.results import COLUMNS
+from ..config_errors import ConfigError, check_number, reported_config_errors
+from ..envs.perturbations import MAX_LEVEL
+
+STAGES = ("record", "precompute", "train", "probe", "open_loop", "closed_loop", "report")
+
+
+PERTURBED = tuple(d for _, d in COLUMNS if d != "clean")
+
+
+REPO_ID = "local/cpu_study"
+
+
+POLICY = ["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"]
+# The flags that make each arm, on top of POLICY; every other setting is shared.
+ARMS = {
+    "fastwam": ["--policy.lambda_g=0"],
+    "gaussianwam": [],
+    "direct_2d": ["--policy.distill_mode=direct_2d"],
+    "no_semantic": ["--policy.use_semantic_loss=false"],
+    "no_depth": ["--policy.use_depth_loss=false"],
+    "no_alpha": ["--policy.use_alpha_loss=false"],
+}
+ARM_NAMES = {
+    "fastwam": "FastWAM",
+    "gaussianwam": "FastWAM + GaussianWAM",
+    "direct_2d": "Direct 2D (sim teacher maps)",
+    "no_semantic": "GaussianWAM w/o semantic",
+    "no_depth": "GaussianWAM w/o depth",
+    "no_alpha": "GaussianWAM w/o alpha",
+}
+
+
+@dataclass
+class StudyConfig:
+    """The CPU study: FastWAM with and without Gaussian distillation, measured on LIBERO."""
+
+    output_dir: Path = Path("outputs/cpu_study")
+    report: Path = Path("docs/cpu_study.md")  # its figures go to a folder of the same name
+    stages: list[str] = field(default_factory=lambda: list(STAGES))
+    # data: libero_object with the scripted controller
+    suite: str = "libero_object"
+    task_ids: list[int] = field(default_factory=lambda: [0, 1, 2, 3])
+    train_episodes: int = 16  # init states 0 .. train_episodes-1, tasks in turn
+    heldout_episodes: int = 2  # init states heldout_first_init_state .., tasks in turn
+    heldout_first_init_state: int = 40
+    episode_length: int = 48
+    image_size: int = 128
+    dimensions: list[str] = field(default_factory=lambda: list(PERTURBED))
+    levels: list[int] = field(default_factory=lambda: [1, 3, 5])
+    fit_steps: int = 50  # of the Gaussian field in the preprocessing pass
+    # training: the tiny FastWAM preset, the paper's lambdas and FastWAM's optimiser
+    arms: list[str] = field(default_factory=lambda: ["fastwam", "gaussianwam", "direct_2d"])
+    seeds: list[int] = field(default_factory=lambda: [0, 1])
+    steps: int = 250
+    batch_size: int = 4
+    # analyses
+    probe_layers: list[int] = field(default_factory=lambda: [1, 2])  # 1-based; the tiny video expert has 2
+    probe_train_stride: int = 4  # every k-th training frame feeds the probe
+    probe_heldout_stride: int = 2  # every k-th held-out frame is scored
+    probe_ridge: float = 1e-2
+    tsne_tokens: int = 1500
+    open_loop_stride: int = 4
+    closed_loop_task_ids: list[int] = field(default_factory=lambda: [0, 1, 2])
+    # clean and one perturbation by default, for the study's ~90-minute budget (a cell costs ~20-30 s);
+    # the other dimensions are a flag away
+    closed_loop_dimensions: list[str] = field(default_factory=lambda: ["clean", "camera"])
+    closed_loop_level: int = 3
+    closed_loop_episode_length: int = 96
+    closed_loop_seeds: list[int] = field(default_factory=lambda: [0])  # which training seeds' policies run
+
+    def __post_init__(self) -> None:
+        def refuse(unknown, what, choices):
+            if unknown:
+                raise ConfigError(f"unknown {what} {unknown}; choose from {list(choices)}")
+
+        refuse([s for s in self.stages if s not in STAGES], "stages", STAGES)
+        refuse([a for a in self.arms if a not in ARMS], "arms", ARMS)
+        refuse([d for d in self.dimensions if d not in PERTURBED], "dimensions", PERTURBED)
+        refuse(
+            [d for d in self.closed_loop_dimensions if d not in ("clean", *PERTURBED)],
+            "closed-loop dimensions",
+            ("clean", *PERTURBED),
+        )
+        if any(not 1 <= level <= MAX_LEVEL for level in [*self.levels, self.closed_loop_level]):
+            raise ConfigError(f"perturbation levels are 1..{MAX_LEVEL}, got {self.levels} and {self.closed_loop_level}")
+        refuse(
+            [s for s in self.closed_loop_seeds if s not in self.seeds], "closed-loop seeds (not trained)", self.seeds
+        )
+        if self.heldout_first_init_state < self.train_episodes:
+            raise ConfigError(
+                f"held-out init states start at {self.heldout_first_init_state}, inside the "
+                f"{self.train_episodes} training ones"
+            )
+        with reported_config_errors():
+            for name in (
+                "train_episodes",
+                "heldout_episodes",
+                "episode_length",
+                "image_size",
+                "steps",
+                "batch_size",
+                "probe_train_stride",
+                "probe_heldout_stride",
+                "tsne_tokens",
+                "open_loop_stride",
+                "closed_loop_episode_length",
+            ):
+                check_number(f"--{name}", getattr(self, name), low=1, integer=True)
+            check_number("--fit_steps", self.fit_steps, low=0, integer=True)
+            check_number("--probe_ridge", self.probe_ridge, low=0)
+
+    def settings(self) -> dict:
+        """What the results depend on (not where they go or which stages run now)."""
+        values = asdict(self)
+        for name in ("output_dir", "report", "stages"):
+            values.pop(name)
+        return values
+
+
+class StudyPaths:
+    """Where everything of a study goes."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self.data = root / "data"
+        self.train_data = self.data / "train"
+        self.heldout = self.data / "heldout"
+        self.runs = root / "train"
+        self.results = root / "results"
+
+    def perturbed(self, dimension: str, level: int) -> Path:
+        return self.data / f"heldout_{dimension}_{level}"
+
+    def run(self, arm: str, seed: int) -> Path:
+        return self.runs / f"{arm}_seed{seed}"
+
+    def checkpoint(self, arm: str, seed: int) -> Path:
+        return self.run(arm, seed) / "checkpoints" / "last" / "pretrained_model"
+
+    def result(self, stage: str, name: str = "") -> Path:
+        return self.results / (f"{stage}_{name}.json" if name else f"{stage}.json")

@@ -1,0 +1,1 @@
+"""The study's stages, one module per family; ``runner`` runs them in order."""

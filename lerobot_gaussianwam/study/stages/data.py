@@ -1,0 +1,62 @@
+"""Stages 1 and 2: the recordings, and the preprocessing pass on them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ...commands import installed_command, run_offline
+from ..settings import POLICY, REPO_ID, StudyConfig, StudyPaths
+
+
+def record(config: StudyConfig, paths: StudyPaths) -> dict:
+    from ...sim.libero_recorder import LiberoDatasetArgs, LiberoRecordConfig, RecordEnvArgs, record_libero_dataset
+
+    def one(target: Path, episodes: int, first_init_state: int, **kwargs) -> None:
+        if target.is_dir():
+            return  # recorded by an earlier run: the recorder renames a dataset into place when complete
+        print(f"recording {target.name}", flush=True)
+        record_libero_dataset(
+            LiberoRecordConfig(
+                env=RecordEnvArgs(task=config.suite, task_ids=list(config.task_ids)),
+                num_episodes=episodes,
+                episode_length=config.episode_length,
+                dataset=LiberoDatasetArgs(repo_id=REPO_ID, root=target),
+                image_size=config.image_size,
+                first_init_state=first_init_state,
+                **kwargs,
+            )
+        )
+
+    one(paths.train_data, config.train_episodes, 0)
+    one(paths.heldout, config.heldout_episodes, config.heldout_first_init_state)
+    for dimension in config.dimensions:
+        for level in config.levels:
+            one(
+                paths.perturbed(dimension, level),
+                config.heldout_episodes,
+                config.heldout_first_init_state,
+                perturbation=dimension,
+                level=level,
+                sim_channels=False,
+            )
+    return {"datasets": 2 + len(config.dimensions) * len(config.levels)}
+
+
+def precompute(config: StudyConfig, paths: StudyPaths) -> dict:
+    for name, root in (("train", paths.train_data), ("heldout", paths.heldout)):
+        if (root / "gaussian_cache" / "manifest.json").is_file():
+            continue
+        run_offline(
+            [
+                installed_command("lerobot-gaussianwam-precompute"),
+                f"--dataset.repo_id={REPO_ID}",
+                f"--dataset.root={root}",
+                *POLICY,
+                "--direct_2d=true",
+                f"--fit.optim.steps={config.fit_steps}",
+                "--batch_size=16",
+                "--report_frames=2",
+            ],
+            log=paths.root / "logs" / f"precompute_{name}.log",
+        )
+    return {}
