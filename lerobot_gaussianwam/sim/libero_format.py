@@ -1,5 +1,7 @@
 """lerobot's LIBERO dataset format: the features and state its LIBERO env hands a policy, which
-the LIBERO recorder and the Cosmos Policy data converter both write."""
+the LIBERO recorder and the Cosmos Policy data converter both write, and two per-episode
+columns Cosmos Policy's training reads (``policies/cosmos_policy/rollouts.py``):
+``episode.rollout`` (1 for a policy rollout, 0 for a demonstration) and ``episode.success``."""
 
 from __future__ import annotations
 
@@ -7,9 +9,23 @@ import numpy as np
 import torch
 
 from ..lerobot_internals import quat_to_axis_angle
-from ..policies.cosmos_policy.rollouts import episode_flag_features
 
 IMAGE_KEYS = ("observation.images.image", "observation.images.image2")  # agentview, wrist
+ROLLOUT_KEY = "episode.rollout"
+SUCCESS_KEY = "episode.success"
+
+
+def episode_flag_features() -> dict[str, dict]:
+    """The two columns' LeRobotDataset features."""
+    return {key: {"dtype": "float32", "shape": (1,), "names": None} for key in (ROLLOUT_KEY, SUCCESS_KEY)}
+
+
+def episode_flags(rollout: bool, success: bool) -> dict:
+    """One frame's values of the two columns."""
+    return {
+        ROLLOUT_KEY: np.array([float(rollout)], dtype=np.float32),
+        SUCCESS_KEY: np.array([float(success)], dtype=np.float32),
+    }
 
 
 def libero_features(height: int, width: int, use_videos: bool = False) -> dict:

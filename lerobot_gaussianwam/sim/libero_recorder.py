@@ -57,10 +57,9 @@ from ..envs.robosuite_internals import mujoco_data, mujoco_model
 from ..config_errors import check_number
 from ..files import atomic_directory
 from ..lerobot_internals import libero_suite, libero_task_env
-from ..policies.cosmos_policy.rollouts import episode_flags
 from ..sim_channels import write_sim_episode
 from . import DATASET_KIND
-from .libero_format import libero_features, libero_state
+from .libero_format import episode_flags, libero_features, libero_state
 from .mujoco_cameras import CameraRenderer
 
 CONTROLLERS = ("scripted", "explore", "policy")

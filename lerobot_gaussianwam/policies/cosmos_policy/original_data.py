@@ -36,8 +36,7 @@ from ...config_errors import ConfigError
 from ...commands import DatasetArgs, parse_command, reported_user_errors
 from ...files import atomic_directory, check_output_directory
 from ...image_frame import CAMERA, CHANNELS_LAST, MIRROR, convert
-from ...sim.libero_format import libero_features, libero_state
-from .rollouts import episode_flags
+from ...sim.libero_format import episode_flags, libero_features, libero_state
 
 DATA_REPO = "nvidia/LIBERO-Cosmos-Policy"
 DEMONSTRATIONS, ROLLOUTS = "success_only", "all_episodes"

@@ -25,8 +25,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-ROLLOUT_KEY = "episode.rollout"
-SUCCESS_KEY = "episode.success"
+from ...sim.libero_format import ROLLOUT_KEY, SUCCESS_KEY
+
 KINDS = ("demonstration", "failed_demonstration", "success_rollout", "failure_rollout")
 DEMONSTRATION, FAILED_DEMONSTRATION, SUCCESS_ROLLOUT, FAILURE_ROLLOUT = range(4)
 FAILED = (FAILED_DEMONSTRATION, FAILURE_ROLLOUT)
@@ -35,19 +35,6 @@ SAMPLE_KIND_KEY = "sample_kind"  # [B] long: each training sample's kind (the co
 SAMPLE_WEIGHT_KEY = "sample_weight"  # [B]: its loss weight, for the recipe's mix
 # A group's weight above this means a few frames carry a large share of the loss.
 LARGE_WEIGHT = 10.0
-
-
-def episode_flag_features() -> dict[str, dict]:
-    """The two columns' LeRobotDataset features."""
-    return {key: {"dtype": "float32", "shape": (1,), "names": None} for key in (ROLLOUT_KEY, SUCCESS_KEY)}
-
-
-def episode_flags(rollout: bool, success: bool) -> dict:
-    """One frame's values of the two columns."""
-    return {
-        ROLLOUT_KEY: np.array([float(rollout)], dtype=np.float32),
-        SUCCESS_KEY: np.array([float(success)], dtype=np.float32),
-    }
 
 
 def kinds_of(rollout: Tensor, success: Tensor) -> Tensor:  # [N], [N] -> [N] long, one of KINDS
