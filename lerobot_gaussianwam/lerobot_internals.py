@@ -6,9 +6,11 @@ When lerobot moves, this is the module to mend.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import inspect
 import re
+from collections.abc import Callable, Iterator
 from typing import Any
 
 
@@ -126,6 +128,30 @@ def set_libero_scene_file(env, bddl_file: str) -> None:
     env._task_bddl_file = bddl_file
 
 
+def built_libero_env(env):
+    """LIBERO's OffScreenRenderEnv lerobot's LiberoEnv has built, or None (``LiberoEnv._env``)."""
+    return env._env
+
+
+def set_built_libero_env(env, render_env) -> None:
+    """Give lerobot's LiberoEnv the OffScreenRenderEnv it steps: LIBERO-Plus builds its own
+    simulator's, and no public constructor of LiberoEnv takes another simulator."""
+    env._env = render_env
+
+
+def set_libero_init_state_id(env, index: int) -> None:
+    """Make lerobot's LiberoEnv reset next to its init state ``index``. LiberoEnv ties each
+    sub-env to the init state of its index in the vector env and steps it by the number of
+    sub-envs at each reset (``init_state_id``, ``_reset_stride``); nothing public chooses one,
+    which the benchmark and the recorder need to start episode k from LIBERO's init state k."""
+    env.init_state_id = index
+
+
+def libero_init_state_id(env) -> int:
+    """The init state lerobot's LiberoEnv resets to next (see ``set_libero_init_state_id``)."""
+    return env.init_state_id
+
+
 def libero_init_states(env):  # [n, 1 + nq + nv] or None
     """The init states lerobot's LiberoEnv resets to (``LiberoEnv._init_states``)."""
     return env._init_states
@@ -134,6 +160,36 @@ def libero_init_states(env):  # [n, 1 + nq + nv] or None
 def set_libero_init_states(env, init_states) -> None:
     """Replace them: a scene with added objects needs them carried over joint by joint."""
     env._init_states = init_states
+
+
+# The module functions of lerobot's modeling_fastwam that FastWAMPolicy._build_core_model calls
+# to build its Wan VAE, text encoder and tokenizer (downloading the Wan2.2 ones).
+FASTWAM_LOADERS = ("load_pretrained_wan_vae", "load_pretrained_wan_text_encoder", "build_wan_tokenizer")
+
+
+@contextlib.contextmanager
+def fastwam_loaders_replaced(replacements: dict[str, Callable]) -> Iterator[None]:
+    """While active, FastWAM policies are built with ``replacements`` (by the names of
+    ``FASTWAM_LOADERS``) for the Wan components. No argument or config field of FastWAM
+    chooses them, so the tiny preset puts its seeded small ones in their place here."""
+    from lerobot.policies.fastwam import modeling_fastwam
+
+    unknown = sorted(set(replacements) - set(FASTWAM_LOADERS))
+    if unknown:
+        raise ValueError(f"{unknown} are not FastWAM's loaders; they are {list(FASTWAM_LOADERS)}")
+    missing = [name for name in replacements if not hasattr(modeling_fastwam, name)]
+    if missing:
+        raise RuntimeError(
+            f"lerobot's modeling_fastwam has no {missing} any more: mend lerobot_gaussianwam/lerobot_internals.py"
+        )
+    saved = {name: getattr(modeling_fastwam, name) for name in replacements}
+    try:
+        for name, replacement in replacements.items():
+            setattr(modeling_fastwam, name, replacement)
+        yield
+    finally:
+        for name, original in saved.items():
+            setattr(modeling_fastwam, name, original)
 
 
 def quat_to_axis_angle(quat):  # [B, 4] (x, y, z, w) -> [B, 3]
@@ -163,8 +219,9 @@ LEROBOT_PRIVATE_NAMES = (
     ("lerobot.processor.env_processor", "LiberoProcessorStep", "_quat2axisangle"),
     ("lerobot.policies.fastwam.modeling_fastwam", "FastWAMPolicy", "_build_core_model"),
     ("lerobot.policies.fastwam.modeling_fastwam", None, "_stack_video_from_images"),
+    *(("lerobot.policies.fastwam.modeling_fastwam", None, name) for name in FASTWAM_LOADERS),
 )
-LIBERO_ENV_PRIVATE_ATTRIBUTES = ("_env", "_task_bddl_file", "_init_states")
+LIBERO_ENV_PRIVATE_ATTRIBUTES = ("_env", "_task_bddl_file", "_init_states", "init_state_id", "_reset_stride")
 # The private attributes lerobot sets on a config at run time, which this package reads with
 # a default (they are absent by design in some runs): (module, the function or class whose
 # source sets it, attribute). A rename in lerobot would otherwise go unnoticed.

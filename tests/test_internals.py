@@ -1,8 +1,11 @@
-"""The private names of the pinned lerobot and robosuite the package reaches (through
-lerobot_internals.py and envs/robosuite_internals.py) are all there: when a new version
-moves one, this fails naming it."""
+"""The private names of the pinned lerobot, robosuite and hf-libero the package reaches
+(through lerobot_internals.py, envs/robosuite_internals.py and envs/libero_internals.py) are
+all there: when a new version moves one, this fails naming it."""
 
 import importlib
+import types
+
+import pytest
 
 import lerobot_gaussianwam  # noqa: F401  (LIBERO offline set-up)
 from lerobot_gaussianwam import lerobot_internals
@@ -57,3 +60,36 @@ def test_a_libero_env_has_the_attributes_the_wrappers_reach_and_robosuite_its_ra
         assert "robot0_eef_pos" in fresh_observations(libero_task_env(env))
     finally:
         env.close()
+
+
+def test_hf_libero_finds_its_assets_through_the_cache_the_offline_setup_fills():
+    import libero.libero as libero_paths
+
+    from lerobot_gaussianwam.envs.libero_internals import ASSETS_CACHE, assets_lookup_reads_the_cache
+
+    assert assets_lookup_reads_the_cache(libero_paths)
+    assert libero_paths.get_assets_path() == getattr(libero_paths, ASSETS_CACHE)
+
+
+def test_an_hf_libero_without_the_asset_cache_is_named_not_skipped(tmp_path):
+    from lerobot_gaussianwam.envs.libero_internals import point_assets
+
+    moved = types.ModuleType("libero.libero")
+    moved.__file__ = str(tmp_path / "__init__.py")
+    with pytest.raises(RuntimeError, match=r"^hf-libero's libero.libero has no _assets_path_cache any more: mend "):
+        point_assets(moved, tmp_path)
+
+
+def test_fastwams_loaders_are_put_back_after_the_tiny_build_and_a_moved_one_is_named(monkeypatch):
+    from lerobot.policies.fastwam import modeling_fastwam
+
+    from lerobot_gaussianwam.lerobot_internals import FASTWAM_LOADERS, fastwam_loaders_replaced
+
+    originals = [getattr(modeling_fastwam, name) for name in FASTWAM_LOADERS]
+    with fastwam_loaders_replaced({"build_wan_tokenizer": len}):
+        assert modeling_fastwam.build_wan_tokenizer is len
+    assert [getattr(modeling_fastwam, name) for name in FASTWAM_LOADERS] == originals
+    monkeypatch.delattr(modeling_fastwam, "build_wan_tokenizer")
+    with pytest.raises(RuntimeError, match=r"^lerobot's modeling_fastwam has no \['build_wan_tokenizer'\] any more"):
+        with fastwam_loaders_replaced({"build_wan_tokenizer": len}):
+            pass

@@ -13,6 +13,7 @@ import pytest
 import lerobot_gaussianwam  # noqa: F401  (sets LIBERO up offline)
 from lerobot_gaussianwam.envs.libero_setup import installed_assets_dir
 from lerobot_gaussianwam.envs.perturbations import PERTURBATIONS, SensorNoisePerturbation, perturb
+from lerobot_gaussianwam.lerobot_internals import set_libero_init_state_id
 
 BIN = Path(sys.executable).parent
 IMAGE_DIMENSIONS = ("camera", "robot", "light", "background", "noise", "layout")
@@ -90,7 +91,7 @@ def libero_env():
 
 
 def reset_at(env, init_state: int = 0, seed: int = 0):
-    env.unwrapped.init_state_id = init_state
+    set_libero_init_state_id(env.unwrapped, init_state)
     return env.reset(seed=seed)[0]
 
 

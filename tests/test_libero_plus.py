@@ -13,7 +13,7 @@ from lerobot_gaussianwam.envs import libero_plus
 from lerobot_gaussianwam.envs.configs import LiberoPlusOfficialEnv
 from lerobot_gaussianwam.config_errors import ConfigError
 from lerobot_gaussianwam.envs.official_tasks import OFFICIAL_DIMENSIONS
-from lerobot_gaussianwam.lerobot_internals import libero_init_states
+from lerobot_gaussianwam.lerobot_internals import libero_init_states, set_libero_init_state_id
 
 SUITE = "libero_object"
 BASE_TASK = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"  # official task 0 of every dimension derives from it
@@ -166,7 +166,7 @@ def test_official_noise_is_deterministic_per_seed():
     try:
         images = []
         for seed in (0, 0, 1):
-            vector.envs[0].init_state_id = 0
+            set_libero_init_state_id(vector.envs[0], 0)
             observation, _ = vector.reset(seed=seed)
             images.append(observation["pixels"]["image"][0].copy())
     finally:

@@ -37,6 +37,7 @@ from ..envs.perturbations import MAX_LEVEL
 from ..commands import PolicyPath
 from ..config_errors import check_device, check_number, reported_config_errors
 from ..files import OUTPUT_MARKER, atomic_write_bytes
+from ..lerobot_internals import set_libero_init_state_id
 from .results import DIMENSIONS, EpisodeResult, ResultLog, dimension_sources, success_table, write_tables
 
 PERTURBED = tuple(d for d in DIMENSIONS if d != "clean")
@@ -180,7 +181,7 @@ def task_ids(config: BenchmarkConfig, suite: str, dimension: str, level: int | N
 def position_episode(env, episode: int) -> None:
     """Make the next reset start episode ``episode``: its init state and perturbation draw."""
     sub_env = env.envs[0]
-    sub_env.unwrapped.init_state_id = episode
+    set_libero_init_state_id(sub_env.unwrapped, episode)
     if hasattr(sub_env, "episode"):  # a perturbation wrapper
         sub_env.episode = episode
 

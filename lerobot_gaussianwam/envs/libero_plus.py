@@ -42,6 +42,13 @@ import torch
 from lerobot.envs.libero import LiberoEnv
 
 from ..files import atomic_write_bytes
+from ..lerobot_internals import (
+    built_libero_env,
+    libero_scene_file,
+    set_built_libero_env,
+    set_libero_init_states,
+    set_libero_scene_file,
+)
 from .libero_setup import (
     SUITES,
     LiberoPlusUnavailable,
@@ -221,8 +228,8 @@ class LiberoPlusEnv(LiberoEnv):
     instruction of ``instruction``.
 
     No public constructor of LiberoEnv takes another simulator, so this subclass sets the
-    parent's private ``_init_states`` and ``_task_bddl_file`` and overrides its private
-    ``_ensure_env`` (the names ``lerobot_internals.LEROBOT_PRIVATE_NAMES`` lists and tests).
+    parent's init states, BDDL file and built env through ``lerobot_internals`` and overrides
+    its private ``_ensure_env`` (the names ``lerobot_internals`` lists and tests).
     """
 
     def __init__(
@@ -239,25 +246,25 @@ class LiberoPlusEnv(LiberoEnv):
         super().__init__(task_suite, task_id, task_suite_name, init_states=False, hard_reset=True, **kwargs)
         self.init_states, self.hard_reset = init_states, hard_reset
         task = task_suite.get_task(task_id)
-        self._init_states = task_init_states(task) if init_states else None
-        self._task_bddl_file = str(
-            Path(liberoplus().get_libero_path("bddl_files")) / task.problem_folder / task.bddl_file
+        set_libero_init_states(self, task_init_states(task) if init_states else None)
+        set_libero_scene_file(
+            self, str(Path(liberoplus().get_libero_path("bddl_files")) / task.problem_folder / task.bddl_file)
         )
         self.task_description = instruction(task)
         self.dimension = task_dimension(task.name)
 
     def _ensure_env(self) -> None:
-        if self._env is not None:
+        if built_libero_env(self) is not None:
             return
         env = liberoplus().OffScreenRenderEnv(
-            bddl_file_name=self._task_bddl_file,
+            bddl_file_name=libero_scene_file(self),
             camera_heights=self.observation_height,
             camera_widths=self.observation_width,
             control_freq=self.control_freq,
             hard_reset=self.hard_reset,
         )
         env.reset()
-        self._env = env
+        set_built_libero_env(self, env)
 
 
 def create_libero_plus_envs(

@@ -18,6 +18,8 @@ from collections.abc import Iterator, Sequence
 
 import torch
 
+from ..lerobot_internals import fastwam_loaders_replaced
+
 TINY_SEED = 0
 TINY_TEXT_DIM = 32
 TINY_VOCAB = 256
@@ -127,18 +129,11 @@ def tiny_wan_tokenizer(*, tokenizer_max_len: int = TINY_TOKENIZER_LEN, **_) -> B
 def tiny_wan_components() -> Iterator[None]:
     """While active, FastWAM policies are built with the tiny Wan components
     instead of downloading the Wan2.2 ones."""
-    from lerobot.policies.fastwam import modeling_fastwam
-
-    names = {
-        "load_pretrained_wan_vae": tiny_wan_vae,
-        "load_pretrained_wan_text_encoder": tiny_wan_text_encoder,
-        "build_wan_tokenizer": tiny_wan_tokenizer,
-    }
-    saved = {name: getattr(modeling_fastwam, name) for name in names}
-    try:
-        for name, replacement in names.items():
-            setattr(modeling_fastwam, name, replacement)
+    with fastwam_loaders_replaced(
+        {
+            "load_pretrained_wan_vae": tiny_wan_vae,
+            "load_pretrained_wan_text_encoder": tiny_wan_text_encoder,
+            "build_wan_tokenizer": tiny_wan_tokenizer,
+        }
+    ):
         yield
-    finally:
-        for name, original in saved.items():
-            setattr(modeling_fastwam, name, original)

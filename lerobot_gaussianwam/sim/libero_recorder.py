@@ -56,7 +56,7 @@ from ..commands import DatasetArgs, PolicyFromCheckpoint, parse_command, reporte
 from ..envs.robosuite_internals import mujoco_data, mujoco_model
 from ..config_errors import check_number
 from ..files import atomic_directory
-from ..lerobot_internals import libero_suite, libero_task_env
+from ..lerobot_internals import libero_suite, libero_task_env, set_libero_init_state_id
 from ..sim_channels import write_sim_episode
 from . import DATASET_KIND
 from .libero_format import episode_flags, libero_features, libero_state
@@ -318,7 +318,7 @@ def _record(root: Path, suite, task_ids: list[int], config: LiberoRecordConfig) 
                 libero_envs[task_id] = make_env(suite, task_id, config)
             env = libero_envs[task_id]
             init_state = config.first_init_state + episode
-            env.unwrapped.init_state_id = init_state
+            set_libero_init_state_id(env.unwrapped, init_state)
             obs, _ = env.reset(seed=config.seed + init_state)
             libero = libero_task_env(env.unwrapped)  # after the reset: the layout dimension builds a new model
             task = env.get_wrapper_attr("task_description")  # the language dimension's paraphrase

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 
+from ...lerobot_internals import libero_init_state_id
 from ..distractors import Distractor, choose_distractors, object_positions, placements
 from .protocol import LiberoPerturbation
 
@@ -23,7 +24,7 @@ class LayoutPerturbation(LiberoPerturbation):
         clean, inner = self.clean_scene, self.libero
         positions = None
         if clean.init_states is not None:  # this episode's init state says where things are
-            state = clean.init_states[inner.init_state_id % len(clean.init_states)]
+            state = clean.init_states[libero_init_state_id(inner) % len(clean.init_states)]
             positions = object_positions(placements(clean.problem), clean.joints, state)
         self.added = tuple(choose_distractors(clean.problem, (self.level + 1) // 2, self.rng, clean.radii, positions))
         return list(self.added)

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import hashlib
 import tempfile
-from dataclasses import dataclass
+import weakref
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import gymnasium as gym
@@ -22,10 +23,12 @@ from ...files import atomic_write_bytes
 from ...lerobot_internals import (
     build_libero_env,
     format_libero_observation,
+    libero_init_state_id,
     libero_init_states,
     libero_render_env,
     libero_scene_file,
     libero_task_env,
+    set_libero_init_state_id,
     set_libero_init_states,
     set_libero_scene_file,
 )
@@ -40,6 +43,27 @@ NOISE_KINDS = ("motion_blur", "gaussian", "zoom", "fog", "glass_blur")
 
 def dummy_action() -> np.ndarray:
     return np.array([0.0] * 6 + [-1.0])
+
+
+@dataclass
+class SharedScene:
+    """What the perturbation wrappers around one LIBERO env share, so that any of them (or a
+    later one) restores what another changed: the model's clean values and the model they
+    are of, the clean scene, and a folder for the edited BDDL files."""
+
+    clean_values: dict = field(default_factory=dict)  # (model field, index) -> clean value
+    model: object | None = None
+    clean_scene: CleanScene | None = None
+    scratch: tempfile.TemporaryDirectory | None = None
+
+
+# Kept beside lerobot's env objects rather than on them: each env's entry goes with the env.
+_SHARED_SCENES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def shared_scene(libero_env) -> SharedScene:
+    """The ``SharedScene`` of lerobot's LiberoEnv ``libero_env``."""
+    return _SHARED_SCENES.setdefault(libero_env, SharedScene())
 
 
 @dataclass
@@ -132,26 +156,28 @@ class LiberoPerturbation(gym.Wrapper):
     def observation(self, obs: dict) -> dict:
         return obs
 
-    # The clean values live on the inner env, beside the model they belong to, so that any
-    # wrapper around the same env (or a later one) can restore what another one changed.
+    @property
+    def shared(self) -> SharedScene:
+        """What every wrapper around this one's LIBERO env keeps (``shared_scene``)."""
+        return shared_scene(self.libero)
 
     def set_model(self, field: str, index: int, value) -> None:
         """model.<field>[index] = value, remembering the clean value for the next reset."""
         array = getattr(self.sim.model, field)
-        self.libero._perturbation_clean_values.setdefault((field, index), np.array(array[index], copy=True))
+        self.shared.clean_values.setdefault((field, index), np.array(array[index], copy=True))
         array[index] = value
 
     # An added object needs a new model, built from an edited BDDL file; the clean file, its
-    # init states and joint layout also live on the inner env, so that the next episode
-    # without additions (of any wrapper) is built from the clean file again.
+    # init states and joint layout are shared too, so that the next episode without
+    # additions (of any wrapper) is built from the clean file again.
 
     @property
     def clean_scene(self) -> CleanScene:
-        inner = self.libero
-        if getattr(inner, "_perturbation_clean_scene", None) is None:
-            build_libero_env(inner)
-            inner._perturbation_clean_scene = CleanScene.of(inner)
-        return inner._perturbation_clean_scene
+        shared = self.shared
+        if shared.clean_scene is None:
+            build_libero_env(self.libero)
+            shared.clean_scene = CleanScene.of(self.libero)
+        return shared.clean_scene
 
     def _build_scene(self, added: list[Distractor]) -> None:
         inner, clean = self.libero, self.clean_scene
@@ -161,9 +187,10 @@ class LiberoPerturbation(gym.Wrapper):
             return
         text = with_distractors(Path(clean.bddl_file).read_text(), added)
         name = f"{Path(clean.bddl_file).stem}_{hashlib.sha256(text.encode()).hexdigest()[:12]}.bddl"
-        if getattr(inner, "_perturbation_scratch", None) is None:  # edited files live as long as the env
-            inner._perturbation_scratch = tempfile.TemporaryDirectory(prefix="libero_scene_")
-        path = Path(inner._perturbation_scratch.name) / name
+        shared = self.shared
+        if shared.scratch is None:  # edited files live as long as the env
+            shared.scratch = tempfile.TemporaryDirectory(prefix="libero_scene_")
+        path = Path(shared.scratch.name) / name
         atomic_write_bytes(path, text.encode())
         # LIBERO places every object at build time with numpy's global generator (no API takes
         # one): seeded from this episode's draw, the build repeats; the caller's state comes back.
@@ -191,14 +218,14 @@ class LiberoPerturbation(gym.Wrapper):
         if not inner.hard_reset:
             # LIBERO's first soft reset after a build settles differently from the later ones
             # (which a freshly made env's user sees from its second episode on): spend it here.
-            init_state_id = inner.init_state_id
+            init_state_id = libero_init_state_id(inner)
             inner.reset()
-            inner.init_state_id = init_state_id
+            set_libero_init_state_id(inner, init_state_id)
 
     def _restore_model(self) -> None:
-        model, inner = self.sim.model, self.libero
-        if getattr(inner, "_perturbation_model", None) is not model:  # a hard reset built a fresh, clean model
-            inner._perturbation_model, inner._perturbation_clean_values = model, {}
+        model, shared = self.sim.model, self.shared
+        if shared.model is not model:  # a hard reset built a fresh, clean model
+            shared.model, shared.clean_values = model, {}
             return
-        for (field, index), value in inner._perturbation_clean_values.items():
-            getattr(model, field)[index] = value
+        for (name, index), value in shared.clean_values.items():
+            getattr(model, name)[index] = value

@@ -48,6 +48,8 @@ class GaussianWamFastWamPolicy(GaussianDistillationPolicy, FastWAMPolicy):
         return torch.stack(video[:, :, 0].chunk(self.config.token_layout.num_views, dim=-1), dim=1)
 
     def _build_core_model(self, config: GaussianWamFastWamConfig):
+        # FastWAMPolicy's private builder of its Wan model (listed in lerobot_internals): the
+        # one place its components are made, which no public hook reaches.
         builder = tiny_wan_components() if config.preset == "tiny" else contextlib.nullcontext()
         with builder:
             return super()._build_core_model(config)
