@@ -83,8 +83,15 @@ class DatasetArgs:
     (its folder; None: the Hub cache's copy of ``repo_id``). A command's defaults are a subclass's
     (draccus builds a nested config from its class's defaults, not from the field's default)."""
 
-    repo_id: str
+    repo_id: str | None = None  # a command that reads one requires it (``check_named``)
     root: Path | None = None
+
+    def check_named(self) -> None:
+        if self.repo_id is None:
+            raise ValueError(
+                "--dataset.repo_id is required: the LeRobotDataset to read (with --dataset.root=<its folder> "
+                "for one on this machine)"
+            )
 
 
 class PolicyFromCheckpoint:
@@ -98,9 +105,10 @@ class PolicyFromCheckpoint:
     def load_policy_path(self, args: Sequence[str]) -> None:
         from lerobot.configs import PreTrainedConfig, parser
 
-        path = parser.get_path_arg("policy", args)
+        path = parser.get_path_arg("policy", args)  # also a --config_path file's policy.path
         if path:
-            self.policy = PreTrainedConfig.from_pretrained(path, cli_overrides=parser.get_cli_overrides("policy", args))
+            overrides = parser.get_yaml_overrides("policy") + (parser.get_cli_overrides("policy", args) or [])
+            self.policy = PreTrainedConfig.from_pretrained(path, cli_overrides=overrides)
             self.policy.pretrained_path = Path(path)
 
 

@@ -67,7 +67,7 @@ class PrecomputeConfig(PolicyFromCheckpoint):
     """The preprocessing pass: the Gaussian targets of every frame of ``--dataset``, composed on
     the token layout of ``--policy`` (``--policy.type`` with its flags, or ``--policy.path``)."""
 
-    dataset: DatasetArgs
+    dataset: DatasetArgs = field(default_factory=DatasetArgs)
     # The GaussianWAM policy the targets are for: its token layout and camera order.
     policy: PreTrainedConfig | None = None
     teacher: TeacherArgs = field(default_factory=TeacherArgs)  # the frozen models: --teacher.geometry, ...
@@ -95,6 +95,7 @@ class PrecomputeConfig(PolicyFromCheckpoint):
         check_number("--num_shards", self.num_shards, low=1, integer=True)
         check_number("--shard_index", self.shard_index, low=0, high=self.num_shards - 1, integer=True)
         check_device("--device", self.device)
+        self.dataset.check_named()
         if self.dataset.root is not None:
             root = Path(self.dataset.root)
             if not (root / "meta" / "info.json").is_file():

@@ -380,6 +380,14 @@ def test_the_pass_without_arguments_says_what_it_needs_in_one_line(tmp_path, mon
     with pytest.raises(SystemExit) as exit_info:
         main([])
     assert exit_info.value.code == 2
+    assert capsys.readouterr() == (
+        "",
+        "lerobot-gaussianwam-precompute: --dataset.repo_id is required: the LeRobotDataset to read "
+        "(with --dataset.root=<its folder> for one on this machine)\n",
+    )
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--dataset.repo_id=local/tabletop"])
+    assert exit_info.value.code == 2
     out, err = capsys.readouterr()
     lines = err.strip().splitlines()
     assert (

@@ -163,3 +163,36 @@ def test_policy_path_reads_the_checkpoints_config_with_the_policy_flags_over_it(
     assert isinstance(config.policy, GaussianWamFastWamConfig)
     assert (config.policy.lambda_g, config.policy.preset) == (3.0, "tiny")
     assert config.policy.pretrained_path == tmp_path / "checkpoint"
+
+
+def test_a_missing_required_flag_is_named_in_one_line(capsys):
+    from lerobot_gaussianwam.distillation.export import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--output_dir=outputs/plain"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err == (
+        "lerobot-gaussianwam-export: --policy.path is required: the trained checkpoint's pretrained_model directory\n"
+    )
+
+
+def test_a_config_file_names_the_checkpoint_and_its_policy_settings(tmp_path, monkeypatch):
+    from lerobot.configs import parser
+
+    # lerobot's parser keeps a config file's policy.path in module globals past the parse:
+    # fresh ones here, so that no later parse in this process reads this file's checkpoint.
+    monkeypatch.setattr(parser, "_config_path_args", {})
+    monkeypatch.setattr(parser, "_config_yaml_overrides", {})
+    from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import (
+        GaussianWamFastWamConfig,
+    )
+    from lerobot_gaussianwam.precompute import COMMAND, PrecomputeConfig
+
+    GaussianWamFastWamConfig(preset="tiny", device="cpu").save_pretrained(tmp_path / "checkpoint")
+    settings = tmp_path / "pass.yaml"
+    settings.write_text(
+        f"dataset:\n  repo_id: local/x\npolicy:\n  path: {tmp_path / 'checkpoint'}\n  lambda_g: 2.0\nbatch_size: 4\n"
+    )
+    config = parse_command(COMMAND, PrecomputeConfig, [f"--config_path={settings}", "--shard_size=8"])
+    assert (config.dataset.repo_id, config.batch_size, config.shard_size) == ("local/x", 4, 8)
+    assert (config.policy.lambda_g, config.policy.pretrained_path) == (2.0, tmp_path / "checkpoint")

@@ -19,6 +19,7 @@ from pathlib import Path
 from safetensors.torch import load_file, save_file
 
 from ..commands import PolicyPath, parse_command, reported_user_errors
+from ..config_errors import ConfigError
 from ..files import atomic_directory, check_output_directory
 from .config import DistillationConfig
 from .policy import HEADS_ATTRIBUTE
@@ -30,8 +31,16 @@ EXPORT_KIND = "plain policy export"
 
 @dataclass
 class ExportConfig:
-    policy: PolicyPath
-    output_dir: Path
+    """Export a trained GaussianWAM checkpoint as its plain base policy."""
+
+    policy: PolicyPath | None = None  # --policy.path: the checkpoint's pretrained_model directory
+    output_dir: Path | None = None  # where the plain policy goes (new, empty, or an earlier export)
+
+    def __post_init__(self) -> None:
+        if self.policy is None:
+            raise ConfigError("--policy.path is required: the trained checkpoint's pretrained_model directory")
+        if self.output_dir is None:
+            raise ConfigError("--output_dir is required: where the plain policy goes")
 
 
 def gaussianwam_policy_types() -> list[str]:
