@@ -24,8 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TypeVar
 
-from .config_errors import ConfigError, MissingPackage
-from .envs.libero_setup import LiberoPlusUnavailable
+from .config_errors import ConfigError, MissingPackage, UnavailableSetup
 from .files import OutputRefused
 
 Config = TypeVar("Config")
@@ -55,7 +54,7 @@ def user_error_message(error: BaseException) -> str | None:
         ConfigError
         | OutputRefused
         | ValueError
-        | LiberoPlusUnavailable
+        | UnavailableSetup
         | CommandFailed
         | MissingPackage
         | draccus.utils.ParsingError,

@@ -21,6 +21,11 @@ class MissingPackage(ImportError):
     """An optional package a chosen setting needs is not installed; the message says how to install it."""
 
 
+class UnavailableSetup(RuntimeError):
+    """Something installed apart from the package (a simulator's package or assets) that a chosen
+    setting needs is missing; the message says what to install."""
+
+
 @contextlib.contextmanager
 def reported_config_errors() -> Iterator[None]:
     """Turn the ValueErrors of a config's checks (its own or its base's) into ConfigError."""

@@ -20,7 +20,7 @@ import torch
 from lerobot.configs.train import TrainPipelineConfig
 
 from .commands import command_line, parse_command, reported_user_errors
-from .config_errors import check_number
+from .config_errors import check_number, reported_config_errors
 from .distillation.config import DistillationConfig
 from .files import atomic_directory, atomic_write_bytes, check_output_directory
 from .figures import save_target_overlay, uint8_pictures, view_targets
@@ -38,13 +38,16 @@ class InspectConfig(TrainPipelineConfig):
 
     samples: int = 4
 
+    def __post_init__(self) -> None:
+        with reported_config_errors():
+            check_number("--samples", self.samples, low=1, integer=True)
+
 
 def run_inspection(cfg: InspectConfig) -> dict:
     """Write one picture per sampled frame into ``cfg.output_dir``: the list of what it wrote."""
     from lerobot.datasets import make_dataset
     from lerobot.policies import make_policy
 
-    check_number("--samples", cfg.samples, low=1, integer=True)
     output = Path(cfg.output_dir) if cfg.output_dir is not None else DEFAULT_OUTPUT
     check_output_directory(output, KIND)  # before any work: nothing of the user's is replaced
     cfg.output_dir = None  # lerobot-train's checks refuse an existing run directory: the pictures go elsewhere

@@ -196,3 +196,14 @@ def test_a_config_file_names_the_checkpoint_and_its_policy_settings(tmp_path, mo
     config = parse_command(COMMAND, PrecomputeConfig, [f"--config_path={settings}", "--shard_size=8"])
     assert (config.dataset.repo_id, config.batch_size, config.shard_size) == ("local/x", 4, 8)
     assert (config.policy.lambda_g, config.policy.pretrained_path) == (2.0, tmp_path / "checkpoint")
+
+
+def test_a_setting_out_of_range_is_refused_as_the_command_line_is_parsed(capsys):
+    from lerobot_gaussianwam.inspection import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--policy.type=gaussianwam_fastwam", "--dataset.repo_id=local/x", "--samples=0"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.splitlines() == [
+        "lerobot-gaussianwam-inspect: --samples must be an integer >= 1, got 0"
+    ]
