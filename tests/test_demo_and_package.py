@@ -14,7 +14,7 @@ from lerobot_gaussianwam.gaussian_field.config import FitOptimConfig, FitConfig
 
 
 def test_demo_writes_the_teacher_figure(tmp_path, capsys):
-    config = DemoConfig(output_dir=tmp_path, image_size=112, teacher=FitConfig(optim=FitOptimConfig(steps=5)))
+    config = DemoConfig(output_dir=tmp_path, image_size=112, fit=FitConfig(optim=FitOptimConfig(steps=5)))
     path = run_teacher_figure(config)
     assert path == tmp_path / "teacher.png"
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -38,7 +38,7 @@ def test_the_demo_runs_record_precompute_train_export_and_evaluate_at_a_small_si
     config = DemoConfig(
         output_dir=tmp_path / "demo",
         image_size=112,
-        teacher=FitConfig(optim=FitOptimConfig(steps=5)),
+        fit=FitConfig(optim=FitOptimConfig(steps=5)),
         episodes=2,
         episode_length=6,
         camera_size=64,
