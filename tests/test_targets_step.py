@@ -290,6 +290,7 @@ def test_a_checkpoint_trained_from_a_cache_evaluates_and_exports_without_it(data
         [str(BIN / "lerobot-train"), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true", "--steps=4"],
         cwd=tmp_path,
         check=False,
+        in_process=True,
     )
     assert resumed.returncode != 0
     assert (

@@ -190,7 +190,9 @@ def test_resume_continues_from_the_checkpoint(trained, dataset_root):
     output, _ = trained
     config = output / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
     result = run_cli(
-        [str(BIN / "lerobot-train"), f"--config_path={config}", "--resume=true", "--steps=3"], cwd=dataset_root.parent
+        [str(BIN / "lerobot-train"), f"--config_path={config}", "--resume=true", "--steps=3"],
+        cwd=dataset_root.parent,
+        in_process=True,
     )
     log = result.stdout + result.stderr
     assert "step:3 " in log and "step:1 " not in log and "step:2 " not in log
