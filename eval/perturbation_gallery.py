@@ -8,34 +8,55 @@ the language dimension prints its paraphrase instead.
 
 from __future__ import annotations
 
-import argparse
 import textwrap
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 import lerobot_gaussianwam  # noqa: F401  (LIBERO offline set-up)
-from lerobot_gaussianwam.envs.perturbations import PERTURBATIONS, perturb
+from lerobot_gaussianwam.commands import parse_command, reported_user_errors
+from lerobot_gaussianwam.config_errors import ConfigError, check_number, reported_config_errors
+from lerobot_gaussianwam.envs.libero_setup import SUITES
+from lerobot_gaussianwam.envs.perturbations import MAX_LEVEL, PERTURBATIONS, perturb
 from lerobot_gaussianwam.figures import save_figure
 
+COMMAND = "perturbation_gallery"
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--suite", default="libero_object")
-    parser.add_argument("--task_id", type=int, default=0)
-    parser.add_argument("--level", type=int, default=3)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--size", type=int, default=192)
-    parser.add_argument("--output", type=Path, default=Path("docs/perturbations.png"))
-    args = parser.parse_args()
 
+@dataclass
+class GalleryConfig:
+    """A picture of the LIBERO-Plus dimensions: the agentview image, clean and under each wrapper."""
+
+    suite: str = "libero_object"
+    task_id: int = 0
+    level: int = 3  # of every dimension, 1..5
+    seed: int = 0
+    size: int = 192  # the camera's pixels, square
+    output: Path = Path("docs/perturbations.png")
+
+    def __post_init__(self) -> None:
+        if self.suite not in SUITES:
+            raise ConfigError(f"--suite={self.suite!r} is not one of {list(SUITES)}")
+        with reported_config_errors():
+            check_number("--level", self.level, low=1, high=MAX_LEVEL, integer=True)
+            check_number("--task_id", self.task_id, low=0, integer=True)
+            check_number("--size", self.size, low=1, integer=True)
+
+
+def main(argv: list[str] | None = None) -> None:
+    with reported_user_errors(COMMAND):
+        write_gallery(parse_command(COMMAND, GalleryConfig, argv))
+
+
+def write_gallery(args: GalleryConfig) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from lerobot.envs.libero import LiberoEnv
 
-    from lerobot_gaussianwam.lerobot_internals import libero_suite
+    from lerobot_gaussianwam.lerobot_internals import libero_suite, set_libero_init_state_id
 
     env = LiberoEnv(
         libero_suite(args.suite),
@@ -50,7 +71,7 @@ def main() -> None:
     panels = []
     for name in ("clean", *PERTURBATIONS):
         wrapped = env if name == "clean" else perturb(env, name, args.level, seed=args.seed)
-        env.init_state_id = 0
+        set_libero_init_state_id(env, 0)
         obs, _ = wrapped.reset(seed=args.seed)
         text = wrapped.get_wrapper_attr("task_description") if name in ("clean", "language") else None
         panels.append((name, np.ascontiguousarray(obs["pixels"]["image"][::-1, ::-1]), text))

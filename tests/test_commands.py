@@ -11,7 +11,11 @@ from documented_commands import script_module
 
 from lerobot_gaussianwam.commands import parse_command
 
-SCRIPTS = {"run_benchmark": "eval/run_benchmark.py", "make_table": "eval/make_table.py"}
+SCRIPTS = {
+    "run_benchmark": "eval/run_benchmark.py",
+    "make_table": "eval/make_table.py",
+    "perturbation_gallery": "eval/perturbation_gallery.py",
+}
 
 
 def package_commands() -> dict[str, object]:
@@ -38,7 +42,7 @@ COMMANDS = [*package_commands(), *SCRIPTS, "cpu_study"]
 
 
 def test_the_package_has_the_commands_this_file_checks():
-    assert len(COMMANDS) == 12
+    assert len(COMMANDS) == 13
 
 
 @pytest.mark.parametrize("name", COMMANDS)
