@@ -30,6 +30,7 @@ def dataset_root(libero_object_recording, tmp_path_factory) -> Path:
             "--batch_size=8",
         ],
         cwd=root.parent,
+        in_process=True,
     )
     return root
 

@@ -23,7 +23,7 @@ POLICY_FLAGS = [
 
 
 def run(command: list[str], cwd: Path) -> str:
-    result = run_cli(command, cwd)
+    result = run_cli(command, cwd, in_process=True)
     return result.stdout + result.stderr
 
 
