@@ -86,11 +86,17 @@ class DatasetArgs:
     root: Path | None = None
 
     def check_named(self) -> None:
+        """For a command that reads the dataset: it is named."""
         if self.repo_id is None:
             raise ValueError(
                 "--dataset.repo_id is required: the LeRobotDataset to read (with --dataset.root=<its folder> "
                 "for one on this machine)"
             )
+
+    def check_rooted(self, purpose: str) -> None:
+        """For a command that writes the dataset: it has a folder, for ``purpose``."""
+        if self.root is None:
+            raise ValueError(f"--dataset.root is required: the folder to {purpose}")
 
 
 class PolicyFromCheckpoint:

@@ -99,9 +99,9 @@ def libero_task_env(env):
 
 
 def libero_render_env(env):
-    """LIBERO's OffScreenRenderEnv inside lerobot's LiberoEnv (``LiberoEnv._env``): the
-    perturbation wrappers step it directly for LIBERO's settle steps, which lerobot's
-    reset would run before their changes are in place."""
+    """LIBERO's OffScreenRenderEnv inside lerobot's LiberoEnv (``LiberoEnv._env``), None before
+    it is built: the perturbation wrappers step it directly for LIBERO's settle steps, which
+    lerobot's reset would run before their changes are in place."""
     return env._env
 
 
@@ -126,11 +126,6 @@ def set_libero_scene_file(env, bddl_file: str) -> None:
     """Make the next build use ``bddl_file``: the layout dimension adds objects by building
     from an edited copy; lerobot has no way to choose the file of an existing env."""
     env._task_bddl_file = bddl_file
-
-
-def built_libero_env(env):
-    """LIBERO's OffScreenRenderEnv lerobot's LiberoEnv has built, or None (``LiberoEnv._env``)."""
-    return env._env
 
 
 def set_built_libero_env(env, render_env) -> None:

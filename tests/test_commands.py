@@ -211,3 +211,15 @@ def test_a_setting_out_of_range_is_refused_as_the_command_line_is_parsed(capsys)
     assert capsys.readouterr().err.splitlines() == [
         "lerobot-gaussianwam-inspect: --samples must be an integer >= 1, got 0"
     ]
+
+
+@pytest.mark.parametrize("case", range(3))
+def test_a_command_that_writes_a_dataset_needs_its_folder(case, capsys):
+    command = _renamed_cases()[case][0]
+    main = command_main(command)
+    capsys.readouterr()  # what importing printed
+    purpose = "write the converted dataset into" if "cosmos" in command else "record the dataset into"
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--dataset.root=null"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.splitlines() == [f"{command}: --dataset.root is required: the folder to {purpose}"]

@@ -43,7 +43,7 @@ from lerobot.envs.libero import LiberoEnv
 
 from ..files import atomic_write_bytes
 from ..lerobot_internals import (
-    built_libero_env,
+    libero_render_env,
     libero_scene_file,
     set_built_libero_env,
     set_libero_init_states,
@@ -254,7 +254,7 @@ class LiberoPlusEnv(LiberoEnv):
         self.dimension = task_dimension(task.name)
 
     def _ensure_env(self) -> None:
-        if built_libero_env(self) is not None:
+        if libero_render_env(self) is not None:
             return
         env = liberoplus().OffScreenRenderEnv(
             bddl_file_name=libero_scene_file(self),

@@ -112,8 +112,7 @@ class LiberoRecordConfig(PolicyFromCheckpoint):
         for name in ("num_episodes", "episode_length", "image_size"):
             check_number(f"--{name}", getattr(self, name), low=1, integer=True)
         check_number("--seed", self.seed, low=0, integer=True)
-        if self.dataset.root is None:
-            raise ValueError("--dataset.root is required: the folder to record the dataset into")
+        self.dataset.check_rooted("record the dataset into")
 
 
 def exploratory_actions(length: int, seed: int) -> np.ndarray:  # [length, 7] in [-1, 1]

@@ -158,8 +158,7 @@ class RecordConfig:
         with reported_config_errors():
             for name in ("num_episodes", "episode_length", "image_size"):
                 check_number(f"--{name}", getattr(self, name), low=1, integer=True)
-            if self.dataset.root is None:
-                raise ValueError("--dataset.root is required: the folder to record the dataset into")
+            self.dataset.check_rooted("record the dataset into")
 
 
 def main(argv: list[str] | None = None) -> None:

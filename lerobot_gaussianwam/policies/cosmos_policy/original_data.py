@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ...config_errors import ConfigError
+from ...config_errors import reported_config_errors
 from ...commands import DatasetArgs, parse_command, reported_user_errors
 from ...files import atomic_directory, check_output_directory
 from ...image_frame import CAMERA, CHANNELS_LAST, MIRROR, convert
@@ -161,8 +161,8 @@ class CosmosDataConfig:
     use_videos: bool = True  # store the cameras as videos (as lerobot's LIBERO datasets); false: images
 
     def __post_init__(self) -> None:
-        if self.dataset.root is None:
-            raise ConfigError("--dataset.root is required: the folder to write the converted dataset into")
+        with reported_config_errors():
+            self.dataset.check_rooted("write the converted dataset into")
 
 
 def _source_root(config: CosmosDataConfig) -> Path:
