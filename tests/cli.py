@@ -53,13 +53,9 @@ def run_here(command: list[str], cwd: Path) -> subprocess.CompletedProcess:
     main = entry.load()
     out, err = io.StringIO(), io.StringIO()
     code = 0
-    from lerobot.configs import parser
-
     with (
         contextlib.chdir(cwd),
-        # lerobot's parser keeps a config file's policy.path in module globals past the parse
-        mock.patch.object(parser, "_config_path_args", {}),
-        mock.patch.object(parser, "_config_yaml_overrides", {}),
+        fresh_parser_state(),
         mock.patch.object(sys, "argv", [name, *command[1:]]),
         mock.patch.dict(os.environ, offline_environment()),
         fresh_accelerate_state(),
@@ -74,6 +70,16 @@ def run_here(command: list[str], cwd: Path) -> subprocess.CompletedProcess:
             traceback.print_exc()
             code = 1
     return subprocess.CompletedProcess(command, code, out.getvalue(), err.getvalue())
+
+
+@contextlib.contextmanager
+def fresh_parser_state():
+    """lerobot's parser keeps a config file's policy.path (and its settings) in module globals
+    past the parse: fresh ones meanwhile, so that no later parse in this process reads them."""
+    from lerobot.configs import parser
+
+    with mock.patch.object(parser, "_config_path_args", {}), mock.patch.object(parser, "_config_yaml_overrides", {}):
+        yield
 
 
 @contextlib.contextmanager

@@ -180,13 +180,9 @@ def test_a_missing_required_flag_is_named_in_one_line(capsys):
     )
 
 
-def test_a_config_file_names_the_checkpoint_and_its_policy_settings(tmp_path, monkeypatch):
-    from lerobot.configs import parser
+def test_a_config_file_names_the_checkpoint_and_its_policy_settings(tmp_path):
+    from cli import fresh_parser_state
 
-    # lerobot's parser keeps a config file's policy.path in module globals past the parse:
-    # fresh ones here, so that no later parse in this process reads this file's checkpoint.
-    monkeypatch.setattr(parser, "_config_path_args", {})
-    monkeypatch.setattr(parser, "_config_yaml_overrides", {})
     from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import (
         GaussianWamFastWamConfig,
     )
@@ -197,7 +193,8 @@ def test_a_config_file_names_the_checkpoint_and_its_policy_settings(tmp_path, mo
     settings.write_text(
         f"dataset:\n  repo_id: local/x\npolicy:\n  path: {tmp_path / 'checkpoint'}\n  lambda_g: 2.0\nbatch_size: 4\n"
     )
-    config = parse_command(COMMAND, PrecomputeConfig, [f"--config_path={settings}", "--shard_size=8"])
+    with fresh_parser_state():
+        config = parse_command(COMMAND, PrecomputeConfig, [f"--config_path={settings}", "--shard_size=8"])
     assert (config.dataset.repo_id, config.batch_size, config.shard_size) == ("local/x", 4, 8)
     assert (config.policy.lambda_g, config.policy.pretrained_path) == (2.0, tmp_path / "checkpoint")
 
