@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -111,11 +112,17 @@ def check_cache_directory(output: Path) -> None:
     """The pass writes into a new or empty directory, or resumes a cache; anything else is refused."""
     if output.exists() and not output.is_dir():
         raise OutputRefused(f"--output_dir={output} is a file, not a directory: pass a new directory for the cache")
-    if output.is_dir() and not (output / MANIFEST).is_file() and any(output.iterdir()):
+    if output.is_dir() and not (output / MANIFEST).is_file() and any(_not_in_flight(output.iterdir())):
         raise OutputRefused(
             f"--output_dir={output} holds files and is not a Gaussian cache (it has no {MANIFEST}): "
             "pass a new or empty directory, or the cache to resume"
         )
+
+
+def _not_in_flight(paths: Iterable[Path]) -> Iterator[Path]:
+    """``paths`` less the pass's own temporary files: another process of the same pass
+    (torchrun's other ranks, a SLURM array's other tasks) may be writing the manifest."""
+    return (path for path in paths if not (path.name.startswith(f".{MANIFEST}.") and path.name.endswith(".tmp")))
 
 
 def policy_layout(policy: PreTrainedConfig | None, meta) -> TokenLayout:

@@ -293,12 +293,17 @@ def test_the_pass_output_must_be_new_empty_or_a_cache(tabletop_root, tmp_path):
         r"manifest.json\): pass a new or empty directory, or the cache to resume$",
     ):
         precompute_config(tabletop_root, mine)
+    starting = tmp_path / "starting"
+    starting.mkdir()
+    (starting / ".manifest.json.k2b9x.tmp").write_text("{")  # another process of the pass writing it
+    assert precompute_config(tabletop_root, starting).output_dir == starting
     (tmp_path / "file").write_text("")
     with pytest.raises(OutputRefused, match=r"is a file, not a directory: pass a new directory for the cache"):
         precompute_config(tabletop_root, tmp_path / "file")
     assert (mine / "notes.txt").read_text() == "keep me" and sorted(p.name for p in tmp_path.iterdir()) == [
         "file",
         "mine",
+        "starting",
     ]
 
 
