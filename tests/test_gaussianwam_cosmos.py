@@ -160,10 +160,14 @@ def test_with_distillation_on_the_heads_are_the_only_addition():
     config = tiny_config()
     torch.manual_seed(0)
     ours = GaussianWamCosmosPolicy(config)
+    ours_next_draw = torch.rand(4)
+    torch.manual_seed(0)
     base = CosmosPolicy(config.plain_config())
+    assert torch.equal(ours_next_draw, torch.rand(4))  # the heads draw from their own generator
     heads = [k for k in ours.state_dict() if k.startswith("distill_heads.")]
     assert len(heads) == 12
     assert [k for k in ours.state_dict() if k not in heads] == list(base.state_dict())
+    assert all(torch.equal(ours.state_dict()[k], v) for k, v in base.state_dict().items())
     assert len(ours.get_optim_params()) == len(base.get_optim_params()) + 12
     assert isinstance(config.plain_config(), CosmosConfig) and config.plain_config().type == "cosmos_policy"
 

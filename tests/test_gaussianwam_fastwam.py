@@ -7,6 +7,7 @@ from lerobot.policies.fastwam.configuration_fastwam import FastWAMConfig
 from lerobot.policies.fastwam.modeling_fastwam import FastWAMPolicy
 
 from lerobot_gaussianwam.distillation import DIRECT_TARGET_KEYS, TARGET_KEYS
+from lerobot_gaussianwam.distillation.losses import HEADS_SEED_OFFSET, GaussianDistillationHeads
 from lerobot_gaussianwam.distillation.policy import distillation_card_section
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.modeling_gaussianwam_fastwam import GaussianWamFastWamPolicy
@@ -269,6 +270,50 @@ def test_with_distillation_on_the_heads_are_the_only_addition():
     assert len(heads) == 12  # 3 heads x (2 linear layers x weight, bias)
     assert [k for k in ours.state_dict() if k not in heads] == list(base.state_dict())
     assert len(ours.get_optim_params()) == len(base.get_optim_params()) + 12
+
+
+def test_with_distillation_nearly_nil_the_base_draws_and_trains_as_fastwam():
+    # The heads draw from their own generator: the base's parameters, its noise draws and the
+    # data order that follows are the base arm's, so arms differ by their loss alone.
+    config = tiny_config(lambda_g=1e-12)
+    torch.manual_seed(0)
+    ours = GaussianWamFastWamPolicy(config)
+    ours_next_draw = torch.rand(4)
+    torch.manual_seed(0)
+    base = _plain_tiny_fastwam(config)
+    assert torch.equal(ours_next_draw, torch.rand(4))
+    base_part = {k: v for k, v in ours.state_dict().items() if not k.startswith("distill_heads.")}
+    assert all(torch.equal(v, base.state_dict()[k]) for k, v in base_part.items())
+    batch = training_batch()
+    losses = {"ours": [], "base": []}
+    for name, policy in (("ours", ours), ("base", base)):
+        optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3)
+        torch.manual_seed(1)
+        for _ in range(3):
+            loss, _ = policy.forward(batch if name == "ours" else _without_targets(batch))
+            loss.backward()
+            optimizer.step()
+            optimizer.zero_grad()
+            losses[name].append(loss.item())
+    assert losses["ours"] == pytest.approx(losses["base"], rel=1e-5)
+    assert losses["base"][0] != pytest.approx(losses["base"][2], rel=1e-3)  # the steps did train
+
+
+def test_the_heads_start_from_the_runs_seed_alone():
+    torch.manual_seed(3)
+    first = GaussianWamFastWamPolicy(tiny_config()).distill_heads.state_dict()
+    torch.manual_seed(3)
+    torch.rand(100)  # draws before the policy is built do not move its heads
+    again = GaussianWamFastWamPolicy(tiny_config()).distill_heads.state_dict()
+    assert all(torch.equal(first[k], again[k]) for k in first)
+    config = tiny_config()
+    token_dim = config.video_dit_config["hidden_dim"]
+    expected = GaussianDistillationHeads(token_dim, 64, config.head_hidden_dim, seed=3 + HEADS_SEED_OFFSET)
+    assert all(torch.equal(first[k], v) for k, v in expected.state_dict().items())
+
+
+def _without_targets(batch: dict) -> dict:
+    return {k: v for k, v in batch.items() if not k.startswith("observation.gaussian")}
 
 
 def test_an_image_size_that_does_not_split_into_tokens_is_refused_when_the_config_is_built():

@@ -51,15 +51,32 @@ def in_float32(device: torch.device) -> contextlib.AbstractContextManager:
     return torch.autocast(device_type=device.type, enabled=False)
 
 
-class GaussianDistillationHeads(nn.Module):
-    """phi_sem, phi_depth, phi_alpha: small MLPs (or linear maps) per token."""
+# Added to the run's seed for the heads' own stream, so that it is not the base's.
+HEADS_SEED_OFFSET = 0x6A57
 
-    def __init__(self, token_dim: int, feature_dim: int = 64, hidden_dim: int = 256) -> None:
+
+def heads_seed() -> int:
+    """The heads' seed for this run: the global generator's seed (lerobot-train's ``--seed``)
+    plus ``HEADS_SEED_OFFSET``. Reading it draws nothing."""
+    return (torch.initial_seed() + HEADS_SEED_OFFSET) % 2**63
+
+
+class GaussianDistillationHeads(nn.Module):
+    """phi_sem, phi_depth, phi_alpha: small MLPs (or linear maps) per token.
+
+    Their initialisation draws from a generator of their own, seeded by ``seed``, and leaves
+    the global one where it was: a policy with the heads makes the same random draws as its
+    base without them (parameters, noise, dropout, data order), so that two arms that differ
+    in their loss differ in nothing else."""
+
+    def __init__(self, token_dim: int, feature_dim: int = 64, hidden_dim: int = 256, seed: int = 0) -> None:
         super().__init__()
         self.token_dim, self.feature_dim = token_dim, feature_dim
-        self.semantic = _head(token_dim, feature_dim, hidden_dim)
-        self.depth = _head(token_dim, 1, hidden_dim)
-        self.alpha = _head(token_dim, 1, hidden_dim)
+        with torch.random.fork_rng(devices=[]):  # the CPU generator's state is restored on exit
+            torch.manual_seed(seed)
+            self.semantic = _head(token_dim, feature_dim, hidden_dim)
+            self.depth = _head(token_dim, 1, hidden_dim)
+            self.alpha = _head(token_dim, 1, hidden_dim)
 
     def forward(self, tokens: Tensor) -> dict[str, Tensor]:  # [..., D] -> semantic [..., C], depth/alpha [...]
         """float32 predictions from tokens of any precision, also inside a bf16 / fp16 autocast."""

@@ -26,7 +26,7 @@ from ..lerobot_internals import training_image_transforms
 from .config import DistillationConfig
 from .dataset_transforms import check_dataset_image_transforms
 from .image_warp import warp_targets
-from .losses import GaussianDistillationHeads, check_targets, distillation_losses
+from .losses import GaussianDistillationHeads, check_targets, distillation_losses, heads_seed
 from .processor import check_checkpoint_step
 
 HEADS_ATTRIBUTE = "distill_heads"  # its parameters are the ``distill_heads.*`` of model.safetensors
@@ -44,13 +44,14 @@ class GaussianDistillationPolicy:
             check_dataset_image_transforms(training_image_transforms())
         super().__init__(config, dataset_stats, **kwargs)
         # Built only when trained: with distillation off the policy is the base, with the same
-        # parameters, state-dict keys and random draws.
+        # parameters and state-dict keys; on or off, it makes the base's random draws.
         if config.distillation_enabled:
             check_checkpoint_step(config.pretrained_path, kwargs.get("dataset_meta"))
             self.distill_heads = GaussianDistillationHeads(
                 token_dim=self.distill_token_dim,
                 feature_dim=config.target_feature_dim,
                 hidden_dim=config.head_hidden_dim,
+                seed=heads_seed(),
             )
         if config.base_weights and not is_loading_checkpoint():
             load_matching_weights(self, base_weights_file(config.base_weights))
