@@ -18,9 +18,9 @@ STUDY = [sys.executable, str(ROOT / "eval" / "cpu_study.py")]
 SMALL = [
     "--task_ids=[0]",
     "--train_episodes=2",
-    "--heldout_episodes=1",
+    "--heldout_episodes=2",
     "--heldout_first_init_state=10",
-    "--episode_length=24",
+    "--episode_length=16",
     "--dimensions=[noise]",
     "--levels=[5]",
     "--arms=[fastwam,gaussianwam]",
@@ -50,6 +50,7 @@ def test_every_stage_runs_and_the_report_holds_each_arms_measurements(study):
     root, _, run = study
     report = (root / "doc" / "study.md").read_text()
     for section in (
+        "## Reliance on vision",
         "## Training",
         "## Depth probe",
         "## Open-loop action error",
@@ -61,7 +62,8 @@ def test_every_stage_runs_and_the_report_holds_each_arms_measurements(study):
     assert "| closed_loop | " in report.split("## Wall time")[1]
     assert "- FastWAM + GaussianWAM - FastWAM, layer 2 depth-probe R^2: " in report  # paired by seed
     for arm in ("| FastWAM |", "| FastWAM + GaussianWAM |"):
-        assert report.count(arm) == 3  # training, probe and open-loop tables
+        assert report.count(arm) == 4  # reliance, training, probe and open-loop tables
+    assert report.index("## Reliance on vision") < report.index("## Training")  # stated before any comparison
     assert (root / "doc" / "study" / "tsne.png").stat().st_size > 10_000
     assert (root / "doc" / "study" / "open_loop.png").stat().st_size > 10_000
     assert (
@@ -80,9 +82,21 @@ def test_the_measurements_are_finite_and_in_their_ranges(study):
             assert scores["r2"] <= 1.0 and scores["abs_rel"] > 0 and 0 <= scores["knn_class_accuracy"] <= 1
             assert scores["tokens"]["heldout"] > 0
     errors = json.loads((root / "out" / "results" / "open_loop.json").read_text())["models"]
-    # one held-out episode of 24 frames at stride 8: chunks at frames 0, 8 and 16, clean and noisy
-    assert {k: len(v) for k, v in errors["gaussianwam_seed0"].items()} == {"clean_0": 3, "noise_5": 3}
+    # two held-out episodes of 16 frames at stride 8: chunks at frames 0 and 8 of each, with their own
+    # images, another episode's and black ones, and noisy
+    assert {k: len(v) for k, v in errors["gaussianwam_seed0"].items()} == {
+        "clean_0": 4,
+        "images_other_episode": 4,
+        "images_blank": 4,
+        "noise_5": 4,
+    }
     assert all(0 < e < 2 for e in errors["fastwam_seed0"]["clean_0"])
+    report = (root / "doc" / "study.md").read_text().split("## Reliance on vision")[1].split("## Training")[0]
+    for arm, name in (("fastwam", "FastWAM"), ("gaussianwam", "FastWAM + GaussianWAM")):
+        own, other, black = (
+            sum(errors[f"{arm}_seed0"][key]) / 4 for key in ("clean_0", "images_other_episode", "images_blank")
+        )
+        assert f"| {name} | {own:.3f} | {other:.3f} | {black:.3f} | {other / own:.2f} | {black / own:.2f} |" in report
     train = json.loads((root / "out" / "results" / "train.json").read_text())
     assert len(train["losses"]["gaussianwam_seed0"]) == 2  # logged at both steps
 
@@ -121,6 +135,7 @@ def test_unknown_arms_and_sizes_are_refused_with_the_choices(capsys):
     for argv, message in (
         (["--arms=[fastwam,bigger]"], "unknown arms ['bigger']; choose from ['fastwam', 'gaussianwam', 'direct_2d'"),
         (["--steps=0"], "--steps must be an integer >= 1, got 0"),
+        (["--heldout_episodes=1"], "--heldout_episodes=1: the study needs at least 2, since it measures each policy's"),
     ):
         with pytest.raises(SystemExit) as exit_info:
             main(argv)

@@ -4,7 +4,7 @@ token classes and the open-loop chunk error."""
 import pytest
 import torch
 
-from lerobot_gaussianwam.study.open_loop import chunk_error, observation_batch
+from lerobot_gaussianwam.study.open_loop import chunk_error, donor_frame, observation_batch, with_images
 from lerobot_gaussianwam.study.probes import (
     capture_observation_tokens,
     depth_probe,
@@ -121,6 +121,40 @@ def test_chunk_error_compares_the_steps_the_episode_still_has():
 def test_chunk_error_refuses_an_episode_with_no_actions_left():
     with pytest.raises(ValueError, match="no recorded action to compare the chunk with"):
         chunk_error(torch.zeros(4, 2), torch.zeros(0, 2))
+
+
+def test_each_frames_donor_is_the_same_step_of_the_next_episode():
+    bounds = [(0, 10), (10, 16), (16, 30)]  # episodes of 10, 6 and 14 frames
+    assert donor_frame(bounds, 0, 3) == 13
+    assert donor_frame(bounds, 0, 8) == 15  # the next episode is shorter: its last frame
+    assert donor_frame(bounds, 1, 5) == 21
+    assert donor_frame(bounds, 2, 12) == 9  # the last episode's donor is the first
+
+
+def test_one_episode_has_no_other_to_take_images_from():
+    with pytest.raises(
+        ValueError, match=r"^showing a frame the images of another episode needs a dataset of at least two"
+    ):
+        donor_frame([(0, 10)], 0, 3)
+
+
+def test_a_frame_shown_other_images_keeps_its_state_task_and_action():
+    item = {
+        "observation.images.image": torch.full((3, 2, 2), 0.5),
+        "observation.images.wrist": torch.full((3, 2, 2), 0.25),
+        "observation.state": torch.ones(8),
+        "action": torch.ones(7),
+        "task": "pick",
+    }
+    donor = {**item, "observation.images.image": torch.ones(3, 2, 2), "observation.images.wrist": torch.zeros(3, 2, 2)}
+    donor["observation.state"] = torch.zeros(8)
+    swapped, black = with_images(item, donor), with_images(item, None)
+    assert torch.equal(swapped["observation.images.image"], torch.ones(3, 2, 2))
+    assert torch.equal(swapped["observation.images.wrist"], torch.zeros(3, 2, 2))
+    assert torch.equal(black["observation.images.image"], torch.zeros(3, 2, 2))
+    for shown in (swapped, black):
+        assert torch.equal(shown["observation.state"], torch.ones(8)) and shown["task"] == "pick"
+    assert torch.equal(item["observation.images.image"], torch.full((3, 2, 2), 0.5))  # the frame itself is kept
 
 
 def test_a_dataset_frame_becomes_an_observation_batch_without_its_action():

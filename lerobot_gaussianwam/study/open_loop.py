@@ -17,6 +17,11 @@ import torch
 from torch import Tensor
 
 OBSERVATION_PREFIX = "observation."
+IMAGE_PREFIX = "observation.images."
+# What the policy sees at each frame: the frame's own images, those of the same step of
+# another episode (what it would do with the right state and task but the wrong scene), or
+# black images. The error's growth from the first to the others is its reliance on vision.
+IMAGE_SOURCES = ("recorded", "other_episode", "blank")
 
 
 def chunk_error(
@@ -55,22 +60,51 @@ def observation_batch(item: dict) -> dict:
     return batch
 
 
+def donor_frame(bounds: list[tuple[int, int]], episode: int, step: int) -> int:
+    """The frame whose images stand in for step ``step`` of ``episode``: the same step of the
+    next episode (the last one's donor is the first), or that episode's last frame when it is
+    shorter. ``bounds`` are ``episode_bounds``."""
+    if len(bounds) < 2:
+        raise ValueError("showing a frame the images of another episode needs a dataset of at least two episodes")
+    first, stop = bounds[(episode + 1) % len(bounds)]
+    return first + min(step, stop - first - 1)
+
+
+def with_images(item: dict, donor: dict | None) -> dict:
+    """``item`` with each of its images (``observation.images.*``) replaced by the donor frame's,
+    or by a black image of its shape without a donor; its state, task and actions stay."""
+    replaced = {
+        key: torch.zeros_like(value) if donor is None else donor[key]
+        for key, value in item.items()
+        if key.startswith(IMAGE_PREFIX)
+    }
+    return {**item, **replaced}
+
+
 @torch.no_grad()
 def open_loop_errors(
-    policy, preprocessor, postprocessor, dataset, frame_stride: int = 8, seed: int = 0
+    policy, preprocessor, postprocessor, dataset, frame_stride: int = 8, seed: int = 0, images: str = "recorded"
 ) -> list[ChunkError]:
     """The chunk error at every ``frame_stride``-th frame of every episode of ``dataset``
-    (frames without their own image features are not read). The sampling noise is seeded
-    once per call, so two recordings of the same episodes meet the same noise."""
+    (frames without their own image features are not read), the policy seeing the images
+    ``images`` names (``IMAGE_SOURCES``). The sampling noise is seeded once per call, so two
+    recordings of the same episodes, or two image sources, meet the same noise."""
     if frame_stride < 1:
         raise ValueError(f"frame_stride must be >= 1, got {frame_stride}")
+    if images not in IMAGE_SOURCES:
+        raise ValueError(f"images={images!r} is not one of {list(IMAGE_SOURCES)}")
     actions = torch.stack(list(dataset.hf_dataset["action"]))  # [frames, A]
+    bounds = episode_bounds(dataset)
     torch.manual_seed(seed)
     policy.eval()
     errors = []
-    for episode, (first, stop) in enumerate(episode_bounds(dataset)):
+    for episode, (first, stop) in enumerate(bounds):
         for index in range(first, stop, frame_stride):
-            batch = preprocessor(observation_batch(dataset[index]))
+            item = dataset[index]
+            if images != "recorded":
+                donor = dataset[donor_frame(bounds, episode, index - first)] if images == "other_episode" else None
+                item = with_images(item, donor)
+            batch = preprocessor(observation_batch(item))
             chunk = postprocessor(policy.predict_action_chunk(batch))[0]  # [T, A]
             errors.append(ChunkError(episode, index - first, chunk_error(chunk.cpu(), actions[index:stop])))
     return errors

@@ -14,7 +14,7 @@ from ..files import atomic_write_bytes
 from ..figures import save_figure
 from ..benchmark.results import COLUMNS, markdown_table
 from .records import stage_times
-from .settings import ARM_NAMES, STAGES
+from .settings import ARM_NAMES, RELIANCE_PREFIX, STAGES
 
 BASELINE = "fastwam"
 
@@ -89,6 +89,62 @@ def probe_section(config, probe: dict) -> str:
     )
 
 
+# A policy relies on its images when another episode's raise its open-loop error by 10% or more.
+RELIES_AT = 1.10
+
+
+def _mean_error(result: dict, keys: list[str]) -> float:
+    return statistics.fmean(e for key in keys for e in result[key])
+
+
+def reliance(result: dict, images: str) -> float:
+    """One policy's open-loop error on the clean held-out episodes shown ``images``
+    (``other_episode`` or ``blank``), over its error with their own images."""
+    return _mean_error(result, [f"{RELIANCE_PREFIX}{images}"]) / _mean_error(result, ["clean_0"])
+
+
+def reliance_section(config, open_loop: dict) -> str:
+    """Each arm's reliance on vision, stated before any comparison between arms: a policy that
+    does not use its images cannot be more or less robust to what changes them."""
+    models = open_loop["models"]
+    header = ["Arm", "own images", "another episode's", "black", "reliance (another's)", "reliance (black)"]
+    rows = []
+    for arm in config.arms:
+        row = [ARM_NAMES[arm]]
+        for key in ("clean_0", f"{RELIANCE_PREFIX}other_episode", f"{RELIANCE_PREFIX}blank"):
+            row.append(spread(_by_arm(config, models, lambda m, key=key: _mean_error(m, [key]))[arm]))
+        for images in ("other_episode", "blank"):
+            row.append(spread(_by_arm(config, models, lambda m, images=images: reliance(m, images))[arm], 2))
+        rows.append(row)
+    blind = [
+        ARM_NAMES[arm]
+        for arm in config.arms
+        if (values := _by_arm(config, models, lambda m: reliance(m, "other_episode"))[arm])
+        and statistics.fmean(values) < RELIES_AT
+    ]
+    if len(blind) == len(config.arms):
+        verdict = (
+            f"No arm's error grows by {100 * (RELIES_AT - 1):.0f}% or more with another episode's images: these "
+            "policies hardly act on what they see, so the perturbation columns below cannot separate arms that "
+            "differ in how they see."
+        )
+    elif blind:
+        verdict = (
+            f"Below {RELIES_AT:.2f} (hardly acting on what they see): {', '.join(blind)}; their perturbation "
+            "columns below say little."
+        )
+    else:
+        verdict = f"Every arm relies on its images (reliance {RELIES_AT:.2f} or more with another episode's)."
+    return (
+        "## Reliance on vision\n\n"
+        "Open-loop action error (as below) on the clean held-out episodes with each frame's own images, with "
+        "those of the same step of another held-out episode (with the frame's own state and task), and with black "
+        "images; reliance is the error's ratio to that with the frame's own images. Mean ±half-range over seeds.\n\n"
+        + _table(header, rows)
+        + f"\n{verdict}\n"
+    )
+
+
 def open_loop_section(config, open_loop: dict, figure: Path | None) -> str:
     models = open_loop["models"]
     columns = [("Clean", ["clean_0"])] + [
@@ -96,18 +152,15 @@ def open_loop_section(config, open_loop: dict, figure: Path | None) -> str:
     ]
     perturbed = [f"{d}_{level}" for d in config.dimensions for level in config.levels]
 
-    def mean_error(result: dict, keys: list[str]) -> float:
-        return statistics.fmean(e for key in keys for e in result[key])
-
     header = ["Arm", *(name for name, _ in columns), "Perturbed (all)", "Perturbed / clean"]
     rows = []
     for arm in config.arms:
         row = [ARM_NAMES[arm]]
         for _, keys in columns:
-            row.append(spread(_by_arm(config, models, lambda m, keys=keys: mean_error(m, keys))[arm]))
-        row.append(spread(_by_arm(config, models, lambda m: mean_error(m, perturbed))[arm]))
+            row.append(spread(_by_arm(config, models, lambda m, keys=keys: _mean_error(m, keys))[arm]))
+        row.append(spread(_by_arm(config, models, lambda m: _mean_error(m, perturbed))[arm]))
         row.append(
-            spread(_by_arm(config, models, lambda m: mean_error(m, perturbed) / mean_error(m, ["clean_0"]))[arm], 2)
+            spread(_by_arm(config, models, lambda m: _mean_error(m, perturbed) / _mean_error(m, ["clean_0"]))[arm], 2)
         )
         rows.append(row)
     text = (
@@ -328,6 +381,8 @@ def write_report(config, paths) -> Path:
         "`lerobot_gaussianwam/study/settings.py`).\n\n"
         f"<details><summary>settings.json</summary>\n\n```json\n{settings}\n```\n</details>\n"
     ]
+    if stage["open_loop"]:
+        parts.append(reliance_section(config, stage["open_loop"]))
     if stage["train"]:
         parts.append(training_section(config, stage["train"]))
     if stage["probe"]:

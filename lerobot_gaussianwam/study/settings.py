@@ -16,6 +16,8 @@ PERTURBED = tuple(d for _, d in COLUMNS if d != "clean")
 
 
 REPO_ID = "local/cpu_study"
+# The open loop's results on the clean held-out episodes shown other images: images_other_episode, images_blank.
+RELIANCE_PREFIX = "images_"
 
 
 POLICY = ["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"]
@@ -94,6 +96,11 @@ class StudyConfig:
         refuse(
             [s for s in self.closed_loop_seeds if s not in self.seeds], "closed-loop seeds (not trained)", self.seeds
         )
+        if self.heldout_episodes < 2:
+            raise ConfigError(
+                f"--heldout_episodes={self.heldout_episodes}: the study needs at least 2, since it measures "
+                "each policy's reliance on vision by showing each held-out episode another one's images"
+            )
         if self.heldout_first_init_state < self.train_episodes:
             raise ConfigError(
                 f"held-out init states start at {self.heldout_first_init_state}, inside the "

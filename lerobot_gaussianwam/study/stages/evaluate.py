@@ -2,15 +2,26 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from ...commands import PolicyPath
 from ..loading import load_dataset, load_policy
-from ..open_loop import open_loop_errors
+from ..open_loop import IMAGE_SOURCES, open_loop_errors
 from ..records import read_json, write_json
-from ..settings import ARM_NAMES, StudyConfig, StudyPaths
+from ..settings import ARM_NAMES, RELIANCE_PREFIX, StudyConfig, StudyPaths
 
 
-def conditions(config: StudyConfig) -> list[tuple[str, int]]:
-    return [("clean", 0), *((d, level) for d in config.dimensions for level in config.levels)]
+def conditions(config: StudyConfig, paths: StudyPaths) -> dict[str, tuple[Path, str]]:
+    """What the open loop measures each policy on: {result key: (recording, images shown)}.
+    The clean held-out episodes with their own images (``clean_0``), with another held-out
+    episode's and with black ones (the policy's reliance on vision), then every perturbed
+    recording with its own."""
+    measured = {"clean_0": (paths.heldout, "recorded")}
+    measured |= {f"{RELIANCE_PREFIX}{images}": (paths.heldout, images) for images in IMAGE_SOURCES[1:]}
+    for dimension in config.dimensions:
+        for level in config.levels:
+            measured[f"{dimension}_{level}"] = (paths.perturbed(dimension, level), "recorded")
+    return measured
 
 
 def open_loop(config: StudyConfig, paths: StudyPaths) -> dict:
@@ -19,18 +30,23 @@ def open_loop(config: StudyConfig, paths: StudyPaths) -> dict:
         for seed in config.seeds:
             path = paths.result("open_loop", f"{arm}_seed{seed}")
             done = read_json(path) if path.is_file() else {}
-            todo = [(d, level) for d, level in conditions(config) if f"{d}_{level}" not in done]
+            todo = {key: measured for key, measured in conditions(config, paths).items() if key not in done}
             if todo:
                 print(f"open loop: {arm} seed {seed}, {len(todo)} recordings", flush=True)
                 policy, preprocessor, postprocessor = load_policy(paths.checkpoint(arm, seed))
-                for dimension, level in todo:
-                    root = paths.heldout if dimension == "clean" else paths.perturbed(dimension, level)
+                for key, (root, images) in todo.items():
                     if root not in datasets:
                         datasets[root] = load_dataset(root)
                     errors = open_loop_errors(
-                        policy, preprocessor, postprocessor, datasets[root], config.open_loop_stride, seed=seed
+                        policy,
+                        preprocessor,
+                        postprocessor,
+                        datasets[root],
+                        config.open_loop_stride,
+                        seed=seed,
+                        images=images,
                     )
-                    done[f"{dimension}_{level}"] = [e.error for e in errors]
+                    done[key] = [e.error for e in errors]
                     write_json(path, done)  # after every recording: an interrupted run keeps them
             results[f"{arm}_seed{seed}"] = done
     return {"models": results}
