@@ -1,6 +1,6 @@
 """The CPU study: FastWAM with and without Gaussian distillation, measured on LIBERO.
 
-    python eval/cpu_study.py                      # the whole study, about 90 minutes on 2 cores
+    python eval/cpu_study.py                      # the whole study, about 3 hours on 2 cores
     python eval/cpu_study.py --stages='[report]'  # the report again from finished stages
 
 Resumable: a rerun skips every finished stage (and inside a stage, every finished

@@ -148,3 +148,52 @@ def test_the_report_reads_the_settings_and_results_alone():
     tree = ast.parse((ROOT / "lerobot_gaussianwam" / "study" / "report.py").read_text())
     imported = {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.level > 0}
     assert imported == {"benchmark.results", "figures", "files", "records", "settings"}
+
+
+def test_the_dose_arms_are_reported_against_lambda_g(tmp_path):
+    from lerobot_gaussianwam.study.records import write_json
+    from lerobot_gaussianwam.study.report import write_report
+    from lerobot_gaussianwam.study.settings import StudyConfig
+
+    arms = ["fastwam", "gaussianwam", "lambda_10"]
+    config = StudyConfig(
+        output_dir=tmp_path / "out",
+        report=tmp_path / "doc" / "study.md",
+        arms=arms,
+        seeds=[0, 1],
+        dimensions=["noise"],
+        levels=[5],
+        stages=["report"],
+    )
+    paths = StudyPaths(tmp_path / "out")
+    (paths.root / "logs").mkdir(parents=True)
+    models, losses = {}, {}
+    for dose, arm in enumerate(arms):
+        for seed in config.seeds:
+            clean = 0.2 + 0.1 * dose + 0.01 * seed
+            models[f"{arm}_seed{seed}"] = {
+                "clean_0": [clean, clean],
+                "images_other_episode": [1.5 * clean, 1.5 * clean],
+                "images_blank": [2 * clean, 2 * clean],
+                "noise_5": [clean + 0.05, clean + 0.05],
+            }
+            video = [1.0, 0.5 + dose, 0.4 + dose, 0.3 + dose]  # the last three logs count
+            (paths.root / "logs" / f"train_{arm}_seed{seed}.log").write_text(
+                "".join(
+                    f"step:{i} loss:{v + 0.1:.3f} loss_video:{v:.3f} loss_action:0.100\n" for i, v in enumerate(video)
+                )
+            )
+            losses[f"{arm}_seed{seed}"] = [v + 0.1 for v in video]
+    paths.results.mkdir(parents=True)
+    write_json(paths.result("open_loop"), {"models": models})
+    write_json(paths.result("train"), {"losses": losses})
+    report = write_report(config, paths).read_text()
+    dose = report.split("## Dose of distillation")[1].split("\n## ")[0]
+    assert "| measure | lambda_g 0 | lambda_g 1 | lambda_g 10 |" in dose
+    assert "| open-loop error, clean | 0.205 ±0.005 | 0.305 ±0.005 | 0.405 ±0.005 |" in dose
+    assert "| open-loop error, noise | 0.255 ±0.005 | 0.355 ±0.005 | 0.455 ±0.005 |" in dose
+    assert "| reliance on vision | 1.500 ±0.000 | 1.500 ±0.000 | 1.500 ±0.000 |" in dose
+    assert "| training loss_video | 0.400 ±0.000 | 1.400 ±0.000 | 2.400 ±0.000 |" in dose
+    assert "| depth-probe R^2, layer 2 | -- | -- | -- |" in dose  # not probed
+    assert (tmp_path / "doc" / "study" / "dose.png").stat().st_size > 10_000
+    assert "Every arm relies on its images (reliance 1.10 or more with another episode's)." in report

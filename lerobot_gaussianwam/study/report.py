@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import shlex
 import statistics
 from pathlib import Path
@@ -14,7 +15,7 @@ from ..files import atomic_write_bytes
 from ..figures import save_figure
 from ..benchmark.results import COLUMNS, markdown_table
 from .records import stage_times
-from .settings import ARM_NAMES, RELIANCE_PREFIX, STAGES
+from .settings import ARM_NAMES, DOSES, RELIANCE_PREFIX, STAGES
 
 BASELINE = "fastwam"
 
@@ -273,16 +274,15 @@ def _half_range(values: list[float]) -> float:
     return (max(values) - min(values)) / 2 if len(values) > 1 else float("nan")
 
 
+def logged(log: Path, name: str) -> list[float]:
+    """Every value of ``name`` (``loss_video``, ``loss_sem``, ...) lerobot-train logged, in order."""
+    text = log.read_text() if log.is_file() else ""
+    return [float(value) for value in re.findall(rf"\b{name}:([0-9.eE+-]+)", text)]
+
+
 def _final_terms(log: Path) -> dict[str, float]:
     """The distillation terms lerobot-train logged last (loss_sem, loss_depth, loss_alpha)."""
-    import re
-
-    text = log.read_text() if log.is_file() else ""
-    return {
-        name: float(values[-1])
-        for name in ("loss_sem", "loss_depth", "loss_alpha")
-        if (values := re.findall(rf"\b{name}:([0-9.eE+-]+)", text))
-    }
+    return {name: values[-1] for name in ("loss_sem", "loss_depth", "loss_alpha") if (values := logged(log, name))}
 
 
 def reading_section(config, stage: dict, paths) -> str:
@@ -347,6 +347,95 @@ def reading_section(config, stage: dict, paths) -> str:
     return "## Reading\n\nComputed from the tables above:\n\n" + "\n".join(lines) + "\n"
 
 
+def dose_measures(config, stage: dict, paths) -> dict[str, object]:
+    """{what: value(arm, seed) or None where not measured}, for the dose arms."""
+    last = str(config.probe_layers[-1])
+    probe = (stage["probe"] or {}).get("models", {})
+    loop = (stage["open_loop"] or {}).get("models", {})
+
+    def from_results(results: dict, value):
+        return lambda arm, seed: value(results[f"{arm}_seed{seed}"]) if f"{arm}_seed{seed}" in results else None
+
+    def final_logged(name: str):
+        def value(arm, seed):
+            values = logged(paths.root / "logs" / f"train_{arm}_seed{seed}.log", name)
+            return statistics.fmean(values[-3:]) if values else None
+
+        return value
+
+    measures = {
+        f"depth-probe R^2, layer {last}": from_results(probe, lambda m: m["layers"][last]["r2"]),
+        f"k-NN class accuracy, layer {last}": from_results(probe, lambda m: m["layers"][last]["knn_class_accuracy"]),
+        "open-loop error, clean": from_results(loop, lambda m: _mean_error(m, ["clean_0"])),
+    }
+    for _, dimension in COLUMNS:
+        if dimension in config.dimensions:
+            keys = [f"{dimension}_{level}" for level in config.levels]
+            measures[f"open-loop error, {dimension}"] = from_results(loop, lambda m, keys=keys: _mean_error(m, keys))
+    measures["reliance on vision"] = from_results(loop, lambda m: reliance(m, "other_episode"))
+    measures["training loss_video"] = final_logged("loss_video")
+    measures["training loss_action"] = final_logged("loss_action")
+    return measures
+
+
+def dose_arms(config) -> list[str]:
+    return sorted((arm for arm in config.arms if arm in DOSES), key=DOSES.get)
+
+
+def dose_section(config, stage: dict, paths, figure: Path, link: Path) -> str:
+    """Each measure against lambda_g over the arms that differ only in it, per seed and its mean."""
+    arms = dose_arms(config)
+    measures = dose_measures(config, stage, paths)
+    rows = []
+    for name, value in measures.items():
+        row = [name]
+        for arm in arms:
+            values = [v for s in config.seeds if (v := value(arm, s)) is not None]
+            row.append(spread(values))
+        rows.append(row)
+    header = ["measure", *(f"lambda_g {DOSES[arm]:g}" for arm in arms)]
+    dose_figure(config, arms, measures, figure)
+    return (
+        "## Dose of distillation\n\n"
+        f"The arms that differ only in lambda_g (the three terms together, at the paper's weights), seeds "
+        f"{config.seeds}; the training losses are the mean of the last three logs. Mean ±half-range over seeds.\n\n"
+        + _table(header, rows)
+        + f"\n![measures against lambda_g]({link})\n"
+    )
+
+
+def dose_figure(config, arms: list[str], measures: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    columns = 4
+    count = len(measures)
+    fig, axes = plt.subplots(-(-count // columns), columns, figsize=(3.0 * columns, 2.4 * -(-count // columns)))
+    axes = list(getattr(axes, "flat", [axes]))
+    doses = [DOSES[arm] for arm in arms]
+    for ax, (name, value) in zip(axes, measures.items()):
+        means = []
+        for arm, dose in zip(arms, doses, strict=True):
+            values = [v for s in config.seeds if (v := value(arm, s)) is not None]
+            ax.scatter([dose] * len(values), values, s=10, color="tab:blue", alpha=0.6)
+            means.append(statistics.fmean(values) if values else float("nan"))
+        ax.set_title(name, fontsize=8)
+        if all(mean != mean for mean in means):  # NaN everywhere: a stage that did not run
+            ax.text(0.5, 0.5, "not measured", ha="center", va="center", transform=ax.transAxes, fontsize=8)
+            ax.axis("off")
+            continue
+        ax.plot(doses, means, color="tab:blue")
+        ax.set_xscale("symlog", linthresh=1.0)
+        ax.set_xticks(doses, [f"{dose:g}" for dose in doses], fontsize=7)
+        ax.set_xlabel("lambda_g", fontsize=7)
+    for ax in axes[count:]:
+        ax.axis("off")
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
 def term_weights(policy_config: Path) -> dict[str, float]:
     """The weight of each logged distillation term in the training loss, lambda_g * lambda_x,
     from a trained policy's own ``config.json`` (0 for a switched-off term)."""
@@ -396,6 +485,8 @@ def write_report(config, paths) -> Path:
     if stage["open_loop"]:
         figure = open_loop_figure(config, stage["open_loop"], figures / "open_loop.png")
         parts.append(open_loop_section(config, stage["open_loop"], relative / figure.name))
+    if len(dose_arms(config)) >= 3 and (stage["train"] or stage["probe"] or stage["open_loop"]):
+        parts.append(dose_section(config, stage, paths, figures / "dose.png", relative / "dose.png"))
     if stage["closed_loop"]:
         parts.append(closed_loop_section(config, stage["closed_loop"]))
     parts.append(reading_section(config, stage, paths))

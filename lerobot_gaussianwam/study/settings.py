@@ -21,6 +21,9 @@ RELIANCE_PREFIX = "images_"
 
 
 POLICY = ["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"]
+# The arms that differ only in lambda_g (all three terms together, at the paper's term weights):
+# the dose of distillation. 0 is plain FastWAM, 1 the paper's GaussianWAM.
+DOSES = {"fastwam": 0.0, "gaussianwam": 1.0, "lambda_10": 10.0, "lambda_100": 100.0}
 # The flags that make each arm, on top of POLICY; every other setting is shared.
 ARMS = {
     "fastwam": ["--policy.lambda_g=0"],
@@ -29,6 +32,8 @@ ARMS = {
     "no_semantic": ["--policy.use_semantic_loss=false"],
     "no_depth": ["--policy.use_depth_loss=false"],
     "no_alpha": ["--policy.use_alpha_loss=false"],
+    "lambda_10": ["--policy.lambda_g=10"],
+    "lambda_100": ["--policy.lambda_g=100"],
 }
 ARM_NAMES = {
     "fastwam": "FastWAM",
@@ -37,6 +42,8 @@ ARM_NAMES = {
     "no_semantic": "GaussianWAM w/o semantic",
     "no_depth": "GaussianWAM w/o depth",
     "no_alpha": "GaussianWAM w/o alpha",
+    "lambda_10": "GaussianWAM, lambda_g 10",
+    "lambda_100": "GaussianWAM, lambda_g 100",
 }
 
 
