@@ -63,6 +63,20 @@ def test_defaults_are_the_papers_and_the_type_is_registered():
     assert config.video_dit_config == FastWAMConfig(base_model_id=None).video_dit_config
 
 
+def test_the_small_preset_is_six_layers_on_the_tiny_components_and_trains_its_heads():
+    config = GaussianWamFastWamConfig(preset="small", device="cpu")
+    assert config.num_distill_layers == 6 and config.distill_layer_index == 5
+    assert (config.video_dit_config["hidden_dim"], config.action_dit_config["hidden_dim"]) == (256, 128)
+    torch.manual_seed(0)
+    policy = GaussianWamFastWamPolicy(config)  # offline: the seeded small Wan components
+    assert sum(p.numel() for p in policy.model.mot.parameters()) == 9_513_287  # the tiny preset's: 86,279
+    loss, metrics = policy.forward(training_batch())
+    loss.backward()
+    assert torch.isfinite(loss) and metrics["loss_gaussian"] > 0
+    assert policy.distill_heads.semantic[0].weight.grad.abs().sum() > 0
+    assert "Small preset: build it inside" in config.plain_loading_note()
+
+
 @pytest.mark.parametrize(
     "kwargs, message",
     [

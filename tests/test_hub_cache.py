@@ -180,10 +180,10 @@ def test_the_full_preset_loads_the_wan_components_and_fastwam_base_by_their_hub_
 import json, torch
 from safetensors.torch import load_file
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import (
-    GaussianWamFastWamConfig, tiny_fastwam_fields)
+    GaussianWamFastWamConfig, offline_preset_fields)
 from lerobot_gaussianwam.policies.gaussianwam_fastwam.modeling_gaussianwam_fastwam import GaussianWamFastWamPolicy
 from test_gaussianwam_fastwam import training_batch
-sizes = {{k: v for k, v in tiny_fastwam_fields(7).items() if k != "base_model_id"}}
+sizes = {{k: v for k, v in offline_preset_fields(7).items() if k != "base_model_id"}}
 config = GaussianWamFastWamConfig(preset="full", device="cpu", base_weights="lerobot/fastwam_base", **sizes)
 policy = GaussianWamFastWamPolicy(config)
 root = "{root}"

@@ -13,7 +13,7 @@ from lerobot.policies.factory import get_policy_class
 import lerobot_gaussianwam  # noqa: F401  (registers the plugin's policy types)
 from lerobot_gaussianwam.commands import parse_command
 from lerobot_gaussianwam.benchmark.runner import BenchmarkConfig
-from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import tiny_fastwam_fields
+from lerobot_gaussianwam.policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import offline_preset_fields
 from lerobot_gaussianwam.policies.tiny_wan import tiny_wan_components
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -67,7 +67,7 @@ def test_the_fastwam_recipes_hold_the_papers_settings(name):
 @pytest.mark.parametrize("name", FASTWAM)
 def test_the_fastwam_recipes_build_their_policy_at_the_tiny_size(name):
     policy_config = parse_train(name, "--policy.device=cpu").policy
-    small = {**tiny_fastwam_fields(policy_config.action_dim), "pretrained_path": None, **LIBERO_FEATURES}
+    small = {**offline_preset_fields(policy_config.action_dim), "pretrained_path": None, **LIBERO_FEATURES}
     if policy_config.type == "gaussianwam_fastwam":
         small |= {"distill_layer": None, "base_weights": None}  # the tiny expert has 2 layers, not 30
     with tiny_wan_components():

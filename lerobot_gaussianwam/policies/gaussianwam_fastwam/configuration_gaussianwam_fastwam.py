@@ -20,7 +20,27 @@ from ...lerobot_internals import take_fastwam_auto_base
 from ...gaussian_field.layout import TokenLayout, tiled_layout
 from ..tiny_wan import TINY_ACTION_DIT, TINY_TOKENIZER_LEN, TINY_VIDEO_DIT
 
-PRESETS = ("full", "tiny")
+PRESETS = ("full", "small", "tiny")
+# Presets built offline from the seeded small Wan components (``tiny_wan_components``).
+OFFLINE_PRESETS = ("small", "tiny")
+# The small preset's experts, on the tiny preset's components: 6 layers, 4 heads of 64 (the two
+# experts attend jointly, so they share the heads), the video expert 256 wide, the action expert 128.
+SMALL_VIDEO_DIT = {
+    "hidden_dim": 256,
+    "ffn_dim": 1024,
+    "freq_dim": 64,
+    "num_heads": 4,
+    "attn_head_dim": 64,
+    "num_layers": 6,
+}
+SMALL_ACTION_DIT = {
+    "hidden_dim": 128,
+    "ffn_dim": 512,
+    "freq_dim": 64,
+    "num_heads": 4,
+    "attn_head_dim": 64,
+    "num_layers": 6,
+}
 # One video token per 32 x 32 pixels: the Wan2.2 VAE's 16x downsampling, then the DiT's 2 x 2 patches.
 FASTWAM_TOKEN_STRIDE = 32
 
@@ -34,11 +54,13 @@ def fastwam_layout(
     return tiled_layout("fastwam", sorted(cameras), image_size, FASTWAM_TOKEN_STRIDE)
 
 
-def tiny_fastwam_fields(action_dim: int) -> dict[str, Any]:
-    """The FastWAMConfig fields the tiny preset sets (any FastWAM config with them is the tiny size)."""
+def offline_preset_fields(action_dim: int, preset: str = "tiny") -> dict[str, Any]:
+    """The FastWAMConfig fields an offline preset sets (``tiny``, or ``small``: the same
+    components with larger experts); any FastWAM config with them is that size."""
+    video, action = (SMALL_VIDEO_DIT, SMALL_ACTION_DIT) if preset == "small" else ({}, {})
     return {
-        "video_dit_config": {**default_video_dit_config(action_dim), **TINY_VIDEO_DIT},
-        "action_dit_config": {**default_action_dit_config(action_dim), **TINY_ACTION_DIT},
+        "video_dit_config": {**default_video_dit_config(action_dim), **TINY_VIDEO_DIT, **video},
+        "action_dit_config": {**default_action_dit_config(action_dim), **TINY_ACTION_DIT, **action},
         "base_model_id": None,  # no fastwam_base weights for this size
         "torch_dtype": "float32",
         "tokenizer_max_len": TINY_TOKENIZER_LEN,
@@ -55,9 +77,10 @@ class GaussianWamFastWamConfig(FastWAMConfig, DistillationConfig):
     ``head_hidden_dim``, ``target_feature_dim``, ``gaussian_cache``), and:
 
     Args:
-        preset: ``full`` (paper size, Wan2.2 components from the Hub) or ``tiny``
+        preset: ``full`` (paper size, Wan2.2 components from the Hub), ``tiny``
             (a real FastWAM at small size built offline from seeded components,
-            for tests, demos and CPU experiments; it fixes the expert sizes).
+            for tests, demos and CPU experiments; it fixes the expert sizes) or
+            ``small`` (the same components, experts of 6 layers: a study on one GPU).
         base_weights: (of ``DistillationConfig``) by default, with distillation on,
             FastWAM's own ``base_model_id`` when the architecture matches it (plain
             FastWAM starts from it too, by making it the pretrained checkpoint, which
@@ -73,15 +96,15 @@ class GaussianWamFastWamConfig(FastWAMConfig, DistillationConfig):
         with reported_config_errors():
             if self.preset not in PRESETS:
                 raise ValueError(f"unknown preset {self.preset!r}; expected one of {list(PRESETS)}")
-            if self.preset == "tiny":
-                self._apply_tiny_preset()
+            if self.preset in OFFLINE_PRESETS:
+                self._apply_offline_preset()
             super().__post_init__()
             if self.distillation_enabled:
                 self.base_weights = take_fastwam_auto_base(self) or self.base_weights
             self.check_distillation_settings()
 
-    def _apply_tiny_preset(self) -> None:
-        for name, value in tiny_fastwam_fields(self.action_dim).items():
+    def _apply_offline_preset(self) -> None:
+        for name, value in offline_preset_fields(self.action_dim, self.preset).items():
             setattr(self, name, value)
 
     def set_dataset_feature_metadata(self, dataset_features: dict[str, Any]) -> None:
@@ -107,10 +130,10 @@ class GaussianWamFastWamConfig(FastWAMConfig, DistillationConfig):
         return FastWAMConfig(**values)
 
     def plain_loading_note(self) -> str:
-        if self.preset != "tiny":
+        if self.preset not in OFFLINE_PRESETS:
             return ""
         return (
-            "Tiny preset: build it inside `lerobot_gaussianwam.policies.tiny_wan.tiny_wan_components()`, "
+            f"{self.preset.capitalize()} preset: build it inside `lerobot_gaussianwam.policies.tiny_wan.tiny_wan_components()`, "
             "which supplies the seeded small Wan components FastWAM would otherwise download:\n\n"
             "```python\nwith tiny_wan_components():\n    policy = FastWAMPolicy.from_pretrained(path)\n```"
         )

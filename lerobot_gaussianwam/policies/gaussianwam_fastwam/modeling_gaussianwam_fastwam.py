@@ -14,7 +14,7 @@ from lerobot.policies.fastwam.modeling_fastwam import FastWAMPolicy
 from ...distillation.policy import GaussianDistillationPolicy
 from ...lerobot_internals import fastwam_training_video
 from ..tiny_wan import tiny_wan_components
-from .configuration_gaussianwam_fastwam import GaussianWamFastWamConfig
+from .configuration_gaussianwam_fastwam import OFFLINE_PRESETS, GaussianWamFastWamConfig
 
 
 class GaussianWamFastWamPolicy(GaussianDistillationPolicy, FastWAMPolicy):
@@ -50,6 +50,6 @@ class GaussianWamFastWamPolicy(GaussianDistillationPolicy, FastWAMPolicy):
     def _build_core_model(self, config: GaussianWamFastWamConfig):
         # FastWAMPolicy's private builder of its Wan model (listed in lerobot_internals): the
         # one place its components are made, which no public hook reaches.
-        builder = tiny_wan_components() if config.preset == "tiny" else contextlib.nullcontext()
+        builder = tiny_wan_components() if config.preset in OFFLINE_PRESETS else contextlib.nullcontext()
         with builder:
             return super()._build_core_model(config)
