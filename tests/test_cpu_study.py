@@ -129,12 +129,29 @@ def test_a_rerun_with_other_settings_is_refused_before_anything_runs(study, caps
     assert f"{root / 'out'} holds a study with other settings" in capsys.readouterr().err
 
 
+def test_another_study_reads_the_recordings_only_with_their_data_settings(study, tmp_path, capsys):
+    from lerobot_gaussianwam.study.runner import main
+
+    root, command, _ = study
+    flags = [flag for flag in command[2:] if not flag.startswith(("--output_dir", "--report", "--image_size"))]
+    data = root / "out" / "data"
+    with pytest.raises(SystemExit) as exit_info:
+        main([f"--output_dir={tmp_path / 'other'}", f"--data_dir={data}", *flags, "--image_size=32"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.startswith(
+        f"cpu_study: the recordings in {data} were made with other data settings (image_size; see "
+        f"{data / 'settings.json'}): pass those, or another --data_dir"
+    )
+    assert not (tmp_path / "other").exists()  # refused before anything is written
+
+
 def test_unknown_arms_and_sizes_are_refused_with_the_choices(capsys):
     from lerobot_gaussianwam.study.runner import main
 
     for argv, message in (
         (["--arms=[fastwam,bigger]"], "unknown arms ['bigger']; choose from ['fastwam', 'gaussianwam', 'direct_2d'"),
         (["--steps=0"], "--steps must be an integer >= 1, got 0"),
+        (["--preset=huge"], "unknown preset ['huge']; choose from ['full', 'small', 'tiny']"),
         (["--heldout_episodes=1"], "--heldout_episodes=1: the study needs at least 2, since it measures each policy's"),
     ):
         with pytest.raises(SystemExit) as exit_info:

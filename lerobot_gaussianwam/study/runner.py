@@ -40,15 +40,24 @@ from .stages.train import train
 
 
 def run_study(config: StudyConfig) -> Path:
-    paths = StudyPaths(Path(config.output_dir).resolve())
-    paths.results.mkdir(parents=True, exist_ok=True)
+    data = Path(config.data_dir).resolve() if config.data_dir else None
+    paths = StudyPaths(Path(config.output_dir).resolve(), data)
     settings_path = paths.root / "settings.json"
     if settings_path.is_file() and read_json(settings_path) != config.settings():
         raise ConfigError(
             f"{paths.root} holds a study with other settings ({settings_path}); "
             "use another --output_dir or the same settings"
         )
+    data_settings = paths.data / "settings.json"
+    if data_settings.is_file() and (recorded := read_json(data_settings)) != config.data_settings():
+        differ = sorted(name for name, value in config.data_settings().items() if recorded.get(name) != value)
+        raise ConfigError(
+            f"the recordings in {paths.data} were made with other data settings ({', '.join(differ)}; see "
+            f"{data_settings}): pass those, or another --data_dir"
+        )
+    paths.results.mkdir(parents=True, exist_ok=True)
     write_json(settings_path, config.settings())
+    write_json(data_settings, config.data_settings())
     stages = {
         "record": record,
         "precompute": precompute,

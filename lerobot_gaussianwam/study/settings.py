@@ -6,7 +6,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from ..benchmark.results import COLUMNS
-from ..config_errors import ConfigError, check_number, reported_config_errors
+from ..config_errors import ConfigError, check_device, check_number, reported_config_errors
+from ..policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import PRESETS
 from ..envs.perturbations import MAX_LEVEL
 
 STAGES = ("record", "precompute", "train", "probe", "open_loop", "closed_loop", "report")
@@ -20,7 +21,7 @@ REPO_ID = "local/cpu_study"
 RELIANCE_PREFIX = "images_"
 
 
-POLICY = ["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"]
+POLICY_TYPE = "--policy.type=gaussianwam_fastwam"
 # The arms that differ only in lambda_g (all three terms together, at the paper's term weights):
 # the dose of distillation. 0 is plain FastWAM, 1 the paper's GaussianWAM.
 DOSES = {"fastwam": 0.0, "gaussianwam": 1.0, "lambda_10": 10.0, "lambda_100": 100.0}
@@ -54,6 +55,9 @@ class StudyConfig:
     output_dir: Path = Path("outputs/cpu_study")
     report: Path = Path("docs/cpu_study.md")  # its figures go to a folder of the same name
     stages: list[str] = field(default_factory=lambda: list(STAGES))
+    # The recordings and their caches: <output_dir>/data by default, or those of an earlier
+    # study with the same data settings (DATA_SETTINGS, checked against its settings.json).
+    data_dir: Path | None = None
     # data: libero_object with the scripted controller
     suite: str = "libero_object"
     task_ids: list[int] = field(default_factory=lambda: [0, 1, 2, 3])
@@ -65,7 +69,9 @@ class StudyConfig:
     dimensions: list[str] = field(default_factory=lambda: list(PERTURBED))
     levels: list[int] = field(default_factory=lambda: [1, 3, 5])
     fit_steps: int = 50  # of the Gaussian field in the preprocessing pass
-    # training: the tiny FastWAM preset, the paper's lambdas and FastWAM's optimiser
+    # training: a FastWAM preset (tiny, small or full), the paper's lambdas and FastWAM's optimiser
+    preset: str = "tiny"
+    device: str = "cpu"  # where the policies train and are measured
     arms: list[str] = field(default_factory=lambda: ["fastwam", "gaussianwam", "direct_2d"])
     seeds: list[int] = field(default_factory=lambda: [0, 1])
     steps: int = 250
@@ -91,6 +97,7 @@ class StudyConfig:
                 raise ConfigError(f"unknown {what} {unknown}; choose from {list(choices)}")
 
         refuse([s for s in self.stages if s not in STAGES], "stages", STAGES)
+        refuse([self.preset] if self.preset not in PRESETS else [], "preset", PRESETS)
         refuse([a for a in self.arms if a not in ARMS], "arms", ARMS)
         refuse([d for d in self.dimensions if d not in PERTURBED], "dimensions", PERTURBED)
         refuse(
@@ -130,21 +137,43 @@ class StudyConfig:
                 check_number(f"--{name}", getattr(self, name), low=1, integer=True)
             check_number("--fit_steps", self.fit_steps, low=0, integer=True)
             check_number("--probe_ridge", self.probe_ridge, low=0)
+            check_device("--device", self.device)
 
     def settings(self) -> dict:
         """What the results depend on (not where they go or which stages run now)."""
         values = asdict(self)
-        for name in ("output_dir", "report", "stages"):
+        for name in ("output_dir", "report", "stages", "data_dir"):
             values.pop(name)
         return values
+
+    def data_settings(self) -> dict:
+        """What the recordings and their caches depend on."""
+        return {name: getattr(self, name) for name in DATA_SETTINGS}
+
+    def policy_flags(self) -> list[str]:
+        return [POLICY_TYPE, f"--policy.preset={self.preset}"]
+
+
+DATA_SETTINGS = (
+    "suite",
+    "task_ids",
+    "train_episodes",
+    "heldout_episodes",
+    "heldout_first_init_state",
+    "episode_length",
+    "image_size",
+    "dimensions",
+    "levels",
+    "fit_steps",
+)
 
 
 class StudyPaths:
     """Where everything of a study goes."""
 
-    def __init__(self, root: Path) -> None:
+    def __init__(self, root: Path, data: Path | None = None) -> None:
         self.root = root
-        self.data = root / "data"
+        self.data = data or root / "data"
         self.train_data = self.data / "train"
         self.heldout = self.data / "heldout"
         self.runs = root / "train"

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ...commands import installed_command, run_offline
-from ..settings import POLICY, REPO_ID, StudyConfig, StudyPaths
+from ..settings import REPO_ID, StudyConfig, StudyPaths
 
 
 def record(config: StudyConfig, paths: StudyPaths) -> dict:
@@ -51,7 +51,7 @@ def precompute(config: StudyConfig, paths: StudyPaths) -> dict:
                 installed_command("lerobot-gaussianwam-precompute"),
                 f"--dataset.repo_id={REPO_ID}",
                 f"--dataset.root={root}",
-                *POLICY,
+                *config.policy_flags(),
                 "--direct_2d=true",
                 f"--fit.optim.steps={config.fit_steps}",
                 "--batch_size=16",

@@ -68,7 +68,7 @@ def token_features(
     for first in range(0, len(indices), batch_size):
         batch = preprocessor(default_collate([dataset[i] for i in indices[first : first + batch_size]]))
         for layer, tokens in capture_observation_tokens(policy, batch, layers).items():
-            parts[layer].append(tokens)
+            parts[layer].append(tokens.float().cpu())  # the probes fit on the CPU, whatever the policy's device
     return {layer: torch.cat(chunks) for layer, chunks in parts.items()}
 
 

@@ -6,7 +6,7 @@ import re
 import shutil
 
 from ...commands import installed_command, run_offline
-from ..settings import ARMS, POLICY, REPO_ID, StudyConfig, StudyPaths
+from ..settings import ARMS, REPO_ID, StudyConfig, StudyPaths
 
 
 def train(config: StudyConfig, paths: StudyPaths) -> dict:
@@ -20,13 +20,13 @@ def train(config: StudyConfig, paths: StudyPaths) -> dict:
                 run_offline(
                     [
                         installed_command("lerobot-train"),
-                        *POLICY,
+                        *config.policy_flags(),
                         *ARMS[arm],
                         f"--dataset.repo_id={REPO_ID}",
                         f"--dataset.root={paths.train_data}",
                         f"--steps={config.steps}",
                         f"--batch_size={config.batch_size}",
-                        "--policy.device=cpu",
+                        f"--policy.device={config.device}",
                         "--policy.push_to_hub=false",
                         f"--output_dir={paths.run(arm, seed)}",
                         f"--log_freq={max(1, config.steps // 20)}",
