@@ -214,3 +214,33 @@ def test_the_dose_arms_are_reported_against_lambda_g(tmp_path):
     assert "| depth-probe R^2, layer 2 | -- | -- | -- |" in dose  # not probed
     assert (tmp_path / "doc" / "study" / "dose.png").stat().st_size > 10_000
     assert "Every arm relies on its images (reliance 1.10 or more with another episode's)." in report
+
+
+def test_the_sweep_summary_holds_each_settings_reliance_and_names_those_not_run(tmp_path):
+    from lerobot_gaussianwam.study.records import write_json
+    from lerobot_gaussianwam.study.sweep import SETTINGS, SweepConfig, write_summary
+
+    sweep = SweepConfig(output_dir=tmp_path / "sweep", report=tmp_path / "sweep.md")
+    run = tmp_path / "sweep" / "default_250"
+    own, other, black = [0.4, 0.6], [0.6, 0.9], [1.0, 1.0]
+    write_json(
+        run / "results" / "open_loop.json",
+        {"models": {"fastwam_seed0": {"clean_0": own, "images_other_episode": other, "images_blank": black}}},
+    )
+    (run / "logs").mkdir()
+    (run / "logs" / "train_fastwam_seed0.log").write_text(
+        "".join(f"step:{i} loss_action:{v}\n" for i, v in enumerate([0.9, 0.3, 0.2, 0.1]))
+    )
+    text = write_summary(sweep).read_text()
+    assert "| default_250 | the study's defaults | 0.500 | 0.750 | 1.000 | 1.50 | 2.00 | 0.200 |" in text
+    assert "| default_1000 | steps=1000 | not run | not run |" in text
+    assert text.count(" | not run | not run | not run | not run | not run | not run |") == len(SETTINGS) - 1
+
+
+def test_an_unknown_sweep_setting_is_refused_with_the_choices(capsys):
+    from lerobot_gaussianwam.study.sweep import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--settings=[default_250,huge]"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.startswith("reliance_sweep: unknown settings ['huge']; choose from ['default_250',")

@@ -46,7 +46,7 @@ def _read(path: Path):
     return json.loads(path.read_text()) if path.is_file() else None
 
 
-def _table(header: list[str], rows: list[list[str]]) -> str:
+def table(header: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(row) + " |" for row in rows]
     return "\n".join(lines) + "\n"
@@ -86,7 +86,7 @@ def probe_section(config, probe: dict) -> str:
         f"({first['train']} / {first['heldout']} valid tokens), and the accuracy of a 10-nearest-neighbour "
         f"(cosine) vote for the token's object class, neighbours from the training tokens. Classes: {classes}. "
         f"Layer {config.probe_layers[-1]} is the distilled (last) layer. Mean ±half-range over seeds "
-        f"{config.seeds}.\n\n" + _table(header, rows)
+        f"{config.seeds}.\n\n" + table(header, rows)
     )
 
 
@@ -141,7 +141,7 @@ def reliance_section(config, open_loop: dict) -> str:
         "Open-loop action error (as below) on the clean held-out episodes with each frame's own images, with "
         "those of the same step of another held-out episode (with the frame's own state and task), and with black "
         "images; reliance is the error's ratio to that with the frame's own images. Mean ±half-range over seeds.\n\n"
-        + _table(header, rows)
+        + table(header, rows)
         + f"\n{verdict}\n"
     )
 
@@ -170,7 +170,7 @@ def open_loop_section(config, open_loop: dict, figure: Path | None) -> str:
         "action dimensions, actions in [-1, 1]) against the scripted controller's recorded actions, at every "
         f"{config.open_loop_stride}th frame of the {config.heldout_episodes} held-out {config.episode_length}-step "
         "episodes; the perturbed columns average levels {config.levels}, each recorded from the same init states "
-        "and controller seeds. Lower is better. Mean ±half-range over seeds.\n\n" + _table(header, rows)
+        "and controller seeds. Lower is better. Mean ±half-range over seeds.\n\n" + table(header, rows)
     )
     if figure is not None:
         text += f"\n![open-loop error by level]({figure})\n"
@@ -240,7 +240,7 @@ def training_section(config, train: dict) -> str:
     ]
     return (
         "## Training\n\nlerobot-train's logged loss (FastWAM's loss plus lambda_g * L_G where distilled), "
-        "mean of the last three logs.\n\n" + _table(["Arm", "final training loss"], rows)
+        "mean of the last three logs.\n\n" + table(["Arm", "final training loss"], rows)
     )
 
 
@@ -399,7 +399,7 @@ def dose_section(config, stage: dict, paths, figure: Path, link: Path) -> str:
         "## Dose of distillation\n\n"
         f"The arms that differ only in lambda_g (the three terms together, at the paper's weights), seeds "
         f"{config.seeds}; the training losses are the mean of the last three logs. Mean ±half-range over seeds.\n\n"
-        + _table(header, rows)
+        + table(header, rows)
         + f"\n![measures against lambda_g]({link})\n"
     )
 
@@ -496,7 +496,7 @@ def write_report(config, paths) -> Path:
     parts.append(
         "## Wall time\n\nOn the 2-core CPU that ran it, minutes per stage, summed over every run of the "
         "stage that did work (an interrupted or widened stage runs again on what is missing).\n\n"
-        + _table(["stage", "minutes"], [*timing, ["total", f"{total / 60:.1f}"]])
+        + table(["stage", "minutes"], [*timing, ["total", f"{total / 60:.1f}"]])
     )
     atomic_write_bytes(report, "\n".join(parts).encode())
     return report
