@@ -111,6 +111,17 @@ def test_a_rerun_skips_every_finished_stage(study):
     assert logged == ["record", "precompute", "train", "probe", "open_loop", "closed_loop"]  # the rerun logged nothing
 
 
+def test_the_study_trains_its_preset_at_its_learning_rate():
+    from lerobot_gaussianwam.study.settings import StudyConfig
+
+    assert StudyConfig().policy_flags() == ["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"]
+    assert StudyConfig(preset="small", optimizer_lr=1e-3).policy_flags() == [
+        "--policy.type=gaussianwam_fastwam",
+        "--policy.preset=small",
+        "--policy.optimizer_lr=0.001",
+    ]
+
+
 def test_the_wall_time_sums_every_run_of_a_stage(tmp_path):
     paths = StudyPaths(tmp_path)
     log_stage_time(paths, "train", 60.0)
@@ -152,6 +163,7 @@ def test_unknown_arms_and_sizes_are_refused_with_the_choices(capsys):
         (["--arms=[fastwam,bigger]"], "unknown arms ['bigger']; choose from ['fastwam', 'gaussianwam', 'direct_2d'"),
         (["--steps=0"], "--steps must be an integer >= 1, got 0"),
         (["--preset=huge"], "unknown preset ['huge']; choose from ['full', 'small', 'tiny']"),
+        (["--optimizer_lr=0"], "--optimizer_lr must be a finite number > 0, got 0.0"),
         (["--heldout_episodes=1"], "--heldout_episodes=1: the study needs at least 2, since it measures each policy's"),
     ):
         with pytest.raises(SystemExit) as exit_info:

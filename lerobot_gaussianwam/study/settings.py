@@ -72,6 +72,7 @@ class StudyConfig:
     # training: a FastWAM preset (tiny, small or full), the paper's lambdas and FastWAM's optimiser
     preset: str = "tiny"
     device: str = "cpu"  # where the policies train and are measured
+    optimizer_lr: float | None = None  # AdamW's learning rate; None: the preset's (FastWAM's 1e-4, constant)
     arms: list[str] = field(default_factory=lambda: ["fastwam", "gaussianwam", "direct_2d"])
     seeds: list[int] = field(default_factory=lambda: [0, 1])
     steps: int = 250
@@ -138,6 +139,8 @@ class StudyConfig:
             check_number("--fit_steps", self.fit_steps, low=0, integer=True)
             check_number("--probe_ridge", self.probe_ridge, low=0)
             check_device("--device", self.device)
+            if self.optimizer_lr is not None:
+                check_number("--optimizer_lr", self.optimizer_lr, low=0, low_open=True)
 
     def settings(self) -> dict:
         """What the results depend on (not where they go or which stages run now)."""
@@ -151,7 +154,8 @@ class StudyConfig:
         return {name: getattr(self, name) for name in DATA_SETTINGS}
 
     def policy_flags(self) -> list[str]:
-        return [POLICY_TYPE, f"--policy.preset={self.preset}"]
+        flags = [POLICY_TYPE, f"--policy.preset={self.preset}"]
+        return flags + ([f"--policy.optimizer_lr={self.optimizer_lr}"] if self.optimizer_lr is not None else [])
 
 
 DATA_SETTINGS = (

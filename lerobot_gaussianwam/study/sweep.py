@@ -32,10 +32,12 @@ class Setting:
 
 
 # In the order they were tried; each asks whether the base uses its images once it has
-# trained longer, sees smaller images, or is larger.
+# trained longer (or faster: FastWAM's constant 1e-4 is a rate for 6 B parameters), sees
+# smaller images, or is larger.
 SETTINGS = {
     "default_250": Setting({}),
     "default_1000": Setting({"steps": 1000}, data_from="default_250"),
+    "lr_1e-3_1000": Setting({"optimizer_lr": 1e-3, "steps": 1000}, data_from="default_250"),
     "64px_1000": Setting({"image_size": 64, "steps": 1000}),
     "64px_small_500": Setting({"image_size": 64, "preset": "small", "steps": 500}, data_from="64px_1000"),
 }
