@@ -256,3 +256,19 @@ def test_an_unknown_sweep_setting_is_refused_with_the_choices(capsys):
         main(["--settings=[default_250,huge]"])
     assert exit_info.value.code == 2
     assert capsys.readouterr().err.startswith("reliance_sweep: unknown settings ['huge']; choose from ['default_250',")
+
+
+def test_open_loop_results_made_before_the_reliance_say_how_to_add_it(tmp_path):
+    from lerobot_gaussianwam.study.records import write_json
+    from lerobot_gaussianwam.study.report import write_report
+    from lerobot_gaussianwam.study.settings import StudyConfig
+
+    config = StudyConfig(
+        output_dir=tmp_path / "out", report=tmp_path / "study.md", arms=["fastwam"], seeds=[0], dimensions=["noise"]
+    )
+    paths = StudyPaths(tmp_path / "out")
+    result = {"clean_0": [0.4], "noise_1": [0.4], "noise_3": [0.4], "noise_5": [0.5]}
+    write_json(paths.result("open_loop"), {"models": {"fastwam_seed0": result}})
+    report = write_report(config, paths).read_text()
+    assert "## Reliance on vision\n\nNot measured: these open-loop results were made before the study" in report
+    assert "| FastWAM | 0.400 | 0.433 | 0.433 | 1.08 |" in report  # the open-loop table is still written

@@ -108,6 +108,12 @@ def reliance_section(config, open_loop: dict) -> str:
     """Each arm's reliance on vision, stated before any comparison between arms: a policy that
     does not use its images cannot be more or less robust to what changes them."""
     models = open_loop["models"]
+    if any(f"{RELIANCE_PREFIX}other_episode" not in result for result in models.values()):
+        return (
+            "## Reliance on vision\n\nNot measured: these open-loop results were made before the study measured "
+            "it. Delete `results/open_loop.json` and run `--stages='[open_loop,report]'`: the recordings each "
+            "model has been measured on are kept, the images of other episodes and black images are added.\n"
+        )
     header = ["Arm", "own images", "another episode's", "black", "reliance (another's)", "reliance (black)"]
     rows = []
     for arm in config.arms:
@@ -372,7 +378,9 @@ def dose_measures(config, stage: dict, paths) -> dict[str, object]:
         if dimension in config.dimensions:
             keys = [f"{dimension}_{level}" for level in config.levels]
             measures[f"open-loop error, {dimension}"] = from_results(loop, lambda m, keys=keys: _mean_error(m, keys))
-    measures["reliance on vision"] = from_results(loop, lambda m: reliance(m, "other_episode"))
+    measures["reliance on vision"] = from_results(
+        loop, lambda m: reliance(m, "other_episode") if f"{RELIANCE_PREFIX}other_episode" in m else None
+    )
     measures["training loss_video"] = final_logged("loss_video")
     measures["training loss_action"] = final_logged("loss_action")
     return measures
