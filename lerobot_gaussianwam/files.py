@@ -61,6 +61,11 @@ def _naming(path: Path) -> Iterator[None]:
         raise
 
 
+def temporary_glob(name: str) -> str:
+    """The glob of the temporary names ``atomic_write_bytes`` writes ``name`` through."""
+    return f".{name}.*.tmp"
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     path = Path(path)
     with _naming(path):

@@ -42,7 +42,7 @@ from .commands import DatasetArgs, PolicyFromCheckpoint, parse_command, reported
 from .config_errors import check_device, check_number, reported_config_errors
 from .dataset_identity import dataset_identity
 from .distillation.config import DistillationConfig, configured_for_dataset
-from .files import OutputRefused, atomic_write_bytes
+from .files import OutputRefused, atomic_write_bytes, temporary_glob
 from .figures import save_target_overlay, save_teacher_figure, uint8_pictures, view_targets
 from .sharding import gather_on_first, process_device, process_share
 from .gaussian_field.cameras import TeacherInputError
@@ -122,7 +122,7 @@ def check_cache_directory(output: Path) -> None:
 def _not_in_flight(paths: Iterable[Path]) -> Iterator[Path]:
     """``paths`` less the pass's own temporary files: another process of the same pass
     (torchrun's other ranks, a SLURM array's other tasks) may be writing the manifest."""
-    return (path for path in paths if not (path.name.startswith(f".{MANIFEST}.") and path.name.endswith(".tmp")))
+    return (path for path in paths if not path.match(temporary_glob(MANIFEST)))
 
 
 def policy_layout(policy: PreTrainedConfig | None, meta) -> TokenLayout:
@@ -200,7 +200,7 @@ def run_precompute(config: PrecomputeConfig) -> dict:
     with process_share(config.num_shards, config.shard_index) as share:
         mine = share.shards(manifest.num_shards)
         for k in mine:  # leftovers of an interrupted write of one of this process's shards
-            for stale in output.glob(f".{shard_name(k)}.*.tmp"):
+            for stale in output.glob(temporary_glob(shard_name(k))):
                 stale.unlink()
         todo = _shards_to_compute(output, manifest, mine)
         start_time = time.perf_counter()
