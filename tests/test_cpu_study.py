@@ -81,13 +81,15 @@ def test_the_measurements_are_finite_and_in_their_ranges(study):
             scores = probe["models"][model]["layers"][layer]
             assert scores["r2"] <= 1.0 and scores["abs_rel"] > 0 and 0 <= scores["knn_class_accuracy"] <= 1
             assert scores["tokens"]["heldout"] > 0
-    errors = json.loads((root / "out" / "results" / "open_loop.json").read_text())["models"]
+    open_loop = json.loads((root / "out" / "results" / "open_loop.json").read_text())
+    errors = open_loop["models"]
     # two held-out episodes of 16 frames at stride 8: chunks at frames 0 and 8 of each, with their own
     # images, another episode's and black ones, and noisy
     assert {k: len(v) for k, v in errors["gaussianwam_seed0"].items()} == {
         "clean_0": 4,
         "images_other_episode": 4,
         "images_blank": 4,
+        "training_episodes": 4,  # as many training episodes as held-out ones
         "noise_5": 4,
     }
     assert all(0 < e < 2 for e in errors["fastwam_seed0"]["clean_0"])
@@ -96,7 +98,14 @@ def test_the_measurements_are_finite_and_in_their_ranges(study):
         own, other, black = (
             sum(errors[f"{arm}_seed0"][key]) / 4 for key in ("clean_0", "images_other_episode", "images_blank")
         )
-        assert f"| {name} | {own:.3f} | {other:.3f} | {black:.3f} | {other / own:.2f} | {black / own:.2f} |" in report
+        fit = sum(errors[f"{arm}_seed0"]["training_episodes"]) / 4
+        assert (
+            f"| {name} | {own:.3f} | {other:.3f} | {black:.3f} | {other / own:.2f} | {black / own:.2f} | {fit:.3f} |"
+            in report
+        )
+    blind = open_loop["baselines"]["task_step_mean"]
+    assert len(blind) == 4 and all(0 <= e < 2 for e in blind)  # the frames the policies are scored on
+    assert f"training actions, has an error of {sum(blind) / 4:.3f} on the same held-out frames." in report
     train = json.loads((root / "out" / "results" / "train.json").read_text())
     assert len(train["losses"]["gaussianwam_seed0"]) == 2  # logged at both steps
 
@@ -214,9 +223,14 @@ def test_the_dose_arms_are_reported_against_lambda_g(tmp_path):
             )
             losses[f"{arm}_seed{seed}"] = [v + 0.1 for v in video]
     paths.results.mkdir(parents=True)
-    write_json(paths.result("open_loop"), {"models": models})
+    write_json(paths.result("open_loop"), {"models": models, "baselines": {"task_step_mean": [0.2, 0.3]}})
     write_json(paths.result("train"), {"losses": losses})
     report = write_report(config, paths).read_text()
+    assert (
+        "has an error of 0.250 on the same held-out frames. Above it with their own images: FastWAM + GaussianWAM, "
+        "GaussianWAM, lambda_g 10.\n" in report
+    )
+    assert "| FastWAM | 0.205 ±0.005 | 0.308 ±0.008 | 0.410 ±0.010 | 1.50 ±0.00 | 2.00 ±0.00 | -- |" in report
     dose = report.split("## Dose of distillation")[1].split("\n## ")[0]
     assert "| measure | lambda_g 0 | lambda_g 1 | lambda_g 10 |" in dose
     assert "| open-loop error, clean | 0.205 ±0.005 | 0.305 ±0.005 | 0.405 ±0.005 |" in dose
@@ -237,16 +251,28 @@ def test_the_sweep_summary_holds_each_settings_reliance_and_names_those_not_run(
     own, other, black = [0.4, 0.6], [0.6, 0.9], [1.0, 1.0]
     write_json(
         run / "results" / "open_loop.json",
-        {"models": {"fastwam_seed0": {"clean_0": own, "images_other_episode": other, "images_blank": black}}},
+        {
+            "models": {
+                "fastwam_seed0": {
+                    "clean_0": own,
+                    "images_other_episode": other,
+                    "images_blank": black,
+                    "training_episodes": [0.3, 0.5],
+                }
+            },
+            "baselines": {"task_step_mean": [0.01, 0.03]},
+        },
     )
     (run / "logs").mkdir()
     (run / "logs" / "train_fastwam_seed0.log").write_text(
         "".join(f"step:{i} loss_action:{v}\n" for i, v in enumerate([0.9, 0.3, 0.2, 0.1]))
     )
     text = write_summary(sweep).read_text()
-    assert "| default_250 | the study's defaults | 0.500 | 0.750 | 1.000 | 1.50 | 2.00 | 0.200 |" in text
+    assert (
+        "| default_250 | the study's defaults | 0.500 | 0.750 | 1.000 | 1.50 | 2.00 | 0.400 | 0.020 | 0.200 |" in text
+    )
     assert "| default_1000 | steps=1000 | not run | not run |" in text
-    assert text.count(" | not run | not run | not run | not run | not run | not run |") == len(SETTINGS) - 1
+    assert text.count(" | not run" * 8 + " |") == len(SETTINGS) - 1
 
 
 def test_an_unknown_sweep_setting_is_refused_with_the_choices(capsys):

@@ -1,10 +1,19 @@
 """The study's measurements: token capture, the linear depth probe, the class vote, the
 token classes and the open-loop chunk error."""
 
+from types import SimpleNamespace
+
 import pytest
 import torch
 
-from lerobot_gaussianwam.study.open_loop import chunk_error, donor_frame, observation_batch, with_images
+from lerobot_gaussianwam.study.open_loop import (
+    chunk_error,
+    donor_frame,
+    observation_batch,
+    open_loop_errors,
+    task_step_mean_errors,
+    with_images,
+)
 from lerobot_gaussianwam.study.probes import (
     capture_observation_tokens,
     depth_probe,
@@ -136,6 +145,57 @@ def test_one_episode_has_no_other_to_take_images_from():
         ValueError, match=r"^showing a frame the images of another episode needs a dataset of at least two"
     ):
         donor_frame([(0, 10)], 0, 3)
+
+
+def test_the_image_blind_predictor_plays_each_tasks_mean_training_actions_at_each_step():
+    ramp = torch.arange(6.0)[:, None]  # [6, 1]
+    train = [("pick", ramp), ("pick", ramp + 2.0), ("place", -ramp[:4]), ("pick", ramp[:5] + 4.0)]
+    heldout = [("pick", torch.full((7, 1), 3.0)), ("place", -ramp[:4] + 1.0)]
+    errors = task_step_mean_errors(train, heldout, horizon=2, frame_stride=2)
+    # "pick": the mean of its three episodes cut to the shortest, 5 steps, is 2, 3, .., 6; past it, its last step
+    assert [(e.episode, e.frame) for e in errors] == [(0, 0), (0, 2), (0, 4), (0, 6), (1, 0), (1, 2)]
+    assert [e.error for e in errors] == pytest.approx([0.5, 1.5, 3.0, 3.0, 1.0, 1.0])
+
+
+class _Episodes:
+    """A dataset of 3 episodes of 4 frames, as open_loop_errors reads a LeRobotDataset; action = episode index."""
+
+    def __init__(self):
+        self.meta = SimpleNamespace(episodes={"dataset_from_index": [0, 4, 8], "dataset_to_index": [4, 8, 12]})
+        self.hf_dataset = {"action": [torch.full((2,), float(i // 4)) for i in range(12)]}
+
+    def __getitem__(self, index):
+        return {"observation.state": torch.zeros(2), "task": "pick"}
+
+
+class _StillPolicy:  # plays 0 for 3 steps whatever it sees
+    def eval(self):
+        return self
+
+    def predict_action_chunk(self, batch):
+        return torch.zeros(1, 3, 2)
+
+
+def test_the_open_loop_scores_only_the_first_episodes_when_told():
+    def identity(batch):
+        return batch
+
+    every = open_loop_errors(_StillPolicy(), identity, identity, _Episodes(), frame_stride=2)
+    first_two = open_loop_errors(_StillPolicy(), identity, identity, _Episodes(), frame_stride=2, episodes=2)
+    assert [(e.episode, e.frame, e.error) for e in every] == [
+        (0, 0, 0.0),
+        (0, 2, 0.0),
+        (1, 0, 1.0),
+        (1, 2, 1.0),
+        (2, 0, 2.0),
+        (2, 2, 2.0),
+    ]
+    assert first_two == every[:4]
+
+
+def test_the_image_blind_predictor_needs_training_episodes_of_each_held_out_task():
+    with pytest.raises(ValueError, match=r"^no training episode of the held-out task 'place' to average$"):
+        task_step_mean_errors([("pick", torch.zeros(4, 2))], [("place", torch.zeros(4, 2))], horizon=2)
 
 
 def test_a_frame_shown_other_images_keeps_its_state_task_and_action():

@@ -70,6 +70,42 @@ def donor_frame(bounds: list[tuple[int, int]], episode: int, step: int) -> int:
     return first + min(step, stop - first - 1)
 
 
+def episode_actions(dataset) -> list[tuple[str, Tensor]]:
+    """Every episode of a LeRobotDataset as (its task, its recorded actions [T, A])."""
+    actions = torch.stack(list(dataset.hf_dataset["action"]))  # [frames, A]
+    tasks = [episode_tasks[0] for episode_tasks in dataset.meta.episodes["tasks"]]
+    return [(task, actions[first:stop]) for task, (first, stop) in zip(tasks, episode_bounds(dataset), strict=True)]
+
+
+def task_step_mean_errors(
+    train: list[tuple[str, Tensor]],  # (task, actions [T, A]) per training episode
+    heldout: list[tuple[str, Tensor]],  # the same, per held-out episode
+    horizon: int,
+    frame_stride: int = 8,
+) -> list[ChunkError]:
+    """The chunk errors, at the frames ``open_loop_errors`` scores, of a predictor that sees no
+    image: at step t of a held-out episode it plays the mean over the training episodes of the
+    same task of their actions t .. t + horizon - 1 (cut to the shortest of them; past its end,
+    the last step). What a policy reaches that knows the task and the step but not the scene:
+    one above it has not yet learnt what needs no images."""
+    if horizon < 1 or frame_stride < 1:
+        raise ValueError(f"horizon and frame_stride must be >= 1, got {horizon} and {frame_stride}")
+    means = {}
+    for task in dict.fromkeys(task for task, _ in heldout):
+        episodes = [actions for name, actions in train if name == task]
+        if not episodes:
+            raise ValueError(f"no training episode of the held-out task {task!r} to average")
+        length = min(len(actions) for actions in episodes)
+        means[task] = torch.stack([actions[:length] for actions in episodes]).float().mean(0)  # [length, A]
+    errors = []
+    for episode, (task, actions) in enumerate(heldout):
+        mean = means[task]
+        for step in range(0, len(actions), frame_stride):
+            start = min(step, len(mean) - 1)
+            errors.append(ChunkError(episode, step, chunk_error(mean[start : start + horizon], actions[step:])))
+    return errors
+
+
 def with_images(item: dict, donor: dict | None) -> dict:
     """``item`` with each of its images (``observation.images.*``) replaced by the donor frame's,
     or by a black image of its shape without a donor; its state, task and actions stay."""
@@ -83,12 +119,19 @@ def with_images(item: dict, donor: dict | None) -> dict:
 
 @torch.no_grad()
 def open_loop_errors(
-    policy, preprocessor, postprocessor, dataset, frame_stride: int = 8, seed: int = 0, images: str = "recorded"
+    policy,
+    preprocessor,
+    postprocessor,
+    dataset,
+    frame_stride: int = 8,
+    seed: int = 0,
+    images: str = "recorded",
+    episodes: int | None = None,
 ) -> list[ChunkError]:
-    """The chunk error at every ``frame_stride``-th frame of every episode of ``dataset``
-    (frames without their own image features are not read), the policy seeing the images
-    ``images`` names (``IMAGE_SOURCES``). The sampling noise is seeded once per call, so two
-    recordings of the same episodes, or two image sources, meet the same noise."""
+    """The chunk error at every ``frame_stride``-th frame of every episode of ``dataset``, or of
+    its first ``episodes`` (frames without their own image features are not read), the policy
+    seeing the images ``images`` names (``IMAGE_SOURCES``). The sampling noise is seeded once
+    per call, so two recordings of the same episodes, or two image sources, meet the same noise."""
     if frame_stride < 1:
         raise ValueError(f"frame_stride must be >= 1, got {frame_stride}")
     if images not in IMAGE_SOURCES:
@@ -98,7 +141,7 @@ def open_loop_errors(
     torch.manual_seed(seed)
     policy.eval()
     errors = []
-    for episode, (first, stop) in enumerate(bounds):
+    for episode, (first, stop) in enumerate(bounds[:episodes]):
         for index in range(first, stop, frame_stride):
             item = dataset[index]
             if images != "recorded":

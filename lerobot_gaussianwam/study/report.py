@@ -15,9 +15,16 @@ from ..files import atomic_write_bytes
 from ..figures import save_figure
 from ..benchmark.results import COLUMNS, markdown_table
 from .records import stage_times
-from .settings import ARM_NAMES, DOSES, RELIANCE_PREFIX, STAGES
+from .settings import ARM_NAMES, BLIND_BASELINE, DOSES, RELIANCE_PREFIX, STAGES, TRAINING_FIT
 
 BASELINE = "fastwam"
+PRESET_MODELS = {
+    "tiny": "video and action experts of 2 layers, hidden 32, seeded small Wan VAE and text encoder; about 1.4 s a "
+    "step at batch 4 and 128 px on 2 CPU cores",
+    "small": "video and action experts of 6 layers, 4 heads of 64, hidden 256 and 128, the tiny preset's VAE and text "
+    "encoder; about 1.7 s a step at batch 4 and 64 px on 2 CPU cores",
+    "full": "FastWAM as released, the Wan2.2 components",
+}
 
 
 def spread(values: list[float], digits: int = 3) -> str:
@@ -114,15 +121,40 @@ def reliance_section(config, open_loop: dict) -> str:
             "it. Delete `results/open_loop.json` and run `--stages='[open_loop,report]'`: the recordings each "
             "model has been measured on are kept, the images of other episodes and black images are added.\n"
         )
-    header = ["Arm", "own images", "another episode's", "black", "reliance (another's)", "reliance (black)"]
+    header = [
+        "Arm",
+        "own images",
+        "another episode's",
+        "black",
+        "reliance (another's)",
+        "reliance (black)",
+        "training episodes",
+    ]
+    keys = ("clean_0", f"{RELIANCE_PREFIX}other_episode", f"{RELIANCE_PREFIX}blank")
     rows = []
     for arm in config.arms:
         row = [ARM_NAMES[arm]]
-        for key in ("clean_0", f"{RELIANCE_PREFIX}other_episode", f"{RELIANCE_PREFIX}blank"):
+        for key in keys:
             row.append(spread(_by_arm(config, models, lambda m, key=key: _mean_error(m, [key]))[arm]))
         for images in ("other_episode", "blank"):
             row.append(spread(_by_arm(config, models, lambda m, images=images: reliance(m, images))[arm], 2))
+        fits = _by_arm(config, models, lambda m: _mean_error(m, [TRAINING_FIT]) if TRAINING_FIT in m else None)
+        row.append(spread(fits[arm]) if None not in fits[arm] else "--")
         rows.append(row)
+    return (
+        "## Reliance on vision\n\n"
+        "Open-loop action error (as below) on the clean held-out episodes with each frame's own images, with "
+        "those of the same step of another held-out episode (with the frame's own state and task), and with black "
+        "images; reliance is the error's ratio to that with the frame's own images. The last column is the error "
+        f"on the first {config.heldout_episodes} training episodes, with their own images: how well each policy "
+        "fits what it was trained on. Mean ±half-range over seeds.\n\n"
+        + table(header, rows)
+        + f"\n{reliance_verdict(config, models)}\n"
+        + blind_baseline_line(config, open_loop)
+    )
+
+
+def reliance_verdict(config, models: dict) -> str:
     blind = [
         ARM_NAMES[arm]
         for arm in config.arms
@@ -130,26 +162,42 @@ def reliance_section(config, open_loop: dict) -> str:
         and statistics.fmean(values) < RELIES_AT
     ]
     if len(blind) == len(config.arms):
-        verdict = (
+        return (
             f"No arm's error grows by {100 * (RELIES_AT - 1):.0f}% or more with another episode's images: these "
             "policies hardly act on what they see, so the perturbation columns below cannot separate arms that "
             "differ in how they see."
         )
-    elif blind:
-        verdict = (
+    if blind:
+        return (
             f"Below {RELIES_AT:.2f} (hardly acting on what they see): {', '.join(blind)}; their perturbation "
             "columns below say little."
         )
-    else:
-        verdict = f"Every arm relies on its images (reliance {RELIES_AT:.2f} or more with another episode's)."
-    return (
-        "## Reliance on vision\n\n"
-        "Open-loop action error (as below) on the clean held-out episodes with each frame's own images, with "
-        "those of the same step of another held-out episode (with the frame's own state and task), and with black "
-        "images; reliance is the error's ratio to that with the frame's own images. Mean ±half-range over seeds.\n\n"
-        + table(header, rows)
-        + f"\n{verdict}\n"
+    return f"Every arm relies on its images (reliance {RELIES_AT:.2f} or more with another episode's)."
+
+
+def blind_baseline_line(config, open_loop: dict) -> str:
+    """The error of the predictor that sees no image, against the arms': a policy above it has
+    not yet fit what needs no images, and its reliance then says more of its training than of
+    its eyes."""
+    errors = open_loop.get("baselines", {}).get(BLIND_BASELINE)
+    if not errors:
+        return ""
+    baseline = statistics.fmean(errors)
+    clean = _by_arm(config, open_loop["models"], lambda m: _mean_error(m, ["clean_0"]))
+    above = [ARM_NAMES[arm] for arm in config.arms if clean[arm] and statistics.fmean(clean[arm]) > baseline]
+    line = (
+        f"\nA predictor that sees no image, playing at each step the mean of the same task's training actions, "
+        f"has an error of {baseline:.3f} on the same held-out frames."
     )
+    if len(above) == len(config.arms):
+        line += (
+            " Every arm's error with its own images is above it: the policies have not yet learnt even what "
+            "needs no images, so a reliance near 1 says they are undertrained rather than that they ignore "
+            "what they see."
+        )
+    elif above:
+        line += f" Above it with their own images: {', '.join(above)}."
+    return line + "\n"
 
 
 def open_loop_section(config, open_loop: dict, figure: Path | None) -> str:
@@ -175,7 +223,7 @@ def open_loop_section(config, open_loop: dict, figure: Path | None) -> str:
         "Mean absolute error of each policy's action chunk (every step of it that the episode still has, all 7 "
         "action dimensions, actions in [-1, 1]) against the scripted controller's recorded actions, at every "
         f"{config.open_loop_stride}th frame of the {config.heldout_episodes} held-out {config.episode_length}-step "
-        "episodes; the perturbed columns average levels {config.levels}, each recorded from the same init states "
+        f"episodes; the perturbed columns average levels {config.levels}, each recorded from the same init states "
         "and controller seeds. Lower is better. Mean ±half-range over seeds.\n\n" + table(header, rows)
     )
     if figure is not None:
@@ -471,8 +519,7 @@ def write_report(config, paths) -> Path:
         "Generated by the command below from its own runs; every number is as measured. The settings were "
         "fixed before the run (`settings.json` of the output directory) and are the same for every arm.\n\n"
         f"```\n{command_line(config)}\n```\n\n"
-        "Model: the tiny FastWAM preset (`--policy.preset=tiny`: video and action experts of 2 layers, hidden 32, "
-        "seeded small Wan VAE and text encoder), the one size that trains at about 1.4 s a step at batch 4 on 2 CPU cores. "
+        f"Model: the {config.preset} FastWAM preset (`--policy.preset={config.preset}`; {PRESET_MODELS[config.preset]}). "
         "Targets: the simulator teacher (exact depth and cameras, segmentation codes as semantics), fitted "
         f"{config.fit_steps} steps. Arms differ only in their distillation flags (`ARMS` in "
         "`lerobot_gaussianwam/study/settings.py`).\n\n"

@@ -19,6 +19,10 @@ PERTURBED = tuple(d for _, d in COLUMNS if d != "clean")
 REPO_ID = "local/cpu_study"
 # The open loop's results on the clean held-out episodes shown other images: images_other_episode, images_blank.
 RELIANCE_PREFIX = "images_"
+# The open loop's result on as many training episodes as there are held-out ones: how well a policy fits them.
+TRAINING_FIT = "training_episodes"
+# The held-out errors of the predictor that plays each task's mean training actions at each step, seeing no image.
+BLIND_BASELINE = "task_step_mean"
 
 
 POLICY_TYPE = "--policy.type=gaussianwam_fastwam"

@@ -22,7 +22,7 @@ from ..files import atomic_write_bytes
 from .records import read_json
 from .report import RELIES_AT, logged, reliance, table
 from .runner import run_study
-from .settings import StudyConfig
+from .settings import BLIND_BASELINE, TRAINING_FIT, StudyConfig
 
 
 @dataclass(frozen=True)
@@ -33,13 +33,16 @@ class Setting:
 
 # In the order they were tried; each asks whether the base uses its images once it has
 # trained longer (or faster: FastWAM's constant 1e-4 is a rate for 6 B parameters), sees
-# smaller images, or is larger.
+# smaller images, or is larger (and then fits its training episodes better).
 SETTINGS = {
     "default_250": Setting({}),
     "default_1000": Setting({"steps": 1000}, data_from="default_250"),
     "lr_1e-3_1000": Setting({"optimizer_lr": 1e-3, "steps": 1000}, data_from="default_250"),
     "64px_1000": Setting({"image_size": 64, "steps": 1000}),
-    "64px_small_500": Setting({"image_size": 64, "preset": "small", "steps": 500}, data_from="64px_1000"),
+    # the small preset at 64 px costs what the tiny one does at 128 px (1.7 s a step on 2 cores)
+    "64px_small_1000": Setting(
+        {"image_size": 64, "preset": "small", "optimizer_lr": 5e-4, "steps": 1000}, data_from="64px_1000"
+    ),
 }
 # What every setting shares: the base arm, one seed, and one perturbed recording.
 COMMON = {
@@ -75,9 +78,12 @@ def summary_row(sweep: SweepConfig, name: str) -> list[str]:
     changes = ", ".join(f"{k}={v}" for k, v in SETTINGS[name].changes.items()) or "the study's defaults"
     path = Path(config.output_dir) / "results" / "open_loop.json"
     if not path.is_file():
-        return [name, changes, *["not run"] * 6]
-    result = read_json(path)["models"]["fastwam_seed0"]
+        return [name, changes, *["not run"] * 8]
+    open_loop = read_json(path)
+    result = open_loop["models"]["fastwam_seed0"]
     errors = [statistics.fmean(result[key]) for key in ("clean_0", "images_other_episode", "images_blank")]
+    fit = f"{statistics.fmean(result[TRAINING_FIT]):.3f}" if TRAINING_FIT in result else "--"
+    blind = open_loop.get("baselines", {}).get(BLIND_BASELINE)
     actions = logged(Path(config.output_dir) / "logs" / "train_fastwam_seed0.log", "loss_action")
     other, black = reliance(result, "other_episode"), reliance(result, "blank")
     return [
@@ -86,6 +92,8 @@ def summary_row(sweep: SweepConfig, name: str) -> list[str]:
         *(f"{e:.3f}" for e in errors),
         f"{other:.2f}",
         f"{black:.2f}",
+        fit,
+        f"{statistics.fmean(blind):.3f}" if blind else "--",
         f"{statistics.fmean(actions[-3:]):.3f}" if actions else "--",
     ]
 
@@ -99,6 +107,8 @@ def write_summary(sweep: SweepConfig) -> Path:
         "black",
         "reliance (another's)",
         "reliance (black)",
+        "error, training episodes",
+        "image-blind predictor",
         "final loss_action",
     ]
     rows = [summary_row(sweep, name) for name in SETTINGS]
@@ -109,8 +119,10 @@ def write_summary(sweep: SweepConfig) -> Path:
         f"Each setting is one CPU study ({common}; the other settings are the study's defaults unless changed), "
         "its report in the setting's output folder. Reliance is the open-loop action error on the clean held-out "
         "episodes with another held-out episode's images (or black ones) over that with their own; a policy that "
-        f"uses its images has a reliance of {RELIES_AT:.2f} or more. loss_action is lerobot-train's logged action "
-        "loss, mean of the last three logs.\n\n" + table(header, rows)
+        f"uses its images has a reliance of {RELIES_AT:.2f} or more. The error on training episodes is the same "
+        "measure on as many training episodes as there are held-out ones, with their own images; the image-blind "
+        "predictor plays at each step the mean of the same task's training actions, on the held-out frames. "
+        "loss_action is lerobot-train's logged action loss, mean of the last three logs.\n\n" + table(header, rows)
     )
     report = Path(sweep.report)
     atomic_write_bytes(report, text.encode())

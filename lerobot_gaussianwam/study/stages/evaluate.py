@@ -6,22 +6,34 @@ from pathlib import Path
 
 from ...commands import PolicyPath
 from ..loading import load_dataset, load_policy
-from ..open_loop import IMAGE_SOURCES, open_loop_errors
+from ..open_loop import IMAGE_SOURCES, episode_actions, open_loop_errors, task_step_mean_errors
 from ..records import read_json, write_json
-from ..settings import ARM_NAMES, RELIANCE_PREFIX, StudyConfig, StudyPaths
+from ..settings import ARM_NAMES, BLIND_BASELINE, RELIANCE_PREFIX, TRAINING_FIT, StudyConfig, StudyPaths
 
 
-def conditions(config: StudyConfig, paths: StudyPaths) -> dict[str, tuple[Path, str]]:
-    """What the open loop measures each policy on: {result key: (recording, images shown)}.
-    The clean held-out episodes with their own images (``clean_0``), with another held-out
-    episode's and with black ones (the policy's reliance on vision), then every perturbed
-    recording with its own."""
-    measured = {"clean_0": (paths.heldout, "recorded")}
-    measured |= {f"{RELIANCE_PREFIX}{images}": (paths.heldout, images) for images in IMAGE_SOURCES[1:]}
+def conditions(config: StudyConfig, paths: StudyPaths) -> dict[str, tuple[Path, str, int | None]]:
+    """What the open loop measures each policy on: {result key: (recording, images shown, how
+    many of its episodes or all)}. The clean held-out episodes with their own images
+    (``clean_0``), with another held-out episode's and with black ones (the policy's reliance
+    on vision), as many training episodes (how well it fits what it was trained on), then
+    every perturbed recording."""
+    measured = {"clean_0": (paths.heldout, "recorded", None)}
+    measured |= {f"{RELIANCE_PREFIX}{images}": (paths.heldout, images, None) for images in IMAGE_SOURCES[1:]}
+    measured[TRAINING_FIT] = (paths.train_data, "recorded", config.heldout_episodes)
     for dimension in config.dimensions:
         for level in config.levels:
-            measured[f"{dimension}_{level}"] = (paths.perturbed(dimension, level), "recorded")
+            measured[f"{dimension}_{level}"] = (paths.perturbed(dimension, level), "recorded", None)
     return measured
+
+
+def blind_baseline(config: StudyConfig, paths: StudyPaths) -> list[float]:
+    """The held-out errors of the predictor that plays each task's mean training actions at
+    each step (``task_step_mean_errors``), in chunks as long as the first arm's policy plays."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    horizon = PreTrainedConfig.from_pretrained(paths.checkpoint(config.arms[0], config.seeds[0])).action_horizon
+    train, heldout = (episode_actions(load_dataset(root)) for root in (paths.train_data, paths.heldout))
+    return [e.error for e in task_step_mean_errors(train, heldout, horizon, config.open_loop_stride)]
 
 
 def open_loop(config: StudyConfig, paths: StudyPaths) -> dict:
@@ -34,7 +46,7 @@ def open_loop(config: StudyConfig, paths: StudyPaths) -> dict:
             if todo:
                 print(f"open loop: {arm} seed {seed}, {len(todo)} recordings", flush=True)
                 policy, preprocessor, postprocessor = load_policy(paths.checkpoint(arm, seed))
-                for key, (root, images) in todo.items():
+                for key, (root, images, episodes) in todo.items():
                     if root not in datasets:
                         datasets[root] = load_dataset(root)
                     errors = open_loop_errors(
@@ -45,11 +57,12 @@ def open_loop(config: StudyConfig, paths: StudyPaths) -> dict:
                         config.open_loop_stride,
                         seed=seed,
                         images=images,
+                        episodes=episodes,
                     )
                     done[key] = [e.error for e in errors]
                     write_json(path, done)  # after every recording: an interrupted run keeps them
             results[f"{arm}_seed{seed}"] = done
-    return {"models": results}
+    return {"models": results, "baselines": {BLIND_BASELINE: blind_baseline(config, paths)}}
 
 
 def closed_loop(config: StudyConfig, paths: StudyPaths) -> dict:
