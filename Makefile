@@ -9,7 +9,7 @@ DEPTH_ANYTHING_3 := depth-anything-3==0.1.1
 FFMPEG_LIBS := libavutil57 libavcodec59 libavformat59 libavdevice59 libavfilter8 libswscale6 libswresample4
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: demo test lint bench study clean
+.PHONY: demo test lint bench study gpu-study-data clean
 
 # uv installs what pip would (the same resolution from PyPI) in about a third of pip's time here;
 # it compiles the bytecode as pip does, which a PYTHONDONTWRITEBYTECODE environment would otherwise
@@ -43,6 +43,15 @@ demo: $(STAMP)
 
 study: $(STAMP)
 	$(VENV)/bin/python eval/cpu_study.py
+
+# The GPU study's recordings and their Gaussian caches (configs/study/gpu.yaml), made here where the
+# simulator is, packed for the GPU machine that bench/gpu_study.sh runs on.
+GPU_STUDY_DATA := outputs/gpu_study_data.tar.gz
+gpu-study-data: $(STAMP)
+	$(VENV)/bin/python eval/cpu_study.py --config_path=configs/study/gpu.yaml --device=cpu \
+		--output_dir=outputs/gpu_study_record --stages='[record,precompute]'
+	tar -czf $(GPU_STUDY_DATA).tmp -C outputs gpu_study_data && mv $(GPU_STUDY_DATA).tmp $(GPU_STUDY_DATA)
+	@du -h $(GPU_STUDY_DATA)
 
 # One pytest worker per core, each test module whole on one worker (its module fixtures are made once),
 # the longest modules first (tests/conftest.py: LONGEST_MODULES);

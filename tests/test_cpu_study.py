@@ -10,7 +10,7 @@ import pytest
 
 from cli import run_cli
 from lerobot_gaussianwam.study.records import log_stage_time, stage_times
-from lerobot_gaussianwam.study.settings import StudyPaths
+from lerobot_gaussianwam.study.settings import DATA_SETTINGS, StudyPaths
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDY = [sys.executable, str(ROOT / "eval" / "cpu_study.py")]
@@ -120,14 +120,45 @@ def test_a_rerun_skips_every_finished_stage(study):
     assert logged == ["record", "precompute", "train", "probe", "open_loop", "closed_loop"]  # the rerun logged nothing
 
 
+def test_the_gpu_studys_config_runs_here_at_its_smallest_size(study, tmp_path):
+    """configs/study/gpu.yaml as bench/gpu_study.sh runs it, here on the CPU at 2 steps, on the
+    recordings of the study above (the GPU machine's are made beforehand the same way)."""
+    root = study[0]
+    sizes = {*DATA_SETTINGS, "seeds", "steps", "batch_size", "tsne_tokens", "probe_train_stride", "open_loop_stride"}
+    small = [flag for flag in SMALL if flag.split("=")[0].removeprefix("--") in sizes]  # the study's recordings
+    out = tmp_path / "gpu"
+    command = [
+        *STUDY,
+        f"--config_path={ROOT / 'configs' / 'study' / 'gpu.yaml'}",
+        f"--output_dir={out}",
+        f"--report={tmp_path / 'gpu.md'}",
+        f"--data_dir={root / 'out' / 'data'}",
+        *small,
+        "--device=cpu",
+        "--num_workers=0",
+    ]
+    run_cli(command, cwd=tmp_path, timeout=900)
+    settings = json.loads((out / "settings.json").read_text())
+    assert (settings["preset"], settings["use_amp"], settings["arms"]) == ("small", True, ["fastwam", "gaussianwam"])
+    log = (out / "logs" / "train_gaussianwam_seed0.log").read_text()
+    for setting in ("'preset': 'small',", "'optimizer_lr': 0.0005,", "'use_amp': True,"):  # bf16, as on the GPU
+        assert setting in log
+    probe = json.loads((out / "results" / "probe.json").read_text())["models"]["gaussianwam_seed0"]["layers"]
+    assert sorted(probe) == ["3", "6"]  # the small video expert's middle and last layers
+    report = (tmp_path / "gpu.md").read_text()
+    assert report.startswith("# CPU study") and "Model: the small FastWAM preset (`--policy.preset=small`;" in report
+    assert "| FastWAM + GaussianWAM |" in report.split("## Reliance on vision")[1]
+
+
 def test_the_study_trains_its_preset_at_its_learning_rate():
     from lerobot_gaussianwam.study.settings import StudyConfig
 
     assert StudyConfig().policy_flags() == ["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"]
-    assert StudyConfig(preset="small", optimizer_lr=1e-3).policy_flags() == [
+    assert StudyConfig(preset="small", optimizer_lr=1e-3, use_amp=True).policy_flags() == [
         "--policy.type=gaussianwam_fastwam",
         "--policy.preset=small",
         "--policy.optimizer_lr=0.001",
+        "--policy.use_amp=true",
     ]
 
 
@@ -165,6 +196,35 @@ def test_another_study_reads_the_recordings_only_with_their_data_settings(study,
     assert not (tmp_path / "other").exists()  # refused before anything is written
 
 
+def test_a_setting_added_since_an_earlier_run_counts_as_its_default():
+    from lerobot_gaussianwam.study.runner import differing
+    from lerobot_gaussianwam.study.settings import StudyConfig
+
+    earlier = StudyConfig().data_settings()
+    del earlier["scene_layout_level"]  # recorded before the setting existed
+    assert differing(earlier, StudyConfig().data_settings()) == []
+    assert differing(earlier, StudyConfig(scene_layout_level=2, dimensions=[], stages=["record"]).data_settings()) == [
+        "dimensions",
+        "scene_layout_level",
+    ]
+
+
+def test_a_layout_randomised_study_records_training_and_held_out_scenes_from_two_seeds(tmp_path, monkeypatch):
+    import lerobot_gaussianwam.sim.libero_recorder as recorder
+    from lerobot_gaussianwam.study.settings import StudyConfig
+    from lerobot_gaussianwam.study.stages.data import record
+
+    made = []
+    monkeypatch.setattr(recorder, "record_libero_dataset", made.append)
+    config = StudyConfig(scene_layout_level=4, dimensions=[], stages=["record"])
+    assert record(config, StudyPaths(tmp_path)) == {"datasets": 2}
+    assert [(c.dataset.root.name, c.perturbation, c.level, c.perturbation_seed) for c in made] == [
+        ("train", "layout", 4, 0),
+        ("heldout", "layout", 4, 1),
+    ]
+    assert [c.sim_channels for c in made] == [True, True]  # the pass and the probe read them
+
+
 def test_unknown_arms_and_sizes_are_refused_with_the_choices(capsys):
     from lerobot_gaussianwam.study.runner import main
 
@@ -174,6 +234,11 @@ def test_unknown_arms_and_sizes_are_refused_with_the_choices(capsys):
         (["--preset=huge"], "unknown preset ['huge']; choose from ['full', 'small', 'tiny']"),
         (["--optimizer_lr=0"], "--optimizer_lr must be a finite number > 0, got 0.0"),
         (["--heldout_episodes=1"], "--heldout_episodes=1: the study needs at least 2, since it measures each policy's"),
+        (
+            ["--scene_layout_level=5"],
+            "--scene_layout_level=5 records every episode under the layout perturbation, which the perturbed "
+            "recordings and the closed loop's envs would not have: pass --dimensions=[] and stages without closed_loop",
+        ),
     ):
         with pytest.raises(SystemExit) as exit_info:
             main(argv)
@@ -298,3 +363,26 @@ def test_open_loop_results_made_before_the_reliance_say_how_to_add_it(tmp_path):
     report = write_report(config, paths).read_text()
     assert "## Reliance on vision\n\nNot measured: these open-loop results were made before the study" in report
     assert "| FastWAM | 0.400 | 0.433 | 0.433 | 1.08 |" in report  # the open-loop table is still written
+
+
+def test_a_study_without_perturbed_recordings_reports_the_clean_error_alone(tmp_path):
+    from lerobot_gaussianwam.study.records import write_json
+    from lerobot_gaussianwam.study.report import write_report
+    from lerobot_gaussianwam.study.settings import StudyConfig
+
+    config = StudyConfig(
+        output_dir=tmp_path / "out",
+        report=tmp_path / "study.md",
+        arms=["fastwam"],
+        seeds=[0],
+        dimensions=[],
+        scene_layout_level=5,
+        stages=["report"],
+    )
+    paths = StudyPaths(tmp_path / "out")
+    result = {"clean_0": [0.2], "images_other_episode": [0.3], "images_blank": [0.4], "training_episodes": [0.1]}
+    write_json(paths.result("open_loop"), {"models": {"fastwam_seed0": result}})
+    report = write_report(config, paths).read_text()
+    assert "| Arm | Clean |\n|---|---|\n| FastWAM | 0.200 |\n" in report
+    assert "| FastWAM | 0.200 | 0.300 | 0.400 | 1.50 | 2.00 | 0.100 |" in report
+    assert "![open-loop error by level]" not in report and not (tmp_path / "study" / "open_loop.png").exists()

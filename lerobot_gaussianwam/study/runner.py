@@ -43,14 +43,13 @@ def run_study(config: StudyConfig) -> Path:
     data = Path(config.data_dir).resolve() if config.data_dir else None
     paths = StudyPaths(Path(config.output_dir).resolve(), data)
     settings_path = paths.root / "settings.json"
-    if settings_path.is_file() and read_json(settings_path) != config.settings():
+    if settings_path.is_file() and differing(read_json(settings_path), config.settings()):
         raise ConfigError(
             f"{paths.root} holds a study with other settings ({settings_path}); "
             "use another --output_dir or the same settings"
         )
     data_settings = paths.data / "settings.json"
-    if data_settings.is_file() and (recorded := read_json(data_settings)) != config.data_settings():
-        differ = sorted(name for name, value in config.data_settings().items() if recorded.get(name) != value)
+    if data_settings.is_file() and (differ := differing(read_json(data_settings), config.data_settings())):
         raise ConfigError(
             f"the recordings in {paths.data} were made with other data settings ({', '.join(differ)}; see "
             f"{data_settings}): pass those, or another --data_dir"
@@ -84,6 +83,13 @@ def run_study(config: StudyConfig) -> Path:
         log_stage_time(paths, stage, seconds)
         write_json(path, {"seconds": seconds, **result})
     return Path(config.report)
+
+
+def differing(recorded: dict, settings: dict) -> list[str]:
+    """The settings whose values differ from those an earlier run recorded; one it did not
+    record (a setting added since) counts as the default, which is what that run did."""
+    defaults = StudyConfig().settings()
+    return sorted(name for name, value in settings.items() if recorded.get(name, defaults.get(name)) != value)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -70,6 +70,10 @@ class StudyConfig:
     heldout_first_init_state: int = 40
     episode_length: int = 48
     image_size: int = 128
+    # every recording's scene under the layout perturbation at this level (objects shifted by up to
+    # 1 cm x level and turned, distractors added), drawn anew each episode: where things are then
+    # differs between episodes and only the images show it. 0: LIBERO's init states as they are.
+    scene_layout_level: int = 0
     dimensions: list[str] = field(default_factory=lambda: list(PERTURBED))
     levels: list[int] = field(default_factory=lambda: [1, 3, 5])
     fit_steps: int = 50  # of the Gaussian field in the preprocessing pass
@@ -77,6 +81,8 @@ class StudyConfig:
     preset: str = "tiny"
     device: str = "cpu"  # where the policies train and are measured
     optimizer_lr: float | None = None  # AdamW's learning rate; None: the preset's (FastWAM's 1e-4, constant)
+    use_amp: bool = False  # lerobot-train's bf16 autocast (--policy.use_amp), as FastWAM trains on GPUs
+    num_workers: int = 0  # lerobot-train's data loader processes; 0 suits 2 CPU cores
     arms: list[str] = field(default_factory=lambda: ["fastwam", "gaussianwam", "direct_2d"])
     seeds: list[int] = field(default_factory=lambda: [0, 1])
     steps: int = 250
@@ -112,6 +118,14 @@ class StudyConfig:
         )
         if any(not 1 <= level <= MAX_LEVEL for level in [*self.levels, self.closed_loop_level]):
             raise ConfigError(f"perturbation levels are 1..{MAX_LEVEL}, got {self.levels} and {self.closed_loop_level}")
+        if not 0 <= self.scene_layout_level <= MAX_LEVEL:
+            raise ConfigError(f"--scene_layout_level must be in 0..{MAX_LEVEL}, got {self.scene_layout_level}")
+        if self.scene_layout_level and (self.dimensions or "closed_loop" in self.stages):
+            raise ConfigError(
+                f"--scene_layout_level={self.scene_layout_level} records every episode under the layout "
+                "perturbation, which the perturbed recordings and the closed loop's envs would not have: pass "
+                "--dimensions=[] and stages without closed_loop"
+            )
         refuse(
             [s for s in self.closed_loop_seeds if s not in self.seeds], "closed-loop seeds (not trained)", self.seeds
         )
@@ -140,6 +154,7 @@ class StudyConfig:
                 "closed_loop_episode_length",
             ):
                 check_number(f"--{name}", getattr(self, name), low=1, integer=True)
+            check_number("--num_workers", self.num_workers, low=0, integer=True)
             check_number("--fit_steps", self.fit_steps, low=0, integer=True)
             check_number("--probe_ridge", self.probe_ridge, low=0)
             check_device("--device", self.device)
@@ -159,7 +174,8 @@ class StudyConfig:
 
     def policy_flags(self) -> list[str]:
         flags = [POLICY_TYPE, f"--policy.preset={self.preset}"]
-        return flags + ([f"--policy.optimizer_lr={self.optimizer_lr}"] if self.optimizer_lr is not None else [])
+        flags += [f"--policy.optimizer_lr={self.optimizer_lr}"] if self.optimizer_lr is not None else []
+        return flags + (["--policy.use_amp=true"] if self.use_amp else [])
 
 
 DATA_SETTINGS = (
@@ -170,6 +186,7 @@ DATA_SETTINGS = (
     "heldout_first_init_state",
     "episode_length",
     "image_size",
+    "scene_layout_level",
     "dimensions",
     "levels",
     "fit_steps",

@@ -43,6 +43,18 @@ SETTINGS = {
     "64px_small_1000": Setting(
         {"image_size": 64, "preset": "small", "optimizer_lr": 5e-4, "steps": 1000}, data_from="64px_1000"
     ),
+    # the same where every episode's layout is drawn anew (objects shifted by up to 5 cm and turned by
+    # up to 30 degrees, 3 distractors): the scene, which only the images show, then varies
+    "layout5_64px_small_1000": Setting(
+        {
+            "image_size": 64,
+            "preset": "small",
+            "optimizer_lr": 5e-4,
+            "steps": 1000,
+            "scene_layout_level": 5,
+            "dimensions": [],
+        }
+    ),
 }
 # What every setting shares: the base arm, one seed, and one perturbed recording.
 COMMON = {
@@ -70,7 +82,7 @@ def study_config(sweep: SweepConfig, name: str) -> StudyConfig:
     setting = SETTINGS[name]
     root = Path(sweep.output_dir) / name
     data = Path(sweep.output_dir) / setting.data_from / "data" if setting.data_from else None
-    return StudyConfig(output_dir=root, report=root / "report.md", data_dir=data, **COMMON, **setting.changes)
+    return StudyConfig(output_dir=root, report=root / "report.md", data_dir=data, **{**COMMON, **setting.changes})
 
 
 def summary_row(sweep: SweepConfig, name: str) -> list[str]:

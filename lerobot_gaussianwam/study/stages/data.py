@@ -27,8 +27,13 @@ def record(config: StudyConfig, paths: StudyPaths) -> dict:
             )
         )
 
-    one(paths.train_data, config.train_episodes, 0)
-    one(paths.heldout, config.heldout_episodes, config.heldout_first_init_state)
+    # held-out scenes are drawn from another seed than the training ones
+    scene = [
+        {"perturbation": "layout", "level": config.scene_layout_level, "perturbation_seed": seed} for seed in (0, 1)
+    ]
+    train, heldout = scene if config.scene_layout_level else ({}, {})
+    one(paths.train_data, config.train_episodes, 0, **train)
+    one(paths.heldout, config.heldout_episodes, config.heldout_first_init_state, **heldout)
     for dimension in config.dimensions:
         for level in config.levels:
             one(

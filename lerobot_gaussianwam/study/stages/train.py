@@ -31,7 +31,7 @@ def train(config: StudyConfig, paths: StudyPaths) -> dict:
                         f"--output_dir={paths.run(arm, seed)}",
                         f"--log_freq={max(1, config.steps // 20)}",
                         f"--save_freq={config.steps}",
-                        "--num_workers=0",
+                        f"--num_workers={config.num_workers}",
                         "--wandb.enable=false",
                         f"--seed={seed}",
                     ],
