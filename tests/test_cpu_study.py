@@ -103,9 +103,9 @@ def test_the_measurements_are_finite_and_in_their_ranges(study):
             f"| {name} | {own:.3f} | {other:.3f} | {black:.3f} | {other / own:.2f} | {black / own:.2f} | {fit:.3f} |"
             in report
         )
-    blind = open_loop["baselines"]["task_step_mean"]
+    blind = open_loop["baselines"]["state_nearest"]
     assert len(blind) == 4 and all(0 <= e < 2 for e in blind)  # the frames the policies are scored on
-    assert f"training actions, has an error of {sum(blind) / 4:.3f} on the same held-out frames." in report
+    assert f"with the nearest state, has an error of {sum(blind) / 4:.3f} on the same held-out frames." in report
     train = json.loads((root / "out" / "results" / "train.json").read_text())
     assert len(train["losses"]["gaussianwam_seed0"]) == 2  # logged at both steps
 
@@ -288,7 +288,7 @@ def test_the_dose_arms_are_reported_against_lambda_g(tmp_path):
             )
             losses[f"{arm}_seed{seed}"] = [v + 0.1 for v in video]
     paths.results.mkdir(parents=True)
-    write_json(paths.result("open_loop"), {"models": models, "baselines": {"task_step_mean": [0.2, 0.3]}})
+    write_json(paths.result("open_loop"), {"models": models, "baselines": {"state_nearest": [0.2, 0.3]}})
     write_json(paths.result("train"), {"losses": losses})
     report = write_report(config, paths).read_text()
     assert (
@@ -325,7 +325,7 @@ def test_the_sweep_summary_holds_each_settings_reliance_and_names_those_not_run(
                     "training_episodes": [0.3, 0.5],
                 }
             },
-            "baselines": {"task_step_mean": [0.01, 0.03]},
+            "baselines": {"state_nearest": [0.01, 0.03]},
         },
     )
     (run / "logs").mkdir()

@@ -10,8 +10,9 @@ from lerobot_gaussianwam.study.open_loop import (
     chunk_error,
     donor_frame,
     observation_batch,
+    Episode,
     open_loop_errors,
-    task_step_mean_errors,
+    state_nearest_errors,
     with_images,
 )
 from lerobot_gaussianwam.study.probes import (
@@ -147,14 +148,22 @@ def test_one_episode_has_no_other_to_take_images_from():
         donor_frame([(0, 10)], 0, 3)
 
 
-def test_the_image_blind_predictor_plays_each_tasks_mean_training_actions_at_each_step():
-    ramp = torch.arange(6.0)[:, None]  # [6, 1]
-    train = [("pick", ramp), ("pick", ramp + 2.0), ("place", -ramp[:4]), ("pick", ramp[:5] + 4.0)]
-    heldout = [("pick", torch.full((7, 1), 3.0)), ("place", -ramp[:4] + 1.0)]
-    errors = task_step_mean_errors(train, heldout, horizon=2, frame_stride=2)
-    # "pick": the mean of its three episodes cut to the shortest, 5 steps, is 2, 3, .., 6; past it, its last step
-    assert [(e.episode, e.frame) for e in errors] == [(0, 0), (0, 2), (0, 4), (0, 6), (1, 0), (1, 2)]
-    assert [e.error for e in errors] == pytest.approx([0.5, 1.5, 3.0, 3.0, 1.0, 1.0])
+def _episode(task, states, actions):
+    return Episode(task, torch.tensor(states)[:, None], torch.tensor(actions)[:, None])
+
+
+def test_the_image_blind_predictor_plays_what_followed_the_nearest_state_of_the_same_task():
+    train = [
+        _episode("pick", [0.0, 1.0, 2.0, 3.0], [10.0, 11.0, 12.0, 13.0]),
+        _episode("pick", [10.0, 11.0], [50.0, 51.0]),
+        _episode("place", [1.0, 2.0], [-5.0, -5.0]),
+    ]
+    heldout = [_episode("pick", [1.2, 10.4, 2.9], [11.0, 50.0, 13.0]), _episode("place", [3.0], [-5.0])]
+    errors = state_nearest_errors(train, heldout, horizon=2, frame_stride=1)
+    assert [(e.episode, e.frame) for e in errors] == [(0, 0), (0, 1), (0, 2), (1, 0)]
+    # 1.2 -> pick's frame 1: plays 11, 12 against 11, 50; 10.4 -> the second pick episode's frame 0: 50, 51
+    # against 50, 13; 2.9 -> frame 3, whose episode has one action left; 3.0 looks among "place" frames only
+    assert [e.error for e in errors] == pytest.approx([19.0, 19.0, 0.0, 0.0])
 
 
 class _Episodes:
@@ -194,8 +203,8 @@ def test_the_open_loop_scores_only_the_first_episodes_when_told():
 
 
 def test_the_image_blind_predictor_needs_training_episodes_of_each_held_out_task():
-    with pytest.raises(ValueError, match=r"^no training episode of the held-out task 'place' to average$"):
-        task_step_mean_errors([("pick", torch.zeros(4, 2))], [("place", torch.zeros(4, 2))], horizon=2)
+    with pytest.raises(ValueError, match=r"^no training episode of the held-out task 'place' to look up$"):
+        state_nearest_errors([_episode("pick", [0.0, 1.0], [0.0, 0.0])], [_episode("place", [0.0], [0.0])], horizon=2)
 
 
 def test_a_frame_shown_other_images_keeps_its_state_task_and_action():

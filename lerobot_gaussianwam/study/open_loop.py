@@ -70,39 +70,47 @@ def donor_frame(bounds: list[tuple[int, int]], episode: int, step: int) -> int:
     return first + min(step, stop - first - 1)
 
 
-def episode_actions(dataset) -> list[tuple[str, Tensor]]:
-    """Every episode of a LeRobotDataset as (its task, its recorded actions [T, A])."""
+@dataclass(frozen=True)
+class Episode:
+    task: str
+    states: Tensor  # [T, S] observation.state
+    actions: Tensor  # [T, A] the recorded actions
+
+
+def episodes_of(dataset) -> list[Episode]:
+    """Every episode of a LeRobotDataset: its task, states and actions."""
+    states = torch.stack(list(dataset.hf_dataset["observation.state"]))  # [frames, S]
     actions = torch.stack(list(dataset.hf_dataset["action"]))  # [frames, A]
     tasks = [episode_tasks[0] for episode_tasks in dataset.meta.episodes["tasks"]]
-    return [(task, actions[first:stop]) for task, (first, stop) in zip(tasks, episode_bounds(dataset), strict=True)]
+    return [
+        Episode(task, states[first:stop], actions[first:stop])
+        for task, (first, stop) in zip(tasks, episode_bounds(dataset), strict=True)
+    ]
 
 
-def task_step_mean_errors(
-    train: list[tuple[str, Tensor]],  # (task, actions [T, A]) per training episode
-    heldout: list[tuple[str, Tensor]],  # the same, per held-out episode
-    horizon: int,
-    frame_stride: int = 8,
+def state_nearest_errors(
+    train: list[Episode], heldout: list[Episode], horizon: int, frame_stride: int = 8
 ) -> list[ChunkError]:
-    """The chunk errors, at the frames ``open_loop_errors`` scores, of a predictor that sees no
-    image: at step t of a held-out episode it plays the mean over the training episodes of the
-    same task of their actions t .. t + horizon - 1 (cut to the shortest of them; past its end,
-    the last step). What a policy reaches that knows the task and the step but not the scene:
-    one above it has not yet learnt what needs no images."""
+    """The chunk errors, at the frames ``open_loop_errors`` scores, of a predictor that sees what
+    a policy sees but the images: at each held-out frame it finds the training frame of the same
+    task whose state is nearest (each state dimension in units of its spread over the training
+    frames) and plays the ``horizon`` actions recorded from there (fewer where its episode ends).
+    A policy above it has not learnt what the state and task alone tell."""
     if horizon < 1 or frame_stride < 1:
         raise ValueError(f"horizon and frame_stride must be >= 1, got {horizon} and {frame_stride}")
-    means = {}
-    for task in dict.fromkeys(task for task, _ in heldout):
-        episodes = [actions for name, actions in train if name == task]
-        if not episodes:
-            raise ValueError(f"no training episode of the held-out task {task!r} to average")
-        length = min(len(actions) for actions in episodes)
-        means[task] = torch.stack([actions[:length] for actions in episodes]).float().mean(0)  # [length, A]
+    scale = torch.cat([episode.states for episode in train]).float().std(0).clamp_min(1e-6)  # [S]
     errors = []
-    for episode, (task, actions) in enumerate(heldout):
-        mean = means[task]
-        for step in range(0, len(actions), frame_stride):
-            start = min(step, len(mean) - 1)
-            errors.append(ChunkError(episode, step, chunk_error(mean[start : start + horizon], actions[step:])))
+    for number, episode in enumerate(heldout):
+        candidates = [other for other in train if other.task == episode.task]
+        if not candidates:
+            raise ValueError(f"no training episode of the held-out task {episode.task!r} to look up")
+        pool = torch.cat([other.states for other in candidates]).float() / scale  # [N, S]
+        where = [(other, frame) for other in candidates for frame in range(len(other.states))]
+        for step in range(0, len(episode.actions), frame_stride):
+            distances = (pool - episode.states[step].float() / scale).norm(dim=1)  # [N]
+            nearest, frame = where[int(distances.argmin())]
+            chunk = nearest.actions[frame : frame + horizon]
+            errors.append(ChunkError(number, step, chunk_error(chunk, episode.actions[step:])))
     return errors
 
 

@@ -176,9 +176,9 @@ def reliance_verdict(config, models: dict) -> str:
 
 
 def blind_baseline_line(config, open_loop: dict) -> str:
-    """The error of the predictor that sees no image, against the arms': a policy above it has
-    not yet fit what needs no images, and its reliance then says more of its training than of
-    its eyes."""
+    """The error of the predictor that sees the state and task but no image, against the arms':
+    a policy above it has not yet learnt what needs no images, and its reliance then says more
+    of its training than of its eyes."""
     errors = open_loop.get("baselines", {}).get(BLIND_BASELINE)
     if not errors:
         return ""
@@ -186,14 +186,15 @@ def blind_baseline_line(config, open_loop: dict) -> str:
     clean = _by_arm(config, open_loop["models"], lambda m: _mean_error(m, ["clean_0"]))
     above = [ARM_NAMES[arm] for arm in config.arms if clean[arm] and statistics.fmean(clean[arm]) > baseline]
     line = (
-        f"\nA predictor that sees no image, playing at each step the mean of the same task's training actions, "
-        f"has an error of {baseline:.3f} on the same held-out frames."
+        "\nA predictor that sees the state and task but no image, playing the actions recorded after the "
+        f"training frame of the same task with the nearest state, has an error of {baseline:.3f} on the same "
+        "held-out frames."
     )
     if len(above) == len(config.arms):
         line += (
-            " Every arm's error with its own images is above it: the policies have not yet learnt even what "
-            "needs no images, so a reliance near 1 says they are undertrained rather than that they ignore "
-            "what they see."
+            " Every arm's error with its own images is above it: the policies have not yet learnt what the state "
+            "and task alone tell, so a reliance near 1 says they are undertrained, not that the images could "
+            "not help them."
         )
     elif above:
         line += f" Above it with their own images: {', '.join(above)}."

@@ -21,8 +21,9 @@ REPO_ID = "local/cpu_study"
 RELIANCE_PREFIX = "images_"
 # The open loop's result on as many training episodes as there are held-out ones: how well a policy fits them.
 TRAINING_FIT = "training_episodes"
-# The held-out errors of the predictor that plays each task's mean training actions at each step, seeing no image.
-BLIND_BASELINE = "task_step_mean"
+# The held-out errors of the predictor that plays the actions after the training frame of the nearest state
+# (of the same task): what the state and task tell, without the images.
+BLIND_BASELINE = "state_nearest"
 
 
 POLICY_TYPE = "--policy.type=gaussianwam_fastwam"

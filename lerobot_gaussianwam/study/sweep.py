@@ -133,7 +133,8 @@ def write_summary(sweep: SweepConfig) -> Path:
         "episodes with another held-out episode's images (or black ones) over that with their own; a policy that "
         f"uses its images has a reliance of {RELIES_AT:.2f} or more. The error on training episodes is the same "
         "measure on as many training episodes as there are held-out ones, with their own images; the image-blind "
-        "predictor plays at each step the mean of the same task's training actions, on the held-out frames. "
+        "predictor plays the actions recorded after the training frame of the same task with the nearest state, "
+        "on the held-out frames. "
         "loss_action is lerobot-train's logged action loss, mean of the last three logs.\n\n" + table(header, rows)
     )
     report = Path(sweep.report)

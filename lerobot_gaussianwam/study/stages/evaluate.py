@@ -6,7 +6,7 @@ from pathlib import Path
 
 from ...commands import PolicyPath
 from ..loading import load_dataset, load_policy
-from ..open_loop import IMAGE_SOURCES, episode_actions, open_loop_errors, task_step_mean_errors
+from ..open_loop import IMAGE_SOURCES, episodes_of, open_loop_errors, state_nearest_errors
 from ..records import read_json, write_json
 from ..settings import ARM_NAMES, BLIND_BASELINE, RELIANCE_PREFIX, TRAINING_FIT, StudyConfig, StudyPaths
 
@@ -27,13 +27,13 @@ def conditions(config: StudyConfig, paths: StudyPaths) -> dict[str, tuple[Path, 
 
 
 def blind_baseline(config: StudyConfig, paths: StudyPaths) -> list[float]:
-    """The held-out errors of the predictor that plays each task's mean training actions at
-    each step (``task_step_mean_errors``), in chunks as long as the first arm's policy plays."""
+    """The held-out errors of the predictor that plays the actions after the training frame of
+    the nearest state (``state_nearest_errors``), in chunks as long as the first arm's policy plays."""
     from lerobot.configs.policies import PreTrainedConfig
 
     horizon = PreTrainedConfig.from_pretrained(paths.checkpoint(config.arms[0], config.seeds[0])).action_horizon
-    train, heldout = (episode_actions(load_dataset(root)) for root in (paths.train_data, paths.heldout))
-    return [e.error for e in task_step_mean_errors(train, heldout, horizon, config.open_loop_stride)]
+    train, heldout = (episodes_of(load_dataset(root)) for root in (paths.train_data, paths.heldout))
+    return [e.error for e in state_nearest_errors(train, heldout, horizon, config.open_loop_stride)]
 
 
 def open_loop(config: StudyConfig, paths: StudyPaths) -> dict:
