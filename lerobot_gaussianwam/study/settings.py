@@ -38,8 +38,7 @@ ARMS = {
     "no_semantic": ["--policy.use_semantic_loss=false"],
     "no_depth": ["--policy.use_depth_loss=false"],
     "no_alpha": ["--policy.use_alpha_loss=false"],
-    "lambda_10": ["--policy.lambda_g=10"],
-    "lambda_100": ["--policy.lambda_g=100"],
+    **{arm: [f"--policy.lambda_g={dose:g}"] for arm, dose in DOSES.items() if arm.startswith("lambda_")},
 }
 ARM_NAMES = {
     "fastwam": "FastWAM",
