@@ -121,10 +121,11 @@ def test_a_rerun_skips_every_finished_stage(study):
 
 
 def test_the_gpu_studys_config_runs_here_at_its_smallest_size(study, tmp_path):
-    """configs/study/gpu.yaml as bench/gpu_study.sh runs it, here on the CPU at 2 steps, on the
-    recordings of the study above (the GPU machine's are made beforehand the same way)."""
+    """configs/study/gpu.yaml as bench/gpu_study.sh runs it, here on the CPU at 2 steps of its
+    distilled arm, on the recordings of the study above (the GPU machine's are made beforehand
+    the same way). The probe, the same code at another layer count, runs in the study above."""
     root = study[0]
-    sizes = {*DATA_SETTINGS, "seeds", "steps", "batch_size", "tsne_tokens", "probe_train_stride", "open_loop_stride"}
+    sizes = {*DATA_SETTINGS, "steps", "batch_size", "open_loop_stride"}
     small = [flag for flag in SMALL if flag.split("=")[0].removeprefix("--") in sizes]  # the study's recordings
     out = tmp_path / "gpu"
     command = [
@@ -136,15 +137,16 @@ def test_the_gpu_studys_config_runs_here_at_its_smallest_size(study, tmp_path):
         *small,
         "--device=cpu",
         "--num_workers=0",
+        "--arms=[gaussianwam]",
+        "--seeds=[0]",
+        "--stages=[train,open_loop,report]",
     ]
     run_cli(command, cwd=tmp_path, timeout=900)
     settings = json.loads((out / "settings.json").read_text())
-    assert (settings["preset"], settings["use_amp"], settings["arms"]) == ("small", True, ["fastwam", "gaussianwam"])
+    assert (settings["preset"], settings["use_amp"], settings["probe_layers"]) == ("small", True, [3, 6])
     log = (out / "logs" / "train_gaussianwam_seed0.log").read_text()
     for setting in ("'preset': 'small',", "'optimizer_lr': 0.0005,", "'use_amp': True,"):  # bf16, as on the GPU
         assert setting in log
-    probe = json.loads((out / "results" / "probe.json").read_text())["models"]["gaussianwam_seed0"]["layers"]
-    assert sorted(probe) == ["3", "6"]  # the small video expert's middle and last layers
     report = (tmp_path / "gpu.md").read_text()
     assert report.startswith("# CPU study") and "Model: the small FastWAM preset (`--policy.preset=small`;" in report
     assert "| FastWAM + GaussianWAM |" in report.split("## Reliance on vision")[1]
