@@ -26,18 +26,25 @@ def conditions(config: StudyConfig, paths: StudyPaths) -> dict[str, tuple[Path, 
     return measured
 
 
-def blind_baseline(config: StudyConfig, paths: StudyPaths) -> list[float]:
+def blind_baseline(config: StudyConfig, paths: StudyPaths, dataset) -> list[float]:
     """The held-out errors of the predictor that plays the actions after the training frame of
-    the nearest state (``state_nearest_errors``), in chunks as long as the first arm's policy plays."""
+    the nearest state (``state_nearest_errors``), in chunks as long as the first arm's policy
+    plays; ``dataset(root)`` gives a recording."""
     from lerobot.configs.policies import PreTrainedConfig
 
     horizon = PreTrainedConfig.from_pretrained(paths.checkpoint(config.arms[0], config.seeds[0])).action_horizon
-    train, heldout = (episodes_of(load_dataset(root)) for root in (paths.train_data, paths.heldout))
+    train, heldout = (episodes_of(dataset(root)) for root in (paths.train_data, paths.heldout))
     return [e.error for e in state_nearest_errors(train, heldout, horizon, config.open_loop_stride)]
 
 
 def open_loop(config: StudyConfig, paths: StudyPaths) -> dict:
-    results, datasets = {}, {}  # each recording loaded once for every model
+    results, datasets = {}, {}  # each recording loaded once, for every model and the baseline
+
+    def dataset(root: Path):
+        if root not in datasets:
+            datasets[root] = load_dataset(root)
+        return datasets[root]
+
     for arm in config.arms:
         for seed in config.seeds:
             path = paths.result("open_loop", f"{arm}_seed{seed}")
@@ -47,13 +54,11 @@ def open_loop(config: StudyConfig, paths: StudyPaths) -> dict:
                 print(f"open loop: {arm} seed {seed}, {len(todo)} recordings", flush=True)
                 policy, preprocessor, postprocessor = load_policy(paths.checkpoint(arm, seed))
                 for key, (root, images, episodes) in todo.items():
-                    if root not in datasets:
-                        datasets[root] = load_dataset(root)
                     errors = open_loop_errors(
                         policy,
                         preprocessor,
                         postprocessor,
-                        datasets[root],
+                        dataset(root),
                         config.open_loop_stride,
                         seed=seed,
                         images=images,
@@ -62,7 +67,7 @@ def open_loop(config: StudyConfig, paths: StudyPaths) -> dict:
                     done[key] = [e.error for e in errors]
                     write_json(path, done)  # after every recording: an interrupted run keeps them
             results[f"{arm}_seed{seed}"] = done
-    return {"models": results, "baselines": {BLIND_BASELINE: blind_baseline(config, paths)}}
+    return {"models": results, "baselines": {BLIND_BASELINE: blind_baseline(config, paths, dataset)}}
 
 
 def closed_loop(config: StudyConfig, paths: StudyPaths) -> dict:
