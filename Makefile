@@ -45,13 +45,13 @@ study: $(STAMP)
 	$(VENV)/bin/python eval/cpu_study.py
 
 # The GPU study's recordings and their Gaussian caches (configs/study/gpu.yaml), made here where the
-# simulator is, packed for the GPU machine that bench/gpu_study.sh runs on.
+# simulator is, packed for the GPU machine that bench/gpu_study.sh runs on (the simulator channels
+# with the segmentation only, which the probe reads).
 GPU_STUDY_DATA := outputs/gpu_study_data.tar.gz
 gpu-study-data: $(STAMP)
 	$(VENV)/bin/python eval/cpu_study.py --config_path=configs/study/gpu.yaml --device=cpu \
 		--output_dir=outputs/gpu_study_record --stages='[record,precompute]'
-	tar -czf $(GPU_STUDY_DATA).tmp -C outputs gpu_study_data && mv $(GPU_STUDY_DATA).tmp $(GPU_STUDY_DATA)
-	@du -h $(GPU_STUDY_DATA)
+	$(VENV)/bin/python bench/pack_gpu_study_data.py --data_dir=outputs/gpu_study_data --output=$(GPU_STUDY_DATA)
 
 # One pytest worker per core, each test module whole on one worker (its module fixtures are made once),
 # the longest modules first (tests/conftest.py: LONGEST_MODULES);

@@ -125,7 +125,10 @@ class SimChannels:
         self._cache.move_to_end(position)
         return self._cache[position]
 
-    def batch(self, indices: list[int], cameras: list[str]) -> dict[str, Tensor]:  # each [B, V, ...]
+    def batch(
+        self, indices: list[int], cameras: list[str], channels: tuple[str, ...] = CHANNELS
+    ) -> dict[str, Tensor]:  # each [B, V, ...]
+        """``channels`` of frames ``indices`` (global) in ``cameras``' order."""
         missing = [c for c in cameras if c not in self.cameras]
         if missing:
             raise ValueError(f"the simulator channels have cameras {self.cameras}, not {missing}")
@@ -137,5 +140,23 @@ class SimChannels:
             if position < 0 or not 0 <= offset < self._lengths[position]:
                 raise ValueError(f"frame {index} has no simulator channels")
             episode = self._episode(position)
-            rows.append({k: episode[k][offset] for k in CHANNELS})
-        return {k: torch.stack([r[k][views] for r in rows]) for k in CHANNELS}
+            absent = [k for k in channels if k not in episode]
+            if absent:
+                held = [k for k in CHANNELS if k in episode]
+                raise ValueError(f"{self._files[position]} holds no {absent} channels, only {held}")
+            rows.append({k: episode[k][offset] for k in channels})
+        return {k: torch.stack([r[k][views] for r in rows]) for k in channels}
+
+
+def keep_sim_channels(dataset_root: str | Path, channels: tuple[str, ...]) -> None:
+    """Rewrite every episode file of a dataset's channels with ``channels`` only (and the frame
+    indices and metadata): what a machine that reads no other channel needs. Each file is
+    replaced whole or not at all."""
+    unknown = [c for c in channels if c not in CHANNELS]
+    if unknown:
+        raise ValueError(f"the simulator channels are {CHANNELS}, not {unknown}")
+    for path in sorted((Path(dataset_root) / SIM_CHANNELS_DIR).glob("episode_*.safetensors")):
+        with safe_open(path, "pt") as f:
+            metadata = f.metadata()
+            tensors = {k: f.get_tensor(k) for k in ("index", *channels) if k in f.keys()}
+        atomic_write_bytes(path, save(tensors, metadata=metadata))

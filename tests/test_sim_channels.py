@@ -1,8 +1,13 @@
 """The simulator channels' side store: written per episode, read lazily, no simulator needed."""
 
+import importlib.util
 import os
+import re
+import shutil
 import subprocess
 import sys
+import tarfile
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -10,7 +15,15 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from lerobot_gaussianwam.sim_channels import SimChannels, episode_geom_bodies, episode_path, write_sim_episode
+from lerobot_gaussianwam.sim_channels import (
+    SimChannels,
+    episode_geom_bodies,
+    episode_path,
+    keep_sim_channels,
+    write_sim_episode,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
 
 CAMERAS = ["observation.images.front", "observation.images.side"]
 
@@ -90,3 +103,63 @@ def test_reading_channels_and_the_pass_import_no_simulator():
     environment = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=environment)
     assert out.stdout.strip() == "[] None"  # nor the renderer's GL choice
+
+
+def test_kept_channels_read_as_before_and_a_dropped_one_is_named(three_episodes):
+    before = SimChannels(three_episodes).batch([0, 4, 8], CAMERAS)
+    keep_sim_channels(three_episodes, ("segmentation",))
+    channels = SimChannels(three_episodes)
+    assert channels.image_flip == "horizontal" and episode_geom_bodies(three_episodes, 1)[2] == "object_1"
+    kept = channels.batch([0, 4, 8], CAMERAS, ("segmentation",))
+    assert list(kept) == ["segmentation"]
+    torch.testing.assert_close(kept["segmentation"], before["segmentation"], rtol=0, atol=0)
+    assert sorted(load_file(episode_path(three_episodes, 2))) == ["index", "segmentation"]
+    message = f"{episode_path(three_episodes, 0)} holds no ['depth', 'intrinsics', 'extrinsics'] channels, only ['segmentation']"
+    with pytest.raises(ValueError, match=re.escape(message)):
+        channels.batch([0], CAMERAS)
+
+
+def test_keeping_an_unknown_channel_is_refused_and_the_files_stay_whole(three_episodes):
+    before = episode_path(three_episodes, 0).read_bytes()
+    with pytest.raises(
+        ValueError,
+        match=r"^the simulator channels are \('depth', 'segmentation', 'intrinsics', 'extrinsics'\), not \['rgb'\]$",
+    ):
+        keep_sim_channels(three_episodes, ("segmentation", "rgb"))
+    assert episode_path(three_episodes, 0).read_bytes() == before
+
+
+def pack_script():
+    spec = importlib.util.spec_from_file_location("pack_gpu_study_data", ROOT / "bench" / "pack_gpu_study_data.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_gpu_studys_pack_holds_the_data_with_the_segmentation_only(three_episodes, tmp_path, capsys):
+    data = tmp_path / "study_data"
+    shutil.copytree(three_episodes / "sim_channels", data / "train" / "sim_channels")
+    (data / "train" / "meta.json").write_text('{"frames": 9}')
+    output = tmp_path / "out" / "data.tar.gz"
+    pack_script().main([f"--data_dir={data}", f"--output={output}"])
+    with tarfile.open(output) as tar:
+        tar.extractall(tmp_path / "unpacked", filter="data")
+    unpacked = tmp_path / "unpacked" / "study_data" / "train"
+    assert (unpacked / "meta.json").read_text() == '{"frames": 9}'
+    packed = load_file(episode_path(unpacked, 1))
+    assert sorted(packed) == ["index", "segmentation"]
+    torch.testing.assert_close(packed["segmentation"], load_file(episode_path(three_episodes, 1))["segmentation"])
+    assert "depth" in load_file(episode_path(data / "train", 1))  # the data folder is left whole
+    assert sorted(p.name for p in output.parent.iterdir()) == ["data.tar.gz"]  # no staging left behind
+    line = capsys.readouterr().out.strip()
+    assert line.startswith(f"{output}: ") and line.endswith(" MB unpacked (simulator channels: segmentation only)")
+
+
+def test_packing_without_recordings_names_the_step_that_makes_them(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        pack_script().main([f"--data_dir={tmp_path}", f"--output={tmp_path / 'data.tar.gz'}"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err == (
+        f"pack_gpu_study_data: {tmp_path} holds no study recordings (train/): run make gpu-study-data\n"
+    )
+    assert not (tmp_path / "data.tar.gz").exists()

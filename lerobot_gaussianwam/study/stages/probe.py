@@ -32,7 +32,7 @@ def class_maps(root: Path, indices: list[int], cameras: list[str], vocabulary: l
     from ...sim_channels import SimChannels, episode_geom_bodies
 
     channels = SimChannels(root)
-    segmentation = channels.batch(indices, cameras)["segmentation"].long()  # [B, V, H, W] geom ids
+    segmentation = channels.batch(indices, cameras, ("segmentation",))["segmentation"].long()  # [B, V, H, W] geom ids
     episodes = load_dataset(root).hf_dataset["episode_index"]
     out = torch.full_like(segmentation, -1)
     lookup: dict[int, torch.Tensor] = {}
