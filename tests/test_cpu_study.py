@@ -211,6 +211,34 @@ def test_a_setting_added_since_an_earlier_run_counts_as_its_default():
     ]
 
 
+def test_more_arms_or_seeds_widen_a_study_and_fewer_are_refused():
+    from lerobot_gaussianwam.study.runner import differing
+    from lerobot_gaussianwam.study.settings import StudyConfig
+
+    earlier = StudyConfig(arms=["fastwam", "gaussianwam"], seeds=[0, 1]).settings()
+    assert (
+        differing(earlier, StudyConfig(arms=["fastwam", "gaussianwam", "lambda_10"], seeds=[0, 1, 2]).settings()) == []
+    )
+    assert differing(earlier, StudyConfig(arms=["fastwam"], seeds=[0, 1, 2], steps=3).settings()) == ["arms", "steps"]
+
+
+def test_a_widened_study_runs_its_per_model_stages_on_the_models_they_lack(tmp_path):
+    from lerobot_gaussianwam.study.runner import stage_done
+    from lerobot_gaussianwam.study.settings import StudyConfig
+
+    first = StudyConfig(arms=["fastwam", "gaussianwam"], seeds=[0, 1])
+    wider = StudyConfig(arms=["fastwam", "gaussianwam", "lambda_10"], seeds=[0, 1])
+    train = tmp_path / "train.json"
+    train.write_text(json.dumps({"losses": {f"{a}_seed{s}": [1.0] for a in first.arms for s in first.seeds}}))
+    closed = tmp_path / "closed_loop.json"
+    closed.write_text(json.dumps({"tables": {"fastwam_seed0": {}, "gaussianwam_seed0": {}}}))  # closed-loop seed 0
+    record = tmp_path / "record.json"
+    record.write_text("{}")
+    assert [stage_done(first, "train", train), stage_done(wider, "train", train)] == [True, False]
+    assert [stage_done(first, "closed_loop", closed), stage_done(wider, "closed_loop", closed)] == [True, False]
+    assert stage_done(wider, "record", record) and not stage_done(wider, "probe", tmp_path / "probe.json")
+
+
 def test_a_layout_randomised_study_records_training_and_held_out_scenes_from_two_seeds(tmp_path, monkeypatch):
     import lerobot_gaussianwam.sim.libero_recorder as recorder
     from lerobot_gaussianwam.study.settings import StudyConfig

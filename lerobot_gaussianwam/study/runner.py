@@ -43,10 +43,10 @@ def run_study(config: StudyConfig) -> Path:
     data = Path(config.data_dir).resolve() if config.data_dir else None
     paths = StudyPaths(Path(config.output_dir).resolve(), data)
     settings_path = paths.root / "settings.json"
-    if settings_path.is_file() and differing(read_json(settings_path), config.settings()):
+    if settings_path.is_file() and (differ := differing(read_json(settings_path), config.settings())):
         raise ConfigError(
-            f"{paths.root} holds a study with other settings ({settings_path}); "
-            "use another --output_dir or the same settings"
+            f"{paths.root} holds a study with other settings ({', '.join(differ)}; see {settings_path}): "
+            f"use another --output_dir or the same settings ({', '.join(WIDENING)} may only grow)"
         )
     data_settings = paths.data / "settings.json"
     if data_settings.is_file() and (differ := differing(read_json(data_settings), config.data_settings())):
@@ -74,7 +74,7 @@ def run_study(config: StudyConfig) -> Path:
             report = write_report(config, paths)
             print(f"wrote {report}")
             continue
-        if path.is_file():
+        if stage_done(config, stage, path):
             print(f"done in an earlier run ({path})")
             continue
         start = time.perf_counter()
@@ -85,11 +85,35 @@ def run_study(config: StudyConfig) -> Path:
     return Path(config.report)
 
 
+# The stages whose results hold one entry per model ("<arm>_seed<seed>") under this key. Each
+# model's own files are kept beside them, so a widened study runs them again on what is missing.
+PER_MODEL_RESULTS = {"train": "losses", "probe": "models", "open_loop": "models", "closed_loop": "tables"}
+# The settings that may grow between runs of one study: each adds models, changing none of those made.
+WIDENING = ("arms", "seeds", "closed_loop_seeds")
+
+
+def stage_done(config: StudyConfig, stage: str, path: Path) -> bool:
+    """Whether an earlier run left the stage's result at ``path`` for every model this run asks for."""
+    if not path.is_file():
+        return False
+    if stage not in PER_MODEL_RESULTS:
+        return True
+    seeds = config.closed_loop_seeds if stage == "closed_loop" else config.seeds
+    wanted = {f"{arm}_seed{seed}" for arm in config.arms for seed in seeds}
+    return wanted <= set(read_json(path)[PER_MODEL_RESULTS[stage]])
+
+
 def differing(recorded: dict, settings: dict) -> list[str]:
     """The settings whose values differ from those an earlier run recorded; one it did not
-    record (a setting added since) counts as the default, which is what that run did."""
+    record (a setting added since) counts as the default, which is what that run did. A widening
+    setting that holds every value recorded (more arms or seeds) does not differ."""
     defaults = StudyConfig().settings()
-    return sorted(name for name, value in settings.items() if recorded.get(name, defaults.get(name)) != value)
+
+    def differs(name: str, value) -> bool:
+        before = recorded.get(name, defaults.get(name))
+        return not set(before) <= set(value) if name in WIDENING else before != value
+
+    return sorted(name for name, value in settings.items() if differs(name, value))
 
 
 def main(argv: list[str] | None = None) -> None:
