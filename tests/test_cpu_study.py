@@ -286,7 +286,7 @@ def test_the_report_reads_the_settings_and_results_alone():
 def test_the_dose_arms_are_reported_against_lambda_g(tmp_path):
     from lerobot_gaussianwam.study.records import write_json
     from lerobot_gaussianwam.study.report import write_report
-    from lerobot_gaussianwam.study.settings import StudyConfig
+    from lerobot_gaussianwam.study.settings import DOSES, StudyConfig
 
     arms = ["fastwam", "gaussianwam", "lambda_10"]
     config = StudyConfig(
@@ -311,12 +311,21 @@ def test_the_dose_arms_are_reported_against_lambda_g(tmp_path):
                 "noise_5": [clean + 0.05, clean + 0.05],
             }
             video = [1.0, 0.5 + dose, 0.4 + dose, 0.3 + dose]  # the last three logs count
+            semantic = f" loss_sem:{0.9 - 0.2 * dose:.3f}" if dose else ""  # plain FastWAM logs no term
             (paths.root / "logs" / f"train_{arm}_seed{seed}.log").write_text(
                 "".join(
-                    f"step:{i} loss:{v + 0.1:.3f} loss_video:{v:.3f} loss_action:0.100\n" for i, v in enumerate(video)
+                    f"step:{i} loss:{v + 0.1:.3f} loss_video:{v:.3f} loss_action:0.100{semantic}\n"
+                    for i, v in enumerate(video)
                 )
             )
             losses[f"{arm}_seed{seed}"] = [v + 0.1 for v in video]
+        if dose:  # what the reading weighs each logged term by: the trained policy's own config
+            policy = paths.checkpoint(arm, 0)
+            policy.mkdir(parents=True)
+            weights = {"lambda_sem": 0.01, "lambda_depth": 0.01, "lambda_alpha": 0.005}
+            switches = {"use_semantic_loss": True, "use_depth_loss": True, "use_alpha_loss": True}
+            values = {"lambda_g": DOSES[arm], "distill_mode": "gaussian", **weights, **switches}
+            (policy / "config.json").write_text(json.dumps(values))
     paths.results.mkdir(parents=True)
     write_json(paths.result("open_loop"), {"models": models, "baselines": {"state_nearest": [0.2, 0.3]}})
     write_json(paths.result("train"), {"losses": losses})
@@ -332,6 +341,12 @@ def test_the_dose_arms_are_reported_against_lambda_g(tmp_path):
     assert "| open-loop error, noise | 0.255 ±0.005 | 0.355 ±0.005 | 0.455 ±0.005 |" in dose
     assert "| reliance on vision | 1.500 ±0.000 | 1.500 ±0.000 | 1.500 ±0.000 |" in dose
     assert "| training loss_video | 0.400 ±0.000 | 1.400 ±0.000 | 2.400 ±0.000 |" in dose
+    assert "| training loss_sem | -- | 0.700 ±0.000 | 0.500 ±0.000 |" in dose
+    assert (
+        "- GaussianWAM, lambda_g 10, seed 0, last logged distillation terms: loss_sem 0.500; weighted as this policy "
+        in report
+    )
+    assert "trained them they add 0.0500 to a logged training loss of 2.400." in report  # 10 * 0.01 * 0.5
     assert "| depth-probe R^2, layer 2 | -- | -- | -- |" in dose  # not probed
     assert (tmp_path / "doc" / "study" / "dose.png").stat().st_size > 10_000
     assert "Every arm relies on its images (reliance 1.10 or more with another episode's)." in report

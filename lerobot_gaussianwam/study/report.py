@@ -432,6 +432,8 @@ def dose_measures(config, stage: dict, paths) -> dict[str, object]:
     )
     measures["training loss_video"] = final_logged("loss_video")
     measures["training loss_action"] = final_logged("loss_action")
+    for term in ("loss_sem", "loss_depth", "loss_alpha"):  # how well the heads fit their targets; none at 0
+        measures[f"training {term}"] = final_logged(term)
     return measures
 
 
