@@ -1,18 +1,17 @@
 """The simulator channels' side store: written per episode, read lazily, no simulator needed."""
 
-import importlib.util
 import os
 import re
 import shutil
 import subprocess
 import sys
 import tarfile
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
+from documented_commands import script_module
 from safetensors.torch import load_file
 
 from lerobot_gaussianwam.sim_channels import (
@@ -23,7 +22,7 @@ from lerobot_gaussianwam.sim_channels import (
     write_sim_episode,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
+PACK = "bench/pack_gpu_study_data.py"
 
 CAMERAS = ["observation.images.front", "observation.images.side"]
 
@@ -129,19 +128,12 @@ def test_keeping_an_unknown_channel_is_refused_and_the_files_stay_whole(three_ep
     assert episode_path(three_episodes, 0).read_bytes() == before
 
 
-def pack_script():
-    spec = importlib.util.spec_from_file_location("pack_gpu_study_data", ROOT / "bench" / "pack_gpu_study_data.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_the_gpu_studys_pack_holds_the_data_with_the_segmentation_only(three_episodes, tmp_path, capsys):
     data = tmp_path / "study_data"
     shutil.copytree(three_episodes / "sim_channels", data / "train" / "sim_channels")
     (data / "train" / "meta.json").write_text('{"frames": 9}')
     output = tmp_path / "out" / "data.tar.gz"
-    pack_script().main([f"--data_dir={data}", f"--output={output}"])
+    script_module(PACK).main([f"--data_dir={data}", f"--output={output}"])
     with tarfile.open(output) as tar:
         tar.extractall(tmp_path / "unpacked", filter="data")
     unpacked = tmp_path / "unpacked" / "study_data" / "train"
@@ -157,7 +149,7 @@ def test_the_gpu_studys_pack_holds_the_data_with_the_segmentation_only(three_epi
 
 def test_packing_without_recordings_names_the_step_that_makes_them(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
-        pack_script().main([f"--data_dir={tmp_path}", f"--output={tmp_path / 'data.tar.gz'}"])
+        script_module(PACK).main([f"--data_dir={tmp_path}", f"--output={tmp_path / 'data.tar.gz'}"])
     assert exit_info.value.code == 2
     assert capsys.readouterr().err == (
         f"pack_gpu_study_data: {tmp_path} holds no study recordings (train/): run make gpu-study-data\n"
