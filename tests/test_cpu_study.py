@@ -26,6 +26,7 @@ SMALL = [
     "--arms=[fastwam,gaussianwam]",
     "--seeds=[0]",
     "--steps=2",
+    "--save_freq=1",  # a checkpoint on the way: the learning curve
     "--batch_size=2",
     "--tsne_tokens=60",
     "--probe_train_stride=2",
@@ -108,6 +109,26 @@ def test_the_measurements_are_finite_and_in_their_ranges(study):
     assert f"with the nearest state, has an error of {sum(blind) / 4:.3f} on the same held-out frames." in report
     train = json.loads((root / "out" / "results" / "train.json").read_text())
     assert len(train["losses"]["gaussianwam_seed0"]) == 2  # logged at both steps
+
+
+def test_the_open_loop_measures_each_checkpoint_kept_on_the_way_and_the_report_shows_the_curve(study):
+    from lerobot_gaussianwam.study.stages.evaluate import CURVE_CONDITIONS
+
+    root = study[0]
+    assert (root / "out" / "train" / "fastwam_seed0" / "checkpoints" / "000001" / "pretrained_model").is_dir()
+    open_loop = json.loads((root / "out" / "results" / "open_loop.json").read_text())
+    curve = open_loop["curves"]["gaussianwam_seed0"]
+    assert list(curve) == ["1"]  # the last checkpoint, step 2, is the policy of every other section
+    assert {key: len(errors) for key, errors in curve["1"].items()} == dict.fromkeys(CURVE_CONDITIONS, 4)
+    report = (root / "doc" / "study.md").read_text()
+    section = report.split("## Learning curve")[1].split("## Training")[0]
+    assert "lerobot-train kept (`--save_freq=1`); the last, at step 2," in section
+    for step, result in (("1", curve["1"]), ("2", open_loop["models"]["gaussianwam_seed0"])):
+        mean = {key: sum(errors) / len(errors) for key, errors in result.items()}
+        own, other, black, fit = (mean[key] for key in CURVE_CONDITIONS)
+        row = f"| FastWAM + GaussianWAM, seed 0 | {step} | {own:.3f} | {other:.3f} | {black:.3f} | {fit:.3f} |"
+        assert f"{row} {other / own:.2f} | {black / own:.2f} |" in section
+    assert (root / "doc" / "study" / "learning_curve.png").stat().st_size > 10_000
 
 
 def test_a_rerun_skips_every_finished_stage(study):
@@ -383,6 +404,34 @@ def test_the_sweep_summary_holds_each_settings_reliance_and_names_those_not_run(
     )
     assert "| default_1000 | steps=1000 | not run | not run |" in text
     assert text.count(" | not run" * 8 + " |") == len(SETTINGS) - 1
+    assert "## Learning curve" not in text  # no setting with a curve has run
+
+
+def test_the_sweep_summary_shows_the_learning_curve_of_a_setting_that_kept_checkpoints(tmp_path):
+    from lerobot_gaussianwam.study.records import write_json
+    from lerobot_gaussianwam.study.sweep import SweepConfig, write_summary
+
+    sweep = SweepConfig(output_dir=tmp_path / "sweep", report=tmp_path / "sweep.md")
+
+    def result(own: float, other: float) -> dict:
+        return {"clean_0": [own], "images_other_episode": [other], "images_blank": [own], "training_episodes": [own]}
+
+    curves = {str(step): result(0.2, 0.2) for step in (500, 1000, 1500, 2000)}
+    write_json(
+        tmp_path / "sweep" / "layout5_64px_small_2500" / "results" / "open_loop.json",
+        {
+            "models": {"fastwam_seed0": result(0.05, 0.1)},
+            "curves": {"fastwam_seed0": curves},
+            "baselines": {"state_nearest": [0.087]},
+        },
+    )
+    section = write_summary(sweep).read_text().split("## Learning curve: layout5_64px_small_2500")[1]
+    assert "(`--save_freq=500`); the last, at step 2500," in section
+    assert "The image-blind predictor's error on the same held-out frames: 0.087." in section
+    assert "| FastWAM, seed 0 | 500 | 0.200 | 0.200 | 0.200 | 0.200 | 1.00 | 1.00 |" in section
+    assert "| FastWAM, seed 0 | 2500 | 0.050 | 0.100 | 0.050 | 0.050 | 2.00 | 1.00 |" in section
+    assert section.count("| FastWAM, seed 0 |") == 5
+    assert (tmp_path / "sweep" / "layout5_64px_small_2500_curve.png").stat().st_size > 10_000
 
 
 def test_an_unknown_sweep_setting_is_refused_with_the_choices(capsys):

@@ -28,5 +28,6 @@ arms: [fastwam, gaussianwam]
 seeds: [0, 1]
 steps: 1000
 batch_size: 16
+save_freq: 250  # the learning curve: each kept checkpoint's error and reliance
 # analyses
 probe_layers: [3, 6]  # 1-based; the small video expert has 6

@@ -201,6 +201,78 @@ def blind_baseline_line(config, open_loop: dict) -> str:
     return line + "\n"
 
 
+# The learning curve's measures (the open loop's CURVE_CONDITIONS) and their names in its table.
+CURVE_MEASURES = {
+    "clean_0": "own images",
+    f"{RELIANCE_PREFIX}other_episode": "another episode's",
+    f"{RELIANCE_PREFIX}blank": "black",
+    TRAINING_FIT: "training episodes",
+}
+
+
+def curve_points(config, open_loop: dict, name: str) -> dict[int, dict]:
+    """One model's open-loop results by training step: every checkpoint kept, then the last."""
+    points = {int(step): result for step, result in open_loop["curves"][name].items()}
+    return {**points, config.steps: open_loop["models"][name]}
+
+
+def learning_curve_section(config, open_loop: dict, figure: Path, title: str = "Learning curve") -> str:
+    """Each model's held-out error and reliance at every checkpoint lerobot-train kept: does it
+    begin to use its images once it fits what the state and task tell?"""
+    header = ["Model", "step", *CURVE_MEASURES.values(), "reliance (another's)", "reliance (black)"]
+    rows = []
+    for arm in config.arms:
+        for seed in config.seeds:
+            for step, result in sorted(curve_points(config, open_loop, f"{arm}_seed{seed}").items()):
+                errors = [f"{_mean_error(result, [key]):.3f}" for key in CURVE_MEASURES]
+                ratios = [f"{reliance(result, images):.2f}" for images in ("other_episode", "blank")]
+                rows.append([f"{ARM_NAMES[arm]}, seed {seed}", str(step), *errors, *ratios])
+    blind = open_loop.get("baselines", {}).get(BLIND_BASELINE)
+    return (
+        f"## {title}\n\n"
+        f"The reliance table's measures at every checkpoint lerobot-train kept (`--save_freq={config.save_freq}`); "
+        f"the last, at step {config.steps}, is the policy that every other section measures."
+        + (
+            f" The image-blind predictor's error on the same held-out frames: {statistics.fmean(blind):.3f}."
+            if blind
+            else ""
+        )
+        + "\n\n"
+        + table(header, rows)
+        + f"\n![learning curve]({figure})\n"
+    )
+
+
+def learning_curve_figure(config, open_loop: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(config.arms), figsize=(3.4 * len(config.arms), 2.6), sharey=True, squeeze=False)
+    blind = open_loop.get("baselines", {}).get(BLIND_BASELINE)
+    for ax, arm in zip(axes[0], config.arms, strict=True):
+        for number, (key, label) in enumerate(CURVE_MEASURES.items()):
+            for seed in config.seeds:
+                points = sorted(curve_points(config, open_loop, f"{arm}_seed{seed}").items())
+                means = [_mean_error(result, [key]) for _, result in points]
+                ax.plot(
+                    [step for step, _ in points],
+                    means,
+                    marker="o",
+                    color=f"C{number}",
+                    label=label if seed == config.seeds[0] else None,
+                )
+        if blind:
+            ax.axhline(statistics.fmean(blind), color="gray", linestyle="--", label="image-blind predictor")
+        ax.set_title(ARM_NAMES[arm], fontsize=8)
+        ax.set_xlabel("training step")
+    axes[0][0].set_ylabel("action chunk MAE, held out")
+    axes[0][-1].legend(fontsize=6)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
 def open_loop_section(config, open_loop: dict, figure: Path | None) -> str:
     models = open_loop["models"]
     columns = [("Clean", ["clean_0"])] + [
@@ -530,6 +602,9 @@ def write_report(config, paths) -> Path:
     ]
     if stage["open_loop"]:
         parts.append(reliance_section(config, stage["open_loop"]))
+        if "curves" in stage["open_loop"]:
+            curve = learning_curve_figure(config, stage["open_loop"], figures / "learning_curve.png")
+            parts.append(learning_curve_section(config, stage["open_loop"], relative / curve.name))
     if stage["train"]:
         parts.append(training_section(config, stage["train"]))
     if stage["probe"]:

@@ -87,6 +87,9 @@ class StudyConfig:
     seeds: list[int] = field(default_factory=lambda: [0, 1])
     steps: int = 250
     batch_size: int = 4
+    # lerobot-train's --save_freq: None saves the last step only; a step count also keeps the checkpoints
+    # in between, on which the open loop measures each policy's learning curve (its error and reliance)
+    save_freq: int | None = None
     # analyses
     probe_layers: list[int] = field(default_factory=lambda: [1, 2])  # 1-based; the tiny video expert has 2
     probe_train_stride: int = 4  # every k-th training frame feeds the probe
@@ -155,6 +158,8 @@ class StudyConfig:
             ):
                 check_number(f"--{name}", getattr(self, name), low=1, integer=True)
             check_number("--num_workers", self.num_workers, low=0, integer=True)
+            if self.save_freq is not None:
+                check_number("--save_freq", self.save_freq, low=1, integer=True)
             check_number("--fit_steps", self.fit_steps, low=0, integer=True)
             check_number("--probe_ridge", self.probe_ridge, low=0)
             check_device("--device", self.device)
@@ -210,8 +215,9 @@ class StudyPaths:
     def run(self, arm: str, seed: int) -> Path:
         return self.runs / f"{arm}_seed{seed}"
 
-    def checkpoint(self, arm: str, seed: int) -> Path:
-        return self.run(arm, seed) / "checkpoints" / "last" / "pretrained_model"
+    def checkpoint(self, arm: str, seed: int, step: str = "last") -> Path:
+        """The policy lerobot-train saved last, or at ``step`` (its checkpoint folder's name)."""
+        return self.run(arm, seed) / "checkpoints" / step / "pretrained_model"
 
     def result(self, stage: str, name: str = "") -> Path:
         return self.results / (f"{stage}_{name}.json" if name else f"{stage}.json")

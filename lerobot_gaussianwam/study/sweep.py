@@ -20,7 +20,7 @@ from ..commands import parse_command, reported_user_errors
 from ..config_errors import ConfigError
 from ..files import atomic_write_bytes
 from .records import read_json
-from .report import RELIES_AT, logged, reliance, table
+from .report import RELIES_AT, learning_curve_figure, learning_curve_section, logged, reliance, table
 from .runner import run_study
 from .settings import BLIND_BASELINE, TRAINING_FIT, StudyConfig
 
@@ -54,6 +54,20 @@ SETTINGS = {
             "scene_layout_level": 5,
             "dimensions": [],
         }
+    ),
+    # the same trained 2.5 times as long, every 500 steps measured: does its error fall below the
+    # image-blind predictor's, and does it then begin to use its images?
+    "layout5_64px_small_2500": Setting(
+        {
+            "image_size": 64,
+            "preset": "small",
+            "optimizer_lr": 5e-4,
+            "steps": 2500,
+            "save_freq": 500,
+            "scene_layout_level": 5,
+            "dimensions": [],
+        },
+        data_from="layout5_64px_small_1000",
     ),
 }
 # What every setting shares: the base arm, one seed, and one perturbed recording.
@@ -110,6 +124,19 @@ def summary_row(sweep: SweepConfig, name: str) -> list[str]:
     ]
 
 
+def curve_section(sweep: SweepConfig, name: str) -> str:
+    """The learning curve of a setting that kept checkpoints on the way, with its figure beside
+    the summary; empty for one that did not, or has not been measured."""
+    config = study_config(sweep, name)
+    path = Path(config.output_dir) / "results" / "open_loop.json"
+    open_loop = read_json(path) if path.is_file() else {}
+    if "curves" not in open_loop:
+        return ""
+    figures = Path(sweep.report).with_suffix("")
+    figure = learning_curve_figure(config, open_loop, figures / f"{name}_curve.png")
+    return learning_curve_section(config, open_loop, Path(figures.name) / figure.name, f"Learning curve: {name}")
+
+
 def write_summary(sweep: SweepConfig) -> Path:
     header = [
         "setting",
@@ -124,6 +151,7 @@ def write_summary(sweep: SweepConfig) -> Path:
         "final loss_action",
     ]
     rows = [summary_row(sweep, name) for name in SETTINGS]
+    curves = [curve_section(sweep, name) for name in SETTINGS]
     common = ", ".join(f"{k}={v}" for k, v in COMMON.items() if k != "stages")
     text = (
         "# Does plain FastWAM use its images? Settings tried\n\n"
@@ -135,7 +163,9 @@ def write_summary(sweep: SweepConfig) -> Path:
         "measure on as many training episodes as there are held-out ones, with their own images; the image-blind "
         "predictor plays the actions recorded after the training frame of the same task with the nearest state, "
         "on the held-out frames. "
-        "loss_action is lerobot-train's logged action loss, mean of the last three logs.\n\n" + table(header, rows)
+        "loss_action is lerobot-train's logged action loss, mean of the last three logs.\n\n"
+        + table(header, rows)
+        + "".join(f"\n{curve}" for curve in curves if curve)
     )
     report = Path(sweep.report)
     atomic_write_bytes(report, text.encode())

@@ -37,37 +37,73 @@ def blind_baseline(config: StudyConfig, paths: StudyPaths, dataset) -> list[floa
     return [e.error for e in state_nearest_errors(train, heldout, horizon, config.open_loop_stride)]
 
 
+# What the learning curve measures at each checkpoint before the last: the clean held-out error
+# with each image source (the reliance) and the fit of training episodes, not the perturbed recordings.
+CURVE_CONDITIONS = ("clean_0", f"{RELIANCE_PREFIX}other_episode", f"{RELIANCE_PREFIX}blank", TRAINING_FIT)
+
+
+def curve_steps(config: StudyConfig) -> list[int]:
+    """The steps before the last at which lerobot-train kept a checkpoint (``--save_freq``)."""
+    return list(range(config.save_freq, config.steps, config.save_freq)) if config.save_freq else []
+
+
 def open_loop(config: StudyConfig, paths: StudyPaths) -> dict:
-    results, datasets = {}, {}  # each recording loaded once, for every model and the baseline
+    from lerobot.common.train_utils import get_step_identifier  # lerobot-train's checkpoint folder names
+
+    datasets = {}  # each recording loaded once, for every model and the baseline
 
     def dataset(root: Path):
         if root not in datasets:
             datasets[root] = load_dataset(root)
         return datasets[root]
 
+    measured = conditions(config, paths)
+    curve = {key: measured[key] for key in CURVE_CONDITIONS}
+    results, curves = {}, {}
     for arm in config.arms:
         for seed in config.seeds:
-            path = paths.result("open_loop", f"{arm}_seed{seed}")
-            done = read_json(path) if path.is_file() else {}
-            todo = {key: measured for key, measured in conditions(config, paths).items() if key not in done}
-            if todo:
-                print(f"open loop: {arm} seed {seed}, {len(todo)} recordings", flush=True)
-                policy, preprocessor, postprocessor = load_policy(paths.checkpoint(arm, seed))
-                for key, (root, images, episodes) in todo.items():
-                    errors = open_loop_errors(
-                        policy,
-                        preprocessor,
-                        postprocessor,
-                        dataset(root),
-                        config.open_loop_stride,
-                        seed=seed,
-                        images=images,
-                        episodes=episodes,
+            name = f"{arm}_seed{seed}"
+            results[name] = measure(
+                paths.checkpoint(arm, seed), measured, paths.result("open_loop", name), dataset, config, seed
+            )
+            if steps := curve_steps(config):
+                curves[name] = {
+                    str(step): measure(
+                        paths.checkpoint(arm, seed, get_step_identifier(step, config.steps)),
+                        curve,
+                        paths.result("open_loop", f"{name}_step{step}"),
+                        dataset,
+                        config,
+                        seed,
                     )
-                    done[key] = [e.error for e in errors]
-                    write_json(path, done)  # after every recording: an interrupted run keeps them
-            results[f"{arm}_seed{seed}"] = done
-    return {"models": results, "baselines": {BLIND_BASELINE: blind_baseline(config, paths, dataset)}}
+                    for step in steps
+                }
+    result = {"models": results, "baselines": {BLIND_BASELINE: blind_baseline(config, paths, dataset)}}
+    return result | ({"curves": curves} if curves else {})
+
+
+def measure(checkpoint: Path, measured: dict, path: Path, dataset, config: StudyConfig, seed: int) -> dict:
+    """The open-loop errors of the policy at ``checkpoint`` under each of ``measured``'s conditions
+    (``conditions``), written to ``path`` after each: a rerun measures only those it lacks."""
+    done = read_json(path) if path.is_file() else {}
+    todo = {key: condition for key, condition in measured.items() if key not in done}
+    if todo:
+        print(f"open loop: {checkpoint}, {len(todo)} recordings", flush=True)
+        policy, preprocessor, postprocessor = load_policy(checkpoint)
+        for key, (root, images, episodes) in todo.items():
+            errors = open_loop_errors(
+                policy,
+                preprocessor,
+                postprocessor,
+                dataset(root),
+                config.open_loop_stride,
+                seed=seed,
+                images=images,
+                episodes=episodes,
+            )
+            done[key] = [e.error for e in errors]
+            write_json(path, done)  # after every recording: an interrupted run keeps them
+    return done
 
 
 def closed_loop(config: StudyConfig, paths: StudyPaths) -> dict:

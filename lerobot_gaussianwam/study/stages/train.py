@@ -30,7 +30,7 @@ def train(config: StudyConfig, paths: StudyPaths) -> dict:
                         "--policy.push_to_hub=false",
                         f"--output_dir={paths.run(arm, seed)}",
                         f"--log_freq={max(1, config.steps // 20)}",
-                        f"--save_freq={config.steps}",
+                        f"--save_freq={config.save_freq or config.steps}",
                         f"--num_workers={config.num_workers}",
                         "--wandb.enable=false",
                         f"--seed={seed}",
