@@ -3,6 +3,7 @@ that skips what is finished."""
 
 import ast
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -405,6 +406,8 @@ def test_the_sweep_summary_holds_each_settings_reliance_and_names_those_not_run(
     assert "| default_1000 | steps=1000 | not run | not run |" in text
     assert text.count(" | not run" * 8 + " |") == len(SETTINGS) - 1
     assert "## Learning curve" not in text  # no setting with a curve has run
+    shutil.rmtree(run)  # the runs cleaned, or made on another machine: the measured row stays
+    assert write_summary(sweep).read_text() == text
 
 
 def test_the_sweep_summary_shows_the_learning_curve_of_a_setting_that_kept_checkpoints(tmp_path):
@@ -432,6 +435,9 @@ def test_the_sweep_summary_shows_the_learning_curve_of_a_setting_that_kept_check
     assert "| FastWAM, seed 0 | 2500 | 0.050 | 0.100 | 0.050 | 0.050 | 2.00 | 1.00 |" in section
     assert section.count("| FastWAM, seed 0 |") == 5
     assert (tmp_path / "sweep" / "layout5_64px_small_2500_curve.png").stat().st_size > 10_000
+    text = sweep.report.read_text()
+    shutil.rmtree(tmp_path / "sweep" / "layout5_64px_small_2500")
+    assert write_summary(sweep).read_text() == text  # the row and the curve an earlier summary wrote
 
 
 def test_an_unknown_sweep_setting_is_refused_with_the_choices(capsys):

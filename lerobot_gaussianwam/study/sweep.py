@@ -104,7 +104,7 @@ def summary_row(sweep: SweepConfig, name: str) -> list[str]:
     changes = ", ".join(f"{k}={v}" for k, v in SETTINGS[name].changes.items()) or "the study's defaults"
     path = Path(config.output_dir) / "results" / "open_loop.json"
     if not path.is_file():
-        return [name, changes, *["not run"] * 8]
+        return [name, changes, *[NOT_RUN] * 8]
     open_loop = read_json(path)
     result = open_loop["models"]["fastwam_seed0"]
     errors = [statistics.fmean(result[key]) for key in ("clean_0", "images_other_episode", "images_blank")]
@@ -122,6 +122,28 @@ def summary_row(sweep: SweepConfig, name: str) -> list[str]:
         f"{statistics.fmean(blind):.3f}" if blind else "--",
         f"{statistics.fmean(actions[-3:]):.3f}" if actions else "--",
     ]
+
+
+NOT_RUN = "not run"
+CURVE_TITLE = "## Learning curve: "
+
+
+def earlier_results(report: Path) -> tuple[dict[str, list[str]], dict[str, str]]:
+    """The measured summary rows (as cells) and learning-curve sections, by setting, that an
+    earlier summary wrote in ``report``: a setting run elsewhere, or whose runs have since been
+    cleaned, keeps what its runs measured."""
+    if not report.is_file():
+        return {}, {}
+    text = report.read_text()
+    rows = {}
+    for line in text.split(CURVE_TITLE)[0].splitlines():
+        cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
+        if line.startswith("| ") and cells[0] in SETTINGS and NOT_RUN not in cells:
+            rows[cells[0]] = cells
+    curves = {
+        section.split("\n")[0]: CURVE_TITLE + section.rstrip("\n") + "\n" for section in text.split(CURVE_TITLE)[1:]
+    }
+    return rows, {name: section for name, section in curves.items() if name in SETTINGS}
 
 
 def curve_section(sweep: SweepConfig, name: str) -> str:
@@ -150,8 +172,10 @@ def write_summary(sweep: SweepConfig) -> Path:
         "image-blind predictor",
         "final loss_action",
     ]
-    rows = [summary_row(sweep, name) for name in SETTINGS]
-    curves = [curve_section(sweep, name) for name in SETTINGS]
+    report = Path(sweep.report)
+    kept_rows, kept_curves = earlier_results(report)
+    rows = [row if (row := summary_row(sweep, name))[2] != NOT_RUN else kept_rows.get(name, row) for name in SETTINGS]
+    curves = [curve_section(sweep, name) or kept_curves.get(name, "") for name in SETTINGS]
     common = ", ".join(f"{k}={v}" for k, v in COMMON.items() if k != "stages")
     text = (
         "# Does plain FastWAM use its images? Settings tried\n\n"
@@ -163,11 +187,11 @@ def write_summary(sweep: SweepConfig) -> Path:
         "measure on as many training episodes as there are held-out ones, with their own images; the image-blind "
         "predictor plays the actions recorded after the training frame of the same task with the nearest state, "
         "on the held-out frames. "
-        "loss_action is lerobot-train's logged action loss, mean of the last three logs.\n\n"
+        "loss_action is lerobot-train's logged action loss, mean of the last three logs. A setting whose runs are "
+        "not in the output folder keeps the row (and learning curve) an earlier summary wrote from its runs.\n\n"
         + table(header, rows)
         + "".join(f"\n{curve}" for curve in curves if curve)
     )
-    report = Path(sweep.report)
     atomic_write_bytes(report, text.encode())
     return report
 
