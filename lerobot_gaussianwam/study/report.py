@@ -267,7 +267,7 @@ def learning_curve_figure(config, open_loop: dict, path: Path) -> Path:
             ax.axhline(statistics.fmean(blind), color="gray", linestyle="--", label="image-blind predictor")
         ax.set_title(ARM_NAMES[arm], fontsize=8)
         ax.set_xlabel("training step")
-    axes[0][0].set_ylabel("action chunk MAE, held out")
+    axes[0][0].set_ylabel("action chunk MAE")
     axes[0][-1].legend(fontsize=6)
     fig.tight_layout()
     return save_figure(fig, path)
