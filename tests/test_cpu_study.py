@@ -113,7 +113,7 @@ def test_the_measurements_are_finite_and_in_their_ranges(study):
 
 
 def test_the_open_loop_measures_each_checkpoint_kept_on_the_way_and_the_report_shows_the_curve(study):
-    from lerobot_gaussianwam.study.stages.evaluate import CURVE_CONDITIONS
+    from lerobot_gaussianwam.study.settings import CURVE_CONDITIONS
 
     root = study[0]
     assert (root / "out" / "train" / "fastwam_seed0" / "checkpoints" / "000001" / "pretrained_model").is_dir()

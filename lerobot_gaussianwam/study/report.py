@@ -15,7 +15,7 @@ from ..files import atomic_write_bytes
 from ..figures import save_figure
 from ..benchmark.results import COLUMNS, markdown_table
 from .records import stage_times
-from .settings import ARM_NAMES, BLIND_BASELINE, DOSES, RELIANCE_PREFIX, STAGES, TRAINING_FIT
+from .settings import ARM_NAMES, BLIND_BASELINE, CURVE_CONDITIONS, DOSES, RELIANCE_PREFIX, STAGES, TRAINING_FIT
 
 BASELINE = "fastwam"
 PRESET_MODELS = {
@@ -201,13 +201,10 @@ def blind_baseline_line(config, open_loop: dict) -> str:
     return line + "\n"
 
 
-# The learning curve's measures (the open loop's CURVE_CONDITIONS) and their names in its table.
-CURVE_MEASURES = {
-    "clean_0": "own images",
-    f"{RELIANCE_PREFIX}other_episode": "another episode's",
-    f"{RELIANCE_PREFIX}blank": "black",
-    TRAINING_FIT: "training episodes",
-}
+# The learning curve's measures, named in its table and figure.
+CURVE_MEASURES = dict(
+    zip(CURVE_CONDITIONS, ("own images", "another episode's", "black", "training episodes"), strict=True)
+)
 
 
 def curve_points(config, open_loop: dict, name: str) -> dict[int, dict]:

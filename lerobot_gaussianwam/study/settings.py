@@ -24,6 +24,9 @@ TRAINING_FIT = "training_episodes"
 # The held-out errors of the predictor that plays the actions after the training frame of the nearest state
 # (of the same task): what the state and task tell, without the images.
 BLIND_BASELINE = "state_nearest"
+# What the learning curve measures at each checkpoint before the last: the clean held-out error
+# with each image source (the reliance) and the fit of training episodes, not the perturbed recordings.
+CURVE_CONDITIONS = ("clean_0", f"{RELIANCE_PREFIX}other_episode", f"{RELIANCE_PREFIX}blank", TRAINING_FIT)
 
 
 POLICY_TYPE = "--policy.type=gaussianwam_fastwam"

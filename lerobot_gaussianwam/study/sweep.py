@@ -70,6 +70,8 @@ SETTINGS = {
         data_from="layout5_64px_small_1000",
     ),
 }
+NOT_RUN = "not run"  # a summary cell of a setting without results
+CURVE_TITLE = "## Learning curve: "
 # What every setting shares: the base arm, one seed, and one perturbed recording.
 COMMON = {
     "arms": ["fastwam"],
@@ -122,10 +124,6 @@ def summary_row(sweep: SweepConfig, name: str) -> list[str]:
         f"{statistics.fmean(blind):.3f}" if blind else "--",
         f"{statistics.fmean(actions[-3:]):.3f}" if actions else "--",
     ]
-
-
-NOT_RUN = "not run"
-CURVE_TITLE = "## Learning curve: "
 
 
 def earlier_results(report: Path) -> tuple[dict[str, list[str]], dict[str, str]]:

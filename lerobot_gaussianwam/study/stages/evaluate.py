@@ -8,7 +8,15 @@ from ...commands import PolicyPath
 from ..loading import load_dataset, load_policy
 from ..open_loop import IMAGE_SOURCES, episodes_of, open_loop_errors, state_nearest_errors
 from ..records import read_json, write_json
-from ..settings import ARM_NAMES, BLIND_BASELINE, RELIANCE_PREFIX, TRAINING_FIT, StudyConfig, StudyPaths
+from ..settings import (
+    ARM_NAMES,
+    BLIND_BASELINE,
+    CURVE_CONDITIONS,
+    RELIANCE_PREFIX,
+    TRAINING_FIT,
+    StudyConfig,
+    StudyPaths,
+)
 
 
 def conditions(config: StudyConfig, paths: StudyPaths) -> dict[str, tuple[Path, str, int | None]]:
@@ -35,11 +43,6 @@ def blind_baseline(config: StudyConfig, paths: StudyPaths, dataset) -> list[floa
     horizon = PreTrainedConfig.from_pretrained(paths.checkpoint(config.arms[0], config.seeds[0])).action_horizon
     train, heldout = (episodes_of(dataset(root)) for root in (paths.train_data, paths.heldout))
     return [e.error for e in state_nearest_errors(train, heldout, horizon, config.open_loop_stride)]
-
-
-# What the learning curve measures at each checkpoint before the last: the clean held-out error
-# with each image source (the reliance) and the fit of training episodes, not the perturbed recordings.
-CURVE_CONDITIONS = ("clean_0", f"{RELIANCE_PREFIX}other_episode", f"{RELIANCE_PREFIX}blank", TRAINING_FIT)
 
 
 def curve_steps(config: StudyConfig) -> list[int]:
