@@ -186,6 +186,17 @@ def test_the_study_trains_its_preset_at_its_learning_rate():
     ]
 
 
+def test_a_study_without_proprio_trains_fastwam_without_its_proprio_token():
+    from lerobot_gaussianwam.commands import parse_command
+    from lerobot_gaussianwam.precompute import COMMAND, PrecomputeConfig
+    from lerobot_gaussianwam.study.settings import StudyConfig
+
+    flags = StudyConfig(proprio=False).policy_flags()
+    assert flags[-1] == "--policy.proprio_dim=null"
+    config = parse_command(COMMAND, PrecomputeConfig, ["--dataset.repo_id=local/x", *flags])
+    assert (config.policy.preset, config.policy.proprio_dim) == ("tiny", None)
+
+
 def test_the_wall_time_sums_every_run_of_a_stage(tmp_path):
     paths = StudyPaths(tmp_path)
     log_stage_time(paths, "train", 60.0)

@@ -214,6 +214,19 @@ def test_inference_is_plain_fastwam(policy):
     assert sum(p.numel() for p in policy.parameters()) - head_params == sum(p.numel() for p in plain.parameters())
 
 
+def test_a_policy_without_proprio_acts_on_observations_that_carry_a_state():
+    """lerobot's FastWAM with proprio_dim=None trains without the state; every LIBERO observation
+    still carries one, on which it acts as if there were none."""
+    torch.manual_seed(0)
+    policy = GaussianWamFastWamPolicy(tiny_config(proprio_dim=None))
+    with_state = observation()
+    without_state = {key: value for key, value in with_state.items() if key != "observation.state"}
+    assert policy.model.proprio_encoder is None
+    actions = policy.predict_action_chunk(with_state)
+    assert actions.shape == (1, 32, 7)
+    assert torch.equal(actions, policy.predict_action_chunk(without_state))
+
+
 def test_tiny_preset_is_deterministic_and_round_trips_through_save_and_load(policy, tmp_path):
     torch.manual_seed(123)  # the frozen tiny components must not depend on the global seed
     again = GaussianWamFastWamPolicy(tiny_config())

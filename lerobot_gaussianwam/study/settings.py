@@ -84,6 +84,9 @@ class StudyConfig:
     preset: str = "tiny"
     device: str = "cpu"  # where the policies train and are measured
     optimizer_lr: float | None = None  # AdamW's learning rate; None: the preset's (FastWAM's 1e-4, constant)
+    # False trains FastWAM without its proprio token (lerobot's --policy.proprio_dim=null): the
+    # policy then sees its images and task alone, so where the arm is, the images must tell
+    proprio: bool = True
     use_amp: bool = False  # lerobot-train's bf16 autocast (--policy.use_amp), as FastWAM trains on GPUs
     num_workers: int = 0  # lerobot-train's data loader processes; 0 suits 2 CPU cores
     arms: list[str] = field(default_factory=lambda: ["fastwam", "gaussianwam", "direct_2d"])
@@ -183,6 +186,7 @@ class StudyConfig:
     def policy_flags(self) -> list[str]:
         flags = [POLICY_TYPE, f"--policy.preset={self.preset}"]
         flags += [f"--policy.optimizer_lr={self.optimizer_lr}"] if self.optimizer_lr is not None else []
+        flags += [] if self.proprio else ["--policy.proprio_dim=null"]
         return flags + (["--policy.use_amp=true"] if self.use_amp else [])
 
 

@@ -69,6 +69,21 @@ SETTINGS = {
         },
         data_from="layout5_64px_small_1000",
     ),
+    # the 1000-step layout-randomised setting without the proprio token: what the state told the
+    # policy (and the image-blind predictor), the images alone must now tell
+    "layout5_64px_small_noproprio_1000": Setting(
+        {
+            "image_size": 64,
+            "preset": "small",
+            "optimizer_lr": 5e-4,
+            "steps": 1000,
+            "save_freq": 500,
+            "proprio": False,
+            "scene_layout_level": 5,
+            "dimensions": [],
+        },
+        data_from="layout5_64px_small_1000",
+    ),
 }
 NOT_RUN = "not run"  # a summary cell of a setting without results
 CURVE_TITLE = "## Learning curve: "

@@ -10,6 +10,7 @@ import torch
 from torch import Tensor, nn
 
 from lerobot.policies.fastwam.modeling_fastwam import FastWAMPolicy
+from lerobot.utils.constants import OBS_STATE
 
 from ...distillation.policy import GaussianDistillationPolicy
 from ...lerobot_internals import fastwam_training_video
@@ -22,7 +23,8 @@ class GaussianWamFastWamPolicy(GaussianDistillationPolicy, FastWAMPolicy):
 
     The heads live in ``self.distill_heads`` beside ``self.model`` (only when
     distillation is on); the exported inference checkpoint drops them.
-    ``select_action`` and ``predict_action_chunk`` are FastWAM's, untouched.
+    ``select_action`` and ``predict_action_chunk`` are FastWAM's, except that a policy without
+    proprio (``proprio_dim=None``) acts without the observation's state.
     """
 
     config_class = GaussianWamFastWamConfig
@@ -46,6 +48,14 @@ class GaussianWamFastWamPolicy(GaussianDistillationPolicy, FastWAMPolicy):
         as the layout has them; the dataset's images untransformed), cut back into its views."""
         video = fastwam_training_video(batch, self.config)  # [B, 3, T, H, W]
         return torch.stack(video[:, :, 0].chunk(self.config.token_layout.num_views, dim=-1), dim=1)
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:  # [B, T_action, A]
+        # FastWAM trains without the state when proprio_dim is None but hands any state the
+        # observation carries (every LIBERO one does) to infer_action, which refuses it.
+        if self.config.proprio_dim is None:
+            batch = {key: value for key, value in batch.items() if key != OBS_STATE}
+        return super().predict_action_chunk(batch, **kwargs)
 
     def _build_core_model(self, config: GaussianWamFastWamConfig):
         # FastWAMPolicy's private builder of its Wan model (listed in lerobot_internals): the
