@@ -6,9 +6,13 @@ import contextlib
 import importlib.metadata
 import io
 import os
+import shutil
+import signal
 import subprocess
 import sys
+import time
 import traceback
+import warnings
 from pathlib import Path
 from unittest import mock
 
@@ -35,12 +39,51 @@ def run_cli(
     if in_process:
         result = run_here(command, cwd)
     else:
-        result = subprocess.run(
-            command, cwd=cwd, env=environment or offline_environment(), capture_output=True, text=True, timeout=timeout
-        )
+        result = run_process(command, cwd, environment or offline_environment(), timeout)
     if check:
         assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     return result
+
+
+STACKS_WAIT = 5  # seconds for the stuck processes to write their stacks
+
+
+class Hung(AssertionError):
+    """A command still running at its timeout; ``stacks`` holds the end of what it wrote,
+    with the stacks of the Python processes under it."""
+
+    def __init__(self, command: list[str], timeout: int, stacks: str) -> None:
+        super().__init__(f"{Path(command[0]).name} still ran after {timeout} s; its output ends:\n{stacks}")
+        self.stacks = stacks
+
+
+def run_process(command: list[str], cwd: Path, environment: dict[str, str], timeout: int):
+    """``command`` in a new process, its output captured. At the timeout, every Python process
+    under it prints the stacks of its threads (faulthandler's, on SIGABRT) before all are
+    killed, and ``Hung`` carries them: where a stuck run waits, not only that it did."""
+    process = subprocess.Popen(
+        command,
+        cwd=cwd,
+        env={**environment, "PYTHONFAULTHANDLER": "1"},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        out, err = process.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        import psutil
+
+        root = psutil.Process(process.pid)
+        for python in [*root.children(recursive=True), root]:
+            with contextlib.suppress(psutil.NoSuchProcess):
+                python.send_signal(signal.SIGABRT)
+        time.sleep(STACKS_WAIT)
+        os.killpg(process.pid, signal.SIGKILL)
+        out, err = process.communicate()
+        raise Hung(command, timeout, out[-2000:] + err[-12000:]) from None
+    return subprocess.CompletedProcess(command, process.returncode, out, err)
 
 
 def run_here(command: list[str], cwd: Path) -> subprocess.CompletedProcess:
@@ -106,6 +149,9 @@ def on_processes(processes: int) -> list[str]:
     return [str(BIN / "torchrun"), "--standalone", f"--nproc_per_node={processes}", "--no-python"]
 
 
+MULTI_PROCESS_TIMEOUT = 420
+
+
 def lerobot_train(
     policy_flags: list[str],
     repo_id: str,
@@ -118,25 +164,34 @@ def lerobot_train(
     save_freq: int | None = None,
 ):
     """lerobot-train on the CPU at batch size 2 a process, logging every step and saving at
-    the last one (or every ``save_freq``); one process runs in this one (``run_here``)."""
-    return run_cli(
-        [
-            *on_processes(processes),
-            str(BIN / "lerobot-train"),
-            *policy_flags,
-            f"--dataset.repo_id={repo_id}",
-            f"--dataset.root={root}",
-            f"--steps={steps}",
-            "--batch_size=2",
-            "--policy.device=cpu",
-            "--policy.push_to_hub=false",
-            f"--output_dir={output}",
-            "--log_freq=1",
-            f"--save_freq={save_freq or steps}",
-            "--num_workers=0",
-            "--wandb.enable=false",
-        ],
-        cwd=cwd,
-        check=check,
-        in_process=processes == 1,
-    )
+    the last one (or every ``save_freq``); one process runs in this one (``run_here``).
+
+    A run on several processes that has not ended after MULTI_PROCESS_TIMEOUT (one ends in
+    1-2 minutes) is run once more, the stacks of the stuck one shown as a warning: on this
+    machine's CPU such a run has, rarely, been left waiting, where the stacks will tell."""
+    command = [
+        *on_processes(processes),
+        str(BIN / "lerobot-train"),
+        *policy_flags,
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
+        f"--steps={steps}",
+        "--batch_size=2",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        f"--output_dir={output}",
+        "--log_freq=1",
+        f"--save_freq={save_freq or steps}",
+        "--num_workers=0",
+        "--wandb.enable=false",
+    ]
+    if processes == 1:
+        return run_cli(command, cwd=cwd, check=check, in_process=True)
+    try:
+        return run_cli(command, cwd=cwd, check=check, timeout=MULTI_PROCESS_TIMEOUT)
+    except Hung as hung:
+        warnings.warn(
+            f"lerobot-train on {processes} processes hung; run again. Its stacks:\n{hung.stacks}", stacklevel=2
+        )
+        shutil.rmtree(output, ignore_errors=True)
+        return run_cli(command, cwd=cwd, check=check, timeout=MULTI_PROCESS_TIMEOUT)

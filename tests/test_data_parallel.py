@@ -80,3 +80,15 @@ def test_one_step_on_two_processes_at_batch_2_equals_one_on_one_process_at_batch
             continue
         assert expected is not None and split["grads"][name] is not None, name
         torch.testing.assert_close(split["grads"][name], expected, rtol=1e-4, atol=1e-4 * expected.abs().max().item())
+
+
+def test_a_run_still_going_at_its_timeout_shows_where_each_of_its_processes_waits(tmp_path, monkeypatch):
+    """What a stuck multi-process run leaves to read: the stacks of the launcher and its worker."""
+    import cli
+
+    monkeypatch.setattr(cli, "STACKS_WAIT", 1)
+    worker = "import time; time.sleep(60)"
+    launcher = f"import subprocess, sys, time; subprocess.Popen([sys.executable, '-c', {worker!r}]); time.sleep(60)"
+    with pytest.raises(cli.Hung, match=rf"^{Path(sys.executable).name} still ran after 2 s; its output ends:") as hung:
+        cli.run_process([sys.executable, "-c", launcher], tmp_path, offline_environment(), timeout=2)
+    assert hung.value.stacks.count('File "<string>", line 1 in <module>') == 2
