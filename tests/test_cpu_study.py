@@ -178,7 +178,7 @@ def test_the_study_trains_its_preset_at_its_learning_rate():
     from lerobot_gaussianwam.study.settings import StudyConfig
 
     assert StudyConfig().policy_flags() == ["--policy.type=gaussianwam_fastwam", "--policy.preset=tiny"]
-    assert StudyConfig(preset="small", optimizer_lr=1e-3, use_amp=True).policy_flags() == [
+    assert StudyConfig(preset="small", optimizer_lr=1e-3, use_amp=True, probe_layers=[3, 6]).policy_flags() == [
         "--policy.type=gaussianwam_fastwam",
         "--policy.preset=small",
         "--policy.optimizer_lr=0.001",
@@ -301,6 +301,11 @@ def test_unknown_arms_and_sizes_are_refused_with_the_choices(capsys):
             ["--scene_layout_level=5"],
             "--scene_layout_level=5 records every episode under the layout perturbation, which the perturbed "
             "recordings and the closed loop's envs would not have: pass --dimensions=[] and stages without closed_loop",
+        ),
+        (
+            ["--preset=small"],
+            "--probe_layers=[1, 2]: the probe's layers are 1..6 in the small preset, the last one given the "
+            "distilled one (6), which the report compares",
         ),
     ):
         with pytest.raises(SystemExit) as exit_info:

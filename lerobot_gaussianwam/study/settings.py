@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ..benchmark.results import COLUMNS
 from ..config_errors import ConfigError, check_device, check_number, reported_config_errors
-from ..policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import PRESETS
+from ..policies.gaussianwam_fastwam.configuration_gaussianwam_fastwam import PRESETS, video_expert_layers
 from ..envs.perturbations import MAX_LEVEL
 
 STAGES = ("record", "precompute", "train", "probe", "open_loop", "closed_loop", "report")
@@ -138,6 +138,15 @@ class StudyConfig:
         refuse(
             [s for s in self.closed_loop_seeds if s not in self.seeds], "closed-loop seeds (not trained)", self.seeds
         )
+        layers = video_expert_layers(self.preset)
+        probed = self.probe_layers
+        if "probe" in self.stages and not (
+            probed and probed[-1] == layers and 1 <= min(probed) <= max(probed) <= layers
+        ):
+            raise ConfigError(
+                f"--probe_layers={probed}: the probe's layers are 1..{layers} in the {self.preset} preset, the "
+                f"last one given the distilled one ({layers}), which the report compares"
+            )
         if self.heldout_episodes < 2:
             raise ConfigError(
                 f"--heldout_episodes={self.heldout_episodes}: the study needs at least 2, since it measures "

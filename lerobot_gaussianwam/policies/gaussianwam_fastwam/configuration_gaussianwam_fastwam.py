@@ -68,6 +68,12 @@ def offline_preset_fields(action_dim: int, preset: str = "tiny") -> dict[str, An
     }
 
 
+def video_expert_layers(preset: str) -> int:
+    """How many layers the video expert of a preset has (the last is the one distilled by default)."""
+    fields = offline_preset_fields(action_dim=7, preset=preset) if preset in OFFLINE_PRESETS else {}
+    return int(fields.get("video_dit_config", default_video_dit_config(7))["num_layers"])
+
+
 @PreTrainedConfig.register_subclass("gaussianwam_fastwam")
 @dataclass
 class GaussianWamFastWamConfig(FastWAMConfig, DistillationConfig):
