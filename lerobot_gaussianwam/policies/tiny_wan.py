@@ -48,6 +48,26 @@ TINY_ACTION_DIT = {
     "freq_dim": 32,
 }
 
+# The per-channel mean and standard deviation of the tiny VAE's raw latents, measured by
+# bench/tiny_vae_latents.py on LIBERO libero_object frames (64 px, two cameras side by side). As
+# Wan2.2's own constants do for its VAE, they standardize its latents: raw, they sit within
+# +-0.22 of 0 with a spread of 0.04-0.1, so against the diffusion's unit noise the images
+# would barely register.
+# fmt: off
+TINY_LATENTS_MEAN = [
+    -0.0078, 0.0513, -0.1112, -0.1365, -0.0736, -0.0009, 0.003, 0.0062, -0.1014, 0.1437, 0.2225, -0.0325,
+    -0.0533, -0.0257, 0.1854, -0.0014, 0.1517, -0.0923, 0.0772, -0.1062, 0.0679, 0.1037, -0.1791, -0.0736,
+    -0.0111, 0.002, -0.0892, 0.2174, 0.1181, 0.0661, 0.0603, 0.0829, 0.0581, 0.0461, -0.0358, -0.0442,
+    -0.1446, 0.0734, 0.0688, -0.1114, -0.2143, 0.1012, -0.0442, -0.016, 0.0556, -0.0817, 0.0201, -0.0333,
+]
+TINY_LATENTS_STD = [
+    0.0621, 0.067, 0.073, 0.0731, 0.0501, 0.06, 0.0354, 0.0537, 0.0725, 0.0498, 0.0971, 0.0961, 0.0604,
+    0.0832, 0.0545, 0.0688, 0.0627, 0.0467, 0.0757, 0.0611, 0.0485, 0.0704, 0.0868, 0.0589, 0.0464, 0.0835,
+    0.0575, 0.0718, 0.049, 0.0853, 0.063, 0.0364, 0.0801, 0.0466, 0.052, 0.0648, 0.0622, 0.0611, 0.0735,
+    0.0446, 0.0589, 0.0542, 0.0459, 0.0462, 0.0521, 0.0675, 0.0594, 0.074,
+]
+# fmt: on
+
 
 class ByteTokenizer:
     """A tokenizer that needs no files: UTF-8 bytes, an end token, padding to a fixed length.
@@ -95,10 +115,20 @@ def tiny_wan_vae(*, torch_dtype: torch.dtype = torch.float32, device: str = "cpu
             patch_size=2,
             scale_factor_spatial=16,
             scale_factor_temporal=4,
-            latents_mean=[0.0] * 48,
-            latents_std=[1.0] * 48,
+            latents_mean=TINY_LATENTS_MEAN,
+            latents_std=TINY_LATENTS_STD,
         )
     return WanVideoVAE38(dtype=torch_dtype, device=device, pretrained=vae)
+
+
+def raw_latent_statistics(vae, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # [48], [48]
+    """The per-channel mean and standard deviation of ``vae``'s raw latents (before its
+    standardization) of ``frames`` [N, 3, H, W] in [0, 1], each encoded as a one-frame video."""
+    with torch.no_grad():
+        latents = torch.cat([vae.encode((frame * 2 - 1)[None, :, None], device="cpu") for frame in frames])
+    raw = latents * vae.latents_std + vae.latents_mean  # [N, 48, 1, h, w]
+    channels = raw.transpose(0, 1).reshape(raw.shape[1], -1)
+    return channels.mean(1), channels.std(1)
 
 
 def tiny_wan_text_encoder(*, torch_dtype: torch.dtype = torch.float32, device: str = "cpu", **_):

@@ -29,6 +29,17 @@ from .settings import BLIND_BASELINE, TRAINING_FIT, StudyConfig
 class Setting:
     changes: dict  # StudyConfig fields that differ from the study's defaults
     data_from: str | None = None  # the setting whose recordings it shares (same data settings)
+    note: str = ""  # what differs beyond the study's settings, for the summary
+
+
+def layout5_small(steps: int, **changes) -> dict:
+    """The small preset at 64 px and lr 5e-4 for ``steps``, every scene under the layout
+    perturbation at level 5 (so no perturbed recordings), with ``changes``."""
+    small = {"image_size": 64, "preset": "small", "optimizer_lr": 5e-4, "steps": steps}
+    return {**small, **changes, "scene_layout_level": 5, "dimensions": []}
+
+
+STANDARDIZED = "the VAE's latents standardized"
 
 
 # In the order they were tried; each asks whether the base uses its images once it has
@@ -45,44 +56,23 @@ SETTINGS = {
     ),
     # the same where every episode's layout is drawn anew (objects shifted by up to 5 cm and turned by
     # up to 30 degrees, 3 distractors): the scene, which only the images show, then varies
-    "layout5_64px_small_1000": Setting(
-        {
-            "image_size": 64,
-            "preset": "small",
-            "optimizer_lr": 5e-4,
-            "steps": 1000,
-            "scene_layout_level": 5,
-            "dimensions": [],
-        }
-    ),
+    "layout5_64px_small_1000": Setting(layout5_small(1000)),
     # the same trained 2.5 times as long, every 500 steps measured: does its error fall below the
     # image-blind predictor's, and does it then begin to use its images?
-    "layout5_64px_small_2500": Setting(
-        {
-            "image_size": 64,
-            "preset": "small",
-            "optimizer_lr": 5e-4,
-            "steps": 2500,
-            "save_freq": 500,
-            "scene_layout_level": 5,
-            "dimensions": [],
-        },
-        data_from="layout5_64px_small_1000",
-    ),
+    "layout5_64px_small_2500": Setting(layout5_small(2500, save_freq=500), data_from="layout5_64px_small_1000"),
     # the 1000-step layout-randomised setting without the proprio token: what the state told the
     # policy (and the image-blind predictor), the images alone must now tell
     "layout5_64px_small_noproprio_1000": Setting(
-        {
-            "image_size": 64,
-            "preset": "small",
-            "optimizer_lr": 5e-4,
-            "steps": 1000,
-            "save_freq": 500,
-            "proprio": False,
-            "scene_layout_level": 5,
-            "dimensions": [],
-        },
-        data_from="layout5_64px_small_1000",
+        layout5_small(1000, save_freq=500, proprio=False), data_from="layout5_64px_small_1000"
+    ),
+    # From here on the tiny Wan VAE's latents are standardized (TINY_LATENTS_MEAN / _STD, as Wan2.2's
+    # constants do for its VAE); every setting above saw them raw, within +-0.22 of 0 and spread by
+    # 0.04-0.1 against the diffusion's unit noise. The last two settings again:
+    "layout5_64px_small_noproprio_1000_std": Setting(
+        layout5_small(1000, save_freq=500, proprio=False), data_from="layout5_64px_small_1000", note=STANDARDIZED
+    ),
+    "layout5_64px_small_1000_std": Setting(
+        layout5_small(1000, save_freq=500), data_from="layout5_64px_small_1000", note=STANDARDIZED
     ),
 }
 NOT_RUN = "not run"  # a summary cell of a setting without results
@@ -118,7 +108,9 @@ def study_config(sweep: SweepConfig, name: str) -> StudyConfig:
 
 def summary_row(sweep: SweepConfig, name: str) -> list[str]:
     config = study_config(sweep, name)
-    changes = ", ".join(f"{k}={v}" for k, v in SETTINGS[name].changes.items()) or "the study's defaults"
+    setting = SETTINGS[name]
+    changes = ", ".join(f"{k}={v}" for k, v in setting.changes.items()) or "the study's defaults"
+    changes += f"; {setting.note}" if setting.note else ""
     path = Path(config.output_dir) / "results" / "open_loop.json"
     if not path.is_file():
         return [name, changes, *[NOT_RUN] * 8]
