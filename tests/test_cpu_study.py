@@ -465,6 +465,19 @@ def test_an_unknown_sweep_setting_is_refused_with_the_choices(capsys):
     assert capsys.readouterr().err.startswith("reliance_sweep: unknown settings ['huge']; choose from ['default_250',")
 
 
+def test_a_sweep_setting_measured_with_raw_vae_latents_is_not_run_again(capsys):
+    from lerobot_gaussianwam.study.sweep import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--settings=[default_250]"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.startswith(
+        "reliance_sweep: settings ['default_250'] were measured with the tiny VAE's raw latents, which it no "
+        "longer has: their rows stay as measured; choose from ['layout5_64px_small_noproprio_1000_std', "
+        "'layout5_64px_small_1000_std']"
+    )
+
+
 def test_open_loop_results_made_before_the_reliance_say_how_to_add_it(tmp_path):
     from lerobot_gaussianwam.study.records import write_json
     from lerobot_gaussianwam.study.report import write_report

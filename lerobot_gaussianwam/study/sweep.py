@@ -75,6 +75,9 @@ SETTINGS = {
         layout5_small(1000, save_freq=500), data_from="layout5_64px_small_1000", note=STANDARDIZED
     ),
 }
+# The settings measured while the tiny VAE's latents were raw: run now, they would train another model
+# under their names, so their rows are kept as measured and they are not run again.
+MEASURED_RAW = tuple(list(SETTINGS)[: list(SETTINGS).index("layout5_64px_small_noproprio_1000_std")])
 NOT_RUN = "not run"  # a summary cell of a setting without results
 CURVE_TITLE = "## Learning curve: "
 # What every setting shares: the base arm, one seed, and one perturbed recording.
@@ -91,12 +94,18 @@ COMMON = {
 class SweepConfig:
     output_dir: Path = Path("outputs/reliance_sweep")
     report: Path = Path("docs/reliance_sweep.md")
-    settings: list[str] = field(default_factory=lambda: list(SETTINGS))  # which to run now
+    settings: list[str] = field(default_factory=lambda: [n for n in SETTINGS if n not in MEASURED_RAW])  # run now
 
     def __post_init__(self) -> None:
         unknown = [name for name in self.settings if name not in SETTINGS]
         if unknown:
             raise ConfigError(f"unknown settings {unknown}; choose from {list(SETTINGS)}")
+        if raw := [name for name in self.settings if name in MEASURED_RAW]:
+            runnable = [name for name in SETTINGS if name not in MEASURED_RAW]
+            raise ConfigError(
+                f"settings {raw} were measured with the tiny VAE's raw latents, which it no longer has: their "
+                f"rows stay as measured; choose from {runnable}"
+            )
 
 
 def study_config(sweep: SweepConfig, name: str) -> StudyConfig:
