@@ -400,15 +400,15 @@ def test_the_tiny_vae_standardizes_its_latents_of_libero_frames(libero_object_re
     """As Wan2.2's constants do for its VAE: per channel, the tiny VAE's latents of LIBERO frames
     (other episodes than those its constants were measured on) are about zero-mean and of unit
     spread, so the images register against the diffusion's unit noise."""
+    from lerobot_gaussianwam.policies.tiny_wan import TINY_LATENTS_MEAN, TINY_LATENTS_STD, raw_latent_statistics
     from lerobot_gaussianwam.policies.tiny_wan import tiny_wan_vae
     from lerobot_gaussianwam.study.loading import load_dataset
 
     dataset = load_dataset(libero_object_recording)
     keys = sorted(dataset.meta.camera_keys)
-    frames = [torch.cat([dataset[i][key] for key in keys], dim=-1) for i in range(0, len(dataset), 5)]
-    vae = tiny_wan_vae()
-    with torch.no_grad():
-        latents = torch.cat([vae.encode((frame * 2 - 1)[None, :, None], device="cpu") for frame in frames])
-    channels = latents.transpose(0, 1).reshape(48, -1)  # [48, frames x h x w]
-    assert channels.mean(1).abs().max() < 0.5
-    assert 0.5 < channels.std(1).min() and channels.std(1).max() < 2.0
+    frames = torch.stack([torch.cat([dataset[i][key] for key in keys], dim=-1) for i in range(0, len(dataset), 5)])
+    raw_mean, raw_std = raw_latent_statistics(tiny_wan_vae(), frames)  # [48], [48]
+    mean = (raw_mean - torch.tensor(TINY_LATENTS_MEAN)) / torch.tensor(TINY_LATENTS_STD)  # of the standardized
+    std = raw_std / torch.tensor(TINY_LATENTS_STD)
+    assert mean.abs().max() < 0.5
+    assert 0.5 < std.min() and std.max() < 2.0
