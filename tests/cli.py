@@ -75,12 +75,15 @@ def run_process(command: list[str], cwd: Path, environment: dict[str, str], time
     except subprocess.TimeoutExpired:
         import psutil
 
-        root = psutil.Process(process.pid)
-        for python in [*root.children(recursive=True), root]:
-            with contextlib.suppress(psutil.NoSuchProcess):
-                python.send_signal(signal.SIGABRT)
-        time.sleep(STACKS_WAIT)
-        os.killpg(process.pid, signal.SIGKILL)
+        # The run may end between the timeout and these calls: nothing left to signal then.
+        with contextlib.suppress(psutil.NoSuchProcess):
+            root = psutil.Process(process.pid)
+            for python in [*root.children(recursive=True), root]:
+                with contextlib.suppress(psutil.NoSuchProcess):
+                    python.send_signal(signal.SIGABRT)
+            time.sleep(STACKS_WAIT)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, signal.SIGKILL)
         out, err = process.communicate()
         raise Hung(command, timeout, out[-2000:] + err[-12000:]) from None
     return subprocess.CompletedProcess(command, process.returncode, out, err)
