@@ -11,10 +11,8 @@ from __future__ import annotations
 
 import argparse
 
-import torch
-
 from lerobot_gaussianwam.policies.tiny_wan import raw_latent_statistics, tiny_wan_vae
-from lerobot_gaussianwam.study.loading import load_dataset
+from lerobot_gaussianwam.study.loading import load_dataset, side_by_side_frames
 
 
 def main() -> None:
@@ -23,10 +21,7 @@ def main() -> None:
     parser.add_argument("--stride", type=int, default=4, help="every k-th frame is encoded")
     args = parser.parse_args()
     dataset = load_dataset(args.root)
-    keys = sorted(dataset.meta.camera_keys)
-    frames = torch.stack(
-        [torch.cat([dataset[i][key] for key in keys], dim=-1) for i in range(0, len(dataset), args.stride)]
-    )  # [N, 3, H, W * V] in [0, 1]
+    frames = side_by_side_frames(dataset, args.stride)  # [N, 3, H, W * V] in [0, 1]
     mean, std = raw_latent_statistics(tiny_wan_vae(), frames)
     print(f"{len(frames)} frames of {list(frames.shape[1:])} from {args.root}")
     print("TINY_LATENTS_MEAN =", [round(v, 4) for v in mean.tolist()])

@@ -402,11 +402,9 @@ def test_the_tiny_vae_standardizes_its_latents_of_libero_frames(libero_object_re
     spread, so the images register against the diffusion's unit noise."""
     from lerobot_gaussianwam.policies.tiny_wan import TINY_LATENTS_MEAN, TINY_LATENTS_STD, raw_latent_statistics
     from lerobot_gaussianwam.policies.tiny_wan import tiny_wan_vae
-    from lerobot_gaussianwam.study.loading import load_dataset
+    from lerobot_gaussianwam.study.loading import load_dataset, side_by_side_frames
 
-    dataset = load_dataset(libero_object_recording)
-    keys = sorted(dataset.meta.camera_keys)
-    frames = torch.stack([torch.cat([dataset[i][key] for key in keys], dim=-1) for i in range(0, len(dataset), 5)])
+    frames = side_by_side_frames(load_dataset(libero_object_recording), stride=5)  # [N, 3, H, W * V]
     raw_mean, raw_std = raw_latent_statistics(tiny_wan_vae(), frames)  # [48], [48]
     mean = (raw_mean - torch.tensor(TINY_LATENTS_MEAN)) / torch.tensor(TINY_LATENTS_STD)  # of the standardized
     std = raw_std / torch.tensor(TINY_LATENTS_STD)

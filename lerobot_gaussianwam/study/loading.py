@@ -31,3 +31,12 @@ def load_dataset(root: Path, policy_cfg=None):
     if policy_cfg is not None:
         delta = resolve_delta_timestamps(policy_cfg, LeRobotDatasetMetadata(REPO_ID, root=root))
     return LeRobotDataset(REPO_ID, root=root, delta_timestamps=delta)
+
+
+def side_by_side_frames(dataset, stride: int):  # [N, 3, H, W * V]
+    """Every ``stride``-th frame of ``dataset`` with its cameras in sorted key order, side by
+    side, in [0, 1]: the picture FastWAM's VAE encodes of one observation."""
+    import torch
+
+    keys = sorted(dataset.meta.camera_keys)
+    return torch.stack([torch.cat([dataset[i][key] for key in keys], dim=-1) for i in range(0, len(dataset), stride)])
