@@ -390,6 +390,30 @@ def test_the_dose_arms_are_reported_against_lambda_g(tmp_path):
     assert "Every arm relies on its images (reliance 1.10 or more with another episode's)." in report
 
 
+def test_the_reliance_verdict_tells_policies_that_see_only_the_arm_from_blind_ones():
+    """Another episode's images barely move the error while black ones triple it: the policies
+    see, though not the scene, and the report must not call them blind."""
+    from lerobot_gaussianwam.study.report import reliance_verdict
+    from lerobot_gaussianwam.study.settings import StudyConfig
+
+    config = StudyConfig(arms=["fastwam", "gaussianwam"], seeds=[0])
+
+    def models(black: float) -> dict:
+        one = {"clean_0": [0.2], "images_other_episode": [0.204], "images_blank": [0.2 * black]}
+        return {"fastwam_seed0": one, "gaussianwam_seed0": {**one, "images_blank": [0.2 * (black + 1)]}}
+
+    assert reliance_verdict(config, models(black=3.0)) == (
+        "No arm's error grows by 10% or more with another episode's images, but black images multiply every "
+        "arm's error by 3.00 or more: these policies use their images for what episodes share at the same step "
+        "(where the arm is), not for what differs between their scenes, so the perturbation columns below test "
+        "that use only."
+    )
+    assert reliance_verdict(config, models(black=1.0)).endswith(
+        "these policies hardly act on what they see, so the perturbation columns below cannot separate arms that "
+        "differ in how they see."
+    )
+
+
 def test_the_sweep_summary_holds_each_settings_reliance_and_names_those_not_run(tmp_path):
     from lerobot_gaussianwam.study.records import write_json
     from lerobot_gaussianwam.study.sweep import SETTINGS, SweepConfig, write_summary

@@ -162,6 +162,14 @@ def reliance_verdict(config, models: dict) -> str:
         and statistics.fmean(values) < RELIES_AT
     ]
     if len(blind) == len(config.arms):
+        black = min(statistics.fmean(v) for v in _by_arm(config, models, lambda m: reliance(m, "blank")).values())
+        if black >= RELIES_AT:
+            return (
+                f"No arm's error grows by {100 * (RELIES_AT - 1):.0f}% or more with another episode's images, but "
+                f"black images multiply every arm's error by {black:.2f} or more: these policies use their images "
+                "for what episodes share at the same step (where the arm is), not for what differs between their "
+                "scenes, so the perturbation columns below test that use only."
+            )
         return (
             f"No arm's error grows by {100 * (RELIES_AT - 1):.0f}% or more with another episode's images: these "
             "policies hardly act on what they see, so the perturbation columns below cannot separate arms that "
