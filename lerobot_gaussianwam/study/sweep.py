@@ -78,6 +78,7 @@ SETTINGS = {
 # The settings measured while the tiny VAE's latents were raw: run now, they would train another model
 # under their names, so their rows are kept as measured and they are not run again.
 MEASURED_RAW = tuple(list(SETTINGS)[: list(SETTINGS).index("layout5_64px_small_noproprio_1000_std")])
+RUNNABLE = tuple(name for name in SETTINGS if name not in MEASURED_RAW)
 NOT_RUN = "not run"  # a summary cell of a setting without results
 CURVE_TITLE = "## Learning curve: "
 # What every setting shares: the base arm, one seed, and one perturbed recording.
@@ -94,17 +95,16 @@ COMMON = {
 class SweepConfig:
     output_dir: Path = Path("outputs/reliance_sweep")
     report: Path = Path("docs/reliance_sweep.md")
-    settings: list[str] = field(default_factory=lambda: [n for n in SETTINGS if n not in MEASURED_RAW])  # run now
+    settings: list[str] = field(default_factory=lambda: list(RUNNABLE))  # which to run now
 
     def __post_init__(self) -> None:
         unknown = [name for name in self.settings if name not in SETTINGS]
         if unknown:
             raise ConfigError(f"unknown settings {unknown}; choose from {list(SETTINGS)}")
         if raw := [name for name in self.settings if name in MEASURED_RAW]:
-            runnable = [name for name in SETTINGS if name not in MEASURED_RAW]
             raise ConfigError(
                 f"settings {raw} were measured with the tiny VAE's raw latents, which it no longer has: their "
-                f"rows stay as measured; choose from {runnable}"
+                f"rows stay as measured; choose from {list(RUNNABLE)}"
             )
 
 
