@@ -35,7 +35,8 @@ def load_dataset(root: Path, policy_cfg=None):
 
 def side_by_side_frames(dataset, stride: int):  # [N, 3, H, W * V]
     """Every ``stride``-th frame of ``dataset`` with its cameras in sorted key order, side by
-    side, in [0, 1]: the picture FastWAM's VAE encodes of one observation."""
+    side, in [0, 1]: the picture FastWAM's VAE encodes of one observation when the recording is
+    at the policy's image size (FastWAM resizes each camera otherwise)."""
     import torch
 
     keys = sorted(dataset.meta.camera_keys)
