@@ -108,6 +108,9 @@ def test_the_measurements_are_finite_and_in_their_ranges(study):
     blind = open_loop["baselines"]["state_nearest"]
     assert len(blind) == 4 and all(0 <= e < 2 for e in blind)  # the frames the policies are scored on
     assert f"with the nearest state, has an error of {sum(blind) / 4:.3f} on the same held-out frames." in report
+    same_step = open_loop["baselines"]["same_step"]
+    assert len(same_step) == 4 and all(0 <= e < 2 for e in same_step)
+    assert f"which needs neither the state nor the images, has an error of {sum(same_step) / 4:.3f}:" in report
     train = json.loads((root / "out" / "results" / "train.json").read_text())
     assert len(train["losses"]["gaussianwam_seed0"]) == 2  # logged at both steps
 
@@ -272,6 +275,20 @@ def test_a_widened_study_runs_its_per_model_stages_on_the_models_they_lack(tmp_p
     assert stage_done(wider, "record", record) and not stage_done(wider, "probe", tmp_path / "probe.json")
 
 
+def test_an_open_loop_result_without_a_baseline_added_since_is_run_again(tmp_path):
+    from lerobot_gaussianwam.study.runner import stage_done
+    from lerobot_gaussianwam.study.settings import StudyConfig
+
+    config = StudyConfig(arms=["fastwam"], seeds=[0])
+    path = tmp_path / "open_loop.json"
+    path.write_text(json.dumps({"models": {"fastwam_seed0": {}}, "baselines": {"state_nearest": [0.1]}}))
+    assert not stage_done(config, "open_loop", path)
+    path.write_text(
+        json.dumps({"models": {"fastwam_seed0": {}}, "baselines": {"state_nearest": [0.1], "same_step": [0.05]}})
+    )
+    assert stage_done(config, "open_loop", path)
+
+
 def test_a_layout_randomised_study_records_training_and_held_out_scenes_from_two_seeds(tmp_path, monkeypatch):
     import lerobot_gaussianwam.sim.libero_recorder as recorder
     from lerobot_gaussianwam.study.settings import StudyConfig
@@ -365,13 +382,19 @@ def test_the_dose_arms_are_reported_against_lambda_g(tmp_path):
             values = {"lambda_g": DOSES[arm], "distill_mode": "gaussian", **weights, **switches}
             (policy / "config.json").write_text(json.dumps(values))
     paths.results.mkdir(parents=True)
-    write_json(paths.result("open_loop"), {"models": models, "baselines": {"state_nearest": [0.2, 0.3]}})
+    baselines = {"state_nearest": [0.2, 0.3], "same_step": [0.1, 0.2]}
+    write_json(paths.result("open_loop"), {"models": models, "baselines": baselines})
     write_json(paths.result("train"), {"losses": losses})
     report = write_report(config, paths).read_text()
     assert (
         "has an error of 0.250 on the same held-out frames. Above it with their own images: FastWAM + GaussianWAM, "
         "GaussianWAM, lambda_g 10.\n" in report
     )
+    assert (
+        "which needs neither the state nor the images, has an error of 0.150: the task's demonstrations lie that "
+        "far apart at one step," in report
+    )
+    assert "Every arm's error with its own images is above it (the lowest 0.205): they have not yet learnt" in report
     assert "| FastWAM | 0.205 ±0.005 | 0.308 ±0.008 | 0.410 ±0.010 | 1.50 ±0.00 | 2.00 ±0.00 | -- |" in report
     dose = report.split("## Dose of distillation")[1].split("\n## ")[0]
     assert "| measure | lambda_g 0 | lambda_g 1 | lambda_g 10 |" in dose
@@ -432,7 +455,7 @@ def test_the_sweep_summary_holds_each_settings_reliance_and_names_those_not_run(
                     "training_episodes": [0.3, 0.5],
                 }
             },
-            "baselines": {"state_nearest": [0.01, 0.03]},
+            "baselines": {"state_nearest": [0.01, 0.03], "same_step": [0.1, 0.2]},
         },
     )
     (run / "logs").mkdir()
@@ -441,13 +464,17 @@ def test_the_sweep_summary_holds_each_settings_reliance_and_names_those_not_run(
     )
     text = write_summary(sweep).read_text()
     assert (
-        "| default_250 | the study's defaults | 0.500 | 0.750 | 1.000 | 1.50 | 2.00 | 0.400 | 0.020 | 0.200 |" in text
+        "| default_250 | the study's defaults | 0.500 | 0.750 | 1.000 | 1.50 | 2.00 | 0.400 | 0.020 | 0.200 | 0.150 |"
+        in text
     )
     assert "| default_1000 | steps=1000 | not run | not run |" in text
-    assert text.count(" | not run" * 8 + " |") == len(SETTINGS) - 1
+    assert text.count(" | not run" * 9 + " |") == len(SETTINGS) - 1
     assert "## Learning curve" not in text  # no setting with a curve has run
     shutil.rmtree(run)  # the runs cleaned, or made on another machine: the measured row stays
     assert write_summary(sweep).read_text() == text
+    # a row written before the same-step column existed is kept, that cell empty
+    sweep.report.write_text(text.replace(" | 0.200 | 0.150 |", " | 0.200 |"))
+    assert write_summary(sweep).read_text() == text.replace(" | 0.200 | 0.150 |", " | 0.200 | -- |")
 
 
 def test_the_sweep_summary_shows_the_learning_curve_of_a_setting_that_kept_checkpoints(tmp_path):

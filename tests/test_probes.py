@@ -12,6 +12,7 @@ from lerobot_gaussianwam.study.open_loop import (
     observation_batch,
     Episode,
     open_loop_errors,
+    same_step_errors,
     state_nearest_errors,
     with_images,
 )
@@ -202,9 +203,30 @@ def test_the_open_loop_scores_only_the_first_episodes_when_told():
     assert first_two == every[:4]
 
 
-def test_the_image_blind_predictor_needs_training_episodes_of_each_held_out_task():
+def test_the_same_step_replay_averages_what_followed_the_same_step_of_each_training_episode_of_the_task():
+    train = [
+        _episode("pick", [0.0] * 4, [10.0, 11.0, 12.0, 13.0]),
+        _episode("pick", [0.0] * 2, [20.0, 21.0]),
+        _episode("place", [0.0] * 2, [-5.0, -5.0]),
+    ]
+    heldout = [_episode("pick", [9.0] * 3, [11.0, 12.0, 13.0]), _episode("place", [9.0], [-5.0])]
+    errors = same_step_errors(train, heldout, horizon=2, frame_stride=1)
+    assert [(e.episode, e.frame) for e in errors] == [(0, 0), (0, 1), (0, 2), (1, 0)]
+    # step 0: 10, 11 and 20, 21 against 11, 12 -> (1 + 9) / 2; step 1: 11, 12 against 12, 13 and the
+    # shorter episode's last action 21 against 12 -> (1 + 9) / 2; step 2: 12, 13 and 21 against 13
+    assert [e.error for e in errors] == pytest.approx([5.0, 5.0, 4.5, 0.0])
+
+
+@pytest.mark.parametrize("predictor", [state_nearest_errors, same_step_errors])
+def test_the_baselines_need_training_episodes_of_each_held_out_task(predictor):
     with pytest.raises(ValueError, match=r"^no training episode of the held-out task 'place' to look up$"):
-        state_nearest_errors([_episode("pick", [0.0, 1.0], [0.0, 0.0])], [_episode("place", [0.0], [0.0])], horizon=2)
+        predictor([_episode("pick", [0.0, 1.0], [0.0, 0.0])], [_episode("place", [0.0], [0.0])], horizon=2)
+
+
+@pytest.mark.parametrize("predictor", [state_nearest_errors, same_step_errors])
+def test_the_baselines_refuse_empty_chunks(predictor):
+    with pytest.raises(ValueError, match=r"^horizon and frame_stride must be >= 1, got 0 and 8$"):
+        predictor([_episode("pick", [0.0], [0.0])], [_episode("pick", [0.0], [0.0])], horizon=0)
 
 
 def test_a_frame_shown_other_images_keeps_its_state_task_and_action():

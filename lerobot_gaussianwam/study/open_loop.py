@@ -88,6 +88,18 @@ def episodes_of(dataset) -> list[Episode]:
     ]
 
 
+def _check_chunks(horizon: int, frame_stride: int) -> None:
+    if horizon < 1 or frame_stride < 1:
+        raise ValueError(f"horizon and frame_stride must be >= 1, got {horizon} and {frame_stride}")
+
+
+def same_task(train: list[Episode], episode: Episode) -> list[Episode]:
+    """The training episodes of ``episode``'s task, which the baselines below look up."""
+    if not (candidates := [other for other in train if other.task == episode.task]):
+        raise ValueError(f"no training episode of the held-out task {episode.task!r} to look up")
+    return candidates
+
+
 def state_nearest_errors(
     train: list[Episode], heldout: list[Episode], horizon: int, frame_stride: int = 8
 ) -> list[ChunkError]:
@@ -96,14 +108,11 @@ def state_nearest_errors(
     task whose state is nearest (each state dimension in units of its spread over the training
     frames) and plays the ``horizon`` actions recorded from there (fewer where its episode ends).
     A policy above it has not learnt what the state and task alone tell."""
-    if horizon < 1 or frame_stride < 1:
-        raise ValueError(f"horizon and frame_stride must be >= 1, got {horizon} and {frame_stride}")
+    _check_chunks(horizon, frame_stride)
     scale = torch.cat([episode.states for episode in train]).float().std(0).clamp_min(1e-6)  # [S]
     errors = []
     for number, episode in enumerate(heldout):
-        candidates = [other for other in train if other.task == episode.task]
-        if not candidates:
-            raise ValueError(f"no training episode of the held-out task {episode.task!r} to look up")
+        candidates = same_task(train, episode)
         pool = torch.cat([other.states for other in candidates]).float() / scale  # [N, S]
         where = [(other, frame) for other in candidates for frame in range(len(other.states))]
         for step in range(0, len(episode.actions), frame_stride):
@@ -112,6 +121,30 @@ def state_nearest_errors(
             chunk = nearest.actions[frame : frame + horizon]
             errors.append(ChunkError(number, step, chunk_error(chunk, episode.actions[step:])))
     return errors
+
+
+def same_step_errors(
+    train: list[Episode], heldout: list[Episode], horizon: int, frame_stride: int = 8
+) -> list[ChunkError]:
+    """The chunk errors, at the frames ``open_loop_errors`` scores, of playing the ``horizon``
+    actions recorded from the same step of each training episode of the task (its last frame
+    where it is shorter), averaged over those episodes: how far apart one task's demonstrations
+    lie at one step. A policy that plays its task's motion step by step, blind to what differs
+    between scenes, errs about this much; seeing the scene can take off at most this."""
+    _check_chunks(horizon, frame_stride)
+    errors = []
+    for number, episode in enumerate(heldout):
+        candidates = same_task(train, episode)
+        for step in range(0, len(episode.actions), frame_stride):
+            truth = episode.actions[step:]
+            each = [chunk_error(_chunk_from(other, step, horizon), truth) for other in candidates]
+            errors.append(ChunkError(number, step, sum(each) / len(each)))
+    return errors
+
+
+def _chunk_from(episode: Episode, step: int, horizon: int) -> Tensor:  # [<= horizon, A]
+    start = min(step, len(episode.actions) - 1)
+    return episode.actions[start : start + horizon]
 
 
 def with_images(item: dict, donor: dict | None) -> dict:

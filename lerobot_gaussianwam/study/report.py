@@ -15,7 +15,16 @@ from ..files import atomic_write_bytes
 from ..figures import save_figure
 from ..benchmark.results import COLUMNS, markdown_table
 from .records import stage_times
-from .settings import ARM_NAMES, BLIND_BASELINE, CURVE_CONDITIONS, DOSES, RELIANCE_PREFIX, STAGES, TRAINING_FIT
+from .settings import (
+    ARM_NAMES,
+    BLIND_BASELINE,
+    CURVE_CONDITIONS,
+    DOSES,
+    RELIANCE_PREFIX,
+    SCENE_BLIND_BASELINE,
+    STAGES,
+    TRAINING_FIT,
+)
 
 BASELINE = "fastwam"
 PRESET_MODELS = {
@@ -151,6 +160,7 @@ def reliance_section(config, open_loop: dict) -> str:
         + table(header, rows)
         + f"\n{reliance_verdict(config, models)}\n"
         + blind_baseline_line(config, open_loop)
+        + scene_blind_line(config, open_loop)
     )
 
 
@@ -209,6 +219,31 @@ def blind_baseline_line(config, open_loop: dict) -> str:
     return line + "\n"
 
 
+def scene_blind_line(config, open_loop: dict) -> str:
+    """The error of playing what followed the same step of the task's training episodes, against
+    the arms': what a policy blind to the scene errs by, and so the most that reliance on another
+    episode's images can show of its use of the scene."""
+    errors = open_loop.get("baselines", {}).get(SCENE_BLIND_BASELINE)
+    if not errors:
+        return ""
+    baseline = statistics.fmean(errors)
+    clean = _by_arm(config, open_loop["models"], lambda m: _mean_error(m, ["clean_0"]))
+    means = [statistics.fmean(clean[arm]) for arm in config.arms if clean[arm]]
+    line = (
+        "\nPlaying the actions recorded from the same step of each training episode of the task (mean error over "
+        f"them), which needs neither the state nor the images, has an error of {baseline:.3f}: the task's "
+        "demonstrations lie that far apart at one step, so a policy that plays its task's motion step by step, "
+        "blind to what differs between scenes, errs about that much, and seeing the scene can take off at most that."
+    )
+    if means and min(means) > baseline:
+        line += (
+            f" Every arm's error with its own images is above it (the lowest {min(means):.3f}): they have not yet "
+            "learnt their task's motion, so another episode's images, which show the same step, cannot yet show "
+            "whether they would use the scene."
+        )
+    return line + "\n"
+
+
 # The learning curve's measures, named in its table and figure.
 CURVE_MEASURES = dict(
     zip(CURVE_CONDITIONS, ("own images", "another episode's", "black", "training episodes"), strict=True)
@@ -232,7 +267,8 @@ def learning_curve_section(config, open_loop: dict, figure: Path, title: str = "
                 errors = [f"{_mean_error(result, [key]):.3f}" for key in CURVE_MEASURES]
                 ratios = [f"{reliance(result, images):.2f}" for images in ("other_episode", "blank")]
                 rows.append([f"{ARM_NAMES[arm]}, seed {seed}", str(step), *errors, *ratios])
-    blind = open_loop.get("baselines", {}).get(BLIND_BASELINE)
+    found = open_loop.get("baselines", {})
+    blind, same_step = found.get(BLIND_BASELINE), found.get(SCENE_BLIND_BASELINE)
     return (
         f"## {title}\n\n"
         f"The reliance table's measures at every checkpoint lerobot-train kept (`--save_freq={config.save_freq}`); "
@@ -242,6 +278,7 @@ def learning_curve_section(config, open_loop: dict, figure: Path, title: str = "
             if blind
             else ""
         )
+        + (f" The same-step replay's: {statistics.fmean(same_step):.3f}." if same_step else "")
         + "\n\n"
         + table(header, rows)
         + f"\n![learning curve]({figure})\n"
@@ -255,7 +292,8 @@ def learning_curve_figure(config, open_loop: dict, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(config.arms), figsize=(3.4 * len(config.arms), 2.6), sharey=True, squeeze=False)
-    blind = open_loop.get("baselines", {}).get(BLIND_BASELINE)
+    found = open_loop.get("baselines", {})
+    lines = {"image-blind predictor": found.get(BLIND_BASELINE), "same-step replay": found.get(SCENE_BLIND_BASELINE)}
     for ax, arm in zip(axes[0], config.arms, strict=True):
         for number, (key, label) in enumerate(CURVE_MEASURES.items()):
             for seed in config.seeds:
@@ -268,8 +306,9 @@ def learning_curve_figure(config, open_loop: dict, path: Path) -> Path:
                     color=f"C{number}",
                     label=label if seed == config.seeds[0] else None,
                 )
-        if blind:
-            ax.axhline(statistics.fmean(blind), color="gray", linestyle="--", label="image-blind predictor")
+        for (label, errors), style in zip(lines.items(), ("--", ":"), strict=True):
+            if errors:
+                ax.axhline(statistics.fmean(errors), color="gray", linestyle=style, label=label)
         ax.set_title(ARM_NAMES[arm], fontsize=8)
         ax.set_xlabel("training step")
     axes[0][0].set_ylabel("action chunk MAE")

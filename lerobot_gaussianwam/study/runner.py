@@ -32,7 +32,7 @@ from ..commands import parse_command, reported_user_errors
 from ..config_errors import ConfigError
 from .records import log_stage_time, read_json, write_json
 from .report import write_report
-from .settings import STAGES, StudyConfig, StudyPaths
+from .settings import BASELINES, STAGES, StudyConfig, StudyPaths
 from .stages.data import precompute, record
 from .stages.evaluate import closed_loop, open_loop
 from .stages.probe import probe
@@ -100,7 +100,10 @@ def stage_done(config: StudyConfig, stage: str, path: Path) -> bool:
         return True
     seeds = config.closed_loop_seeds if stage == "closed_loop" else config.seeds
     wanted = {f"{arm}_seed{seed}" for arm in config.arms for seed in seeds}
-    return wanted <= set(read_json(path)[PER_MODEL_RESULTS[stage]])
+    result = read_json(path)
+    # A baseline added since the stage ran is computed on a rerun, which finds every model's errors kept.
+    baselines = set(BASELINES) <= set(result.get("baselines", {})) if stage == "open_loop" else True
+    return wanted <= set(result[PER_MODEL_RESULTS[stage]]) and baselines
 
 
 def differing(recorded: dict, settings: dict) -> list[str]:

@@ -24,6 +24,11 @@ TRAINING_FIT = "training_episodes"
 # The held-out errors of the predictor that plays the actions after the training frame of the nearest state
 # (of the same task): what the state and task tell, without the images.
 BLIND_BASELINE = "state_nearest"
+# The held-out errors of playing the actions recorded from the same step of each training episode of the
+# task: how far apart one task's demonstrations lie at one step, which is what a policy blind to what differs
+# between scenes errs by, and the most that seeing the scene can take off.
+SCENE_BLIND_BASELINE = "same_step"
+BASELINES = (BLIND_BASELINE, SCENE_BLIND_BASELINE)
 # What the learning curve measures at each checkpoint before the last: the clean held-out error
 # with each image source (the reliance) and the fit of training episodes, not the perturbed recordings.
 CURVE_CONDITIONS = ("clean_0", f"{RELIANCE_PREFIX}other_episode", f"{RELIANCE_PREFIX}blank", TRAINING_FIT)

@@ -22,7 +22,7 @@ from ..files import atomic_write_bytes
 from .records import read_json
 from .report import RELIES_AT, learning_curve_figure, learning_curve_section, logged, reliance, table
 from .runner import run_study
-from .settings import BLIND_BASELINE, TRAINING_FIT, StudyConfig
+from .settings import BLIND_BASELINE, SCENE_BLIND_BASELINE, TRAINING_FIT, StudyConfig
 
 
 @dataclass(frozen=True)
@@ -81,6 +81,19 @@ MEASURED_RAW = tuple(list(SETTINGS)[: list(SETTINGS).index("layout5_64px_small_n
 RUNNABLE = tuple(name for name in SETTINGS if name not in MEASURED_RAW)
 NOT_RUN = "not run"  # a summary cell of a setting without results
 CURVE_TITLE = "## Learning curve: "
+HEADER = [
+    "setting",
+    "changes",
+    "error, own images",
+    "another episode's",
+    "black",
+    "reliance (another's)",
+    "reliance (black)",
+    "error, training episodes",
+    "image-blind predictor",
+    "final loss_action",
+    "same-step replay",
+]
 # What every setting shares: the base arm, one seed, and one perturbed recording.
 COMMON = {
     "arms": ["fastwam"],
@@ -122,12 +135,12 @@ def summary_row(sweep: SweepConfig, name: str) -> list[str]:
     changes += f"; {setting.note}" if setting.note else ""
     path = Path(config.output_dir) / "results" / "open_loop.json"
     if not path.is_file():
-        return [name, changes, *[NOT_RUN] * 8]
+        return [name, changes, *[NOT_RUN] * 9]
     open_loop = read_json(path)
     result = open_loop["models"]["fastwam_seed0"]
     errors = [statistics.fmean(result[key]) for key in ("clean_0", "images_other_episode", "images_blank")]
     fit = f"{statistics.fmean(result[TRAINING_FIT]):.3f}" if TRAINING_FIT in result else "--"
-    blind = open_loop.get("baselines", {}).get(BLIND_BASELINE)
+    baselines = [open_loop.get("baselines", {}).get(name) for name in (BLIND_BASELINE, SCENE_BLIND_BASELINE)]
     actions = logged(Path(config.output_dir) / "logs" / "train_fastwam_seed0.log", "loss_action")
     other, black = reliance(result, "other_episode"), reliance(result, "blank")
     return [
@@ -137,8 +150,9 @@ def summary_row(sweep: SweepConfig, name: str) -> list[str]:
         f"{other:.2f}",
         f"{black:.2f}",
         fit,
-        f"{statistics.fmean(blind):.3f}" if blind else "--",
+        f"{statistics.fmean(baselines[0]):.3f}" if baselines[0] else "--",
         f"{statistics.fmean(actions[-3:]):.3f}" if actions else "--",
+        f"{statistics.fmean(baselines[1]):.3f}" if baselines[1] else "--",
     ]
 
 
@@ -153,7 +167,7 @@ def earlier_results(report: Path) -> tuple[dict[str, list[str]], dict[str, str]]
     for line in text.split(CURVE_TITLE)[0].splitlines():
         cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
         if line.startswith("| ") and cells[0] in SETTINGS and NOT_RUN not in cells:
-            rows[cells[0]] = cells
+            rows[cells[0]] = cells + ["--"] * (len(HEADER) - len(cells))  # a column added since it was written
     curves = {
         section.split("\n")[0]: CURVE_TITLE + section.rstrip("\n") + "\n" for section in text.split(CURVE_TITLE)[1:]
     }
@@ -174,18 +188,6 @@ def curve_section(sweep: SweepConfig, name: str) -> str:
 
 
 def write_summary(sweep: SweepConfig) -> Path:
-    header = [
-        "setting",
-        "changes",
-        "error, own images",
-        "another episode's",
-        "black",
-        "reliance (another's)",
-        "reliance (black)",
-        "error, training episodes",
-        "image-blind predictor",
-        "final loss_action",
-    ]
     report = Path(sweep.report)
     kept_rows, kept_curves = earlier_results(report)
     rows = [row if (row := summary_row(sweep, name))[2] != NOT_RUN else kept_rows.get(name, row) for name in SETTINGS]
@@ -200,10 +202,12 @@ def write_summary(sweep: SweepConfig) -> Path:
         f"uses its images has a reliance of {RELIES_AT:.2f} or more. The error on training episodes is the same "
         "measure on as many training episodes as there are held-out ones, with their own images; the image-blind "
         "predictor plays the actions recorded after the training frame of the same task with the nearest state, "
-        "on the held-out frames. "
+        "on the held-out frames; the same-step replay plays the actions recorded from the same step of each "
+        "training episode of the task (mean error over them), which is what a policy blind to what differs "
+        "between scenes errs by, and the most that seeing the scene can take off its error. "
         "loss_action is lerobot-train's logged action loss, mean of the last three logs. A setting whose runs are "
         "not in the output folder keeps the row (and learning curve) an earlier summary wrote from its runs.\n\n"
-        + table(header, rows)
+        + table(HEADER, rows)
         + "".join(f"\n{curve}" for curve in curves if curve)
     )
     atomic_write_bytes(report, text.encode())

@@ -6,12 +6,13 @@ from pathlib import Path
 
 from ...commands import PolicyPath
 from ..loading import load_dataset, load_policy
-from ..open_loop import IMAGE_SOURCES, episodes_of, open_loop_errors, state_nearest_errors
+from ..open_loop import IMAGE_SOURCES, episodes_of, open_loop_errors, same_step_errors, state_nearest_errors
 from ..records import read_json, write_json
 from ..settings import (
     ARM_NAMES,
     BLIND_BASELINE,
     CURVE_CONDITIONS,
+    SCENE_BLIND_BASELINE,
     RELIANCE_PREFIX,
     TRAINING_FIT,
     StudyConfig,
@@ -34,15 +35,20 @@ def conditions(config: StudyConfig, paths: StudyPaths) -> dict[str, tuple[Path, 
     return measured
 
 
-def blind_baseline(config: StudyConfig, paths: StudyPaths, dataset) -> list[float]:
-    """The held-out errors of the predictor that plays the actions after the training frame of
-    the nearest state (``state_nearest_errors``), in chunks as long as the first arm's policy
-    plays; ``dataset(root)`` gives a recording."""
+def baselines(config: StudyConfig, paths: StudyPaths, dataset) -> dict[str, list[float]]:
+    """The held-out errors of the predictors that need no policy: the one that plays what
+    followed the nearest state (``state_nearest_errors``) and the one that plays what followed
+    the same step (``same_step_errors``), in chunks as long as the first arm's policy plays;
+    ``dataset(root)`` gives a recording."""
     from lerobot.configs.policies import PreTrainedConfig
 
     horizon = PreTrainedConfig.from_pretrained(paths.checkpoint(config.arms[0], config.seeds[0])).action_horizon
     train, heldout = (episodes_of(dataset(root)) for root in (paths.train_data, paths.heldout))
-    return [e.error for e in state_nearest_errors(train, heldout, horizon, config.open_loop_stride)]
+    predictors = {BLIND_BASELINE: state_nearest_errors, SCENE_BLIND_BASELINE: same_step_errors}
+    return {
+        name: [e.error for e in predict(train, heldout, horizon, config.open_loop_stride)]
+        for name, predict in predictors.items()
+    }
 
 
 def curve_steps(config: StudyConfig) -> list[int]:
@@ -81,7 +87,7 @@ def open_loop(config: StudyConfig, paths: StudyPaths) -> dict:
                     )
                     for step in steps
                 }
-    result = {"models": results, "baselines": {BLIND_BASELINE: blind_baseline(config, paths, dataset)}}
+    result = {"models": results, "baselines": baselines(config, paths, dataset)}
     return result | ({"curves": curves} if curves else {})
 
 
