@@ -130,7 +130,7 @@ def same_step_errors(
     actions recorded from the same step of each training episode of the task (its last frame
     where it is shorter), averaged over those episodes: how far apart one task's demonstrations
     lie at one step. A policy that plays its task's motion step by step, blind to what differs
-    between scenes, errs about this much; seeing the scene can take off at most this."""
+    between scenes, errs about this much, and seeing the scene can take off about this at most."""
     _check_chunks(horizon, frame_stride)
     errors = []
     for number, episode in enumerate(heldout):

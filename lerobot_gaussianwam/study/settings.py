@@ -26,7 +26,7 @@ TRAINING_FIT = "training_episodes"
 BLIND_BASELINE = "state_nearest"
 # The held-out errors of playing the actions recorded from the same step of each training episode of the
 # task: how far apart one task's demonstrations lie at one step, which is what a policy blind to what differs
-# between scenes errs by, and the most that seeing the scene can take off.
+# between scenes errs by, and about the most that seeing the scene can take off.
 SCENE_BLIND_BASELINE = "same_step"
 BASELINES = (BLIND_BASELINE, SCENE_BLIND_BASELINE)
 # What the learning curve measures at each checkpoint before the last: the clean held-out error
