@@ -10,9 +10,8 @@ from ..open_loop import IMAGE_SOURCES, episodes_of, open_loop_errors, same_step_
 from ..records import read_json, write_json
 from ..settings import (
     ARM_NAMES,
-    BLIND_BASELINE,
+    BASELINES,
     CURVE_CONDITIONS,
-    SCENE_BLIND_BASELINE,
     RELIANCE_PREFIX,
     TRAINING_FIT,
     StudyConfig,
@@ -44,7 +43,8 @@ def baselines(config: StudyConfig, paths: StudyPaths, dataset) -> dict[str, list
 
     horizon = PreTrainedConfig.from_pretrained(paths.checkpoint(config.arms[0], config.seeds[0])).action_horizon
     train, heldout = (episodes_of(dataset(root)) for root in (paths.train_data, paths.heldout))
-    predictors = {BLIND_BASELINE: state_nearest_errors, SCENE_BLIND_BASELINE: same_step_errors}
+    # In BASELINES' order, which runner.stage_done checks a result against: strict, so one added there fails here.
+    predictors = dict(zip(BASELINES, (state_nearest_errors, same_step_errors), strict=True))
     return {
         name: [e.error for e in predict(train, heldout, horizon, config.open_loop_stride)]
         for name, predict in predictors.items()
