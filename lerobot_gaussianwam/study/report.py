@@ -193,6 +193,13 @@ def reliance_verdict(config, models: dict) -> str:
     return f"Every arm relies on its images (reliance {RELIES_AT:.2f} or more with another episode's)."
 
 
+def clean_means(config, open_loop: dict) -> dict[str, float]:
+    """{arm: its mean clean held-out error over seeds}, for the arms measured; the baselines'
+    sentences set it against theirs."""
+    clean = _by_arm(config, open_loop["models"], lambda m: _mean_error(m, ["clean_0"]))
+    return {arm: statistics.fmean(values) for arm, values in clean.items() if values}
+
+
 def blind_baseline_line(config, open_loop: dict) -> str:
     """The error of the predictor that sees the state and task but no image, against the arms':
     a policy above it has not yet learnt what needs no images, and its reliance then says more
@@ -201,8 +208,7 @@ def blind_baseline_line(config, open_loop: dict) -> str:
     if not errors:
         return ""
     baseline = statistics.fmean(errors)
-    clean = _by_arm(config, open_loop["models"], lambda m: _mean_error(m, ["clean_0"]))
-    above = [ARM_NAMES[arm] for arm in config.arms if clean[arm] and statistics.fmean(clean[arm]) > baseline]
+    above = [ARM_NAMES[arm] for arm, mean in clean_means(config, open_loop).items() if mean > baseline]
     line = (
         "\nA predictor that sees the state and task but no image, playing the actions recorded after the "
         f"training frame of the same task with the nearest state, has an error of {baseline:.3f} on the same "
@@ -227,13 +233,12 @@ def scene_blind_line(config, open_loop: dict) -> str:
     if not errors:
         return ""
     baseline = statistics.fmean(errors)
-    clean = _by_arm(config, open_loop["models"], lambda m: _mean_error(m, ["clean_0"]))
-    means = [statistics.fmean(clean[arm]) for arm in config.arms if clean[arm]]
+    means = list(clean_means(config, open_loop).values())
     line = (
         "\nPlaying the actions recorded from the same step of each training episode of the task (mean error over "
         f"them), which needs neither the state nor the images, has an error of {baseline:.3f}: the task's "
         "demonstrations lie that far apart at one step, so a policy that plays its task's motion step by step, "
-        "blind to what differs between scenes, errs about that much, and seeing the scene can take off at most that."
+        "blind to what differs between scenes, errs about that much, and seeing the scene can take off about that at most."
     )
     if means and min(means) > baseline:
         line += (

@@ -135,12 +135,12 @@ def summary_row(sweep: SweepConfig, name: str) -> list[str]:
     changes += f"; {setting.note}" if setting.note else ""
     path = Path(config.output_dir) / "results" / "open_loop.json"
     if not path.is_file():
-        return [name, changes, *[NOT_RUN] * 9]
+        return [name, changes, *[NOT_RUN] * (len(HEADER) - 2)]
     open_loop = read_json(path)
     result = open_loop["models"]["fastwam_seed0"]
     errors = [statistics.fmean(result[key]) for key in ("clean_0", "images_other_episode", "images_blank")]
     fit = f"{statistics.fmean(result[TRAINING_FIT]):.3f}" if TRAINING_FIT in result else "--"
-    baselines = [open_loop.get("baselines", {}).get(name) for name in (BLIND_BASELINE, SCENE_BLIND_BASELINE)]
+    baselines = open_loop.get("baselines", {})
     actions = logged(Path(config.output_dir) / "logs" / "train_fastwam_seed0.log", "loss_action")
     other, black = reliance(result, "other_episode"), reliance(result, "blank")
     return [
@@ -150,10 +150,15 @@ def summary_row(sweep: SweepConfig, name: str) -> list[str]:
         f"{other:.2f}",
         f"{black:.2f}",
         fit,
-        f"{statistics.fmean(baselines[0]):.3f}" if baselines[0] else "--",
-        f"{statistics.fmean(actions[-3:]):.3f}" if actions else "--",
-        f"{statistics.fmean(baselines[1]):.3f}" if baselines[1] else "--",
+        mean_cell(baselines.get(BLIND_BASELINE)),
+        mean_cell(actions[-3:]),
+        mean_cell(baselines.get(SCENE_BLIND_BASELINE)),
     ]
+
+
+def mean_cell(values: list[float] | None) -> str:
+    """A summary cell: the mean of ``values``, or "--" where the run has none."""
+    return f"{statistics.fmean(values):.3f}" if values else "--"
 
 
 def earlier_results(report: Path) -> tuple[dict[str, list[str]], dict[str, str]]:
@@ -204,7 +209,7 @@ def write_summary(sweep: SweepConfig) -> Path:
         "predictor plays the actions recorded after the training frame of the same task with the nearest state, "
         "on the held-out frames; the same-step replay plays the actions recorded from the same step of each "
         "training episode of the task (mean error over them), which is what a policy blind to what differs "
-        "between scenes errs by, and the most that seeing the scene can take off its error. "
+        "between scenes errs by, and about the most that seeing the scene can take off its error. "
         "loss_action is lerobot-train's logged action loss, mean of the last three logs. A setting whose runs are "
         "not in the output folder keeps the row (and learning curve) an earlier summary wrote from its runs.\n\n"
         + table(HEADER, rows)
