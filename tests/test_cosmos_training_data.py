@@ -114,6 +114,14 @@ def converted(tmp_path_factory):
     return source, output, meta
 
 
+def test_the_study_counts_the_episodes_that_complete_their_task(converted):
+    from lerobot_gaussianwam.study.stages.data import completed
+
+    _, output, _ = converted
+    # two successful demonstrations and a successful rollout; the failed rollout does not count
+    assert completed(output) == {"episodes": 4, "completed": 3}
+
+
 def test_the_instruction_is_the_file_name_after_its_scene_as_the_original_reads_it():
     assert instruction_from_file_name("KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5") == "turn on the stove"
     assert instruction_from_file_name("pick_up_the_bowl_demo.hdf5") == "pick up the bowl"

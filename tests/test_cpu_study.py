@@ -66,6 +66,16 @@ def test_every_stage_runs_and_the_report_holds_each_arms_measurements(study):
     for arm in ("| FastWAM |", "| FastWAM + GaussianWAM |"):
         assert report.count(arm) == 4  # reliance, training, probe and open-loop tables
     assert report.index("## Reliance on vision") < report.index("## Training")  # stated before any comparison
+    # 16 steps are too few for the scripted controller to complete a task
+    assert json.loads((root / "out" / "results" / "record.json").read_text())["demonstrations"] == {
+        "episodes": 2,
+        "completed": 0,
+    }
+    assert (
+        "Demonstrations: the scripted controller's, at most 16 steps each (an episode stops when its task is done); "
+        "0 of the 2 training episodes complete their task. So the policies have no completed task to imitate, and a "
+        "closed-loop success of 0 says nothing of how they see.\n" in report
+    )
     assert (root / "doc" / "study" / "tsne.png").stat().st_size > 10_000
     assert (root / "doc" / "study" / "open_loop.png").stat().st_size > 10_000
     assert (
@@ -289,15 +299,41 @@ def test_an_open_loop_result_without_a_baseline_added_since_is_run_again(tmp_pat
     assert stage_done(config, "open_loop", path)
 
 
+def test_a_record_result_without_the_demonstrations_count_is_made_again(tmp_path):
+    from lerobot_gaussianwam.study.runner import stage_done
+    from lerobot_gaussianwam.study.settings import StudyConfig
+
+    path = tmp_path / "record.json"
+    path.write_text(json.dumps({"datasets": 2}))
+    assert not stage_done(StudyConfig(), "record", path)
+    path.write_text(json.dumps({"datasets": 2, "demonstrations": {"episodes": 16, "completed": 0}}))
+    assert stage_done(StudyConfig(), "record", path)
+
+
+def test_the_report_says_how_many_demonstrations_complete_their_task():
+    from lerobot_gaussianwam.study.report import demonstrations_line
+    from lerobot_gaussianwam.study.settings import StudyConfig
+
+    config = StudyConfig(episode_length=150)
+    assert demonstrations_line(config, {"episodes": 16, "completed": 13}) == (
+        "Demonstrations: the scripted controller's, at most 150 steps each (an episode stops when its task is done); "
+        "13 of the 16 training episodes complete their task.\n"
+    )
+
+
 def test_a_layout_randomised_study_records_training_and_held_out_scenes_from_two_seeds(tmp_path, monkeypatch):
     import lerobot_gaussianwam.sim.libero_recorder as recorder
     from lerobot_gaussianwam.study.settings import StudyConfig
-    from lerobot_gaussianwam.study.stages.data import record
+    from lerobot_gaussianwam.study.stages import data
 
     made = []
     monkeypatch.setattr(recorder, "record_libero_dataset", made.append)
+    monkeypatch.setattr(data, "completed", lambda root: {"episodes": 16, "completed": 0})
     config = StudyConfig(scene_layout_level=4, dimensions=[], stages=["record"])
-    assert record(config, StudyPaths(tmp_path)) == {"datasets": 2}
+    assert data.record(config, StudyPaths(tmp_path)) == {
+        "datasets": 2,
+        "demonstrations": {"episodes": 16, "completed": 0},
+    }
     assert [(c.dataset.root.name, c.perturbation, c.level, c.perturbation_seed) for c in made] == [
         ("train", "layout", 4, 0),
         ("heldout", "layout", 4, 1),
@@ -525,7 +561,7 @@ def test_a_sweep_setting_measured_with_raw_vae_latents_is_not_run_again(capsys):
     assert capsys.readouterr().err.startswith(
         "reliance_sweep: settings ['default_250'] were measured with the tiny VAE's raw latents, which it no "
         "longer has: their rows stay as measured; choose from ['layout5_64px_small_noproprio_1000_std', "
-        "'layout5_64px_small_1000_std']"
+        "'layout5_64px_small_1000_std', 'layout5_64px_small_noproprio_2000_std']"
     )
 
 

@@ -420,6 +420,20 @@ def training_section(config, train: dict) -> str:
     )
 
 
+def demonstrations_line(config, demonstrations: dict) -> str:
+    completed, episodes = demonstrations["completed"], demonstrations["episodes"]
+    line = (
+        f"Demonstrations: the scripted controller's, at most {config.episode_length} steps each (an episode stops when "
+        f"its task is done); {completed} of the {episodes} training episodes complete their task."
+    )
+    if not completed:
+        line += (
+            " So the policies have no completed task to imitate, and a closed-loop success of 0 says nothing of how "
+            "they see."
+        )
+    return line + "\n"
+
+
 def closed_loop_section(config, closed: dict) -> str:
     rows = {
         f"{ARM_NAMES[name.rsplit('_seed', 1)[0]]} (seed {name.rsplit('_seed', 1)[1]})": table
@@ -649,6 +663,8 @@ def write_report(config, paths) -> Path:
         "`lerobot_gaussianwam/study/settings.py`).\n\n"
         f"<details><summary>settings.json</summary>\n\n```json\n{settings}\n```\n</details>\n"
     ]
+    if stage["record"] and "demonstrations" in stage["record"]:
+        parts.append(demonstrations_line(config, stage["record"]["demonstrations"]))
     if stage["open_loop"]:
         parts.append(reliance_section(config, stage["open_loop"]))
         if "curves" in stage["open_loop"]:

@@ -92,18 +92,26 @@ PER_MODEL_RESULTS = {"train": "losses", "probe": "models", "open_loop": "models"
 WIDENING = ("arms", "seeds", "closed_loop_seeds")
 
 
+# What a stage's result holds that its first versions did not: a result without it is made again on a
+# rerun, which finds the recordings and every model's errors kept and computes only what is missing.
+ADDED_SINCE = {
+    "record": lambda result: "demonstrations" in result,
+    "open_loop": lambda result: set(BASELINES) <= set(result.get("baselines", {})),
+}
+
+
 def stage_done(config: StudyConfig, stage: str, path: Path) -> bool:
     """Whether an earlier run left the stage's result at ``path`` for every model this run asks for."""
     if not path.is_file():
+        return False
+    result = read_json(path)
+    if not ADDED_SINCE.get(stage, lambda _: True)(result):
         return False
     if stage not in PER_MODEL_RESULTS:
         return True
     seeds = config.closed_loop_seeds if stage == "closed_loop" else config.seeds
     wanted = {f"{arm}_seed{seed}" for arm in config.arms for seed in seeds}
-    result = read_json(path)
-    # A baseline added since the stage ran is computed on a rerun, which finds every model's errors kept.
-    baselines = set(BASELINES) <= set(result.get("baselines", {})) if stage == "open_loop" else True
-    return wanted <= set(result[PER_MODEL_RESULTS[stage]]) and baselines
+    return wanted <= set(result[PER_MODEL_RESULTS[stage]])
 
 
 def differing(recorded: dict, settings: dict) -> list[str]:

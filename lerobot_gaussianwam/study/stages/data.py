@@ -44,7 +44,18 @@ def record(config: StudyConfig, paths: StudyPaths) -> dict:
                 level=level,
                 sim_channels=False,
             )
-    return {"datasets": 2 + len(config.dimensions) * len(config.levels)}
+    return {"datasets": 2 + len(config.dimensions) * len(config.levels), "demonstrations": completed(paths.train_data)}
+
+
+def completed(root: Path) -> dict:
+    """How many of a recording's episodes complete their task: a policy trained on demonstrations
+    that never do has no success to imitate, whatever it sees."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from ...policies.cosmos_policy.rollouts import DEMONSTRATION, SUCCESS_ROLLOUT, episode_kinds  # the flags' reader
+
+    kinds = episode_kinds(LeRobotDatasetMetadata(REPO_ID, root=root)).tolist()
+    return {"episodes": len(kinds), "completed": sum(kind in (DEMONSTRATION, SUCCESS_ROLLOUT) for kind in kinds)}
 
 
 def precompute(config: StudyConfig, paths: StudyPaths) -> dict:
