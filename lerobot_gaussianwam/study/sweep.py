@@ -74,6 +74,11 @@ SETTINGS = {
     "layout5_64px_small_1000_std": Setting(
         layout5_small(1000, save_freq=500), data_from="layout5_64px_small_1000", note=STANDARDIZED
     ),
+    # the no-proprio setting trained twice as long: its error still fell at step 1000, 3 times the
+    # same-step replay's; does it come near that, and does it then use what differs between scenes?
+    "layout5_64px_small_noproprio_2000_std": Setting(
+        layout5_small(2000, save_freq=500, proprio=False), data_from="layout5_64px_small_1000", note=STANDARDIZED
+    ),
 }
 # The settings measured while the tiny VAE's latents were raw: run now, they would train another model
 # under their names, so their rows are kept as measured and they are not run again.
