@@ -34,6 +34,7 @@ SMALL = [
     "--open_loop_stride=8",
     "--closed_loop_dimensions=[clean]",
     "--closed_loop_episode_length=4",
+    "--closed_loop_episodes=2",
     "--closed_loop_task_ids=[0]",
     "--fit_steps=5",
     "--image_size=64",
@@ -62,6 +63,10 @@ def test_every_stage_runs_and_the_report_holds_each_arms_measurements(study):
     ):
         assert section in report
     assert "| closed_loop | " in report.split("## Wall time")[1]
+    assert "libero_object tasks [0], 2 episodes each, 4 steps, dimensions clean" in report
+    for model in ("fastwam_seed0", "gaussianwam_seed0"):
+        episodes = (root / "out" / "closed_loop" / model / "episodes.jsonl").read_text().splitlines()
+        assert len(episodes) == 2
     assert "- FastWAM + GaussianWAM - FastWAM, layer 2 depth-probe R^2: " in report  # paired by seed
     for arm in ("| FastWAM |", "| FastWAM + GaussianWAM |"):
         assert report.count(arm) == 4  # reliance, training, probe and open-loop tables
@@ -347,6 +352,7 @@ def test_unknown_arms_and_sizes_are_refused_with_the_choices(capsys):
     for argv, message in (
         (["--arms=[fastwam,bigger]"], "unknown arms ['bigger']; choose from ['fastwam', 'gaussianwam', 'direct_2d'"),
         (["--steps=0"], "--steps must be an integer >= 1, got 0"),
+        (["--closed_loop_episodes=0"], "--closed_loop_episodes must be an integer >= 1, got 0"),
         (["--preset=huge"], "unknown preset ['huge']; choose from ['full', 'small', 'tiny']"),
         (["--optimizer_lr=0"], "--optimizer_lr must be a finite number > 0, got 0.0"),
         (["--heldout_episodes=1"], "--heldout_episodes=1: the study needs at least 2, since it measures each policy's"),

@@ -440,10 +440,12 @@ def closed_loop_section(config, closed: dict) -> str:
         for name, table in closed["tables"].items()
     }
     dims = ", ".join(config.closed_loop_dimensions)
+    count = config.closed_loop_episodes
+    episodes = "one episode" if count == 1 else f"{count} episodes"
     return (
         "## Closed loop\n\n"
         f"Success rate (%) of `eval/run_benchmark.py`'s rollouts (lerobot-eval's `eval_policy`), {config.suite} tasks "
-        f"{config.closed_loop_task_ids}, one episode each, {config.closed_loop_episode_length} steps, dimensions {dims} "
+        f"{config.closed_loop_task_ids}, {episodes} each, {config.closed_loop_episode_length} steps, dimensions {dims} "
         f"at level {config.closed_loop_level}.\n\n" + markdown_table(rows)
     )
 

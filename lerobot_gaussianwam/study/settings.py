@@ -114,6 +114,9 @@ class StudyConfig:
     closed_loop_dimensions: list[str] = field(default_factory=lambda: ["clean", "camera"])
     closed_loop_level: int = 3
     closed_loop_episode_length: int = 96
+    # per task and dimension; to tell two arms' success apart by 20 points (two standard errors at
+    # 50%), a cell needs about 50 episodes
+    closed_loop_episodes: int = 1
     closed_loop_seeds: list[int] = field(default_factory=lambda: [0])  # which training seeds' policies run
 
     def __post_init__(self) -> None:
@@ -175,6 +178,7 @@ class StudyConfig:
                 "tsne_tokens",
                 "open_loop_stride",
                 "closed_loop_episode_length",
+                "closed_loop_episodes",
             ):
                 check_number(f"--{name}", getattr(self, name), low=1, integer=True)
             check_number("--num_workers", self.num_workers, low=0, integer=True)

@@ -129,7 +129,7 @@ def closed_loop(config: StudyConfig, paths: StudyPaths) -> dict:
                     dimensions=config.closed_loop_dimensions,
                     levels=[config.closed_loop_level],
                     task_ids=config.closed_loop_task_ids,
-                    n_episodes=1,
+                    n_episodes=config.closed_loop_episodes,
                     episode_length=config.closed_loop_episode_length,
                     observation_size=config.image_size,
                     output_dir=paths.root / "closed_loop" / name,
