@@ -284,7 +284,7 @@ def test_a_widened_study_runs_its_per_model_stages_on_the_models_they_lack(tmp_p
     closed = tmp_path / "closed_loop.json"
     closed.write_text(json.dumps({"tables": {"fastwam_seed0": {}, "gaussianwam_seed0": {}}}))  # closed-loop seed 0
     record = tmp_path / "record.json"
-    record.write_text("{}")
+    record.write_text(json.dumps({"datasets": 2, "demonstrations": {"episodes": 16, "completed": 0}}))  # no models
     assert [stage_done(first, "train", train), stage_done(wider, "train", train)] == [True, False]
     assert [stage_done(first, "closed_loop", closed), stage_done(wider, "closed_loop", closed)] == [True, False]
     assert stage_done(wider, "record", record) and not stage_done(wider, "probe", tmp_path / "probe.json")
