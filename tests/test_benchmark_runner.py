@@ -40,19 +40,24 @@ def checkpoint(tmp_path_factory) -> Path:
     return path
 
 
-def test_runner_logs_each_episode_survives_a_crash_and_resumes(checkpoint, tmp_path, monkeypatch):
-    config = BenchmarkConfig(
+def clean_and_noise(checkpoint: Path, output_dir: Path, **changes) -> BenchmarkConfig:
+    """Two episodes of task 0, clean and under noise at level 2."""
+    return BenchmarkConfig(
         policy=PolicyPath(checkpoint),
         suites=["libero_object"],
         dimensions=["clean", "noise"],
         levels=[2],
         task_ids=[0],
         n_episodes=2,
-        episode_length=3,
         observation_size=64,
-        output_dir=tmp_path / "run",
+        output_dir=output_dir,
         method="tiny",
+        **changes,
     )
+
+
+def test_runner_logs_each_episode_survives_a_crash_and_resumes(checkpoint, tmp_path, monkeypatch):
+    config = clean_and_noise(checkpoint, tmp_path / "run", episode_length=3)
     original = PolicyRunner.episode
     seeds = []
 
@@ -137,6 +142,46 @@ def test_a_log_of_unknown_origin_is_not_extended(checkpoint, tmp_path):
         r"pass a new --output_dir$",
     ):
         run_benchmark(config)
+
+
+def test_episodes_start_from_the_init_state_first_init_state_plus_k(checkpoint, tmp_path, monkeypatch):
+    from lerobot_gaussianwam.lerobot_internals import libero_init_state_id
+
+    config = clean_and_noise(checkpoint, tmp_path / "run", first_init_state=20)
+    started = []
+
+    def where_it_starts(self, env, env_cfg, seed):
+        started.append((libero_init_state_id(env.envs[0].unwrapped), getattr(env.envs[0], "episode", None), seed))
+        return False
+
+    monkeypatch.setattr(PolicyRunner, "episode", where_it_starts)
+    assert run_benchmark(config)["episodes_run"] == 4
+    # init state and perturbation draw 20 + k, seed 1000 + k; the log keeps episode k
+    assert started == [(20, None, 1000), (21, None, 1001), (20, 20, 1000), (21, 21, 1001)]
+    assert [r.key[-1] for r in ResultLog(tmp_path / "run" / "episodes.jsonl").read()] == [0, 1, 0, 1]
+    with pytest.raises(
+        ValueError,
+        match=r"^--output_dir=.* holds the episodes of another run \(of .*: first_init_state 20 there, 0 now\); ",
+    ):
+        run_benchmark(dataclasses.replace(config, first_init_state=0))
+    with pytest.raises(
+        ValueError,
+        match=r"^--first_init_state=49 and --n_episodes=2 need init states 49..50, but libero_object task 0 "
+        r"has 50 \(0..49\)$",
+    ):
+        run_benchmark(dataclasses.replace(config, first_init_state=49, output_dir=tmp_path / "late"))
+    assert ResultLog(tmp_path / "late" / "episodes.jsonl").read() == []  # refused before any episode
+
+
+def test_a_run_record_from_before_first_init_state_reads_as_init_state_0(checkpoint, tmp_path):
+    config = BenchmarkConfig(policy=PolicyPath(checkpoint), output_dir=tmp_path / "run")
+    record = run_record(config)
+    del record["first_init_state"]  # as run.json was written before the setting existed
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "run.json").write_text(json.dumps(record))
+    claim_output(config.output_dir, run_record(config))  # its episodes are this run's
+    with pytest.raises(ValueError, match=r"first_init_state 0 there, 3 now\); pass a new --output_dir$"):
+        claim_output(config.output_dir, run_record(dataclasses.replace(config, first_init_state=3)))
 
 
 def test_runner_runs_official_liberoplus_tasks_and_says_so(checkpoint, tmp_path):

@@ -37,13 +37,22 @@ from ..envs.perturbations import MAX_LEVEL
 from ..commands import PolicyPath
 from ..config_errors import check_device, check_number, reported_config_errors
 from ..files import OUTPUT_MARKER, atomic_write_bytes
-from ..lerobot_internals import set_libero_init_state_id
+from ..lerobot_internals import libero_init_states, set_libero_init_state_id
 from .results import DIMENSIONS, EpisodeResult, ResultLog, dimension_sources, success_table, write_tables
 
 PERTURBED = tuple(d for d in DIMENSIONS if d != "clean")
 RUN_RECORD = "run.json"
 # What an episode's outcome depends on besides its cell: a log's episodes all share these.
-RUN_IDENTITY = ("checkpoint_digest", "seed", "perturbation_seed", "episode_length", "observation_size")
+RUN_IDENTITY = (
+    "checkpoint_digest",
+    "seed",
+    "perturbation_seed",
+    "episode_length",
+    "observation_size",
+    "first_init_state",
+)
+# What a run record written before a key of RUN_IDENTITY existed ran with.
+IDENTITY_BEFORE = {"first_init_state": 0}
 
 
 @dataclass
@@ -63,6 +72,9 @@ class BenchmarkConfig:
     observation_size: int = 256  # both cameras, square
     perturbation_seed: int = 0
     seed: int = 1000  # episode k of a cell runs with seed + k
+    # episode k of a cell starts from LIBERO's init state first_init_state + k (and its perturbation
+    # draw); a later first one keeps the rollouts off the init states a policy was trained on
+    first_init_state: int = 0
     device: str = "cpu"
     output_dir: Path = Path("outputs/eval/benchmark")
     method: str = "policy"  # the row name in the table
@@ -74,6 +86,7 @@ class BenchmarkConfig:
             if self.episode_length is not None:
                 check_number("--episode_length", self.episode_length, low=1, integer=True)
             check_number("--seed", self.seed, low=0, integer=True)
+            check_number("--first_init_state", self.first_init_state, low=0, integer=True)
             check_number("--perturbation_seed", self.perturbation_seed, low=0, integer=True)
         unknown = [s for s in self.suites if s not in SUITES]
         if unknown:
@@ -186,6 +199,17 @@ def position_episode(env, episode: int) -> None:
         sub_env.episode = episode
 
 
+def check_init_states(env, config: BenchmarkConfig, suite: str, task: int) -> None:
+    """Refuse episodes past a task's last init state: LiberoEnv would wrap round to the first ones."""
+    states = libero_init_states(env.envs[0].unwrapped)
+    last = config.first_init_state + config.n_episodes - 1
+    if states is not None and last >= len(states):
+        raise ValueError(
+            f"--first_init_state={config.first_init_state} and --n_episodes={config.n_episodes} need init states "
+            f"{config.first_init_state}..{last}, but {suite} task {task} has {len(states)} (0..{len(states) - 1})"
+        )
+
+
 def checkpoint_digest(path: Path) -> str:
     """A digest of every file of a checkpoint directory (weights, config, processors)."""
     digest = xxhash.xxh3_128()
@@ -209,6 +233,7 @@ def run_record(config: BenchmarkConfig) -> dict:
         "perturbation_seed": config.perturbation_seed,
         "episode_length": config.episode_length,
         "observation_size": config.observation_size,
+        "first_init_state": config.first_init_state,
         "method": config.method,
     }
 
@@ -218,6 +243,7 @@ def claim_output(output_dir: Path, record: dict) -> None:
     path, log = Path(output_dir) / RUN_RECORD, Path(output_dir) / "episodes.jsonl"
     if path.is_file():
         saved = json.loads(path.read_text())
+        saved = {**IDENTITY_BEFORE, **saved}
         differing = [key for key in RUN_IDENTITY if saved.get(key) != record[key]]
         if differing:
             details = ", ".join(f"{key} {saved.get(key)!r} there, {record[key]!r} now" for key in differing)
@@ -258,8 +284,10 @@ def run_benchmark(config: BenchmarkConfig, runner: PolicyRunner | None = None) -
                 todo = [k for k in range(config.n_episodes) if (suite, dimension, level, task, k) not in done]
                 if todo and runner is None:
                     runner = PolicyRunner(Path(config.policy.path), config.device, env_cfg)
+                if todo:
+                    check_init_states(env, config, suite, task)
                 for k in todo:
-                    position_episode(env, k)
+                    position_episode(env, config.first_init_state + k)
                     success = runner.episode(env, env_cfg, config.seed + k)
                     log.append(
                         EpisodeResult(suite, dimension, level, task, k, success, task_name=env.envs[0].unwrapped.task)
