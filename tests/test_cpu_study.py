@@ -64,6 +64,10 @@ def test_every_stage_runs_and_the_report_holds_each_arms_measurements(study):
         assert section in report
     assert "| closed_loop | " in report.split("## Wall time")[1]
     assert "libero_object tasks [0], 2 episodes each, 4 steps, dimensions clean" in report
+    assert (
+        "The episodes start from init states 0-1: 2 of the 2 rollouts a cell has start from a scene their task "
+        "was trained on (init states [0, 1])." in report
+    )
     for model in ("fastwam_seed0", "gaussianwam_seed0"):
         episodes = (root / "out" / "closed_loop" / model / "episodes.jsonl").read_text().splitlines()
         assert len(episodes) == 2
@@ -371,6 +375,22 @@ def test_unknown_arms_and_sizes_are_refused_with_the_choices(capsys):
             main(argv)
         assert exit_info.value.code == 2
         assert capsys.readouterr().err.startswith(f"cpu_study: {message}")
+
+
+def test_the_closed_loop_says_which_rollouts_start_from_a_training_scene():
+    from lerobot_gaussianwam.study.report import closed_loop_scenes
+    from lerobot_gaussianwam.study.settings import StudyConfig
+
+    # training episode e is task [0, 1, 2, 3][e % 4] from init state e, e < 16
+    config = StudyConfig(closed_loop_task_ids=[0, 1], closed_loop_episodes=6, closed_loop_first_init_state=12)
+    assert closed_loop_scenes(config) == (
+        "The episodes start from init states 12-17: 2 of the 12 rollouts a cell has start from a scene their "
+        "task was trained on (init states [12, 13])."
+    )
+    config = StudyConfig(closed_loop_task_ids=[0, 1], closed_loop_episodes=1, closed_loop_first_init_state=16)
+    assert closed_loop_scenes(config) == (
+        "The episodes start from init state 16: no rollout starts from a scene its task was trained on."
+    )
 
 
 def test_the_report_reads_the_settings_and_results_alone():

@@ -446,7 +446,27 @@ def closed_loop_section(config, closed: dict) -> str:
         "## Closed loop\n\n"
         f"Success rate (%) of `eval/run_benchmark.py`'s rollouts (lerobot-eval's `eval_policy`), {config.suite} tasks "
         f"{config.closed_loop_task_ids}, {episodes} each, {config.closed_loop_episode_length} steps, dimensions {dims} "
-        f"at level {config.closed_loop_level}.\n\n" + markdown_table(rows)
+        f"at level {config.closed_loop_level}. {closed_loop_scenes(config)}\n\n" + markdown_table(rows)
+    )
+
+
+def closed_loop_scenes(config) -> str:
+    """Which init states the rollouts start from, and whether the policies were trained on them."""
+    first = config.closed_loop_first_init_state
+    last = first + config.closed_loop_episodes - 1
+    states = f"init state {first}" if first == last else f"init states {first}-{last}"
+    # training episode e is the recorder's task task_ids[e % n] from init state e
+    seen = [
+        e
+        for e in range(first, min(last + 1, config.train_episodes))
+        if config.task_ids[e % len(config.task_ids)] in config.closed_loop_task_ids
+    ]
+    if not seen:
+        return f"The episodes start from {states}: no rollout starts from a scene its task was trained on."
+    rollouts = len(config.closed_loop_task_ids) * config.closed_loop_episodes
+    return (
+        f"The episodes start from {states}: {len(seen)} of the {rollouts} rollouts a cell has start from a scene "
+        f"their task was trained on (init states {seen})."
     )
 
 

@@ -117,6 +117,9 @@ class StudyConfig:
     # per task and dimension; to tell two arms' success apart by 20 points (two standard errors at
     # 50%), a cell needs about 50 episodes
     closed_loop_episodes: int = 1
+    # episode k starts from init state closed_loop_first_init_state + k; the training episodes use
+    # 0 .. train_episodes-1, so a first one at or past train_episodes rolls out in unseen scenes
+    closed_loop_first_init_state: int = 0
     closed_loop_seeds: list[int] = field(default_factory=lambda: [0])  # which training seeds' policies run
 
     def __post_init__(self) -> None:
@@ -182,6 +185,7 @@ class StudyConfig:
             ):
                 check_number(f"--{name}", getattr(self, name), low=1, integer=True)
             check_number("--num_workers", self.num_workers, low=0, integer=True)
+            check_number("--closed_loop_first_init_state", self.closed_loop_first_init_state, low=0, integer=True)
             if self.save_freq is not None:
                 check_number("--save_freq", self.save_freq, low=1, integer=True)
             check_number("--fit_steps", self.fit_steps, low=0, integer=True)

@@ -130,6 +130,7 @@ def closed_loop(config: StudyConfig, paths: StudyPaths) -> dict:
                     levels=[config.closed_loop_level],
                     task_ids=config.closed_loop_task_ids,
                     n_episodes=config.closed_loop_episodes,
+                    first_init_state=config.closed_loop_first_init_state,
                     episode_length=config.closed_loop_episode_length,
                     observation_size=config.image_size,
                     output_dir=paths.root / "closed_loop" / name,
