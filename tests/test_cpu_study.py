@@ -63,10 +63,10 @@ def test_every_stage_runs_and_the_report_holds_each_arms_measurements(study):
     ):
         assert section in report
     assert "| closed_loop | " in report.split("## Wall time")[1]
-    assert "libero_object tasks [0], 2 episodes each, 4 steps, dimensions clean" in report
     assert (
-        "The episodes start from init states 0-1: 2 of the 2 rollouts a cell has start from a scene their task "
-        "was trained on (init states [0, 1])." in report
+        "libero_object tasks [0], 2 episodes each, 4 steps, dimensions clean. The episodes start from init states "
+        "0-1: 2 of the 2 rollouts a cell has start from a scene their task was trained on (init states [0, 1])."
+        in report
     )
     for model in ("fastwam_seed0", "gaussianwam_seed0"):
         episodes = (root / "out" / "closed_loop" / model / "episodes.jsonl").read_text().splitlines()

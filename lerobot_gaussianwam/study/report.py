@@ -442,11 +442,13 @@ def closed_loop_section(config, closed: dict) -> str:
     dims = ", ".join(config.closed_loop_dimensions)
     count = config.closed_loop_episodes
     episodes = "one episode" if count == 1 else f"{count} episodes"
+    perturbed = any(d != "clean" for d in config.closed_loop_dimensions)
+    level = f" at level {config.closed_loop_level}" if perturbed else ""
     return (
         "## Closed loop\n\n"
         f"Success rate (%) of `eval/run_benchmark.py`'s rollouts (lerobot-eval's `eval_policy`), {config.suite} tasks "
-        f"{config.closed_loop_task_ids}, {episodes} each, {config.closed_loop_episode_length} steps, dimensions {dims} "
-        f"at level {config.closed_loop_level}. {closed_loop_scenes(config)}\n\n" + markdown_table(rows)
+        f"{config.closed_loop_task_ids}, {episodes} each, {config.closed_loop_episode_length} steps, dimensions {dims}"
+        f"{level}. {closed_loop_scenes(config)}\n\n" + markdown_table(rows)
     )
 
 
