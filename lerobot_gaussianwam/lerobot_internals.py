@@ -152,6 +152,18 @@ def libero_init_states(env):  # [n, 1 + nq + nv] or None
     return env._init_states
 
 
+def check_init_state_range(env, first: int, count: int, asked: str, task: str) -> None:
+    """Refuse init states ``first`` .. ``first + count - 1`` past a task's last one, which LiberoEnv
+    would wrap round to its first ones (``init_state_id % len``) without a word. ``asked`` names
+    the flags that chose the range and ``task`` the task, for the message."""
+    states = libero_init_states(env)
+    last = first + count - 1
+    if states is not None and last >= len(states):
+        raise ValueError(
+            f"{asked} need init states {first}..{last}, but {task} has {len(states)} (0..{len(states) - 1})"
+        )
+
+
 def set_libero_init_states(env, init_states) -> None:
     """Replace them: a scene with added objects needs them carried over joint by joint."""
     env._init_states = init_states

@@ -156,6 +156,11 @@ def test_recorder_refuses_unknown_tasks_and_controllers(tmp_path, capsys):
             "--controller=policy drives the episodes with --policy.path=CHECKPOINT, and only it does",
         ),
         (["--env.task_ids=[99]"], "libero_object has tasks 0..9, not [99]"),
+        (  # LiberoEnv would wrap round to init state 0
+            ["--first_init_state=49", "--num_episodes=2"],
+            "--first_init_state=49 and --num_episodes=2 need init states 49..50, but libero_object task 0 has 50 "
+            "(0..49)",
+        ),
     ):
         with pytest.raises(SystemExit) as exit_info:
             main([*argv, f"--dataset.root={tmp_path / 'x'}"])

@@ -37,7 +37,7 @@ from ..envs.perturbations import MAX_LEVEL
 from ..commands import PolicyPath
 from ..config_errors import check_device, check_number, reported_config_errors
 from ..files import OUTPUT_MARKER, atomic_write_bytes
-from ..lerobot_internals import libero_init_states, set_libero_init_state_id
+from ..lerobot_internals import check_init_state_range, set_libero_init_state_id
 from .results import DIMENSIONS, EpisodeResult, ResultLog, dimension_sources, success_table, write_tables
 
 PERTURBED = tuple(d for d in DIMENSIONS if d != "clean")
@@ -199,17 +199,6 @@ def position_episode(env, episode: int) -> None:
         sub_env.episode = episode
 
 
-def check_init_states(env, config: BenchmarkConfig, suite: str, task: int) -> None:
-    """Refuse episodes past a task's last init state: LiberoEnv would wrap round to the first ones."""
-    states = libero_init_states(env.envs[0].unwrapped)
-    last = config.first_init_state + config.n_episodes - 1
-    if states is not None and last >= len(states):
-        raise ValueError(
-            f"--first_init_state={config.first_init_state} and --n_episodes={config.n_episodes} need init states "
-            f"{config.first_init_state}..{last}, but {suite} task {task} has {len(states)} (0..{len(states) - 1})"
-        )
-
-
 def checkpoint_digest(path: Path) -> str:
     """A digest of every file of a checkpoint directory (weights, config, processors)."""
     digest = xxhash.xxh3_128()
@@ -282,10 +271,16 @@ def run_benchmark(config: BenchmarkConfig, runner: PolicyRunner | None = None) -
             envs = env_cfg.create_envs(n_envs=1, use_async_envs=False)[suite]
             for task, env in envs.items():
                 todo = [k for k in range(config.n_episodes) if (suite, dimension, level, task, k) not in done]
+                if todo:  # refused before the policy loads
+                    check_init_state_range(
+                        env.envs[0].unwrapped,
+                        config.first_init_state,
+                        config.n_episodes,
+                        f"--first_init_state={config.first_init_state} and --n_episodes={config.n_episodes}",
+                        f"{suite} task {task}",
+                    )
                 if todo and runner is None:
                     runner = PolicyRunner(Path(config.policy.path), config.device, env_cfg)
-                if todo:
-                    check_init_states(env, config, suite, task)
                 for k in todo:
                     position_episode(env, config.first_init_state + k)
                     success = runner.episode(env, env_cfg, config.seed + k)

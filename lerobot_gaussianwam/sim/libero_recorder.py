@@ -56,7 +56,7 @@ from ..commands import DatasetArgs, PolicyFromCheckpoint, parse_command, reporte
 from ..envs.robosuite_internals import mujoco_data, mujoco_model
 from ..config_errors import check_number
 from ..files import atomic_directory
-from ..lerobot_internals import libero_suite, libero_task_env, set_libero_init_state_id
+from ..lerobot_internals import check_init_state_range, libero_suite, libero_task_env, set_libero_init_state_id
 from ..sim_channels import write_sim_episode
 from . import DATASET_KIND
 from .libero_format import episode_flags, libero_features, libero_state
@@ -315,6 +315,13 @@ def _record(root: Path, suite, task_ids: list[int], config: LiberoRecordConfig) 
             task_id = task_ids[episode % len(task_ids)]
             if task_id not in libero_envs:
                 libero_envs[task_id] = make_env(suite, task_id, config)
+                check_init_state_range(
+                    libero_envs[task_id].unwrapped,
+                    config.first_init_state,
+                    config.num_episodes,
+                    f"--first_init_state={config.first_init_state} and --num_episodes={config.num_episodes}",
+                    f"{config.env.task} task {task_id}",
+                )
             env = libero_envs[task_id]
             init_state = config.first_init_state + episode
             set_libero_init_state_id(env.unwrapped, init_state)
