@@ -121,7 +121,7 @@ def test_the_study_counts_the_episodes_that_complete_their_task(converted):
     # two successful demonstrations and a successful rollout; the failed rollout does not count
     assert completed(output) == {"episodes": 4, "completed": 3}
     with pytest.raises(
-        FileNotFoundError, match=r"^.*/missing holds no recording \(no meta/info.json\): record it again, or fix "
+        ValueError, match=r"^.*/missing holds no recording \(no meta/info.json\): record it again, or fix "
     ):
         completed(output.parent / "missing")
 

@@ -54,8 +54,9 @@ def completed(root: Path) -> dict:
 
     from ...policies.cosmos_policy.rollouts import DEMONSTRATION, SUCCESS_ROLLOUT, episode_kinds  # the flags' reader
 
-    if not (root / "meta" / "info.json").is_file():  # else lerobot would look for it on the Hub
-        raise FileNotFoundError(f"{root} holds no recording (no meta/info.json): record it again, or fix --data_dir")
+    # else lerobot would look for it on the Hub; a ValueError is the commands' one-line user error
+    if not (root / "meta" / "info.json").is_file():
+        raise ValueError(f"{root} holds no recording (no meta/info.json): record it again, or fix --data_dir")
     kinds = episode_kinds(LeRobotDatasetMetadata(REPO_ID, root=root)).tolist()
     return {"episodes": len(kinds), "completed": sum(kind in (DEMONSTRATION, SUCCESS_ROLLOUT) for kind in kinds)}
 
