@@ -10,7 +10,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 import traceback
 import warnings
 from pathlib import Path
@@ -45,7 +44,7 @@ def run_cli(
     return result
 
 
-STACKS_WAIT = 5  # seconds for the stuck processes to write their stacks
+STACKS_WAIT = 5  # seconds each stuck process gets to write its stacks
 
 
 class Hung(AssertionError):
@@ -78,10 +77,12 @@ def run_process(command: list[str], cwd: Path, environment: dict[str, str], time
         # The run may end between the timeout and these calls: nothing left to signal then.
         with contextlib.suppress(psutil.NoSuchProcess):
             root = psutil.Process(process.pid)
+            # one at a time, each left to finish its dump: they share one stderr, and dumps written
+            # at once interleave line by line
             for python in [*root.children(recursive=True), root]:
-                with contextlib.suppress(psutil.NoSuchProcess):
+                with contextlib.suppress(psutil.NoSuchProcess, psutil.TimeoutExpired):
                     python.send_signal(signal.SIGABRT)
-            time.sleep(STACKS_WAIT)
+                    python.wait(timeout=STACKS_WAIT)
         with contextlib.suppress(ProcessLookupError):
             os.killpg(process.pid, signal.SIGKILL)
         out, err = process.communicate()
